@@ -1,0 +1,206 @@
+"""Command line: ``python -m bnsae {data,features,evaluate,detect,reproduce} ...``.
+
+Every command prints its result (``--json``: one JSON object on stdout) and
+exits non-zero with one readable line on stderr, without a traceback, for
+bad paths, bad options and malformed data.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        raise CLIError(f"{self.prog}: {message}")
+
+
+def _existing_dir(p: str) -> Path:
+    path = Path(p).expanduser()
+    if not path.exists():
+        raise CLIError(f"{path}: no such folder")
+    if not path.is_dir():
+        raise CLIError(f"{path}: is a file, not a dataset folder")
+    return path
+
+
+# --------------------------------------------------------------------------- data
+def cmd_data_check(a) -> int:
+    from .data.cornell import load_dataset
+    ds = load_dataset(_existing_dir(a.root))
+    r = ds.report
+    if a.json:
+        keys = ("images", "objects", "positive", "negative", "dropped_nan", "no_depth", "empty_files")
+        d = {k: getattr(r, k) for k in keys}
+        d.update({k: v for k, v in r.as_dict().items() if k not in d and k != "root"})
+        print(json.dumps(d))
+    else:
+        print(f"Cornell root {r.root}")
+        print(r.summary())
+        for line in r.details:
+            print("  " + line)
+    return 0
+
+
+def cmd_data_synth(a) -> int:
+    from .data.synth import write_synthetic_dataset
+    out = Path(a.out).expanduser()
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise CLIError(f"{out}: already exists and is not empty")
+    write_synthetic_dataset(out, images=a.images, seed=a.seed, pointclouds=a.pointclouds,
+                            progress=not a.quiet)
+    from .data.cornell import load_dataset
+    print(json.dumps(load_dataset(out).report.as_dict()))
+    return 0
+
+
+def cmd_data_fetch(a) -> int:
+    from .data.fetch import default_urls, fetch
+    urls = a.url or (None if a.archive else default_urls(a.mirror))
+    report = fetch(a.out, urls=urls, archives=[Path(p) for p in a.archive or []])
+    print(json.dumps(report.as_dict()))
+    return 0
+
+
+# --------------------------------------------------------------------------- features
+def cmd_features(a) -> int:
+    import numpy as np
+    from . import config
+    from .data.cornell import load_dataset
+    from .features import FeatureWhitener, dataset_features, network_input
+    ds = load_dataset(_existing_dir(a.root))
+    prof = config.profile(a.profile)
+    fs = dataset_features(ds, prof.features, progress=not a.quiet)
+    w = FeatureWhitener(prof.features).fit(fs.x, fs.mask)
+    x = network_input(w.transform(fs.x, fs.mask), fs.mask, prof.features)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from .cache import atomic_path
+    with atomic_path(out) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, X=np.asarray(x, dtype=np.float32), y=fs.y, image_ids=fs.image_ids,
+                 object_ids=fs.object_ids, rect_index=fs.rect_index)
+    print(json.dumps({"out": str(out), "rectangles": int(len(fs.y)), "features": int(x.shape[1]),
+                      "skipped_images": int(getattr(fs, "skipped", 0))}))
+    return 0
+
+
+# --------------------------------------------------------------------------- models
+def cmd_evaluate(a) -> int:
+    from .experiments.recognition import evaluate_methods
+    methods = [m.strip() for m in a.methods.split(",") if m.strip()]
+    res = evaluate_methods(_existing_dir(a.train), methods,
+                           test_root=_existing_dir(a.test) if a.test else None,
+                           seeds=a.seeds, profile=a.profile, predictions=a.predictions,
+                           progress=not a.quiet)
+    if a.json:
+        print(json.dumps(res))
+    else:
+        for m, r in res.items():
+            print(f"{m:>12}: {100 * r['accuracy_mean']:.2f} +- {100 * r['accuracy_std']:.2f} %")
+    return 0
+
+
+def cmd_detect(a) -> int:
+    from .experiments.detection import detect_command
+    res = detect_command(_existing_dir(a.train), test_root=_existing_dir(a.test) if a.test else None,
+                         method=a.method, folds=a.folds, profile=a.profile, progress=not a.quiet)
+    print(json.dumps(res) if a.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
+    return 0
+
+
+def cmd_reproduce(a) -> int:
+    from .reproduce import reproduce
+    out = reproduce(data=a.data, profile=a.profile, out=a.out, progress=not a.quiet)
+    print(f"report: {out / 'REPORT.md'}")
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m bnsae", description=__doc__.splitlines()[0])
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    d = sub.add_parser("data", help="inspect, generate or fetch Cornell-format data")
+    dsub = d.add_subparsers(dest="data_command", required=True, parser_class=_Parser)
+    c = dsub.add_parser("check", help="the load report of a Cornell root")
+    c.add_argument("root")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_data_check)
+    s = dsub.add_parser("synth", help="write a synthetic Cornell-format dataset")
+    s.add_argument("out")
+    s.add_argument("--images", type=int, default=885)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--pointclouds", type=int, default=10)
+    s.set_defaults(func=cmd_data_synth)
+    f = dsub.add_parser("fetch", help="download and unpack the real dataset, then verify it")
+    f.add_argument("out")
+    f.add_argument("--url", action="append", help="archive URL (repeatable); default: the original archives")
+    f.add_argument("--archive", action="append", help="a local archive (e.g. downloaded by hand)")
+    f.add_argument("--mirror", choices=("original", "webarchive"), default="original")
+    f.set_defaults(func=cmd_data_fetch)
+
+    fe = sub.add_parser("features", help="Lenz features of every usable rectangle of ROOT")
+    fe.add_argument("root")
+    fe.add_argument("--out", required=True)
+    fe.add_argument("--profile", default=None)
+    fe.set_defaults(func=cmd_features)
+
+    ev = sub.add_parser("evaluate", help="recognition accuracy of methods (Table I)")
+    ev.add_argument("--train", required=True)
+    ev.add_argument("--test")
+    ev.add_argument("--methods", required=True, help="comma-separated, e.g. shape,sae-reg,sae+bnsae")
+    ev.add_argument("--seeds", type=int, default=None)
+    ev.add_argument("--profile", default=None)
+    ev.add_argument("--predictions", help="CSV of per-rectangle scores")
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=cmd_evaluate)
+
+    de = sub.add_parser("detect", help="grasp detection accuracy (Lenz search)")
+    de.add_argument("--train", required=True)
+    de.add_argument("--test")
+    de.add_argument("--method", default="sae+bnsae")
+    de.add_argument("--folds", type=int, default=None)
+    de.add_argument("--profile", default=None)
+    de.add_argument("--json", action="store_true")
+    de.set_defaults(func=cmd_detect)
+
+    r = sub.add_parser("reproduce", help="run the notebook suite and write REPORT.md")
+    r.add_argument("--data", default=None, help="Cornell root (default: $BNSAE_DATA, data/cornell, synthetic)")
+    r.add_argument("--profile", choices=("paper", "ci"), default=None)
+    r.add_argument("--out", default=None)
+    r.set_defaults(func=cmd_reproduce)
+    return p
+
+
+def main(argv=None) -> int:
+    from .cache import CacheError
+    from .data.cornell import CornellFormatError
+    try:
+        a = build_parser().parse_args(argv)
+        if getattr(a, "profile", None):
+            from . import config
+            config.profile(a.profile)          # validate early
+        return a.func(a)
+    except CLIError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except (CornellFormatError, CacheError, FileNotFoundError, NotADirectoryError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:
+        from .data.fetch import FetchError
+        if isinstance(e, FetchError):
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        raise
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

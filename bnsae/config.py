@@ -1,0 +1,264 @@
+"""Paper defaults and run profiles: the one place every hyperparameter lives.
+
+Sources of the numbers (see ``../shared/METHOD.md``):
+
+* features: Lenz, Lee & Saxena, "Deep Learning for Detecting Robotic Grasps"
+  (IJRR 2015) and their MATLAB release (24x24x7 = 4032 inputs, 4-sigma outlier
+  removal, 10 mm depth-std floor, mask threshold 0.75, visible-fraction floor 0.6);
+* layer 1 (SAE with multimodal group regularisation) and the fine-tuning
+  schedule: Lenz et al.;
+* layer 2 (BN-SAE), the 200-200 architecture, the 6326/1582 split and the
+  softmax classifier: Shao et al., Sec. III and IV, Algorithm 1;
+* detection search (0:15:165 degrees, 10:10:90 px windows, stride 10 px):
+  Lenz et al.
+
+A *profile* shrinks data and iterations for tests. It is chosen by the
+environment variable ``BNSAE_PROFILE`` (``paper`` by default, ``ci`` for the
+test suite) and read only here: the rest of the library asks
+:func:`profile` and never looks at the environment itself.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PROFILE_ENV = "BNSAE_PROFILE"
+DATA_ENV = "BNSAE_DATA"          # path to a real Cornell copy (or any Cornell-format root)
+HOME_ENV = "BNSAE_HOME"          # where data/ and caches live (default: the repo checkout)
+DEVICE_ENV = "BNSAE_DEVICE"      # force "cpu" or "cuda"
+
+IMAGE_HEIGHT = 480
+IMAGE_WIDTH = 640
+CHANNELS = ("D", "Y", "U", "V", "Nx", "Ny", "Nz")   # feature block order, as graspModes24.mat
+
+
+# --------------------------------------------------------------------------- features
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Lenz's rectangle features (METHOD.md section 3)."""
+    size: int = 24                      # output patch side; 24*24*7 = 4032 inputs
+    depth_source: str = "range"         # "range" (what d.tiff holds) or "z" (Lenz; needs a point cloud)
+    remove_table_plane: bool = False    # subtract a per-image fitted table plane before cropping
+    outlier_sigma: float = 4.0          # |d - mean| > 4 std masked, twice (Lenz)
+    outlier_passes: int = 2
+    normals: str = "patch"              # "patch" (surfnorm-like gradient) or "open3d" (3-D points)
+    mask_threshold: float = 0.75        # soft masks binarised at > 0.75 (Lenz)
+    depth_std_floor_m: float = 0.010    # case-wise depth whitening: divide by max(std, 10 mm) (Lenz)
+    min_visible: float = 0.6            # mask rescaling: mask / max(visible fraction, 0.6) (Lenz)
+    oversample: int = 2                 # crops sampled at oversample*size, then area-averaged (antialias)
+
+
+# --------------------------------------------------------------------------- synthetic data
+@dataclass(frozen=True)
+class SynthConfig:
+    """The synthetic Cornell twin written by :mod:`bnsae.data.synth`."""
+    images: int = 885                   # Cornell's size (885 images, ~8000 rectangles)
+    pointclouds: int = 40               # how many images also get a pcdNNNN.txt point cloud
+    backgrounds: int = 11
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------- models
+@dataclass(frozen=True)
+class SAEConfig:
+    """Layer 1: sparse autoencoder with multimodal group regularisation (Lenz; METHOD.md s.4)."""
+    hidden: int = 200
+    sparsity_lambda: float = 3.0        # lambda * sum sqrt(h^2 + 1e-5)
+    sparsity_eps: float = 1e-5
+    weight_l1: float = 3e-4             # * N * sum sqrt(W^2 + 1e-7)
+    weight_eps: float = 1e-7
+    group_weight: float = 0.01          # * N * L_W
+    group_s: float = 200.0              # smooth-max sharpness (pretraining)
+    group_beta: float = 1e15            # log(1 + beta m^2) (pretraining)
+    init_std: float = 0.01
+    target_preact_std: float = 1.5      # post-pretraining rescale (Lenz)
+    target_mean_activation: float = 0.15
+
+
+@dataclass(frozen=True)
+class BNSAEConfig:
+    """Layer 2: BN-masked sparse autoencoder, eqs. (5)-(10) of Shao et al."""
+    hidden: int = 200
+    bn_eps: float = 1e-5
+    bn_momentum: float = 0.1
+    weight_l1: float = 3e-4
+    gamma_init: float = 1.0
+    beta_init: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlainSAEConfig:
+    """Plain layer-2 SAE for the baselines: L1 activation sparsity (METHOD.md s.5)."""
+    hidden: int = 200
+    sparsity_lambda: float = 3.0
+    sparsity_eps: float = 1e-5
+    weight_l1: float = 3e-4
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Algorithm 1: layer-wise pretraining, softmax, optional joint fine-tuning."""
+    optimizer: str = "lbfgs"            # "lbfgs" (full batch, as Lenz) or "adam" (mini-batch)
+    pretrain_iters: int = 200           # L-BFGS iterations per autoencoder layer (Lenz)
+    softmax_epochs: int = 5             # Lenz: 5 epochs of softmax only ...
+    finetune_epochs: int = 10           # ... then 10 epochs of joint fine-tuning
+    iters_per_epoch: int = 10           # 10 L-BFGS iterations each
+    finetune: bool = True
+    softmax_l2: float = 1e-6
+    finetune_group_s: float = 300.0     # L_W sharpness in fine-tuning (Lenz)
+    finetune_group_beta: float = 5e4
+    finetune_l2: float = 1e-6           # * N * sum W^2 over W1, W2, W3 in fine-tuning
+    finetune_weight_l1: float = 1e-6    # * N * sum sqrt(W^2 + 1e-7) over W1, W2 in fine-tuning ("small")
+    finetune_group_weight: float = 1e-5  # * N * L_W(W1; s=300, beta=5e4) in fine-tuning ("small")
+    lbfgs_history: int = 50             # L-BFGS memory (pairs)
+    adam_lr: float = 1e-3
+    adam_batch: int = 256
+    adam_epochs: int = 30               # epochs per autoencoder layer with Adam
+    adam_softmax_epochs: int = 30       # epochs of softmax only with Adam
+    adam_finetune_epochs: int = 10      # epochs of joint fine-tuning with Adam
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------- detection
+@dataclass(frozen=True)
+class SearchConfig:
+    """Lenz's one-pass search and two-pass cascade (METHOD.md section 8)."""
+    angles_deg: tuple = tuple(range(0, 180, 15))     # 0:15:165
+    heights: tuple = tuple(range(10, 100, 10))       # 10:10:90 px
+    widths: tuple = tuple(range(10, 100, 10))        # 10:10:90 px, width >= height
+    stride: int = 10
+    min_object_fraction: float = 0.5
+    background_threshold: float = 100.0              # sum |RGB - background| > 100
+    border: int = 100
+    pad: int = 20
+    depth_min_height_m: float = 0.01                 # no background: object = >= 1 cm above the fitted table
+    cascade_hidden: int = 50
+    cascade_keep: int = 100
+    batch: int = 4096
+
+
+# --------------------------------------------------------------------------- baselines
+@dataclass(frozen=True)
+class BaselineConfig:
+    """Table I baselines (METHOD.md s.7): shape-only, Jiang-style hand-crafted, +FPFH, linear SVM.
+
+    The Jiang et al. 2011 numbers here are recalled approximations, not theirs.
+    """
+    crop_size: int = 24                 # response maps sampled on a 24x24 grid per rectangle (3 parts of 8 columns)
+    filter_bins: int = 5                # coarse histogram bins per filter response and part (Jiang: ~5)
+    depth_bins: int = 15                # coarse histogram bins of depth relative to the rectangle median (Jiang: ~15)
+    edge_sigma_across: float = 1.0      # oriented edge filters: derivative-of-Gaussian, 5x5, sigma across the edge ...
+    edge_sigma_along: float = 2.0       # ... and along it (px)
+    svm_C: float = 0.01                 # LinearSVC C on standardised features (chosen on the real sample, see baselines.py)
+    svm_max_iter: int = 20000
+    shape_C: float = 1.0                # logistic regression of the shape-only baseline
+    fpfh_source: str = "cloud"          # "cloud": pcdNNNN.txt only, other images skipped; "depth": back-project d.tiff
+    fpfh_stride: int = 2                # FPFH on every 2nd pixel's point (rows and columns)
+    fpfh_normal_radius_m: float = 0.01  # normals: hybrid KD search radius (m), 30 neighbours at most
+    fpfh_radius_m: float = 0.025        # FPFH: hybrid KD search radius (m), 100 neighbours at most
+    intrinsics: tuple = (525.0, 525.0, 319.5, 239.5)   # fx, fy, cx, cy assumed for fpfh_source="depth" (Kinect v1 default)
+    images_per_batch: int = 4           # images whose 17 response maps are held at once
+
+
+# --------------------------------------------------------------------------- experiments
+@dataclass(frozen=True)
+class ExperimentConfig:
+    seeds: tuple = (0, 1, 2)
+    test_fraction: float = 0.2          # the paper's random 6326/1582 split
+    folds: int = 5
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A named bundle of the configs above."""
+    name: str
+    synth: SynthConfig = field(default_factory=SynthConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    sae: SAEConfig = field(default_factory=SAEConfig)
+    bnsae: BNSAEConfig = field(default_factory=BNSAEConfig)
+    plain_sae: PlainSAEConfig = field(default_factory=PlainSAEConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)
+
+
+PROFILES = {
+    "paper": Profile(name="paper"),
+    "ci": Profile(
+        name="ci",
+        synth=SynthConfig(images=60, pointclouds=3, backgrounds=4),
+        sae=SAEConfig(hidden=64),
+        bnsae=BNSAEConfig(hidden=64),
+        plain_sae=PlainSAEConfig(hidden=64),
+        train=TrainConfig(pretrain_iters=30, softmax_epochs=2, finetune_epochs=2, iters_per_epoch=10),
+        search=SearchConfig(angles_deg=tuple(range(0, 180, 30)), heights=(20, 40, 60),
+                            widths=(20, 40, 60, 80), stride=20, cascade_hidden=16, cascade_keep=50),
+        experiment=ExperimentConfig(seeds=(0,), folds=3),
+    ),
+}
+
+
+def profile(name: str | None = None) -> Profile:
+    """The active profile: ``name``, else ``$BNSAE_PROFILE``, else ``paper``."""
+    name = name or os.environ.get(PROFILE_ENV, "paper")
+    try:
+        return PROFILES[name]
+    except KeyError:
+        raise ValueError(f"unknown profile {name!r} (set {PROFILE_ENV} to one of {sorted(PROFILES)})") from None
+
+
+def as_dict(cfg) -> dict:
+    """A config dataclass as a plain JSON-able dict (tuples become lists)."""
+    return dataclasses.asdict(cfg)
+
+
+# --------------------------------------------------------------------------- paths
+def home() -> Path:
+    """Where ``data/`` (synthetic set, caches) lives.
+
+    ``$BNSAE_HOME`` if set, else the checkout this package was imported from
+    (the folder holding ``pyproject.toml``), else ``~/.cache/bnsae``. Never the
+    current working directory: nbmake runs each notebook from its own folder.
+    """
+    env = os.environ.get(HOME_ENV)
+    if env:
+        return Path(env).expanduser().resolve()
+    repo = Path(__file__).resolve().parents[1]
+    if (repo / "pyproject.toml").is_file():
+        return repo
+    return Path.home() / ".cache" / "bnsae"
+
+
+def data_dir() -> Path:
+    return home() / "data"
+
+
+def cache_dir() -> Path:
+    return data_dir() / "cache"
+
+
+def synthetic_root(prof: Profile | None = None) -> Path:
+    prof = prof or profile()
+    s = prof.synth
+    return data_dir() / f"synthetic-{s.images}img-seed{s.seed}"
+
+
+def real_data_root() -> Path | None:
+    """A real (or user-supplied) Cornell root: ``$BNSAE_DATA``, else ``data/cornell`` if present."""
+    env = os.environ.get(DATA_ENV)
+    if env:
+        return Path(env).expanduser().resolve()
+    local = data_dir() / "cornell"
+    return local if local.exists() else None
+
+
+def device():
+    """The torch device: ``$BNSAE_DEVICE`` if set, else CUDA when available, else CPU."""
+    import torch
+    forced = os.environ.get(DEVICE_ENV)
+    if forced:
+        return torch.device(forced)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -1,0 +1,41 @@
+"""The default dataset: a real Cornell copy when the user points to one, else
+the synthetic twin, generated once and cached under ``data/``.
+
+Resolution order: ``$BNSAE_DATA`` (any Cornell-format root), then
+``data/cornell/`` in the checkout, then ``data/synthetic-<N>img-seed<S>/``
+written by :mod:`bnsae.data.synth` with the active profile's
+:class:`~bnsae.config.SynthConfig` (generated on first use, atomically).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .. import config
+
+
+def default_root(prof: config.Profile | None = None, generate: bool = True) -> Path:
+    """Path of the dataset every notebook and command uses unless told otherwise."""
+    real = config.real_data_root()
+    if real is not None:
+        return real
+    prof = prof or config.profile()
+    root = config.synthetic_root(prof)
+    if generate and not (root / "SYNTH_COMPLETE.json").exists():
+        from ..cache import file_lock
+        from .synth import ensure_synthetic
+        with file_lock(root):              # parallel notebooks generate it once
+            ensure_synthetic(root, prof.synth)
+    return root
+
+
+def describe_source(root: Path) -> str:
+    """'real Cornell (path)' or 'synthetic twin (path)' for reports."""
+    root = Path(root)
+    synthetic = (root / "SYNTH_COMPLETE.json").exists()
+    return f"{'synthetic twin' if synthetic else 'Cornell-format data'} at {root}"
+
+
+def load_default(prof: config.Profile | None = None):
+    """``load_dataset(default_root())``."""
+    from .cornell import load_dataset
+    return load_dataset(default_root(prof))
