@@ -84,7 +84,7 @@ def cached(kind: str, key: Any, ext: str,
     ``save(obj, tmp_path)`` writes the object; ``load(path)`` reads it back. An
     entry that fails to load (truncated by a crash outside this function, or
     written by an incompatible version) is rebuilt, never returned.
-    The key itself is stored beside the entry as ``<hash>.json`` for humans.
+    The key itself is stored beside the entry as ``<hash>.key.json`` for humans.
     """
     path = entry_path(kind, key, ext)
     if path.exists() and not refresh:
@@ -101,5 +101,5 @@ def cached(kind: str, key: Any, ext: str,
         obj = build()
         with atomic_path(path) as tmp:
             save(obj, tmp)
-        atomic_write_text(path.with_suffix(".json"), json.dumps(key, sort_keys=True, indent=1, default=str))
+        atomic_write_text(path.with_suffix(".key.json"), json.dumps(key, sort_keys=True, indent=1, default=str))
     return load(path)

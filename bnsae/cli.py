@@ -74,12 +74,11 @@ def cmd_features(a) -> int:
     import numpy as np
     from . import config
     from .data.cornell import load_dataset
-    from .features import FeatureWhitener, dataset_features, network_input
+    from .features import dataset_features, prepare_inputs
     ds = load_dataset(_existing_dir(a.root))
     prof = config.profile(a.profile)
     fs = dataset_features(ds, prof.features, progress=not a.quiet)
-    w = FeatureWhitener(prof.features).fit(fs.x, fs.mask)
-    x = network_input(w.transform(fs.x, fs.mask), fs.mask, prof.features)
+    x, _, _, _, _ = prepare_inputs(fs, None, prof.features)   # whitened with ROOT's own statistics
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     from .cache import atomic_path
@@ -97,7 +96,7 @@ def cmd_evaluate(a) -> int:
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
     res = evaluate_methods(_existing_dir(a.train), methods,
                            test_root=_existing_dir(a.test) if a.test else None,
-                           seeds=a.seeds, profile=a.profile, predictions=a.predictions,
+                           seeds=a.seeds, profile=a.profile, predictions_csv=a.predictions,
                            progress=not a.quiet)
     if a.json:
         print(json.dumps(res))

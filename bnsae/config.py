@@ -47,7 +47,10 @@ class FeatureConfig:
     mask_threshold: float = 0.75        # soft masks binarised at > 0.75 (Lenz)
     depth_std_floor_m: float = 0.010    # case-wise depth whitening: divide by max(std, 10 mm) (Lenz)
     min_visible: float = 0.6            # mask rescaling: mask / max(visible fraction, 0.6) (Lenz)
-    oversample: int = 2                 # crops sampled at oversample*size, then area-averaged (antialias)
+    oversample: int = 1                 # crops sampled at oversample*size, then area-averaged (box filter)
+    antialias: str = "mipmap"           # "mipmap": sample 2x2-area-averaged image levels matched to the
+                                        # rectangle's scale (Lenz: bicubic + antialias); "none"
+    mip_levels: int = 3                 # levels 1/2, 1/4, 1/8 (rectangles up to ~8*24 px long)
 
 
 # --------------------------------------------------------------------------- synthetic data
@@ -133,7 +136,7 @@ class SearchConfig:
     background_threshold: float = 100.0              # sum |RGB - background| > 100
     border: int = 100
     pad: int = 20
-    depth_min_height_m: float = 0.01                 # no background: object = >= 1 cm above the fitted table
+    depth_min_height_m: float = 0.008                # no background: object = >= 8 mm above the fitted table
     cascade_hidden: int = 50
     cascade_keep: int = 100
     batch: int = 4096

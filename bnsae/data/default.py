@@ -39,3 +39,17 @@ def load_default(prof: config.Profile | None = None):
     """``load_dataset(default_root())``."""
     from .cornell import load_dataset
     return load_dataset(default_root(prof))
+
+
+def real_sample_root() -> Path | None:
+    """A real Cornell copy to compare the synthetic twin with, if one is at hand.
+
+    ``$BNSAE_DATA`` / ``data/cornell`` first, then the 61-image sample that the
+    project's CI keeps beside the checkout (``../shared/cornell``); None if
+    neither exists.
+    """
+    real = config.real_data_root()
+    if real is not None and real.exists():
+        return real
+    sample = config.home().parent / "shared" / "cornell"
+    return sample if (sample / "01").is_dir() else None

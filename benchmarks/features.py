@@ -1,0 +1,228 @@
+"""Benchmark of the batched Lenz feature extractor (bnsae.features, METHOD.md s.3 steps 1-6).
+
+Measures, in one run and on the same inputs:
+
+* rectangles per second of :func:`bnsae.features.raw_rectangle_features`
+  (full steps 1-6 on real Cornell images, ~5000 random Cornell-sized
+  rectangles per batch of 4 images, warm-up excluded);
+* rectangles per second of a straightforward per-rectangle reference
+  (``cv2.warpAffine`` crop at native resolution, the same outlier removal,
+  nearest hole filling, ``np.gradient`` normals and YUV in numpy, then
+  ``cv2.resize`` INTER_AREA/INTER_CUBIC keeping the aspect ratio), and how
+  closely the two agree (correlation per channel);
+* (a) writing the synthetic paper-profile set (885 images) with
+  ``bnsae.data.synth.write_synthetic_dataset`` and (b) the cached load time of
+  :func:`bnsae.features.dataset_features` on it (second call).
+
+``--table-plane`` also measures the effect of ``remove_table_plane`` on the real
+sample: logistic regression on the whitened features, 5-fold image-wise CV.
+
+Last line: one JSON object (keys rects_per_s, reference_rects_per_s, speedup,
+synth_seconds, cached_load_seconds; null where a part could not run).
+
+    .venv/bin/python benchmarks/features.py [--cornell PATH] [--no-synth] [--table-plane]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cv2  # noqa: E402
+import torch  # noqa: E402
+
+from bnsae import features as fx  # noqa: E402
+from bnsae.config import FeatureConfig  # noqa: E402
+
+DEFAULT_CORNELL = Path(__file__).resolve().parents[2] / "shared" / "cornell"
+
+
+# --------------------------------------------------------------------------- reference
+def reference_features(rgb: np.ndarray, depth: np.ndarray, rect: np.ndarray, cfg: FeatureConfig):
+    """One rectangle at a time, the obvious way (Lenz steps 2-6). Returns (x, mask) (7,S,S)."""
+    from scipy.ndimage import distance_transform_edt
+    S = cfg.size
+    p1, p2, p3 = rect[0].astype(np.float64), rect[1].astype(np.float64), rect[2].astype(np.float64)
+    u, v = p2 - p1, p3 - p2
+    w, h = max(np.hypot(*u), 1e-6), max(np.hypot(*v), 1e-6)
+    ex, ey = u / w, v / h
+    wi, hi = max(int(round(w)), 1), max(int(round(h)), 1)
+    a, b = ex * (w / wi), ey * (h / hi)                 # dst pixel -> src step along x and y
+    M = np.array([[a[0], b[0], p1[0] + 0.5 * (a[0] + b[0])],
+                  [a[1], b[1], p1[1] + 0.5 * (a[1] + b[1])]])
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    prgb = cv2.warpAffine(rgb, M, (wi, hi), flags=flags, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    valid = (depth != 0).astype(np.float32)
+    pdv = cv2.warpAffine(depth * valid, M, (wi, hi), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    pv = cv2.warpAffine(valid, M, (wi, hi), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    inimg = cv2.warpAffine(np.ones_like(valid), M, (wi, hi), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    d = pdv / np.maximum(pv, 1e-6)
+    m = (pv > 0.5) & (inimg > 0.5)
+    for _ in range(cfg.outlier_passes):                 # step 3
+        if m.any():
+            d = d - d[m].mean()
+            m = m & (np.abs(d) <= cfg.outlier_sigma * d[m].std())
+            if m.any():
+                d = d - d[m].mean()
+    if m.any() and not m.all():                         # nearest-neighbour hole filling
+        _, (ii, jj) = distance_transform_edt(~m, return_indices=True)
+        d = d[ii, jj]
+    elif not m.any():
+        d = np.zeros_like(d)
+    gy, gx = np.gradient(d * 1000.0) if min(d.shape) > 1 else (np.zeros_like(d), np.zeros_like(d))
+    n = np.stack([-gx, -gy, np.ones_like(d)], -1)       # step 4
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    yuv = (prgb @ fx.YUV_MATRIX.T) / fx.YUV_SCALE       # step 5
+    stack = np.concatenate([d[..., None], yuv, n, m[..., None], inimg[..., None]], -1).astype(np.float32)
+    s = S / max(wi, hi)                                 # step 6
+    nw, nh = max(int(round(wi * s)), 1), max(int(round(hi * s)), 1)
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_CUBIC
+    parts = [cv2.resize(np.ascontiguousarray(stack[..., c:c + 3]), (nw, nh), interpolation=interp).reshape(nh, nw, -1)
+             for c in range(0, stack.shape[-1], 3)]
+    r = np.concatenate(parts, -1)
+    out = np.zeros((S, S, r.shape[-1]), np.float32)
+    oy, ox = (S - nh) // 2, (S - nw) // 2
+    out[oy:oy + nh, ox:ox + nw] = r
+    x = out[..., :7].transpose(2, 0, 1)
+    md, mc = np.clip(out[..., 7], 0, 1), np.clip(out[..., 8], 0, 1)
+    mask = np.stack([md, mc, mc, mc, md, md, md])
+    return x, mask
+
+
+# --------------------------------------------------------------------------- parts
+def random_rects(n, rng, H=480, W=640):
+    from bnsae.data.cornell import rects_from_params
+    return rects_from_params(rng.uniform(160, W - 160, n), rng.uniform(120, H - 120, n), rng.uniform(0, np.pi, n),
+                             rng.uniform(20, 90, n), rng.uniform(10, 50, n)).astype(np.float32)
+
+
+def bench_extractor(ds, cfg, per_batch=5000, batches=3, images_per_batch=4, ref_rects=1500):
+    rng = np.random.default_rng(0)
+    recs = ds.records[: images_per_batch * (batches + 1)]
+    data = []
+    for k in range(batches + 1):
+        rr = recs[k * images_per_batch:(k + 1) * images_per_batch]
+        rgb = np.stack([ds.load_rgb(r) for r in rr])
+        dep = np.stack([ds.load_depth(r) for r in rr])
+        data.append((rgb, dep, random_rects(per_batch, rng), rng.integers(0, len(rr), per_batch)))
+    fx.raw_rectangle_features(*data[0], cfg, device="cpu")          # warm-up
+    times = []
+    for rgb, dep, rects, idx in data[1:]:
+        t = time.perf_counter()
+        raw = fx.raw_rectangle_features(rgb, dep, rects, idx, cfg, device="cpu")
+        times.append(time.perf_counter() - t)
+    rate = per_batch / min(times)                                   # best batch: least disturbed by other load
+    print(f"batched extractor: {batches} batches of {per_batch} rects (4 images each), per batch "
+          + ", ".join(f"{t:.2f}" for t in times) + f" s -> best {rate:,.0f} rects/s, "
+          f"mean {batches * per_batch / sum(times):,.0f} rects/s (torch threads {torch.get_num_threads()})")
+
+    rgb, dep, rects, idx = data[-1]
+    reference_features(rgb[0], dep[0], rects[0], cfg)                # warm-up
+    n = min(ref_rects, len(rects))
+    ref, times, block = [], [], 250
+    for i0 in range(0, n, block):
+        t = time.perf_counter()
+        ref += [reference_features(rgb[idx[i]], dep[idx[i]], rects[i], cfg) for i in range(i0, min(n, i0 + block))]
+        times.append((min(n, i0 + block) - i0) / (time.perf_counter() - t))
+    ref_rate = max(times)
+    print(f"per-rectangle reference (OpenCV+numpy): {n} rects in blocks of {block} -> best {ref_rate:,.0f} "
+          f"rects/s, worst {min(times):,.0f} rects/s")
+    rx = np.stack([r[0] for r in ref])
+    bx = raw.x[:n].numpy()
+    both = (np.stack([r[1] for r in ref]) > 0.75) & (raw.mask[:n].numpy() > 0.75)
+    corr = [np.corrcoef(rx[:, c][both[:, c]], bx[:, c][both[:, c]])[0, 1] for c in range(7)]
+    print("agreement batched vs reference (corr. per channel D,Y,U,V,Nx,Ny,Nz on jointly unmasked pixels): "
+          + ", ".join(f"{c:.3f}" for c in corr))
+    return rate, ref_rate
+
+
+def bench_synth(cfg):
+    try:
+        from bnsae.data.synth import write_synthetic_dataset
+        from bnsae.data.cornell import load_dataset
+    except ImportError as e:
+        print(f"synthetic part skipped: bnsae.data.synth not importable ({e})")
+        return None, None
+    with tempfile.TemporaryDirectory(prefix="bnsae-bench-") as tmp:
+        os.environ["BNSAE_HOME"] = str(Path(tmp) / "home")
+        t = time.perf_counter()
+        root = write_synthetic_dataset(Path(tmp) / "synth", images=885, seed=0, progress=False)
+        synth_s = time.perf_counter() - t
+        print(f"synthetic 885-image set written in {synth_s:.1f} s")
+        ds = load_dataset(root)
+        t = time.perf_counter()
+        fs = fx.dataset_features(ds, cfg, device="cpu", progress=False)
+        print(f"dataset_features first call: {len(fs)} rects, skipped {fs.skipped} images, "
+              f"{time.perf_counter() - t:.1f} s")
+        t = time.perf_counter()
+        fs2 = fx.dataset_features(load_dataset(root), cfg, device="cpu", progress=False)
+        cached_s = time.perf_counter() - t
+        print(f"dataset_features cached call (incl. load_dataset): {cached_s:.2f} s, {len(fs2)} rects")
+    return synth_s, cached_s
+
+
+def table_plane_effect(ds, cfg):
+    """Logistic regression on whitened features, 5-fold image-wise CV, with/without the table plane."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.model_selection import GroupKFold
+    res = {}
+    for flag in (False, True):
+        c = dataclasses.replace(cfg, remove_table_plane=flag)
+        fs = fx.dataset_features(ds, c, device="cpu", cache=False, progress=False)
+        accs = {"all": [], "depth+normals": []}
+        for tr, te in GroupKFold(5).split(fs.x, fs.y, fs.image_ids):
+            xtr, _, xte, _, _ = fx.prepare_inputs(fs.subset(tr), fs.subset(te), c)
+            for name, cols in (("all", slice(None)), ("depth+normals", np.r_[0:576, 4 * 576:7 * 576])):
+                clf = LogisticRegression(C=0.01, max_iter=2000).fit(xtr[:, cols], fs.y[tr])
+                accs[name].append(clf.score(xte[:, cols], fs.y[te]))
+        res[flag] = {k: (np.mean(v), np.std(v)) for k, v in accs.items()}
+        print(f"remove_table_plane={flag}: " + "; ".join(
+            f"{k} features {100 * m:.1f} +- {100 * s:.1f} %" for k, (m, s) in res[flag].items()))
+    return res
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cornell", type=Path, default=DEFAULT_CORNELL)
+    ap.add_argument("--no-synth", action="store_true")
+    ap.add_argument("--table-plane", action="store_true")
+    ap.add_argument("--per-batch", type=int, default=5000)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs "
+          "(timings are best-of blocks; other load on the machine lowers them)")
+    cfg = FeatureConfig()
+    out = dict(rects_per_s=None, reference_rects_per_s=None, speedup=None, synth_seconds=None,
+               cached_load_seconds=None)
+    if (args.cornell / "01").is_dir():
+        from bnsae.data.cornell import load_dataset
+        ds = load_dataset(args.cornell)
+        rate, ref = bench_extractor(ds, cfg, per_batch=args.per_batch)
+        out.update(rects_per_s=round(rate, 1), reference_rects_per_s=round(ref, 1), speedup=round(rate / ref, 2))
+        if args.table_plane:
+            table_plane_effect(ds, cfg)
+    else:
+        print(f"extractor part skipped: real Cornell sample not found at {args.cornell}")
+    if args.no_synth:
+        print("synthetic part skipped: --no-synth")
+    else:
+        s, c = bench_synth(cfg)
+        out.update(synth_seconds=None if s is None else round(s, 2),
+                   cached_load_seconds=None if c is None else round(c, 3))
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,137 @@
+"""Wall time and achieved GFLOP/s of Algorithm 1 (bnsae.training) on a Cornell-sized problem.
+
+Data: *synthetic*, Cornell-sized (6,326 training and 1,582 test vectors of
+4,032 inputs, 7 channel blocks): a 32-dimensional latent factor model
+``x = z A + noise`` times a random block-structured mask, label ``y`` a noisy
+logistic function of the latent (Bayes accuracy about 92%). Networks are
+200-200 with the paper profile's iterations (``bnsae.config.PROFILES["paper"]``).
+
+FLOPs are counted analytically: 2*N*in*out per matmul; per function
+evaluation, layer-1 pretraining does 5 (N, 4032, 200) matmuls (encoder
+forward, decoder forward, decoder backward x2, encoder backward), layer-2
+pretraining 5 (N, 200, 200), fine-tuning 2 (N, 4032, 200) + 3 (N, 200, 200) +
+3 (N, 200, 2), the softmax 2 (N, 200, 2); each supervised iteration adds a
+forward pass of the test set. Evaluations include every L-BFGS line-search
+evaluation (Adam: one full-data pass per epoch). Efficiency = achieved GFLOP/s
+over this machine's float32 ``torch.mm`` peak (4096 x 4096, measured in the
+same run).
+
+    .venv/bin/python benchmarks/train.py                      # timing, last line JSON
+    .venv/bin/python benchmarks/train.py --compare-optimizers # + L-BFGS vs Adam (validation accuracy, seconds)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+
+import torch
+
+from bnsae import config, training
+from bnsae.models import VARIANT_SPEC
+
+
+def cornell_sized_problem(n_train=6326, n_test=1582, n_val=1582, d=4032, latent=32, seed=0):
+    """Synthetic stand-in for Lenz's features (see module doc); returns dict of tensors."""
+    g = torch.Generator().manual_seed(seed)
+    n = n_train + n_test + n_val
+    A = torch.randn(latent, d, generator=g) / latent ** 0.5            # (k, D)
+    z = torch.randn(n, latent, generator=g)                            # (n, k)
+    w = torch.randn(latent, generator=g)
+    logit = 3.0 * (z @ w) / w.norm() + 1.0 * (z[:, 0] * z[:, 1])
+    y = (torch.rand(n, generator=g) < torch.sigmoid(3.0 * logit)).long()
+    x = z @ A + 0.5 * torch.randn(n, d, generator=g)                   # (n, D)
+    # mask: each case loses a random rectangle of pixels in every channel block + 5% random holes
+    mask = (torch.rand(n, d, generator=g) > 0.05).float()
+    pix = torch.arange(576)
+    r, c = pix // 24, pix % 24
+    r0 = torch.randint(0, 24, (n, 1), generator=g)
+    c0 = torch.randint(0, 24, (n, 1), generator=g)
+    hole = ((r[None] - r0).abs() < 4) & ((c[None] - c0).abs() < 6)     # (n, 576)
+    mask *= (~hole).float().repeat(1, 7)
+    x = x * mask
+    s = slice(0, n_train), slice(n_train, n_train + n_test), slice(n_train + n_test, n)
+    return {"x_train": x[s[0]], "mask_train": mask[s[0]], "y_train": y[s[0]],
+            "x_test": x[s[1]], "y_test": y[s[1]], "x_val": x[s[2]], "y_val": y[s[2]]}
+
+
+def matmul_peak_gflops(n=4096, reps=5) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    out = torch.empty(n, n)
+    torch.mm(a, b, out=out)
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        torch.mm(a, b, out=out)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 / best / 1e9
+
+
+def training_flops(variant, res: training.TrainResult, n, d, h1, h2, n_test) -> float:
+    st = res.stats
+    mm = lambda a, b, c: 2.0 * a * b * c                               # noqa: E731
+    per_eval = {
+        "pretrain1": 5 * mm(n, d, h1),
+        "pretrain2": 5 * mm(n, h1, h2),
+        "softmax": 2 * mm(n, h2, 2),
+        "finetune": 2 * mm(n, d, h1) + 3 * mm(n, h1, h2) + 3 * mm(n, h2, 2),
+    }
+    test_fwd = mm(n_test, d, h1) + mm(n_test, h1, h2)
+    total = 0.0
+    for stage, s in st.items():
+        total += per_eval[stage] * s["evals"]
+        if stage == "finetune":
+            total += test_fwd * s["iters"]
+    return total
+
+
+def run(variant, data, train_cfg, prof):
+    res = training.train_model(variant, **data, prof=prof, train=train_cfg, seed=0, progress=False)
+    n, d = data["x_train"].shape
+    fl = training_flops(variant, res, n, d, prof.sae.hidden, prof.bnsae.hidden, len(data["y_test"]))
+    h = res.history
+    sup = h[h.stage.isin(["softmax", "finetune"])]
+    return res, fl, float(sup.val_acc.iloc[-1]), float(sup.test_acc.iloc[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--compare-optimizers", action="store_true")
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    prof = config.profile("paper")
+    data = cornell_sized_problem()
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
+          f"optimizer {prof.train.optimizer}, data {tuple(data['x_train'].shape)} train "
+          f"/ {tuple(data['x_test'].shape)} test (synthetic)")
+    peak = matmul_peak_gflops()
+    print(f"float32 torch.mm 4096^2 peak: {peak:.1f} GFLOP/s")
+
+    out = {}
+    if args.compare_optimizers:
+        for opt in ("lbfgs", "adam"):
+            tc = replace(prof.train, optimizer=opt)
+            res, fl, va, te = run("sae+bnsae", data, tc, prof)
+            print(f"compare sae+bnsae optimizer={opt}: {res.seconds:.1f} s, val acc {va:.4f}, "
+                  f"test acc {te:.4f}, {fl / res.seconds / 1e9:.1f} GFLOP/s, stats {res.stats}")
+            out[f"{opt}_val_acc"], out[f"{opt}_seconds"] = va, res.seconds
+
+    total_fl = total_s = 0.0
+    for variant in ("sae+bnsae", "bnsae+bnsae"):
+        res, fl, va, te = run(variant, data, prof.train, prof)
+        total_fl += fl
+        total_s += res.seconds
+        print(f"{variant}: {res.seconds:.1f} s, {fl / 1e12:.2f} TFLOP, {fl / res.seconds / 1e9:.1f} GFLOP/s, "
+              f"val acc {va:.4f}, test acc {te:.4f}; stages {res.stats}")
+        out[variant.replace("+", "_") + "_seconds"] = round(res.seconds, 2)
+    peak = max(peak, matmul_peak_gflops())       # re-measure: take the better of the two
+    gflops = total_fl / total_s / 1e9
+    print("paper (Table III): sae+bnsae 542 s, bnsae+bnsae 215 s (hardware not stated)")
+    out.update({"gflops": round(gflops, 1), "matmul_peak_gflops": round(peak, 1),
+                "efficiency": round(gflops / peak, 3)})
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1185 @@
+"""The synthetic Cornell twin: a Cornell-format dataset rendered from simple 3-D scenes.
+
+What it imitates (``../shared/cornell/README.md``, METHOD.md section 2, and the
+real sample in ``../shared/cornell``):
+
+* **Layout and formats.** Folders ``01``..``10`` (image ids 0100-0949, then
+  1000 upward, 100 ids per folder as in Cornell), per image ``pcdNNNNr.png``
+  (640x480 RGB), ``pcdNNNNd.tiff`` (float32 *range* in metres, holes inpainted,
+  as the public mirrors ship), ``pcdNNNNcpos.txt`` / ``pcdNNNNcneg.txt``
+  (four ``x y`` lines per rectangle, trailing spaces as in the originals), the
+  ASCII point cloud ``pcdNNNN.txt`` (mm, camera frame, only measured pixels) for
+  a subset, ``backgrounds/pcdbNNNNr.png`` and ``z.txt`` (one line per
+  rectangle: ``image_id object_id object_name background``).
+* **Camera.** A Kinect-like pinhole camera (f = 525 px) about 0.67 m above a
+  table, pitched about 36 degrees down, so that the table spans about
+  0.75-2.0 m of range across the image, as in the real ``d.tiff`` files;
+  beyond the table a floor, a vertical board and a wall.
+* **Objects.** One object per image from eight shape families named after
+  Cornell objects (bar/marker, curved/banana, shovel and brush = head +
+  handle, box, bottle/can, light bulb, shoe), each an analytic height field
+  over the table, ray-marched per pixel (vertical walls, occlusion and
+  perspective come out right). Each object (an object id with fixed size and
+  colours) appears in 3-6 consecutive images with a new pose, as Cornell's
+  objects do (object-wise folds need that).
+* **Depth sensor.** Axial noise sigma(z) = 1.2 mm + 1.9 mm (z - 0.4 m)^2
+  (Nguyen, Izadi & Lovell, 3DIMPVT 2012), disparity quantisation to 1/8 px
+  with f*b = 525 px * 7.5 cm, millimetre output; holes in the projector's
+  shadow beside objects, at depth discontinuities and on dark surfaces, plus
+  sparse dropouts. The point cloud omits holes; the tiff holds inpainted
+  values there, and ``sqrt(x^2 + y^2 + z^2) / 1000`` of every point equals its
+  tiff pixel. The real sample's spurious ~0.03 m depth in column 0, rows
+  432-470 is reproduced (in the tiff and the cloud).
+* **Grasp labels from geometry** (METHOD.md section 2 conventions: ``p1->p2``
+  is the gripper's closing direction and ``|p1 p2|`` its opening; the winding
+  ``p2->p3`` is left or right at random, as in the real files). Positives: the
+  plates straddle a graspable part (its width within the opening, closing
+  across the part's axis, centred on it, plates off the object). Negatives:
+  closing along the part (plates land on it), an opening narrower than the
+  part (Cornell-like proportions), off the object, or one plate on the
+  object's edge. Negatives of the last three kinds take positive-like shapes,
+  so rectangle shape alone is a weaker cue than on the real data.
+* **Quirks.** A few empty ``cneg`` files, CRLF line endings in a few files,
+  trailing spaces everywhere (as the originals), a few rectangles with NaN
+  vertices (the loader drops and counts them).
+
+Deterministic: every image draws from ``np.random.default_rng([seed, id])``,
+backgrounds and objects from their own keyed streams, so the same seed gives
+byte-identical files whatever the number of worker processes. The dataset is
+generated in ``.<name>.partial-XXXX`` beside ``out`` and renamed at the end;
+``SYNTH_COMPLETE.json`` (the configuration and the counts) is written last.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import io
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .pointcloud import format_pcd
+
+H, W = 480, 640
+GENERATOR_VERSION = 1
+MARKER = "SYNTH_COMPLETE.json"
+
+# camera (Kinect v1-like)
+FOCAL = 525.0
+CX, CY = 319.5, 239.5
+FB = 525.0 * 0.075                  # focal (px) * projector baseline (m): disparity = FB / z px
+
+# object families: Cornell object names used for each (the first ones are the
+# paper's Table II names where the paper lists the family)
+FAMILIES = {
+    "bar": ("Marker", "Flashlight", "Rolling_Pin", "Marker"),
+    "curved": ("Banana",),
+    "shovel": ("Shovel", "Spatula", "Large_Spoon"),
+    "brush": ("Brush", "Hair_Brush", "Brush"),
+    "box": ("Box", "Remote_Controller", "Deck_of_Cards"),
+    "bottle": ("Bottle", "Spices_Bottle", "Aluminum_Can"),
+    "bulb": ("Light_Bulb",),
+    "shoe": ("Shoe",),
+}
+# Table II / IV object (paper's word) -> object names that stand for it here
+PAPER_OBJECTS = {
+    "Banana": ("Banana",),
+    "Shovel": ("Shovel", "Spatula", "Large_Spoon"),
+    "Shoe": ("Shoe",),
+    "Brush": ("Brush", "Hair_Brush"),
+    "Bottle": ("Bottle", "Spices_Bottle", "Aluminum_Can"),
+    "Bulb": ("Light_Bulb",),
+}
+
+QUIRK_RATES = {"empty_cneg": 0.015, "crlf": 0.03, "nan_rect": 0.01}
+
+
+# =========================================================================== ids and plan
+def image_ids(n: int) -> list[int]:
+    """Cornell's id scheme: 0100-0949 first (850 ids), then 1000 upward."""
+    first = list(range(100, 100 + min(n, 850)))
+    return first + list(range(1000, 1000 + max(0, n - 850)))
+
+
+def image_folder(image_id: int) -> str:
+    """``01`` for 0100-0199, ..., ``09`` for 0900-0999, ``10`` for 1000-1099."""
+    return f"{image_id // 100:02d}"
+
+
+def background_ids(n: int) -> list[int]:
+    """Background numbers (``pcdb0002`` ...), as the real set starts at 2."""
+    return list(range(2, 2 + n))
+
+
+@dataclass
+class ImagePlan:
+    image_id: int
+    object_id: int
+    family: str
+    object_name: str
+    background: int              # background number (pcdbNNNN)
+    pointcloud: bool
+    quirks: tuple = ()
+
+
+def make_plan(images: int, seed: int, pointclouds: int, backgrounds: int) -> list[ImagePlan]:
+    """Which object, background, point cloud and quirks each image gets (deterministic)."""
+    if images < 1 or backgrounds < 1:
+        raise ValueError("need at least one image and one background")
+    rng = np.random.default_rng([seed, 7_000_001])
+    ids = image_ids(images)
+    fams = list(FAMILIES)
+    plan: list[ImagePlan] = []
+    oid = 0
+    order: list[str] = []
+    k = 0
+    while k < images:
+        if not order:
+            order = list(rng.permutation(fams))
+        fam = order.pop()
+        names = FAMILIES[fam]
+        name = names[int(rng.integers(len(names)))]
+        run = int(rng.integers(3, 7))
+        for _ in range(min(run, images - k)):
+            plan.append(ImagePlan(ids[k], oid, fam, name, 0, False))
+            k += 1
+        oid += 1
+    bgs = background_ids(backgrounds)
+    for i, p in enumerate(plan):                                    # sessions: contiguous blocks
+        p.background = bgs[min(backgrounds - 1, i * backgrounds // images)]
+    npc = max(0, min(pointclouds, images))
+    if npc:
+        for i in np.unique(np.round(np.linspace(0, images - 1, npc)).astype(int)):
+            plan[i].pointcloud = True
+    quirks = {p.image_id: [] for p in plan}
+    for q, rate in QUIRK_RATES.items():
+        count = int(round(rate * images)) if images >= 10 else 0
+        count = max(count, 1) if images >= 10 else 0
+        for i in rng.choice(images, size=count, replace=False):
+            quirks[plan[int(i)].image_id].append(q)
+    for p in plan:
+        p.quirks = tuple(quirks[p.image_id])
+    return plan
+
+
+# =========================================================================== camera and background
+@dataclass(frozen=True)
+class Camera:
+    height: float                # above the table top (m)
+    pitch: float                 # downward tilt of the optical axis (rad)
+    yaw: float
+
+    @functools.cached_property
+    def rotation(self) -> np.ndarray:
+        """Columns: camera x (right), y (down), z (forward) in world (X right, Y forward, Z up)."""
+        t, y = self.pitch, self.yaw
+        xc = np.array([math.cos(y), math.sin(y), 0.0])
+        fwd_flat = np.array([-math.sin(y), math.cos(y), 0.0])
+        zc = math.cos(t) * fwd_flat + np.array([0, 0, -math.sin(t)])
+        yc = np.cross(zc, xc)
+        return np.stack([xc, yc, zc], axis=1)
+
+    @property
+    def origin(self) -> np.ndarray:
+        return np.array([0.0, 0.0, self.height])
+
+    def project(self, pts: np.ndarray) -> np.ndarray:
+        """World points (..., 3) -> pixel (u, v) (..., 2)."""
+        c = (np.asarray(pts) - self.origin) @ self.rotation       # camera coords
+        return np.stack([FOCAL * c[..., 0] / c[..., 2] + CX, FOCAL * c[..., 1] / c[..., 2] + CY], axis=-1)
+
+
+def _camera_dirs() -> np.ndarray:
+    """Per-pixel camera-frame ray directions with z = 1, (H, W, 3)."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    return np.stack([(u - CX) / FOCAL, (v - CY) / FOCAL, np.ones_like(u)], axis=-1)
+
+
+def _smooth_noise(rng, shape_small, shape=(H, W)) -> np.ndarray:
+    import cv2
+    g = rng.standard_normal(shape_small).astype(np.float32)
+    return cv2.resize(g, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+
+
+TABLE_PALETTE = [
+    (0.93, 0.92, 0.90), (0.90, 0.90, 0.88), (0.86, 0.82, 0.74), (0.72, 0.55, 0.38),
+    (0.80, 0.80, 0.78), (0.74, 0.80, 0.86), (0.62, 0.72, 0.58), (0.95, 0.94, 0.93),
+]
+
+
+@functools.lru_cache(maxsize=16)
+def background_scene(seed: int, bg: int) -> dict:
+    """Empty scene of one background (session): camera, surfaces, colours, depth, holes.
+
+    Surfaces: table top Z = 0 (a rotated rectangle), floor Z = -0.02 m, a vertical
+    board at the table's far end (sometimes), a wall behind. Ray-plane
+    intersections per pixel; camera depth t is the camera-frame z (dirs have z = 1).
+    """
+    import cv2
+    rng = np.random.default_rng([seed, 5_000_000 + bg])
+    cam = Camera(height=0.67 + rng.uniform(-0.03, 0.03), pitch=math.radians(36 + rng.uniform(-2.5, 2.5)),
+                 yaw=math.radians(rng.uniform(-3, 3)))
+    R, O = cam.rotation, cam.origin
+    dc = _camera_dirs()
+    dw = dc @ R.T                                                   # (H, W, 3) world dirs, t = camera z
+    centre_y = cam.height / math.tan(cam.pitch)                     # table point at the image centre
+    tab = dict(x0=rng.uniform(-0.08, 0.08), y0=centre_y + rng.uniform(-0.05, 0.05),
+               half_w=rng.uniform(0.42, 0.56), near=0.25, far=rng.uniform(0.42, 0.55),
+               rot=math.radians(rng.uniform(-6, 6)))
+    board = rng.random() < 0.7
+    board_y = tab["y0"] + tab["far"]
+    wall_y = board_y + rng.uniform(0.15, 0.3)
+    inf = np.full((H, W), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # table top
+        t_tab = np.where(dw[..., 2] < 0, (0.0 - O[2]) / dw[..., 2], np.inf)
+        P = O + dw * t_tab[..., None]
+        cr, sr = math.cos(tab["rot"]), math.sin(tab["rot"])
+        lx = cr * (P[..., 0] - tab["x0"]) + sr * (P[..., 1] - tab["y0"])
+        ly = -sr * (P[..., 0] - tab["x0"]) + cr * (P[..., 1] - tab["y0"])
+        on_tab = (np.abs(lx) < tab["half_w"]) & (ly > -tab["near"] * 3) & (ly < tab["far"])
+        t_tab = np.where(on_tab, t_tab, np.inf)
+        t_floor = np.where(dw[..., 2] < 0, (-0.02 - O[2]) / dw[..., 2], np.inf)
+        t_board = np.where(dw[..., 1] > 0, (board_y - O[1]) / dw[..., 1], np.inf)
+        Pb = O + dw * t_board[..., None]
+        ok_b = board & (np.abs(Pb[..., 0] - tab["x0"]) < tab["half_w"] + 0.05) & (Pb[..., 2] < 0.55) & (Pb[..., 2] > -0.02)
+        t_board = np.where(ok_b, t_board, np.inf)
+        t_wall = np.where(dw[..., 1] > 0, (wall_y - O[1]) / dw[..., 1], np.inf)
+    ts = np.stack([t_tab, t_floor, t_board, t_wall, inf])
+    surf = np.argmin(ts, axis=0)                                    # 0 table 1 floor 2 board 3 wall
+    t = np.take_along_axis(ts, surf[None], 0)[0]
+    t = np.where(np.isfinite(t), t, 3.0)
+    P = O + dw * t[..., None]
+    # colours
+    base = np.array(TABLE_PALETTE[int(rng.integers(len(TABLE_PALETTE)))]) * rng.uniform(0.95, 1.03, 3)
+    tex = 0.035 * _smooth_noise(rng, (6, 8)) + 0.02 * _smooth_noise(rng, (30, 40))
+    if base[0] - base[2] > 0.25:                                    # wood: grain along the table
+        ang = rng.uniform(0, math.pi)
+        s = P[..., 0] * math.cos(ang) + P[..., 1] * math.sin(ang)
+        tex = tex + 0.06 * np.sin(2 * math.pi * s / rng.uniform(0.01, 0.03) + 3 * _smooth_noise(rng, (8, 10)))
+    albedo = (base[None, None, :] * (1 + tex[..., None])).astype(np.float32)
+    for _ in range(int(rng.integers(2, 9))):                        # marks and stains on the table
+        cx, cy = tab["x0"] + rng.uniform(-0.4, 0.4), tab["y0"] + rng.uniform(-0.2, 0.45)
+        r = rng.uniform(0.002, 0.02)
+        depth_of_mark = rng.uniform(0.05, 0.25)
+        d2 = ((P[..., 0] - cx) ** 2 + (P[..., 1] - cy) ** 2) / r ** 2
+        m = (d2 < 16) & (surf == 0)
+        albedo[m] *= (1 - depth_of_mark * np.exp(-d2[m]))[:, None].astype(np.float32)
+    carpet_base = np.array([0.42, 0.38, 0.33]) * rng.uniform(0.8, 1.2, 3)
+    fine = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (3, 3), 0.8)
+    coarse = _smooth_noise(rng, (12, 16))
+    board_tex = _smooth_noise(rng, (8, 10))
+    wallc = np.array([0.80, 0.76, 0.68]) * rng.uniform(0.9, 1.1)
+    m = surf == 1
+    albedo[m] = (carpet_base[None, :] * (1 + 0.18 * fine[m] + 0.1 * coarse[m])[:, None]).astype(np.float32)
+    m = surf == 2
+    albedo[m] = (np.array([0.92, 0.92, 0.91])[None, :] * (1 + 0.02 * board_tex[m])[:, None]).astype(np.float32)
+    albedo[surf >= 3] = wallc.astype(np.float32)
+    light = dict(pos=np.array([rng.uniform(-0.4, 0.4), centre_y + rng.uniform(-0.3, 0.3), rng.uniform(1.2, 2.0)]),
+                 dir=_unit(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.2), 1.0])),
+                 level=rng.uniform(200, 240))
+    dist = np.linalg.norm(P - light["pos"], axis=-1)
+    lum = light["level"] * (light["pos"][2] / dist) ** 1.5
+    rr = ((np.arange(W) - CX) / W) ** 2 + ((np.arange(H)[:, None] - CY) / H) ** 2
+    lum = lum * (1 - 0.35 * rr)                                      # vignetting
+    rgb = albedo * lum[..., None].astype(np.float32)
+    # sensor holes of the empty scene: projector shadow and discontinuities
+    t_true = t
+    holes_fixed = _projector_shadow(t_true) | (rng.random((H, W)) < 0.0008)
+    edges = _discontinuities(t_true)
+    return dict(cam=cam, dw=dw, dc=dc, t=t_true, P=P, surf=surf, rgb=rgb, lum=lum, light=light,
+                table=tab, holes=holes_fixed, edges=edges)
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _projector_shadow(t: np.ndarray) -> np.ndarray:
+    """Pixels the Kinect's projector (7.5 cm right of the camera) cannot see.
+
+    A pixel at column u, depth z is lit by projector column g(u) = u - FB / z; it is
+    in shadow when a pixel further right maps to a projector column left of it.
+    """
+    g = np.arange(t.shape[-1])[None, :] - FB / t
+    cmin = np.minimum.accumulate(g[:, ::-1], axis=1)[:, ::-1]
+    nxt = np.concatenate([cmin[:, 1:], np.full((t.shape[0], 1), np.inf)], axis=1)
+    return g > nxt + 0.25
+
+
+def _discontinuities(t: np.ndarray, jump: float = 0.02) -> np.ndarray:
+    d = np.zeros(t.shape, dtype=bool)
+    dh = np.abs(np.diff(t, axis=1)) > jump
+    dv = np.abs(np.diff(t, axis=0)) > jump
+    d[:, 1:] |= dh
+    d[:, :-1] |= dh
+    d[1:, :] |= dv
+    d[:-1, :] |= dv
+    return d
+
+
+# =========================================================================== objects
+def _seg_dist(a, b, p0, p1):
+    """Distance from (a, b) to the segment p0-p1 and the segment parameter s in [0, 1]."""
+    da, db = p1[0] - p0[0], p1[1] - p0[1]
+    L2 = da * da + db * db
+    s = np.clip(((a - p0[0]) * da + (b - p0[1]) * db) / L2, 0.0, 1.0)
+    return np.hypot(a - p0[0] - s * da, b - p0[1] - s * db), s
+
+
+@dataclass
+class Part:
+    """One primitive of an object, in the object's local frame (metres).
+
+    kinds: ``tube`` (lying capsule from p0 to p1, radius r0 -> r1), ``arc`` (lying
+    tube along a circular arc: centre c, radius rc, angles a0..a1, radius r0
+    mid / r1 ends), ``box`` (rounded box: centre c, half sizes hs, height hz, edge
+    radius e), ``dome`` (ellipsoid cap: centre c, semi-axes hs, rz, centre height zc),
+    ``shoe`` (footprint half sizes hs, toe/heel heights, collar cavity).
+    """
+    kind: str
+    geo: dict
+    colour: tuple
+    tex: dict = field(default_factory=dict)
+    dark: bool = False
+
+    def height(self, a, b):
+        g = self.geo
+        k = self.kind
+        if k == "tube":
+            d, s = _seg_dist(a, b, g["p0"], g["p1"])
+            r = g["r0"] + (g["r1"] - g["r0"]) * s
+            return np.where(d < r, r + np.sqrt(np.maximum(r * r - d * d, 0)), 0.0)
+        if k == "arc":
+            c = g["c"]
+            ang = np.arctan2(b - c[1], a - c[0])
+            ang = np.clip(ang, g["a0"], g["a1"])
+            s = (ang - g["a0"]) / (g["a1"] - g["a0"])
+            qa, qb = c[0] + g["rc"] * np.cos(ang), c[1] + g["rc"] * np.sin(ang)
+            d = np.hypot(a - qa, b - qb)
+            r = g["r1"] + (g["r0"] - g["r1"]) * np.sin(np.pi * s) ** 0.6
+            return np.where(d < r, r + np.sqrt(np.maximum(r * r - d * d, 0)), 0.0)
+        if k == "box":
+            qa = np.abs(a - g["c"][0]) - g["hs"][0]
+            qb = np.abs(b - g["c"][1]) - g["hs"][1]
+            sd = np.hypot(np.maximum(qa, 0), np.maximum(qb, 0)) + np.minimum(np.maximum(qa, qb), 0)
+            e = g["e"]
+            h = np.where(sd <= -e, g["hz"], g["hz"] - e + np.sqrt(np.maximum(e * e - (sd + e) ** 2, 0)))
+            return np.where(sd < 0, h, 0.0)
+        if k == "dome":
+            q = 1 - ((a - g["c"][0]) / g["hs"][0]) ** 2 - ((b - g["c"][1]) / g["hs"][1]) ** 2
+            return np.where(q > 0, g["zc"] + g["rz"] * np.sqrt(np.maximum(q, 0)), 0.0)
+        if k == "shoe":
+            la, lb = g["hs"]
+            q = (np.abs(a) / la) ** 2.4 + (np.abs(b) / lb) ** 2.4
+            prof = g["toe"] + (g["heel"] - g["toe"]) * np.clip((a + la) / (2 * la), 0, 1) ** 1.5
+            h = prof * np.maximum(1 - q, 0) ** 0.25
+            cav = ((a - g["cav_c"]) / g["cav_hs"][0]) ** 2 + (b / g["cav_hs"][1]) ** 2 < 1
+            h = np.where(cav, np.minimum(h, g["sole"]), h)
+            return np.where(q < 1, h, 0.0)
+        raise ValueError(k)
+
+    def albedo(self, a, b, z):
+        """RGB reflectance (P, 3) in 0..1 at local points."""
+        col = np.broadcast_to(np.asarray(self.colour, dtype=np.float64), a.shape + (3,)).copy()
+        t = self.tex
+        kind = t.get("kind", "plain")
+        if kind == "stripes":                                       # a band across the long axis
+            band = np.abs(a - t["at"]) < t["half"]
+            col = np.where(band[..., None], np.asarray(t["col2"]), col)
+        elif kind == "spots":                                       # banana spots, remote buttons
+            v = np.sin(a * t["f1"] + t["p1"]) * np.sin(b * t["f2"] + t["p2"]) + 0.5 * np.sin((a + b) * t["f3"])
+            col = np.where((v > t["thr"])[..., None], np.asarray(t["col2"]), col)
+        elif kind == "label":                                       # printed label with text lines
+            inside = (np.abs(a - t["c"][0]) < t["hs"][0]) & (np.abs(b - t["c"][1]) < t["hs"][1])
+            lines = inside & (np.sin(b * t["freq"]) > 0.6) & (np.abs(a - t["c"][0]) < t["hs"][0] * 0.8)
+            col = np.where(inside[..., None], np.asarray(t["col2"]), col)
+            col = np.where(lines[..., None], col * 0.3, col)
+        elif kind == "ridges":                                      # bulb screw, bristles, grain
+            s = a * math.cos(t["ang"]) + b * math.sin(t["ang"])
+            col = col * (1 - t["amp"] * (np.sin(s * t["freq"]) > 0)[..., None])
+        if "sole" in t:                                             # shoe sole band
+            col = np.where((z < t["sole"])[..., None], np.asarray(t["sole_col"]), col)
+        return col
+
+
+@dataclass
+class GraspSite:
+    """Where a gripper can close across a part: centre on ``p0->p1`` (or an arc, or
+    along the shoe's collar wall), closing across the axis, part width ``w0 -> w1`` (m)."""
+    kind: str                    # "segment", "arc" or "wall"
+    geo: dict
+    ztop: float                  # top of the part at the site (m above the table)
+    section: str = "round"       # cross-section outline: "round" (lying tube) or "rect"
+    positive: bool = True        # False: too wide for the gripper, used for negatives only
+
+    def sample(self, rng, s=None):
+        """(centre (2,), axis unit (2,), part width m) in local coordinates."""
+        g = self.geo
+        s = rng.uniform(g.get("s0", 0.15), g.get("s1", 0.85)) if s is None else s
+        if self.kind == "segment":
+            p0, p1 = np.asarray(g["p0"]), np.asarray(g["p1"])
+            return p0 + s * (p1 - p0), _unit(p1 - p0), g["w0"] + s * (g["w1"] - g["w0"])
+        if self.kind == "arc":
+            ang = g["a0"] + s * (g["a1"] - g["a0"])
+            c = np.asarray(g["c"])
+            centre = c + g["rc"] * np.array([math.cos(ang), math.sin(ang)])
+            r = g["r1"] + (g["r0"] - g["r1"]) * math.sin(math.pi * s) ** 0.6
+            return centre, np.array([-math.sin(ang), math.cos(ang)]), 2 * r
+        if self.kind == "wall":                                      # shoe collar: across the wall
+            ang = g["a0"] + s * (g["a1"] - g["a0"])
+            ca, (ra, rb), th = g["c"], g["hs"], g["th"]
+            inner = np.array([ca + ra * math.cos(ang), rb * math.sin(ang)])
+            normal = _unit(np.array([math.cos(ang) / ra, math.sin(ang) / rb]))
+            tangent = np.array([-normal[1], normal[0]])
+            return inner + normal * th / 2, tangent, th
+        raise ValueError(self.kind)
+
+
+@dataclass
+class ObjectSpec:
+    object_id: int
+    family: str
+    name: str
+    parts: list
+    sites: list
+    radius: float                # bounding radius in the local frame (m)
+    zmax: float
+
+    def height(self, a, b):
+        h = self.parts[0].height(a, b)
+        for p in self.parts[1:]:
+            h = np.maximum(h, p.height(a, b))
+        return h
+
+    def part_index(self, a, b):
+        hs = np.stack([p.height(a, b) for p in self.parts])
+        return np.argmax(hs, axis=0)
+
+
+def _hsv(h, s, v):
+    import colorsys
+    return colorsys.hsv_to_rgb(h % 1.0, float(np.clip(s, 0, 1)), float(np.clip(v, 0, 1)))
+
+
+def _rand_colour(rng, dark_p=0.15):
+    if rng.random() < dark_p:
+        g = rng.uniform(0.05, 0.14)
+        return (g, g, g * rng.uniform(0.9, 1.1)), True
+    return _hsv(rng.random(), rng.uniform(0.4, 1.0), rng.uniform(0.35, 0.95)), False
+
+
+@functools.lru_cache(maxsize=64)
+def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec:
+    """Size, shape and colours of one object (fixed across its images)."""
+    rng = np.random.default_rng([seed, 3_000_000 + object_id])
+    U = rng.uniform
+    parts: list[Part] = []
+    sites: list[GraspSite] = []
+    if family == "bar":
+        L = U(0.11, 0.2) if name == "Marker" else U(0.16, 0.3)
+        r = U(0.006, 0.011) if name == "Marker" else U(0.013, 0.024)
+        col, dark = _rand_colour(rng, 0.25)
+        p0, p1 = np.array([-L / 2, 0]), np.array([L / 2, 0])
+        parts.append(Part("tube", dict(p0=p0, p1=p1, r0=r, r1=r), col,
+                          dict(kind="stripes", at=U(-L / 4, L / 4), half=U(0.01, 0.03), col2=(0.9, 0.9, 0.88)), dark))
+        capL = U(0.03, 0.05)
+        ccol, cdark = _rand_colour(rng, 0.3)
+        parts.append(Part("tube", dict(p0=np.array([L / 2 - capL, 0]), p1=p1, r0=r * 1.15, r1=r * 1.15), ccol, {}, cdark))
+        sites.append(GraspSite("segment", dict(p0=p0, p1=p1, w0=2 * r, w1=2 * r, s0=0.12, s1=0.8), 2 * r))
+    elif family == "curved":                                        # banana
+        rc = U(0.09, 0.15)
+        span = U(math.radians(65), math.radians(100))
+        a0, a1 = math.pi / 2 - span / 2, math.pi / 2 + span / 2
+        c = np.array([0.0, -rc * (1 + math.cos(span / 2)) / 2])     # centre the arc near the origin
+        r0, r1 = U(0.015, 0.021), U(0.005, 0.008)
+        yellow = _hsv(U(0.12, 0.17), U(0.6, 0.9), U(0.75, 0.95))
+        parts.append(Part("arc", dict(c=c, rc=rc, a0=a0, a1=a1, r0=r0, r1=r1), yellow,
+                          dict(kind="spots", f1=U(150, 300), f2=U(150, 300), f3=U(80, 200), p1=U(0, 6), p2=U(0, 6),
+                               thr=U(0.7, 1.1), col2=(0.35, 0.25, 0.1))))
+        end = c + rc * np.array([math.cos(a1), math.sin(a1)])
+        tang = np.array([math.sin(a1), -math.cos(a1)])
+        parts.append(Part("tube", dict(p0=end, p1=end - tang * U(0.015, 0.025), r0=0.005, r1=0.004), (0.3, 0.25, 0.1)))
+        sites.append(GraspSite("arc", dict(c=c, rc=rc, a0=a0, a1=a1, r0=r0, r1=r1, s0=0.25, s1=0.75), 2 * r0))
+    elif family in ("shovel", "brush"):
+        Lh = U(0.11, 0.19)
+        rh = U(0.007, 0.013)
+        hcol, hdark = _rand_colour(rng, 0.2)
+        p0, p1 = np.array([-Lh / 2, 0]), np.array([Lh / 2, 0])
+        parts.append(Part("tube", dict(p0=p0, p1=p1 + [0.01, 0], r0=rh, r1=rh), hcol, {}, hdark))
+        if family == "shovel":
+            hl, hw = U(0.05, 0.1), U(0.045, 0.09)
+            hz = U(0.004, 0.009)
+            if name == "Large_Spoon":
+                parts.append(Part("dome", dict(c=np.array([Lh / 2 + hl / 2, 0]), hs=(hl / 2, hw / 2), zc=0.0, rz=U(0.012, 0.02)),
+                                  _hsv(0, 0, U(0.6, 0.85))))
+            else:
+                metal = rng.random() < 0.5
+                bcol = _hsv(0, 0, U(0.55, 0.8)) if metal else _rand_colour(rng, 0.2)[0]
+                parts.append(Part("box", dict(c=np.array([Lh / 2 + hl / 2, 0]), hs=(hl / 2, hw / 2), hz=hz, e=0.002), bcol))
+            sites.append(GraspSite("segment", dict(p0=[Lh / 2, 0], p1=[Lh / 2 + hl, 0], w0=hw, w1=hw, s0=0.2, s1=0.8),
+                                   0.01, section="rect", positive=False))
+            hz_head = 0.02
+        else:
+            hl, hw = U(0.05, 0.09), U(0.028, 0.055)
+            hz_head = U(0.025, 0.04)
+            bcol, bdark = _rand_colour(rng, 0.25)
+            parts.append(Part("box", dict(c=np.array([Lh / 2 + hl / 2, 0]), hs=(hl / 2, hw / 2), hz=hz_head, e=0.005), bcol,
+                              dict(kind="ridges", ang=math.pi / 2 * rng.integers(2), freq=U(600, 1200), amp=0.35), bdark))
+            c = Lh / 2 + hl / 2
+            sites.append(GraspSite("segment", dict(p0=[c - hl / 2, 0], p1=[c + hl / 2, 0], w0=hw, w1=hw, s0=0.3, s1=0.7),
+                                   hz_head, section="rect", positive=hw <= 0.045))
+        sites.append(GraspSite("segment", dict(p0=p0, p1=p1, w0=2 * rh, w1=2 * rh, s0=0.1, s1=0.8), 2 * rh))
+    elif family == "box":
+        L = U(0.09, 0.2)
+        Wd = U(0.035, 0.085) if name != "Deck_of_Cards" else U(0.06, 0.065)
+        Hz = U(0.015, 0.06) if name != "Remote_Controller" else U(0.015, 0.025)
+        if name == "Remote_Controller":
+            col, dark = (U(0.04, 0.1),) * 3, True
+            tex = dict(kind="spots", f1=U(250, 400), f2=U(250, 400), f3=0, p1=0, p2=0, thr=0.55, col2=(0.45, 0.45, 0.45))
+        else:
+            col, dark = _rand_colour(rng, 0.1)
+            tex = dict(kind="label", c=(U(-L / 6, L / 6), 0), hs=(L * U(0.2, 0.35), Wd * U(0.25, 0.4)),
+                       freq=U(300, 600), col2=_hsv(rng.random(), U(0, 0.3), U(0.8, 1.0)))
+        parts.append(Part("box", dict(c=np.zeros(2), hs=(L / 2, Wd / 2), hz=Hz, e=min(0.006, Hz / 3)), col, tex, dark))
+        sites.append(GraspSite("segment", dict(p0=[-L / 2, 0], p1=[L / 2, 0], w0=Wd, w1=Wd, s0=0.2, s1=0.8), Hz, section="rect",
+                               positive=Wd <= 0.085))
+    elif family == "bottle":
+        r = U(0.024, 0.038)
+        Lb = U(0.1, 0.17) if name != "Aluminum_Can" else U(0.1, 0.12)
+        col, dark = _rand_colour(rng, 0.15)
+        label = dict(kind="stripes", at=U(-Lb / 6, Lb / 6), half=Lb * U(0.15, 0.3), col2=_rand_colour(rng, 0.0)[0])
+        p0, p1 = np.array([-Lb / 2, 0]), np.array([Lb / 2, 0])
+        parts.append(Part("tube", dict(p0=p0, p1=p1, r0=r, r1=r), col, label, dark))
+        sites.append(GraspSite("segment", dict(p0=p0, p1=p1, w0=2 * r, w1=2 * r, s0=0.25, s1=0.75), 2 * r))
+        if name != "Aluminum_Can":
+            rn, Ln = U(0.009, 0.015), U(0.03, 0.05)
+            ncol = _rand_colour(rng, 0.3)[0]
+            parts.append(Part("tube", dict(p0=p1 - [0.01, 0], p1=p1 + [Ln, 0], r0=rn, r1=rn), ncol))
+            sites.append(GraspSite("segment", dict(p0=p1 + [0.012, 0], p1=p1 + [Ln, 0], w0=2 * rn, w1=2 * rn, s0=0.2, s1=0.8),
+                                   2 * rn))
+    elif family == "bulb":
+        rg = U(0.028, 0.04)
+        rb, Lb = U(0.012, 0.016), U(0.025, 0.035)
+        parts.append(Part("dome", dict(c=np.zeros(2), hs=(rg * 1.15, rg), zc=rg, rz=rg), _hsv(U(0.1, 0.15), U(0, 0.15), U(0.85, 1.0))))
+        parts.append(Part("tube", dict(p0=np.array([rg * 0.9, 0]), p1=np.array([rg * 0.9 + Lb, 0]), r0=rb, r1=rb * 0.85),
+                          _hsv(0, 0, U(0.5, 0.7)), dict(kind="ridges", ang=0.0, freq=U(900, 1400), amp=0.3)))
+        sites.append(GraspSite("segment", dict(p0=[rg * 1.05, 0], p1=[rg * 0.9 + Lb, 0], w0=2 * rb, w1=1.7 * rb, s0=0.2, s1=0.8),
+                               2 * rb))
+        sites.append(GraspSite("segment", dict(p0=[-rg * 0.3, 0], p1=[rg * 0.3, 0], w0=2 * rg, w1=2 * rg, s0=0.3, s1=0.7),
+                               2 * rg, positive=rg <= 0.036))
+    elif family == "shoe":
+        la, lb = U(0.11, 0.15), U(0.04, 0.055)
+        toe, heel = U(0.03, 0.05), U(0.07, 0.1)
+        cav_hs = (la * U(0.3, 0.4), lb - U(0.008, 0.013))
+        cav_c = la - cav_hs[0] - U(0.012, 0.02)
+        col, dark = _rand_colour(rng, 0.3)
+        parts.append(Part("shoe", dict(hs=(la, lb), toe=toe, heel=heel, cav_c=cav_c, cav_hs=cav_hs, sole=U(0.015, 0.025)),
+                          col, dict(sole=U(0.008, 0.015), sole_col=_hsv(0, 0, U(0.7, 0.95))), dark))
+        th = lb - cav_hs[1]
+        sites.append(GraspSite("wall", dict(c=cav_c, hs=cav_hs, th=th, a0=-math.pi * 0.55, a1=math.pi * 0.55, s0=0.0, s1=1.0),
+                               0.9 * heel, section="rect"))
+        sites.append(GraspSite("segment", dict(p0=[-la * 0.6, 0], p1=[la * 0.5, 0], w0=2 * lb, w1=2 * lb, s0=0, s1=1),
+                               toe, section="rect", positive=False))
+    else:
+        raise ValueError(f"unknown family {family!r}")
+    # centre the footprint on the local origin and measure it on a 2 mm grid
+    g = np.arange(-0.3, 0.3, 0.002)
+    ga, gb = np.meshgrid(g, g)
+    hh = np.max([p.height(ga, gb) for p in parts], axis=0)
+    fa, fb = ga[hh > 0], gb[hh > 0]
+    centre = np.array([(fa.min() + fa.max()) / 2, (fb.min() + fb.max()) / 2])
+    for p in parts:
+        _shift(p.geo, centre)
+    for s in sites:
+        _shift(s.geo, centre)
+    rad = float(np.sqrt((fa - centre[0]) ** 2 + (fb - centre[1]) ** 2).max()) + 0.006
+    zmax = float(hh.max()) + 0.002
+    return ObjectSpec(object_id, family, name, parts, sites, rad, zmax)
+
+
+def _shift(g: dict, centre: np.ndarray) -> None:
+    for key in ("p0", "p1", "c"):
+        if key in g:
+            v = g[key]
+            if np.ndim(v) == 1:
+                g[key] = np.asarray(v, dtype=float) - centre
+            elif key == "c":                                         # shoe cavity centre (scalar a)
+                g[key] = float(v) - float(centre[0])
+    if "cav_c" in g:
+        g["cav_c"] = float(g["cav_c"]) - float(centre[0])
+
+
+# =========================================================================== rendering one image
+def _render_object(scene: dict, obj: ObjectSpec, pose: tuple):
+    """Ray-march the object's height field inside its image bounding box.
+
+    Returns a dict with the box slices, hit mask, camera depth t, albedo, normals,
+    dark-surface mask and the cast-shadow factor over the box.
+    """
+    cam: Camera = scene["cam"]
+    X0, Y0, phi = pose
+    c, s = math.cos(phi), math.sin(phi)
+    # image box of the object's bounding cylinder
+    ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ring = np.stack([X0 + obj.radius * np.cos(ang), Y0 + obj.radius * np.sin(ang)], axis=1)
+    L = scene["light"]["dir"]                                       # unit vector toward the light
+    ls = L[:2] / L[2]                                               # horizontal offset toward the light per metre up
+    corners = np.concatenate([np.c_[ring, np.zeros(16)], np.c_[ring, np.full(16, obj.zmax)],
+                              np.c_[ring - obj.zmax * ls, np.zeros(16)]])     # + the cast shadow
+    uv = cam.project(corners)
+    u0, v0 = np.floor(uv.min(0)).astype(int) - 3
+    u1, v1 = np.ceil(uv.max(0)).astype(int) + 4
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
+    if u1 <= u0 or v1 <= v0:
+        raise RuntimeError("object outside the image")
+    sl = (slice(v0, v1), slice(u0, u1))
+    dw = scene["dw"][sl]                                            # (h, w, 3)
+    O = cam.origin
+
+    def local(P):
+        dx, dy = P[..., 0] - X0, P[..., 1] - Y0
+        return c * dx + s * dy, -s * dx + c * dy
+
+    def height_at(z, d):                                            # ray point at height z
+        tt = (z - O[2]) / d[..., 2]
+        P = O + d * tt[..., None]
+        a, b = local(P)
+        return obj.height(a, b)
+
+    # coarse march from zmax down to 0 (each ray, 1.2 mm steps in height)
+    steps = max(8, int(math.ceil(obj.zmax / 0.0018)))
+    zs = np.linspace(obj.zmax, 0.0, steps + 1)[:-1]                 # exclude the table itself
+    flat = dw.reshape(-1, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tt = (zs[None, :] - O[2]) / flat[:, 2:3]                    # (P, S)
+        Px = O[0] + flat[:, 0:1] * tt
+        Py = O[1] + flat[:, 1:2] * tt
+    dx, dy = Px - X0, Py - Y0
+    a, b = c * dx + s * dy, -s * dx + c * dy
+    near = a * a + b * b < obj.radius ** 2 * 1.1
+    hgt = np.zeros_like(a)
+    if near.any():
+        hgt[near] = obj.height(a[near], b[near])
+    hitk = hgt >= zs[None, :]
+    hit = hitk.any(axis=1) & (flat[:, 2] < 0)
+    k = np.argmax(hitk, axis=1)
+    idx = np.flatnonzero(hit)
+    lo = np.where(k[idx] > 0, zs[np.maximum(k[idx] - 1, 0)], obj.zmax + 1e-3)
+    hi = zs[k[idx]]
+    d = flat[idx]
+    for _ in range(8):                                              # bisection: lo above, hi on/inside surface
+        mid = 0.5 * (lo + hi)
+        inside = height_at(mid, d) >= mid
+        hi = np.where(inside, mid, hi)
+        lo = np.where(inside, lo, mid)
+    zhit = hi
+    t_hit = (zhit - O[2]) / d[:, 2]
+    P = O + d * t_hit[:, None]
+    la, lb = local(P)
+    # normals from the height field's gradient (central differences, local frame)
+    eps = 0.0008
+    ga = (obj.height(la + eps, lb) - obj.height(la - eps, lb)) / (2 * eps)
+    gb = (obj.height(la, lb + eps) - obj.height(la, lb - eps)) / (2 * eps)
+    gx, gy = c * ga - s * gb, s * ga + c * gb
+    n = _unit(np.stack([-gx, -gy, np.ones_like(gx)], axis=1))
+    part = obj.part_index(la, lb)
+    alb = np.zeros((len(idx), 3))
+    dark = np.zeros(len(idx), dtype=bool)
+    for j, p in enumerate(obj.parts):
+        m = part == j
+        if m.any():
+            alb[m] = p.albedo(la[m], lb[m], zhit[m])
+            dark[m] = p.dark
+    # cast shadow on the background pixels of the box: march toward the light
+    bgP = scene["P"][sl].reshape(-1, 3)
+    sh = np.zeros(len(bgP))
+    for zz in np.linspace(0.004, obj.zmax, 6):
+        qa, qb = local(bgP + np.r_[ls * zz, 0.0])
+        sh = np.maximum(sh, (obj.height(qa, qb) >= zz + bgP[:, 2]).astype(float))
+    shape = dw.shape[:2]
+    return dict(sl=sl, idx=idx, shape=shape, t=t_hit, alb=alb, n=n, dark=dark, P=P,
+                shadow=sh.reshape(shape), part=part, zhit=zhit)
+
+
+def _object_pose(scene: dict, obj: ObjectSpec, rng) -> tuple:
+    tab = scene["table"]
+    X0 = tab["x0"] + rng.uniform(-0.12, 0.12)
+    Y0 = tab["y0"] + rng.uniform(-0.1, 0.07)
+    return X0, Y0, rng.uniform(0, 2 * math.pi)
+
+
+@functools.lru_cache(maxsize=4)
+def _noise_bank(seed: int) -> np.ndarray:
+    """4M standard normals (float32) per seed; images read windows at random offsets.
+
+    Cheaper than drawing 1.2M fresh normals per image, and just as deterministic.
+    """
+    return np.random.default_rng([seed, 9_000_000]).standard_normal(1 << 22, dtype=np.float32)
+
+
+def _normals(seed: int, rng, shape) -> np.ndarray:
+    bank = _noise_bank(seed)
+    n = int(np.prod(shape))
+    off = int(rng.integers(0, bank.size - n))
+    return bank[off:off + n].reshape(shape)
+
+
+def _kinect_depth(t_true: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """Noisy, disparity-quantised camera depth in integer millimetres (float64).
+
+    ``noise``: standard normals of the image's shape.
+    """
+    sigma = 0.0012 + 0.0019 * (t_true - 0.4) ** 2
+    z = t_true + sigma * noise
+    disp = np.round(FB / z * 8.0) / 8.0
+    return np.round(FB / disp * 1000.0)
+
+
+def render_image(seed: int, plan: ImagePlan):
+    """RGB (uint8), range tiff (float32), cloud (xyz mm, index), rectangles, object mask."""
+    import cv2
+    scene = background_scene(seed, plan.background)
+    obj = make_object(seed, plan.object_id, plan.family, plan.object_name)
+    rng = np.random.default_rng([seed, plan.image_id])
+    ren = None
+    for _ in range(20):
+        pose = _object_pose(scene, obj, rng)
+        try:
+            ren = _render_object(scene, obj, pose)
+        except RuntimeError:
+            continue
+        if len(ren["idx"]) > 30:
+            break
+    if ren is None:
+        raise RuntimeError(f"image {plan.image_id}: could not place object {plan.object_id} in view")
+    sl, idx, shape = ren["sl"], ren["idx"], ren["shape"]
+    cam = scene["cam"]
+    # ---- colour
+    gain = rng.uniform(0.93, 1.06)
+    rgb = scene["rgb"] * gain
+    box = rgb[sl].reshape(-1, 3).copy()
+    shade = 1 - 0.35 * cv2.blur(ren["shadow"].astype(np.float32), (5, 5)).reshape(-1)
+    box *= shade[:, None]
+    L = scene["light"]["dir"]
+    view = _unit(cam.origin - ren["P"])
+    ndl = np.clip(ren["n"] @ L, 0, 1)
+    half = _unit(view + L)
+    spec = np.clip((ren["n"] * half).sum(1), 0, 1) ** 25
+    lum = scene["lum"][sl].reshape(-1)[idx] * gain
+    obj_rgb = ren["alb"] * lum[:, None] * (0.45 + 0.6 * ndl)[:, None] + 60 * spec[:, None]
+    box[idx] = obj_rgb
+    rgb[sl] = box.reshape(shape + (3,))
+    rgb = cv2.GaussianBlur(rgb, (3, 3), 0.7)
+    rgb += _normals(seed, rng, rgb.shape) * np.float32(2.2)
+    rgb = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    # ---- depth: true camera depth, Kinect model, holes
+    t_true = scene["t"].copy()
+    tb = t_true[sl].reshape(-1)
+    tb[idx] = ren["t"]
+    t_true[sl] = tb.reshape(shape)
+    mask = np.zeros((H, W), dtype=bool)
+    mb = mask[sl].reshape(-1)
+    mb[idx] = True
+    mask[sl] = mb.reshape(shape)
+    zmm = _kinect_depth(t_true, _normals(seed, rng, (H, W)))
+    holes = scene["holes"].copy()
+    vs, us = sl
+    region = (slice(max(vs.start - 2, 0), min(vs.stop + 2, H)), slice(max(us.start - 40, 0), min(us.stop + 2, W)))
+    holes[region] |= _projector_shadow(t_true[region])
+    edges = scene["edges"].copy()
+    edges[region] |= _discontinuities(t_true[region])
+    holes |= edges & (_normals(seed, rng, (H, W)) < -0.1257)        # P = 0.45
+    if ren["dark"].any():                                           # dark surfaces return no IR: blotchy holes
+        darkm = np.zeros(shape[0] * shape[1], dtype=bool)
+        darkm[idx] = ren["dark"]
+        blot = _smooth_noise(rng, (max(2, shape[0] // 20), max(2, shape[1] // 20)), shape) \
+            + 0.6 * _normals(seed, rng, shape)
+        holes[sl] |= darkm.reshape(shape) & (blot > 0.2)
+    # points (camera frame, mm); x, y from the pixel ray and the measured z
+    dc = scene["dc"]
+    X = np.round(dc[..., 0] * zmm, 3)
+    Y = np.round(dc[..., 1] * zmm, 3)
+    Z = zmm
+    # the real mirrors' spurious ~3 cm depth in column 0, rows 432-470
+    spur = np.zeros((H, W), dtype=bool)
+    spur[432:471, 0] = True
+    scale = (30.0 + rng.uniform(-3, 3, 471 - 432)) / np.linalg.norm(dc[432:471, 0], axis=-1)
+    X[432:471, 0] = np.round(dc[432:471, 0, 0] * scale, 3)
+    Y[432:471, 0] = np.round(dc[432:471, 0, 1] * scale, 3)
+    Z[432:471, 0] = np.round(scale, 3)
+    holes &= ~spur
+    valid = ~holes
+    rng_m = np.sqrt(X * X + Y * Y + Z * Z) / 1000.0                # range from the written values
+    depth = _inpaint_rows(rng_m, valid).astype(np.float32)          # exact at valid pixels
+    index = np.flatnonzero(valid.reshape(-1))
+    cloud = None
+    if plan.pointcloud:
+        cloud = (np.stack([X.reshape(-1)[index], Y.reshape(-1)[index], Z.reshape(-1)[index]], axis=1), index)
+    # ---- grasp rectangles
+    pos, neg = grasp_rectangles(scene, obj, pose, mask, rng)
+    return dict(rgb=rgb, depth=depth, cloud=cloud, pos=pos, neg=neg, mask=mask, valid=valid, obj=obj, pose=pose)
+
+
+def _inpaint_rows(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Fill invalid pixels by linear interpolation along the row-major pixel order."""
+    flat = values.reshape(-1)
+    v = valid.reshape(-1)
+    if v.all():
+        return values.copy()
+    pos = np.flatnonzero(v)
+    out = np.interp(np.arange(flat.size), pos, flat[pos])
+    return out.reshape(values.shape)
+
+
+# =========================================================================== grasp rectangles
+def rect_from_params(cx, cy, theta, w, h, flip=False) -> np.ndarray:
+    """(4, 2) vertices p1..p4: p1->p2 along theta (length w, the opening), p2->p3 across (h).
+
+    ``flip`` chooses the winding of p2->p3 (the real files use both).
+    """
+    e_w = np.array([math.cos(theta), math.sin(theta)])
+    e_h = np.array([-math.sin(theta), math.cos(theta)]) * (-1 if flip else 1)
+    c = np.array([cx, cy])
+    p1 = c - e_w * w / 2 - e_h * h / 2
+    p2 = p1 + e_w * w
+    p3 = p2 + e_h * h
+    p4 = p1 + e_h * h
+    return np.stack([p1, p2, p3, p4])
+
+
+def _zone_fraction(mask: np.ndarray, rect: np.ndarray, u0: float, u1: float, n: int = 7) -> float:
+    """Share of object pixels in the part of ``rect`` between fractions u0..u1 of p1->p2."""
+    p1, p2, p4 = rect[0], rect[1], rect[3]
+    uu, vv = np.meshgrid(np.linspace(u0, u1, n), np.linspace(0.05, 0.95, n))
+    pts = p1 + uu.reshape(-1, 1) * (p2 - p1) + vv.reshape(-1, 1) * (p4 - p1)
+    x = np.clip(np.round(pts[:, 0]).astype(int), 0, W - 1)
+    y = np.clip(np.round(pts[:, 1]).astype(int), 0, H - 1)
+    return float(mask[y, x].mean())
+
+
+def _inside(rect: np.ndarray, margin: float = 1.0) -> bool:
+    return bool((rect[:, 0] >= margin).all() and (rect[:, 0] <= W - 1 - margin).all()
+                and (rect[:, 1] >= margin).all() and (rect[:, 1] <= H - 1 - margin).all())
+
+
+def _site_image(cam: Camera, pose, site: GraspSite, rng, s=None):
+    """Image centre, closing angle and visible part width (px) of a site sample.
+
+    As a person labelling the image would: the closing direction is perpendicular
+    (in the image) to the part's projected axis, and the width is the extent of the
+    part's projected cross-section (its silhouette) along that direction.
+    """
+    X0, Y0, phi = pose
+    c, s_ = math.cos(phi), math.sin(phi)
+    centre, axis, width = site.sample(rng, s)
+    across = np.array([-axis[1], axis[0]])
+    al = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    if site.section == "round":
+        xs, zs = width / 2 * np.cos(al), site.ztop / 2 * (1 + np.sin(al))
+    else:
+        xs = np.r_[-1, 1, 1, -1] * width / 2
+        zs = np.r_[0, 0, 1, 1] * site.ztop
+    loc = centre[None, :] + xs[:, None] * across[None, :]
+    pts = np.c_[X0 + c * loc[:, 0] - s_ * loc[:, 1], Y0 + s_ * loc[:, 0] + c * loc[:, 1], zs]
+    ax = np.array([[c * axis[0] - s_ * axis[1], s_ * axis[0] + c * axis[1], 0.0]]) * 0.01
+    mid = np.r_[X0 + c * centre[0] - s_ * centre[1], Y0 + s_ * centre[0] + c * centre[1], site.ztop / 2]
+    uv = cam.project(np.vstack([pts, mid - ax, mid + ax]))
+    a_img = _unit(uv[-1] - uv[-2])
+    close = np.array([-a_img[1], a_img[0]])
+    proj = (uv[:-2] - uv[-2:].mean(0)) @ close
+    lo, hi = proj.min(), proj.max()
+    cc = uv[-2:].mean(0) + close * (lo + hi) / 2
+    return cc, math.atan2(close[1], close[0]), float(hi - lo)
+
+
+def _plate_length(rng, median):
+    return float(np.clip(median * math.exp(0.3 * rng.standard_normal()), 10, 60))
+
+
+def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
+    """Positive and negative rectangles ((P,4,2), (Q,4,2)) labelled from the scene geometry."""
+    cam = scene["cam"]
+    n_pos = 3 + int(rng.binomial(6, 0.45))
+    n_neg = 1 + int(rng.binomial(5, 0.47))
+    psites = [s for s in obj.sites if s.positive]
+    pw = np.array([1.0 if s.kind != "wall" else 0.5 for s in psites])
+    pw = pw / pw.sum()
+    pos: list[np.ndarray] = []
+    tries = 0
+    while len(pos) < n_pos and tries < 60:
+        tries += 1
+        site = psites[int(rng.choice(len(psites), p=pw))]
+        cc, th, part_px = _site_image(cam, pose, site, rng)
+        w = part_px + rng.uniform(7, 30)
+        h = _plate_length(rng, 24)
+        th += math.radians(rng.normal(0, 6))
+        cc = cc + rng.normal(0, 1.5, 2)
+        r = rect_from_params(cc[0], cc[1], th, w, h, rng.random() < 0.45)
+        if not _inside(r):
+            continue
+        plates = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0))
+        middle = _zone_fraction(mask, r, 0.35, 0.65)
+        if site.kind == "wall":                                      # one plate goes inside the shoe
+            plates = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0))
+        if plates < 0.2 and middle > 0.25:
+            pos.append(r)
+    neg: list[np.ndarray] = []
+    tries = 0
+    kinds = ["rotated", "narrow", "off", "edge"]
+    kp = np.array([0.25, 0.4, 0.17, 0.18])
+    while len(neg) < n_neg and tries < 80:
+        tries += 1
+        kind = kinds[int(rng.choice(4, p=kp))]
+        site = obj.sites[int(rng.integers(len(obj.sites)))]
+        cc, th, part_px = _site_image(cam, pose, site, rng, s=rng.uniform(0.05, 0.95))
+        w = part_px + rng.uniform(7, 30)
+        h = _plate_length(rng, 26)
+        flip = rng.random() < 0.45
+        if kind == "rotated":
+            th += math.radians(rng.uniform(40, 90)) * (1 if rng.random() < 0.5 else -1)
+            r = rect_from_params(cc[0], cc[1], th, w, h, flip)
+            ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
+        elif kind == "narrow":
+            if part_px < 20:
+                continue
+            w = part_px * rng.uniform(0.4, 0.8)
+            h = _plate_length(rng, 32)
+            th += math.radians(rng.normal(0, 8))
+            r = rect_from_params(cc[0], cc[1], th, w, h, flip)
+            ok = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.5
+        elif kind == "off":
+            ocx, ocy = cam.project(np.array([pose[0], pose[1], 0.0]))
+            rad_px = FOCAL * obj.radius / float(np.linalg.norm(np.array([pose[0], pose[1], 0]) - cam.origin))
+            a = rng.uniform(0, 2 * math.pi)
+            dist = rad_px * rng.uniform(0.6, 1.3) + rng.uniform(5, 35)
+            w = rng.uniform(12, 60)
+            r = rect_from_params(ocx + dist * math.cos(a), ocy + dist * math.sin(a), rng.uniform(0, math.pi), w, h, flip)
+            ok = _zone_fraction(mask, r, 0.0, 1.0, 9) < 0.03
+        else:                                                        # edge: one plate on the part
+            off = (w / 2) * rng.uniform(0.75, 1.05) * (1 if rng.random() < 0.5 else -1)
+            cc = cc + off * np.array([math.cos(th), math.sin(th)])
+            th += math.radians(rng.normal(0, 6))
+            r = rect_from_params(cc[0], cc[1], th, w, h, flip)
+            ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
+        if ok and _inside(r):
+            neg.append(r)
+    P = np.array(pos).reshape(-1, 4, 2)
+    Q = np.array(neg).reshape(-1, 4, 2)
+    return P, Q
+
+
+# =========================================================================== files
+def _fmt_num(v: float) -> str:
+    s = f"{v:.3f}".rstrip("0").rstrip(".")
+    return "0" if s in ("-0", "") else s
+
+
+def format_rectangles(rects: np.ndarray, crlf: bool = False) -> str:
+    """Cornell's cpos/cneg text: 4 lines ``x y`` per rectangle, a trailing space on
+    the first three (as the original files), NaN written as ``NaN``."""
+    lines = []
+    for r in rects:
+        for k in range(4):
+            x, y = r[k]
+            xs = "NaN" if math.isnan(x) else _fmt_num(x)
+            ys = "NaN" if math.isnan(y) else _fmt_num(y)
+            lines.append(f"{xs} {ys}" + (" " if k < 3 else ""))
+    if not lines:
+        return ""
+    nl = "\r\n" if crlf else "\n"
+    return nl.join(lines) + nl
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
+
+
+def _png_bytes(rgb: np.ndarray) -> bytes:
+    """8-bit RGB PNG; OpenCV's encoder with Huffman-only zlib is about 2x faster than
+    Pillow's at a similar size (~420 kB, as the real files)."""
+    import cv2
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]),
+                           [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _write_tiff(path: Path, depth: np.ndarray) -> None:
+    import tifffile
+    tifffile.imwrite(path, depth.astype(np.float32), photometric="minisblack", metadata=None)
+
+
+def write_background(out: Path, seed: int, bg: int) -> None:
+    scene = background_scene(seed, bg)
+    rng = np.random.default_rng([seed, 6_000_000 + bg])
+    rgb = scene["rgb"] * rng.uniform(0.97, 1.03)
+    import cv2
+    rgb = cv2.GaussianBlur(rgb, (3, 3), 0.7) + _normals(seed, rng, rgb.shape) * np.float32(2.2)
+    _write_bytes(out / "backgrounds" / f"pcdb{bg:04d}r.png", _png_bytes(np.clip(np.round(rgb), 0, 255).astype(np.uint8)))
+
+
+def write_image(out: Path, seed: int, plan: ImagePlan) -> dict:
+    """Render one image and write its files; return what z.txt and the manifest need."""
+    res = render_image(seed, plan)
+    folder = out / image_folder(plan.image_id)
+    stem = f"pcd{plan.image_id:04d}"
+    _write_bytes(folder / f"{stem}r.png", _png_bytes(res["rgb"]))
+    _write_tiff(folder / f"{stem}d.tiff", res["depth"])
+    pos, neg = res["pos"], res["neg"]
+    nan_rects = 0
+    if "nan_rect" in plan.quirks:                                    # an unusable, NaN-vertex rectangle
+        bad = pos[:1].copy() if len(pos) else rect_from_params(320, 240, 0, 30, 20)[None]
+        bad[0, 2:] = np.nan
+        pos = np.concatenate([pos, bad])
+        nan_rects = 1
+    if "empty_cneg" in plan.quirks:
+        neg = neg[:0]
+    crlf = "crlf" in plan.quirks
+    _write_bytes(folder / f"{stem}cpos.txt", format_rectangles(pos, crlf).encode())
+    _write_bytes(folder / f"{stem}cneg.txt", format_rectangles(neg, crlf).encode())
+    if plan.pointcloud:
+        xyz, index = res["cloud"]
+        _write_bytes(folder / f"{stem}.txt", format_pcd(xyz, index, decimals=3).encode())
+    return dict(image_id=plan.image_id, positive=int(len(pos) - nan_rects), negative=int(len(neg)),
+                nan=nan_rects, z_lines=int(len(pos) + len(neg)))
+
+
+def _init_worker():
+    import cv2
+    cv2.setNumThreads(1)
+
+
+def _worker(args):
+    kind, out, seed, item = args
+    if kind == "bg":
+        write_background(Path(out), seed, item)
+        return None
+    return write_image(Path(out), seed, item)
+
+
+def write_synthetic_dataset(out, images: int = 885, seed: int = 0, pointclouds: int = 40,
+                            backgrounds: int = 11, progress: bool = True, workers: int | None = None,
+                            overwrite: bool = False) -> Path:
+    """Write a complete Cornell-format synthetic dataset at ``out`` and return its path.
+
+    Generated in ``out.parent/.<name>.partial-XXXX`` and renamed to ``out`` when
+    complete (``SYNTH_COMPLETE.json`` written last, before the rename). ``out``
+    must not exist unless ``overwrite`` (then it is replaced). ``workers``
+    processes (default: up to 2, the CPU count) render images in parallel; the
+    output does not depend on it.
+    """
+    out = Path(out).expanduser().absolute()
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists (pass overwrite=True to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plan = make_plan(images, seed, pointclouds, backgrounds)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        for folder in sorted({image_folder(p.image_id) for p in plan}) + ["backgrounds"]:
+            (tmp / folder).mkdir()
+        tasks = [("bg", str(tmp), seed, b) for b in background_ids(backgrounds)]
+        tasks += [("img", str(tmp), seed, p) for p in plan]
+        workers = workers if workers is not None else min(2, os.cpu_count() or 1)
+        results = []
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=len(tasks), desc="synthetic Cornell", unit="file set")
+        if workers <= 1:
+            for t in tasks:
+                results.append(_worker(t))
+                if bar is not None:
+                    bar.update()
+        else:
+            import multiprocessing as mp
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init_worker) as pool:
+                # images of one background in one chunk keep the per-process scene cache warm
+                for r in pool.imap(_worker, tasks, chunksize=4):
+                    results.append(r)
+                    if bar is not None:
+                        bar.update()
+        if bar is not None:
+            bar.close()
+        by_id = {r["image_id"]: r for r in results if r is not None}
+        zl = []
+        for p in plan:
+            line = f"{p.image_id:04d} {p.object_id} {p.object_name} pcdb_{p.background:04d}\n"
+            zl.append(line * by_id[p.image_id]["z_lines"])
+        _write_bytes(tmp / "z.txt", "".join(zl).encode())
+        manifest = dict(
+            generator="bnsae.data.synth", generator_version=GENERATOR_VERSION,
+            config=dict(images=images, seed=seed, pointclouds=pointclouds, backgrounds=backgrounds),
+            counts=dict(images=len(plan), positive=sum(r["positive"] for r in by_id.values()),
+                        negative=sum(r["negative"] for r in by_id.values()),
+                        nan_rectangles=sum(r["nan"] for r in by_id.values()),
+                        objects=len({p.object_id for p in plan}),
+                        point_clouds=sum(p.pointcloud for p in plan), backgrounds=backgrounds),
+            quirks={q: [p.image_id for p in plan if q in p.quirks] for q in QUIRK_RATES},
+            point_cloud_ids=[p.image_id for p in plan if p.pointcloud],
+            objects={str(p.object_id): [p.family, p.object_name] for p in plan},
+            paper_objects={k: list(v) for k, v in PAPER_OBJECTS.items()},
+        )
+        _write_bytes(tmp / MARKER, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, old / "x")
+            shutil.rmtree(old, ignore_errors=True)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def is_complete(root, cfg=None) -> bool:
+    """True when ``root`` holds a finished synthetic dataset (for ``cfg``, if given)."""
+    marker = Path(root) / MARKER
+    if not marker.is_file():
+        return False
+    if cfg is None:
+        return True
+    try:
+        m = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return False
+    want = dict(images=cfg.images, seed=cfg.seed, pointclouds=cfg.pointclouds, backgrounds=cfg.backgrounds)
+    return m.get("config") == want and m.get("generator_version") == GENERATOR_VERSION
+
+
+def ensure_synthetic(root, cfg, progress: bool = True) -> Path:
+    """Generate the synthetic dataset for ``cfg`` (a :class:`~bnsae.config.SynthConfig`) at
+    ``root`` unless it already holds it (its ``SYNTH_COMPLETE.json`` matches).
+
+    A root holding another synthetic set (marker with a different config) is
+    replaced; a non-empty folder without a marker is never touched (error).
+    """
+    root = Path(root).expanduser().absolute()
+    if is_complete(root, cfg):
+        return root
+    overwrite = False
+    if root.exists():
+        if (root / MARKER).is_file():
+            overwrite = True
+        elif root.is_dir() and not any(root.iterdir()):
+            root.rmdir()
+        else:
+            raise FileExistsError(f"{root} exists and is not a synthetic dataset (no {MARKER}); "
+                                  f"refusing to overwrite it")
+    try:
+        return write_synthetic_dataset(root, images=cfg.images, seed=cfg.seed, pointclouds=cfg.pointclouds,
+                                       backgrounds=cfg.backgrounds, progress=progress, overwrite=overwrite)
+    except FileExistsError:
+        if is_complete(root, cfg):                                   # another process finished first
+            return root
+        raise

@@ -1,0 +1,398 @@
+"""Grasp detection: Lenz's one-pass search and two-pass cascade (METHOD.md s.8).
+
+Shao et al. detect a grasp as the candidate rectangle the trained network finds
+most graspable, eq. (3): ``G* = argmax_G P(y = 1 | X(G))``, with candidates
+from Lenz et al.'s exhaustive search:
+
+1. *object region* (:func:`object_mask`): pixels whose colour differs from the
+   object-free background image by ``sum |RGB - background| > 100``, ignoring
+   a 100 px border; the largest connected blob is the object; its bounding box
+   padded by 20 px is the search region. Without a background image the
+   object is what stands above a fitted table surface in the depth image.
+2. *candidates* (:func:`generate_candidates`): the region rotated through
+   0:15:165 degrees; in the rotated frame, axis-aligned windows of height
+   10:10:90 and width 10:10:90 px with width >= height on a 10 px stride; a
+   window is kept when at least half of it lies on the object mask and its
+   corners have valid data.
+3. *scoring* (:class:`Evaluator`, :func:`detect`): every candidate's Lenz
+   features go through the network; the argmax (eq. 3) is the detection.
+4. *cascade* (:func:`detect_cascade`): a small network (~50 units a layer)
+   ranks all candidates, the full network rescores only its top ``keep``
+   (Lenz's two-pass system).
+
+Rectangles follow ``docs/architecture.md``: a candidate at angle ``theta``
+has ``p1->p2`` along ``theta`` (the gripper's closing direction, length =
+window width = opening) and ``p2->p3`` along the plates (window height), as
+:func:`bnsae.data.cornell.rects_from_params` writes them. In the rotated frame
+the window's columns run along ``p1->p2`` and its rows along ``p2->p3``, which
+is exactly the oriented crop of the feature code.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from .config import SearchConfig, profile
+from .data.cornell import rects_from_params
+
+
+# --------------------------------------------------------------------------- object region
+def _largest_blob(mask: np.ndarray, frame: tuple | None = None) -> np.ndarray:
+    """The largest 4-connected blob of ``mask``; with ``frame = (x0, y0, x1, y1)``
+    blobs touching the frame's edge are passed over while another blob exists."""
+    lab, n = ndimage.label(mask)
+    if n == 0:
+        return np.zeros_like(mask, dtype=bool)
+    sizes = np.bincount(lab.ravel()).astype(np.int64)
+    sizes[0] = 0
+    if frame is not None:
+        x0, y0, x1, y1 = frame
+        edge = np.unique(np.concatenate([lab[y0, x0:x1], lab[y1 - 1, x0:x1], lab[y0:y1, x0], lab[y0:y1, x1 - 1]]))
+        inner = sizes.copy()
+        inner[edge] = 0
+        if inner.max() > 0:
+            sizes = inner
+    return lab == int(sizes.argmax())
+
+
+def table_surface(depth: np.ndarray, border: int = 0, degree: int = 4, iters: int = 10,
+                  step: int = 3) -> np.ndarray:
+    """Robust polynomial fit of the table in a depth image ``(H, W)`` -> fitted depth ``(H, W)``.
+
+    A polynomial (degree 4) in pixel coordinates rather than a plane, because
+    the ``d.tiff`` depth is *range*, which is not linear in the pixel grid even
+    for a flat table (on the real sample a pinhole-plane model with a guessed
+    focal length leaves ~15 mm rms on the table, a quadratic ~2.5 mm).
+    Fitted by least squares on a subsampled grid inside ``border``, iterated
+    keeping points within 2.5 robust sigmas, so that the object and whatever
+    is not table (the backboard, the floor) drop out.
+    """
+    H, W = depth.shape
+    yy, xx = np.mgrid[border:H - border:step, border:W - border:step]
+    d = depth[border:H - border:step, border:W - border:step].astype(np.float64).reshape(-1)
+
+    def design(x, y):
+        u, v = (x - W / 2) / W, (y - H / 2) / H
+        return np.stack([u ** i * v ** (k - i) for k in range(degree + 1) for i in range(k + 1)], -1)
+
+    A = design(xx, yy).reshape(len(d), -1)
+    keep = d > 0
+    coef = np.zeros(A.shape[1])
+    for _ in range(iters):
+        if keep.sum() < A.shape[1]:
+            break
+        coef, *_ = np.linalg.lstsq(A[keep], d[keep], rcond=None)
+        r = d - A @ coef
+        sig = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep]))) + 1e-4
+        keep = (d > 0) & (np.abs(r) < 2.5 * sig)
+    Y, X = np.mgrid[0:H, 0:W]
+    return (design(X.astype(np.float64), Y.astype(np.float64)) @ coef).astype(np.float32)
+
+
+def object_mask(rgb: np.ndarray, background: np.ndarray | None = None, depth: np.ndarray | None = None,
+                cfg: SearchConfig | None = None):
+    """Lenz's object region (METHOD.md s.8, step 1): ``(mask (H, W) bool, region (x0, y0, x1, y1))``.
+
+    With ``background``: ``sum_c |rgb - background| > cfg.background_threshold``.
+    Else with ``depth`` (metres, 0 = none): pixels at least
+    ``cfg.depth_min_height_m`` closer to the camera than the fitted table
+    surface (:func:`table_surface`). A ``cfg.border`` px frame is ignored, the
+    largest connected blob (4-connectivity) is the object mask (from depth:
+    the largest not cut by the border, if any, as the backboard and floor of
+    the Cornell scenes also stand out from the table), and its
+    bounding box padded by ``cfg.pad`` px (clipped to the image) is the search
+    region; ``x1, y1`` are exclusive. With neither input, or no blob found,
+    the mask is empty and the region is the image inside the border.
+    """
+    cfg = cfg or profile().search
+    H, W = rgb.shape[:2]
+    if background is not None:
+        diff = np.abs(rgb.astype(np.int32) - np.asarray(background).astype(np.int32)).sum(-1)
+        raw = diff > cfg.background_threshold
+    elif depth is not None:
+        depth = np.asarray(depth, dtype=np.float32)
+        raw = (depth > 0) & (table_surface(depth, border=int(cfg.border)) - depth > cfg.depth_min_height_m)
+    else:
+        raw = np.zeros((H, W), bool)
+    b = int(cfg.border)
+    inner = np.zeros((H, W), bool)
+    inner[b:H - b, b:W - b] = True
+    # depth only: what is cut by the border (backboard, floor) is passed over while another blob exists
+    frame = (b, b, W - b, H - b) if background is None and depth is not None else None
+    mask = _largest_blob(raw & inner, frame)
+    if not mask.any():
+        return mask, (b, b, W - b, H - b)
+    ys, xs = np.nonzero(mask)
+    p = int(cfg.pad)
+    region = (max(int(xs.min()) - p, 0), max(int(ys.min()) - p, 0),
+              min(int(xs.max()) + p + 1, W), min(int(ys.max()) + p + 1, H))
+    return mask, region
+
+
+# --------------------------------------------------------------------------- candidates
+@dataclass
+class Candidates:
+    """Candidate windows of one image (:func:`search_windows`)."""
+    rects: np.ndarray           # (K, 4, 2) image-coordinate vertices
+    angle_deg: np.ndarray       # (K,) search angle
+    width: np.ndarray           # (K,) window width (along p1->p2, the opening)
+    height: np.ndarray          # (K,) window height (along p2->p3, the plates)
+    coverage: np.ndarray        # (K,) fraction of the window on the object mask
+    centre_st: np.ndarray       # (K, 2) window centre in the rotated frame (multiples of the stride)
+    region: tuple               # (x0, y0, x1, y1)
+    centre: tuple               # (cx, cy) image point about which the region was rotated
+
+
+def _rotation_frame(region) -> tuple[float, float]:
+    x0, y0, x1, y1 = region
+    return (x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0
+
+
+def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: SearchConfig | None = None,
+                   region=None) -> Candidates:
+    """Lenz's candidate windows with their search parameters (METHOD.md s.8, step 2).
+
+    For each angle ``a`` in ``cfg.angles_deg`` the mask is resampled into the
+    frame rotated by ``a`` about the region centre (``cv2.warpAffine``,
+    bilinear, so coverage is fractional at the edges), one integral image then
+    gives the object coverage of every ``width x height`` window at every
+    stride position at once. Window centres lie on the ``cfg.stride`` grid of
+    the rotated frame (offsets ``k * stride`` from the region centre); a window
+    is kept when its coverage is ``>= cfg.min_object_fraction``, its four
+    corners lie inside ``region`` and ``valid`` (e.g. ``depth > 0``) holds at
+    each corner. ``region`` defaults to the mask's bounding box padded by
+    ``cfg.pad``.
+    """
+    cfg = cfg or profile().search
+    obj_mask = np.asarray(obj_mask, dtype=bool)
+    H, W = obj_mask.shape
+    if region is None:
+        if obj_mask.any():
+            ys, xs = np.nonzero(obj_mask)
+            p = int(cfg.pad)
+            region = (max(int(xs.min()) - p, 0), max(int(ys.min()) - p, 0),
+                      min(int(xs.max()) + p + 1, W), min(int(ys.max()) + p + 1, H))
+        else:
+            region = (0, 0, W, H)
+    x0, y0, x1, y1 = (int(v) for v in region)
+    cx, cy = _rotation_frame((x0, y0, x1, y1))
+    sizes = [(w, h) for h in cfg.heights for w in cfg.widths if w >= h]
+    stride = int(cfg.stride)
+    empty = Candidates(np.zeros((0, 4, 2)), *(np.zeros(0) for _ in range(4)), np.zeros((0, 2)),
+                       (x0, y0, x1, y1), (cx, cy))
+    if not sizes or not obj_mask[y0:y1, x0:x1].any():
+        return empty
+
+    # centre offsets k*stride reaching the region's half-diagonal; raster margin for the largest window
+    R = int(np.ceil(np.hypot(x1 - x0, y1 - y0) / 2 / stride)) * stride
+    half = int(np.ceil(max(max(w, h) for w, h in sizes) / 2)) + 1
+    S = R + half                                          # raster is (2S, 2S), pixel (i, j) at s = j + .5 - S
+    ks = np.arange(-R, R + 1, stride)                     # (G,)
+    m = obj_mask.astype(np.float32)
+
+    out_a, out_s, out_t, out_w, out_h, out_c = [], [], [], [], [], []
+    for a in cfg.angles_deg:
+        th = np.deg2rad(a)
+        c, s = np.cos(th), np.sin(th)
+        # inverse map: raster (j, i) -> image (x, y) = centre + s_*e1 + t_*e2, e1 = (c, s), e2 = (-s, c)
+        M = np.array([[c, -s, cx + (0.5 - S) * (c - s)],
+                      [s, c, cy + (0.5 - S) * (s + c)]], dtype=np.float64)
+        rot = cv2.warpAffine(m, M, (2 * S, 2 * S), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        integ = cv2.integral(rot, sdepth=cv2.CV_64F)     # (2S+1, 2S+1), integ[i, j] = sum rot[:i, :j]
+        for w, h in sizes:
+            j0 = (ks - w // 2 + S)                       # (G,) first column of each window
+            i0 = (ks - h // 2 + S)                       # (G,) first row
+            I0, J0 = np.meshgrid(i0, j0, indexing="ij")  # (G, G): rows index t, cols index s
+            box = (integ[I0 + h, J0 + w] - integ[I0, J0 + w] - integ[I0 + h, J0] + integ[I0, J0])
+            cov = box / float(w * h)                     # (G, G)
+            ti, si = np.nonzero(cov >= cfg.min_object_fraction)
+            if len(ti) == 0:
+                continue
+            out_a.append(np.full(len(ti), a, dtype=np.float64))
+            out_s.append(ks[si].astype(np.float64))
+            out_t.append(ks[ti].astype(np.float64))
+            out_w.append(np.full(len(ti), w, dtype=np.float64))
+            out_h.append(np.full(len(ti), h, dtype=np.float64))
+            out_c.append(cov[ti, si])
+    if not out_a:
+        return empty
+    a, sc, tc, w, h, cov = (np.concatenate(v) for v in (out_a, out_s, out_t, out_w, out_h, out_c))
+    th = np.deg2rad(a)
+    # window centre (s, t) in the rotated frame -> image; with even sizes the window spans
+    # [s - w/2, s + w/2) exactly as the integral-image box above
+    ccx = cx + sc * np.cos(th) - tc * np.sin(th)
+    ccy = cy + sc * np.sin(th) + tc * np.cos(th)
+    rects = rects_from_params(ccx, ccy, th, w, h)                           # (K, 4, 2)
+
+    xs, ys = rects[..., 0], rects[..., 1]
+    ok = ((xs >= x0 - 0.5) & (xs <= x1 - 0.5) & (ys >= y0 - 0.5) & (ys <= y1 - 0.5)).all(1)
+    if valid is not None:
+        valid = np.asarray(valid, dtype=bool)
+        xi = np.clip(np.rint(xs).astype(int), 0, W - 1)
+        yi = np.clip(np.rint(ys).astype(int), 0, H - 1)
+        ok &= valid[yi, xi].all(1)
+    return Candidates(rects[ok], a[ok], w[ok], h[ok], cov[ok], np.stack([sc[ok], tc[ok]], -1),
+                      (x0, y0, x1, y1), (cx, cy))
+
+
+def generate_candidates(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: SearchConfig | None = None,
+                        region=None) -> np.ndarray:
+    """Lenz's candidate rectangles ``(K, 4, 2)`` for one image (see :func:`search_windows`)."""
+    return search_windows(obj_mask, valid, cfg, region).rects
+
+
+# --------------------------------------------------------------------------- scoring
+class Scorer(Protocol):
+    def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray) -> np.ndarray: ...
+
+
+def _as_score_fn(scorer) -> Callable:
+    """An :class:`Evaluator`-like object (``.score``) or a plain ``f(rgb, depth, rects)``."""
+    if hasattr(scorer, "score"):
+        return scorer.score
+    if callable(scorer):
+        return scorer
+    raise TypeError(f"need an object with .score(rgb, depth, rects) or a callable, not {type(scorer).__name__}")
+
+
+class Evaluator:
+    """A trained rectangle evaluator: whitening + network + feature settings.
+
+    ``score(rgb, depth, rects)`` is ``P(y = 1 | X(G))`` of eq. (3) for every
+    rectangle ``G``: Lenz features (:func:`bnsae.features.image_rectangle_features`,
+    whitened with the training set's statistics) fed to
+    ``model.predict_proba`` in batches of ``batch`` rectangles, without
+    gradients.
+    """
+
+    def __init__(self, whitener, model, feature_cfg=None, device=None, batch: int | None = None):
+        self.whitener = whitener
+        self.model = model
+        self.feature_cfg = feature_cfg
+        self.device = device
+        self.batch = batch
+
+    def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
+        import torch
+        from . import config
+        from .features import image_rectangle_features
+
+        rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+        fcfg = self.feature_cfg or profile().features
+        dev = self.device or config.device()
+        batch = int(self.batch or profile().search.batch)
+        out = np.zeros(len(rects), dtype=np.float64)
+        if hasattr(self.model, "eval"):
+            self.model.eval()
+        with torch.no_grad():
+            for s in range(0, len(rects), batch):
+                x = image_rectangle_features(rgb, depth, rects[s:s + batch], self.whitener, fcfg, dev,
+                                             points=points)                      # (B, 4032)
+                p = self.model.predict_proba(x)                                   # (B,)
+                out[s:s + batch] = p.detach().cpu().numpy() if hasattr(p, "detach") else np.asarray(p)
+        return out
+
+    __call__ = score
+
+
+# --------------------------------------------------------------------------- detection
+@dataclass
+class Detection:
+    """Result of :func:`detect` / :func:`detect_cascade` for one image."""
+    top: np.ndarray | None      # (4, 2) the detected grasp, eq. (3); None without candidates
+    rects: np.ndarray           # (K, 4, 2) ranked best first
+    scores: np.ndarray          # (K,) P(graspable), sorted descending
+    region: tuple               # (x0, y0, x1, y1) search region
+    mask: np.ndarray            # (H, W) bool object mask
+    n_candidates: int = 0       # candidates generated (the cascade keeps fewer in ``rects``)
+    seconds: dict = field(default_factory=dict)   # time of each stage
+
+
+def _rank(scores: np.ndarray) -> np.ndarray:
+    """Indices by score, best first; ties keep candidate order (stable)."""
+    return np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+
+
+def _prepare(rgb, depth, cfg, background):
+    t0 = time.perf_counter()
+    mask, region = object_mask(rgb, background=background, depth=depth, cfg=cfg)
+    t1 = time.perf_counter()
+    valid = None if depth is None else np.asarray(depth) > 0
+    rects = generate_candidates(mask, valid, cfg, region)
+    t2 = time.perf_counter()
+    return mask, region, rects, {"mask": t1 - t0, "candidates": t2 - t1}
+
+
+def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConfig | None = None,
+           background: np.ndarray | None = None) -> Detection:
+    """Lenz's one-pass search: every candidate scored, ``G* = argmax P(y=1|X)`` (eq. 3).
+
+    ``evaluator`` is an :class:`Evaluator` or any ``f(rgb, depth, rects) -> (K,)``.
+    """
+    cfg = cfg or profile().search
+    mask, region, rects, secs = _prepare(rgb, depth, cfg, background)
+    t = time.perf_counter()
+    scores = np.asarray(_as_score_fn(evaluator)(rgb, depth, rects), dtype=np.float64) if len(rects) \
+        else np.zeros(0)
+    secs["score"] = time.perf_counter() - t
+    order = _rank(scores)
+    return Detection(top=rects[order[0]] if len(rects) else None, rects=rects[order], scores=scores[order],
+                     region=region, mask=mask, n_candidates=len(rects), seconds=secs)
+
+
+def detect_cascade(rgb: np.ndarray, depth: np.ndarray | None, small_evaluator, full_evaluator,
+                   cfg: SearchConfig | None = None, keep: int | None = None,
+                   background: np.ndarray | None = None) -> Detection:
+    """Lenz's two-pass cascade: the small network ranks every candidate, the full
+    network rescores its top ``keep`` (default ``cfg.cascade_keep``) and the
+    argmax of the full network's scores is the detection (eq. 3).
+
+    ``rects``/``scores`` hold only the rescored candidates, ranked by the full
+    network. The kept candidates are rescored in their original order, so with
+    ``keep >= K`` the result equals :func:`detect` with ``full_evaluator``.
+    """
+    cfg = cfg or profile().search
+    keep = int(cfg.cascade_keep if keep is None else keep)
+    mask, region, rects, secs = _prepare(rgb, depth, cfg, background)
+    if len(rects) == 0:
+        return Detection(None, rects, np.zeros(0), region, mask, 0, secs)
+    t = time.perf_counter()
+    first = np.asarray(_as_score_fn(small_evaluator)(rgb, depth, rects), dtype=np.float64)
+    kept = np.sort(_rank(first)[:keep])
+    t2 = time.perf_counter()
+    second = np.asarray(_as_score_fn(full_evaluator)(rgb, depth, rects[kept]), dtype=np.float64)
+    secs["score_small"], secs["score_full"] = t2 - t, time.perf_counter() - t2
+    secs["score"] = secs["score_small"] + secs["score_full"]
+    order = _rank(second)
+    return Detection(top=rects[kept[order[0]]], rects=rects[kept[order]], scores=second[order],
+                     region=region, mask=mask, n_candidates=len(rects), seconds=secs)
+
+
+# --------------------------------------------------------------------------- heat map
+def score_heatmap(rects: np.ndarray, scores: np.ndarray, shape=(480, 640), spread: int = 0) -> np.ndarray:
+    """Per-pixel maximum score of the candidates centred there (over angles and sizes).
+
+    ``(H, W)`` float32, NaN where no candidate is centred. ``spread > 0``
+    takes the maximum over a ``(2 spread + 1)`` square instead (candidate
+    centres lie ``stride`` px apart, so ``spread = stride // 2`` fills the
+    region for display).
+    """
+    H, W = shape
+    rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+    heat = np.full(H * W, -np.inf)
+    if len(rects):
+        c = rects.mean(1)
+        xi, yi = np.rint(c[:, 0]).astype(int), np.rint(c[:, 1]).astype(int)
+        inside = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
+        np.maximum.at(heat, yi[inside] * W + xi[inside], np.asarray(scores, dtype=np.float64)[inside])
+    heat = heat.reshape(H, W)
+    if spread > 0:
+        heat = ndimage.maximum_filter(heat, size=2 * int(spread) + 1, mode="constant", cval=-np.inf)
+    heat[~np.isfinite(heat)] = np.nan
+    return heat.astype(np.float32)

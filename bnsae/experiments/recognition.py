@@ -1,0 +1,428 @@
+"""Recognition experiments: Table I, Table III and the Fig. 8 learning curves.
+
+Protocol (Shao et al. Sec. IV; METHOD.md s.1, s.9): the paper's random split
+at rectangle level, 20% test, stratified by label (7908 -> 6326 / 1582 on the
+full Cornell set), repeated for each seed of the profile (the seed draws both
+the split and the initialisation); every accuracy is reported as mean and
+standard deviation over seeds, the paper's figure beside it. Because
+rectangle shape alone is a strong shortcut on Cornell (METHOD.md s.2), every
+table also gives the accuracy on the *shape-hard* test rectangles: those the
+``shape`` baseline misclassifies in the same split.
+
+Methods (names used everywhere): baselines ``chance``, ``shape``, ``jiang``,
+``jiang+fpfh`` (:mod:`bnsae.baselines`, approximations of Jiang et al.), and
+the network variants ``sae-l1``, ``sae-reg``, ``sae+bnsae``, ``bnsae+bnsae``
+(:mod:`bnsae.models`), each scored by its softmax and, as ``NAME/svm``, by a
+linear SVM on its top hidden layer (the paper's Table I protocol).
+
+Everything expensive is cached (:mod:`bnsae.cache`): features per dataset,
+trained models per configuration, prediction tables per (method, seed, split).
+"""
+from __future__ import annotations
+
+import io
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from .. import cache, config
+from ..baselines import BASELINES, baseline_inputs, linear_svm, make_baseline
+from ..data.cornell import CornellDataset, load_dataset
+from ..data.default import default_root
+from ..data.splits import rectangle_split
+from ..features import FeatureSet, dataset_features, prepare_inputs
+from ..models import VARIANTS
+from ..training import TrainResult, data_fingerprint, train_cached
+
+PAPER_TABLE1 = {            # Shao et al., Table I (%)
+    "chance": 50.0, "jiang": 84.7, "jiang+fpfh": 89.6,
+    "sae-l1": 93.7, "sae-reg": 93.7, "sae+bnsae": 95.51,
+}
+PAPER_TABLE3 = {            # Shao et al., Table III: accuracy (%), training time (s)
+    "bnsae+bnsae": (87.10, 215.0), "sae+bnsae": (95.51, 542.0),
+}
+TABLE1_METHODS = ("chance", "shape", "jiang", "jiang+fpfh", "sae-l1", "sae-reg", "sae+bnsae")
+LABELS = {
+    "chance": "Chance", "shape": "Rectangle shape only (logistic regression)",
+    "jiang": "Jiang et al. style features (approximation)",
+    "jiang+fpfh": "Jiang et al. style + FPFH (approximation)",
+    "sae-l1": "Two-layer SAE, L1", "sae-reg": "Two-layer SAE, group reg. (Lenz)",
+    "sae+bnsae": "SAE + BN-SAE (proposed)", "bnsae+bnsae": "Two BN-SAE layers",
+}
+
+
+# --------------------------------------------------------------------------- the study
+@dataclass
+class Study:
+    """A dataset with its features and rectangle table, aligned row by row."""
+    root: Path
+    ds: CornellDataset
+    features: FeatureSet
+    table: pd.DataFrame          # ds.rectangles() rows that have features, same order
+    prof: config.Profile
+    fingerprint: str = ""
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def y(self) -> np.ndarray:
+        return np.asarray(self.features.y)
+
+    def split(self, seed: int):
+        """The paper's split for ``seed``: ``(train_idx, test_idx)`` into the rows."""
+        return rectangle_split(self.y, self.prof.experiment.test_fraction, seed)
+
+    def rects(self) -> np.ndarray:
+        return np.asarray(self.features.rects)
+
+
+def load_study(root=None, profile: str | config.Profile | None = None, progress: bool = True) -> Study:
+    """Load a Cornell-format root (default: :func:`bnsae.data.default.default_root`) and its features."""
+    prof = profile if isinstance(profile, config.Profile) else config.profile(profile)
+    root = Path(root) if root is not None else default_root(prof)
+    ds = load_dataset(root)
+    fs = dataset_features(ds, prof.features, progress=progress)
+    table = ds.rectangles()
+    key = pd.MultiIndex.from_arrays([np.asarray(fs.image_ids), np.asarray(fs.rect_index)])
+    table = table.set_index(["image_id", "rect_index"]).loc[key].reset_index()
+    if not np.array_equal(table.label.to_numpy(), np.asarray(fs.y)):
+        raise RuntimeError("features and rectangle table disagree on labels")
+    fp = data_fingerprint(np.asarray(fs.x[:: max(1, len(fs.y) // 64)]), np.asarray(fs.y))
+    return Study(Path(root), ds, fs, table, prof, fingerprint=fp)
+
+
+# --------------------------------------------------------------------------- per-method scoring
+def _row_positions(study: Study) -> np.ndarray:
+    """Position in ``ds.rectangles()`` order of each feature row (for baseline inputs)."""
+    full = study.ds.rectangles()
+    pos = pd.Series(np.arange(len(full)), index=pd.MultiIndex.from_frame(full[["image_id", "rect_index"]]))
+    return pos.loc[pd.MultiIndex.from_frame(study.table[["image_id", "rect_index"]])].to_numpy()
+
+
+def _baseline_matrix(study: Study, name: str, progress: bool):
+    """``(X, has_row)``: baseline inputs aligned with the study's rows (rows lacking input flagged)."""
+    if name in study._cache:
+        return study._cache[name]
+
+    def build():
+        X, kept, skipped = baseline_inputs(name, study.ds, progress=progress)
+        return {"X": np.asarray(X), "kept": np.asarray(kept), "skipped": np.int64(skipped)}
+
+    def save(obj, tmp):
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **obj)
+
+    def load(path):
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+
+    if name in ("jiang", "jiang+fpfh"):
+        key = {"baseline": name, "root": str(study.root), "data": study.fingerprint,
+               "cfg": config.as_dict(study.prof.baselines)}
+        got = cache.cached("baseline-features", key, "npz", build, save, load)
+    else:
+        got = build()
+    where = np.full(len(study.ds.rectangles()), -1)
+    where[got["kept"]] = np.arange(len(got["kept"]))
+    rows = where[_row_positions(study)]
+    X = got["X"]
+    out = (X[np.maximum(rows, 0)], rows >= 0)
+    study._cache[name] = out
+    return out
+
+
+def _to_tensor(a) -> torch.Tensor:
+    return a if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a), dtype=torch.float32)
+
+
+def _top_hidden(model, x) -> np.ndarray:
+    with torch.no_grad():
+        return model.hidden(_to_tensor(x))[-1].cpu().numpy()
+
+
+def train_network(study: Study, variant: str, train_idx, test_idx, seed: int,
+                  progress: bool = True, split_key=None):
+    """Whiten on the training rows, train ``variant`` (cached); returns (result, inputs)."""
+    fs = study.features
+    xtr, mtr, xte, mte, whitener = prepare_inputs(fs.subset(train_idx), fs.subset(test_idx), study.prof.features)
+    ytr, yte = study.y[train_idx], study.y[test_idx]
+    res = train_cached(variant, xtr, mtr, ytr, xte, yte, prof=study.prof, seed=seed,
+                       progress=progress, key=split_key)
+    return res, dict(x_train=xtr, mask_train=mtr, x_test=xte, mask_test=mte, y_train=ytr, y_test=yte,
+                     whitener=whitener)
+
+
+def score_method(study: Study, method: str, train_idx, test_idx, seed: int, progress: bool = True,
+                 split_key=None) -> dict:
+    """Train ``method`` on ``train_idx`` rows and score ``test_idx`` rows.
+
+    Returns ``{"scores": {name: (n_test,) P(graspable) or NaN}, "train_seconds": s}``;
+    network variants give two names, ``variant`` (softmax) and ``variant/svm``.
+    """
+    t0 = time.perf_counter()
+    y = study.y
+    if method in BASELINES:
+        X, has = _baseline_matrix(study, method, progress)
+        tr = train_idx[has[train_idx]]
+        est = make_baseline(method, seed).fit(X[tr], y[tr])
+        s = np.full(len(test_idx), np.nan)
+        ok = has[test_idx]
+        if ok.any():
+            s[ok] = est.predict_proba(X[test_idx[ok]])[:, 1]
+        return {"scores": {method: s}, "train_seconds": time.perf_counter() - t0}
+    if method not in VARIANTS:
+        raise ValueError(f"unknown method {method!r}; choose from {BASELINES + VARIANTS}")
+    res, inp = train_network(study, method, train_idx, test_idx, seed, progress, split_key)
+    with torch.no_grad():
+        soft = res.model.predict_proba(_to_tensor(inp["x_test"])).cpu().numpy()
+    svm = linear_svm(seed).fit(_top_hidden(res.model, inp["x_train"]), inp["y_train"])
+    sv = svm.predict_proba(_top_hidden(res.model, inp["x_test"]))[:, 1]
+    return {"scores": {method: soft, f"{method}/svm": sv}, "train_seconds": res.seconds,
+            "result": res}
+
+
+def _base_method(name: str) -> str:
+    return name.split("/")[0]
+
+
+def predictions(study: Study, methods, seeds=None, progress: bool = True, test: Study | None = None) -> pd.DataFrame:
+    """One row per (test rectangle, method, seed): image_id, rect_index, label, method, seed, score.
+
+    ``test`` given: train on all of ``study``, test on all of ``test``
+    (seeds then vary only the initialisation); else the paper's split per seed.
+    Cached per (dataset, method, seed, split).
+    """
+    seeds = list(study.prof.experiment.seeds if seeds is None else seeds)
+    base = list(dict.fromkeys(_base_method(m) for m in methods))
+    if "shape" not in base:
+        base.append("shape")                       # needed for the shape-hard column
+    frames = []
+    for seed in seeds:
+        for m in base:
+            frames.append(_predictions_one(study, m, seed, progress, test))
+    df = pd.concat(frames, ignore_index=True)
+    return df
+
+
+def _predictions_one(study: Study, method: str, seed: int, progress: bool, test: Study | None) -> pd.DataFrame:
+    split_name = "paper-rect-80-20" if test is None else f"train-all-test:{test.root}"
+    key = {"method": method, "seed": seed, "split": split_name, "train_root": str(study.root),
+           "train_data": study.fingerprint, "test_data": test.fingerprint if test else None,
+           "profile": config.as_dict(study.prof)}
+
+    def build():
+        if test is None:
+            tr, te = study.split(seed)
+            target = study
+            out = score_method(study, method, tr, te, seed, progress, split_key={"split": split_name, "seed": seed})
+        else:
+            joined = _join(study, test)
+            tr = np.arange(len(study.y))
+            te = np.arange(len(study.y), len(joined.y))
+            target = test
+            out = score_method(joined, method, tr, te, seed, progress, split_key={"split": split_name})
+            te = te - len(study.y)
+        rows = []
+        for name, s in out["scores"].items():
+            rows.append(pd.DataFrame({
+                "image_id": target.table.image_id.to_numpy()[te], "rect_index": target.table.rect_index.to_numpy()[te],
+                "object_id": target.table.object_id.to_numpy()[te], "label": target.y[te],
+                "method": name, "seed": seed, "score": s, "train_seconds": out["train_seconds"]}))
+        return pd.concat(rows, ignore_index=True)
+
+    return cache.cached("predictions", key, "json", build,
+                        lambda df, tmp: df.to_json(tmp, orient="split", index=False),
+                        lambda p: pd.read_json(io.StringIO(Path(p).read_text()), orient="split"))
+
+
+def _join(a: Study, b: Study) -> Study:
+    """A study whose rows are ``a``'s then ``b``'s (for train-on-a, test-on-b)."""
+    fa, fb = a.features, b.features
+    fields = {}
+    for name in fa.__dataclass_fields__:
+        va, vb = getattr(fa, name), getattr(fb, name)
+        if isinstance(va, (np.ndarray, torch.Tensor)):
+            fields[name] = np.concatenate([np.asarray(va), np.asarray(vb)])
+        else:
+            fields[name] = va
+    fs = type(fa)(**fields)
+    ds = _JoinedDataset(a.ds, b.ds)
+    table = pd.concat([a.table, b.table], ignore_index=True)
+    return Study(a.root, ds, fs, table, a.prof, fingerprint=a.fingerprint + b.fingerprint)
+
+
+class _JoinedDataset:
+    """Two datasets seen as one for baseline inputs (records of a, then of b)."""
+
+    def __init__(self, a, b):
+        self.records = list(a.records) + list(b.records)
+        self._a, self._b = a, b
+        self.root = a.root
+
+    def rectangles(self):
+        return pd.concat([self._a.rectangles(), self._b.rectangles()], ignore_index=True)
+
+    def _owner(self, rec):
+        return self._a if any(rec is r for r in self._a.records) else self._b
+
+    def load_rgb(self, rec):
+        return self._owner(rec).load_rgb(rec)
+
+    def load_depth(self, rec, source="range"):
+        return self._owner(rec).load_depth(rec, source)
+
+    def load_points(self, rec):
+        return self._owner(rec).load_points(rec)
+
+    def all_rects(self):
+        return np.concatenate([self._a.all_rects(), self._b.all_rects()])
+
+
+# --------------------------------------------------------------------------- summaries
+def accuracy_table(pred: pd.DataFrame) -> pd.DataFrame:
+    """Per method: accuracy mean/std over seeds, per-seed list, shape-hard accuracy, n_test."""
+    pred = pred.copy()
+    pred = pred[np.isfinite(pred.score)]
+    pred["correct"] = (pred.score > 0.5).astype(int) == pred.label
+    shape = pred[pred.method == "shape"].set_index(["seed", "image_id", "rect_index"]).correct
+    idx = pd.MultiIndex.from_frame(pred[["seed", "image_id", "rect_index"]])
+    pred["shape_hard"] = ~shape.reindex(idx).fillna(True).to_numpy(bool)
+    rows = []
+    for m, g in pred.groupby("method", sort=False):
+        per_seed = g.groupby("seed").correct.mean()
+        hard = g[g.shape_hard].groupby("seed").correct.mean()
+        rows.append({
+            "method": m, "accuracy_mean": per_seed.mean(), "accuracy_std": per_seed.std(ddof=0),
+            "accuracies": per_seed.tolist(), "n_seeds": len(per_seed),
+            "shape_hard_accuracy_mean": hard.mean() if len(hard) else np.nan,
+            "n_test": int(g.groupby("seed").size().mean()),
+            "n_shape_hard": int(g[g.shape_hard].groupby("seed").size().mean()) if len(hard) else 0,
+            "train_seconds": float(g.groupby("seed").train_seconds.first().mean()),
+        })
+    return pd.DataFrame(rows)
+
+
+def table1(study: Study | None = None, methods=TABLE1_METHODS, seeds=None, progress: bool = True) -> pd.DataFrame:
+    """Table I: recognition accuracy (%) of each method, softmax and linear-SVM rows, paper beside ours."""
+    study = study or load_study(progress=progress)
+    acc = accuracy_table(predictions(study, methods, seeds, progress))
+    wanted = []
+    for m in methods:
+        wanted.append(m)
+        if m in VARIANTS:
+            wanted.append(f"{m}/svm")
+    acc = acc.set_index("method").loc[[m for m in wanted if m in set(acc.method)]].reset_index()
+    out = pd.DataFrame({
+        "method": acc.method,
+        "description": [LABELS[_base_method(m)] + (" + linear SVM" if m.endswith("/svm") else
+                                                   " + softmax" if _base_method(m) in VARIANTS else "")
+                        for m in acc.method],
+        "accuracy_%": 100 * acc.accuracy_mean, "std_%": 100 * acc.accuracy_std,
+        "shape_hard_accuracy_%": 100 * acc.shape_hard_accuracy_mean,
+        "paper_%": [PAPER_TABLE1.get(_base_method(m), np.nan) for m in acc.method],
+        "n_seeds": acc.n_seeds, "n_test": acc.n_test, "n_shape_hard": acc.n_shape_hard,
+    })
+    out["difference_pp"] = out["accuracy_%"] - out["paper_%"]
+    out.attrs["split"] = f"random rectangle split, {study.prof.experiment.test_fraction:.0%} test, stratified"
+    return out
+
+
+def table3(study: Study | None = None, seeds=None, progress: bool = True) -> pd.DataFrame:
+    """Table III: two BN-SAE layers vs SAE + BN-SAE: accuracy and training wall time, one run."""
+    study = study or load_study(progress=progress)
+    acc = accuracy_table(predictions(study, ["bnsae+bnsae", "sae+bnsae"], seeds, progress))
+    acc = acc.set_index("method").loc[["bnsae+bnsae", "sae+bnsae"]].reset_index()
+    return pd.DataFrame({
+        "method": acc.method, "description": [LABELS[m] for m in acc.method],
+        "accuracy_%": 100 * acc.accuracy_mean, "std_%": 100 * acc.accuracy_std,
+        "shape_hard_accuracy_%": 100 * acc.shape_hard_accuracy_mean,
+        "train_seconds": acc.train_seconds,
+        "paper_accuracy_%": [PAPER_TABLE3[m][0] for m in acc.method],
+        "paper_train_seconds": [PAPER_TABLE3[m][1] for m in acc.method],
+    })
+
+
+def learning_curves(study: Study | None = None, variants=("sae-reg", "sae+bnsae"), seed: int | None = None,
+                    progress: bool = True) -> pd.DataFrame:
+    """Fig. 8: train and test accuracy per iteration of the supervised stages, per variant."""
+    study = study or load_study(progress=progress)
+    seed = study.prof.experiment.seeds[0] if seed is None else seed
+    tr, te = study.split(seed)
+    frames = []
+    for v in variants:
+        res, _ = train_network(study, v, tr, te, seed, progress,
+                               split_key={"split": "paper-rect-80-20", "seed": seed})
+        h = res.history
+        h = h[h.stage.isin(["softmax", "finetune"])].copy()
+        h["variant"] = v
+        h["step"] = np.arange(1, len(h) + 1)
+        frames.append(h)
+    return pd.concat(frames, ignore_index=True)
+
+
+def trained(study: Study, variant: str, seed: int | None = None, progress: bool = True):
+    """The cached model of ``variant`` on the paper split for ``seed``, with its inputs."""
+    seed = study.prof.experiment.seeds[0] if seed is None else seed
+    tr, te = study.split(seed)
+    return train_network(study, variant, tr, te, seed, progress,
+                         split_key={"split": "paper-rect-80-20", "seed": seed})
+
+
+# --------------------------------------------------------------------------- CLI backend
+def evaluate_methods(train_root, methods, test_root=None, seeds: int | None = None, profile=None,
+                     predictions_csv: str | None = None, progress: bool = True) -> dict:
+    """``python -m bnsae evaluate``: per method accuracy mean/std/per-seed, shape-hard accuracy, seconds."""
+    prof = config.profile(profile)
+    seed_list = list(prof.experiment.seeds if seeds is None else range(seeds))
+    study = load_study(train_root, prof, progress)
+    test = load_study(test_root, prof, progress) if test_root else None
+    pred = predictions(study, methods, seed_list, progress, test=test)
+    acc = accuracy_table(pred).set_index("method")
+    out = {}
+    for m in methods:
+        if m not in acc.index:
+            raise ValueError(f"unknown method {m!r}")
+        r = acc.loc[m]
+        out[m] = {"accuracy_mean": float(r.accuracy_mean), "accuracy_std": float(r.accuracy_std),
+                  "accuracies": [float(a) for a in r.accuracies],
+                  "shape_hard_accuracy_mean": None if np.isnan(r.shape_hard_accuracy_mean)
+                  else float(r.shape_hard_accuracy_mean),
+                  "train_seconds": float(r.train_seconds), "n_test": int(r.n_test)}
+    if predictions_csv:
+        sel = pred[pred.method.isin(methods)]
+        cols = ["image_id", "rect_index", "label", "method", "seed", "score"]
+        with cache.atomic_path(Path(predictions_csv)) as tmp:
+            sel[cols].to_csv(tmp, index=False)
+    return out
+
+
+def describe(df: pd.DataFrame) -> str:
+    """A JSON-able summary line for logs."""
+    return json.dumps(df.to_dict(orient="records"), default=float)
+
+
+def separability_check(study: Study, seed: int = 0) -> pd.DataFrame:
+    """Is the data trivially separable? Chance, majority class, shape only, and a
+    linear classifier (logistic regression) on the raw 24x24x7 patches, on the
+    paper split for ``seed``: accuracy (%) on the test rectangles."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    tr, te = study.split(seed)
+    y = study.y
+    raw = np.asarray(study.features.x) * (np.asarray(study.features.mask) > 0.75)
+    lin = make_pipeline(StandardScaler(), LogisticRegression(C=0.01, max_iter=500))
+    lin.fit(raw[tr], y[tr])
+    shape = make_baseline("shape", seed).fit(study.rects()[tr], y[tr])
+    chance = make_baseline("chance", seed).fit(None, None)
+    majority = float(np.mean(y[te] == np.bincount(y[tr]).argmax()))
+    rows = [("chance (random score)", float(np.mean(chance.predict(np.zeros(len(te))) == y[te]))),
+            ("majority class", majority),
+            ("shape only (w, h, w/h)", float(np.mean(shape.predict(study.rects()[te]) == y[te]))),
+            ("linear on raw patches", float(np.mean(lin.predict(raw[te]) == y[te])))]
+    return pd.DataFrame(rows, columns=["classifier", "accuracy_%"]).assign(
+        **{"accuracy_%": lambda d: 100 * d["accuracy_%"]})

@@ -1,0 +1,816 @@
+"""Lenz's 7-channel rectangle features, batched in torch, and training-set whitening.
+
+Implements METHOD.md section 3 (Lenz, Lee & Saxena, IJRR 2015, and their MATLAB
+release) for *all* rectangles of a batch of images in one pass:
+
+==========  ===================================================================
+Lenz step   here
+==========  ===================================================================
+1 depth     ``depth`` arrays in metres (0 = no data), range or z (``cfg.depth_source``)
+2 crop      :func:`crop_rectangles`: affine sampling grids + ``grid_sample``
+3 outliers  :func:`remove_depth_outliers` (two passes, 4 std), :func:`fill_holes`
+4 normals   :func:`patch_normals` (gradient over the pixel grid, crop frame) or
+            Open3D normals on the 3-D points (:func:`open3d_normal_image`)
+5 colour    :func:`rgb_to_yuv` with Lenz's constants, Y/255, U/128, V/128
+6 resize    mip-mapped bilinear sampling at ``oversample * 24`` (area prefilter), keep aspect
+7 whiten    :func:`casewise_depth_whiten` (per rectangle) + :class:`FeatureWhitener`
+8 order     ``D, Y, U, V, Nx, Ny, Nz`` blocks of 576, each 24x24 block row-major
+9 masks     :func:`scaled_mask`, :func:`network_input`
+==========  ===================================================================
+
+Design decisions (see also the docstrings):
+
+* **Crop geometry.** Crop x (columns) runs along ``p1->p2``, crop y (rows) along
+  ``p2->p3``, crop pixel (0, 0) has its corner at ``p1`` (docs/architecture.md).
+  With ``keep_aspect`` one crop pixel spans ``max(w, h) / S`` image pixels in both
+  directions and the content is centred, the short side zero-padded (Lenz step 6).
+  Image pixel ``(col, row)`` has its centre at ``x = col, y = row``.
+* **Antialiasing / resize.** Lenz resizes the native-resolution patch with
+  bicubic interpolation and antialiasing. Here (``cfg.antialias = "mipmap"``)
+  each image is turned into an area-averaged pyramid (2x2 means, levels 1/2,
+  1/4, 1/8, all in one tensor with the full-resolution image) and each
+  rectangle is sampled bilinearly at ``oversample * 24`` points per side from
+  the level nearest its sampling step (``round(log2(image px per crop px))``):
+  the level's box prefilter matches the output pixel's footprint within a
+  factor sqrt(2). With ``oversample > 1`` the samples are then area-averaged
+  (``avg_pool2d``) down to 24. ``crop_rectangles`` does the same with
+  ``mipmap=True``; by default it only oversamples and area-averages.
+  Against a per-rectangle OpenCV reference (native-resolution crop, INTER_AREA
+  resize; ``benchmarks/features.py``) the channels correlate at 0.94-0.999
+  (Nz 0.79: it is 1 - O(gradient^2), nearly constant, so small differences
+  dominate its variance).
+* **Processing resolution.** Steps 3-4 (outliers, hole filling, normals) run on
+  the ``oversample * 24`` sampling grid of the (prefiltered) image, not at
+  native resolution as in Lenz: a one-pixel depth spike in a long rectangle is
+  averaged with its neighbours by the pyramid before the 4-std test.
+* **Hole filling.** Lenz fills holes by linear then nearest interpolation
+  (``griddata``). Here: a push-pull pyramid (masked 2x2 averages down to 1x1,
+  then each level's holes take the bilinear upsampling of the coarser filled
+  level). Inside a hole this is a smooth interpolation of the surrounding valid
+  depth; beyond the valid region (padding, image border) it extrapolates
+  roughly like nearest neighbour. Batched over all rectangles.
+* **Normal units.** Lenz calls ``surfnorm`` on the native-resolution patch with
+  depth in millimetres, i.e. the gradient is *mm of depth per image pixel*. We
+  keep exactly that: the crop-grid gradient (MATLAB ``gradient``: central
+  differences, one-sided at the edges) is divided by the crop's image pixels per
+  crop pixel, depth is converted to mm, and ``n = (-dD/dx, -dD/dy, 1) / |.|``
+  (pointing to larger depth, as ``surfnorm`` on a depth map). Components are in
+  the crop frame (x along ``p1->p2``, y along ``p2->p3``), so rotating image and
+  rectangle together leaves them unchanged. With ``cfg.normals == "open3d"``
+  normals estimated on the point cloud are oriented towards the camera, negated
+  to the same convention (+z away from the camera), rasterised per pixel and
+  rotated in-plane into the crop frame (assuming camera x, y run along image
+  columns, rows); images without a point cloud fall back to patch normals.
+* **Depth masks.** Depth is sampled as ``crop(d * valid) / crop(valid)`` so holes
+  do not bleed into the interpolation; a sample is valid if ``crop(valid) > 0.5``
+  and it lies inside rectangle and image. Outliers are removed from this binary
+  mask at the sampling resolution; the 24x24 depth mask is its area average
+  (soft), the colour mask is the area average of the inside-rectangle indicator
+  (only the padding and off-image parts are masked). Normals share the depth mask.
+* **Table plane** (``cfg.remove_table_plane``): the ``d.tiff`` range of a flat
+  table is not linear in pixel coordinates, so :func:`fit_table_surface` fits a
+  *quadratic* surface in pixel coordinates to a 4-px subsample, seeded on the
+  central quarter of the image and refined with shrinking inlier thresholds
+  (5 cm ... 1 cm), and subtracts it before cropping (per-rectangle means are
+  removed later anyway).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import config
+from .config import CHANNELS, FeatureConfig
+
+FEATURE_VERSION = 1          # bump when the feature computation changes (cache key)
+YUV_MATRIX = np.array([[0.30, 0.5881, 0.1118],
+                       [-0.15, -0.2941, 0.3882],
+                       [0.35, -0.2941, -0.0559]], dtype=np.float64)   # Lenz step 5
+YUV_SCALE = np.array([255.0, 128.0, 128.0])
+
+__all__ = [
+    "crop_rectangles", "rgb_to_yuv", "remove_depth_outliers", "fill_holes", "patch_normals",
+    "fit_table_surface", "open3d_normal_image", "RawFeatures", "raw_rectangle_features",
+    "casewise_depth_whiten", "binarize", "scaled_mask", "network_input", "FeatureWhitener",
+    "FeatureSet", "dataset_features", "prepare_inputs", "image_rectangle_features",
+    "channel_slice", "CHANNELS",
+]
+
+
+def _default_cfg(cfg: FeatureConfig | None) -> FeatureConfig:
+    return cfg if cfg is not None else config.profile().features
+
+
+def _dev(device):
+    return torch.device(device) if device is not None else config.device()
+
+
+def channel_slice(name_or_index) -> slice:
+    """Columns of channel ``D``/``Y``/.../``Nz`` (or 0..6) in a flattened (N, 4032) array."""
+    c = CHANNELS.index(name_or_index) if isinstance(name_or_index, str) else int(name_or_index)
+    return slice(c * 576, (c + 1) * 576)
+
+
+# =========================================================================== step 2: crop
+def _rect_frames(rects: torch.Tensor):
+    """Origin p1, unit axes ex (p1->p2), ey (p2->p3), width |p1p2|, height |p2p3|."""
+    p1, p2, p3 = rects[:, 0], rects[:, 1], rects[:, 2]
+    u, v = p2 - p1, p3 - p2
+    w = torch.linalg.norm(u, dim=1).clamp_min(1e-6)
+    h = torch.linalg.norm(v, dim=1).clamp_min(1e-6)
+    return p1, u / w[:, None], v / h[:, None], w, h
+
+
+def _sample_grid(rects: torch.Tensor, size: int, keep_aspect: bool):
+    """Image coordinates (N,S,S,2) of the S x S sample centres, inside-rectangle flag,
+    and image pixels per crop pixel along crop x and y (Lenz step 2 + 6 geometry)."""
+    p1, ex, ey, w, h = _rect_frames(rects)
+    t = torch.arange(size, device=rects.device, dtype=rects.dtype) + 0.5
+    if keep_aspect:
+        s = torch.maximum(w, h) / size
+        sx = sy = s
+        offx, offy = (size * s - w) / 2, (size * s - h) / 2
+    else:
+        sx, sy = w / size, h / size
+        offx = offy = torch.zeros_like(w)
+    cx = t[None, :] * sx[:, None] - offx[:, None]        # (N,S) crop-frame x in image px
+    cy = t[None, :] * sy[:, None] - offy[:, None]        # (N,S)
+    ins_x = (cx >= 0) & (cx <= w[:, None])
+    ins_y = (cy >= 0) & (cy <= h[:, None])
+    inside = ins_y[:, :, None] & ins_x[:, None, :]        # (N,S,S) rows = crop y
+    xy = (p1[:, None, None, :] + cx[:, None, :, None] * ex[:, None, None, :]
+          + cy[:, :, None, None] * ey[:, None, None, :])  # (N,S,S,2)
+    return xy, inside, sx, sy
+
+
+class _Atlas:
+    """B images (B,C,H,W) and their area-averaged mip levels 1..L in one (1,C,B*R,W) tensor.
+
+    Per image a block of R rows: level 0 (H x W), then level l (ceil(H/2^l) x
+    ceil(W/2^l), left-aligned) below it. One ``grid_sample`` call then serves
+    all rectangles of all images at any level; each sample is clamped to its
+    own image and level so interpolation never reaches a neighbouring block.
+    """
+
+    def __init__(self, images: torch.Tensor, levels: int = 0):
+        B, C, H, W = images.shape
+        lv = [images]
+        for _ in range(levels):
+            if min(lv[-1].shape[-2:]) < 2:
+                break
+            lv.append(F.avg_pool2d(lv[-1], 2, ceil_mode=True))
+        self.B, self.C, self.H, self.W = B, C, H, W
+        self.heights = [t.shape[-2] for t in lv]
+        self.widths = [t.shape[-1] for t in lv]
+        self.offsets = np.cumsum([0] + self.heights[:-1]).tolist()
+        self.R = int(sum(self.heights))
+        if len(lv) == 1:
+            blocks = images
+        else:
+            blocks = images.new_zeros((B, C, self.R, W))
+            for t, off in zip(lv, self.offsets):
+                blocks[:, :, off:off + t.shape[-2], :t.shape[-1]] = t
+        self.tensor = blocks.transpose(0, 1).reshape(1, C, B * self.R, W) if B > 1 else blocks
+        self.levels = len(lv) - 1
+
+
+def _sample(atlas: _Atlas, rects: torch.Tensor, image_index: torch.Tensor, size: int,
+            keep_aspect: bool = True, mode: str = "bilinear"):
+    """All rectangles of all images in one ``grid_sample`` call, no area averaging.
+
+    With mip levels in ``atlas`` each rectangle is sampled from the level nearest
+    to its sampling step (``round(log2(image px per crop px))``), so bilinear
+    samples of an area-averaged level act as an antialiasing prefilter.
+    Returns crops (N,C,S,S), binary ``inside`` (N,1,S,S) (inside rectangle and
+    image) and the image pixels per crop pixel (sx, sy) of each rectangle.
+    """
+    N = rects.shape[0]
+    dev = atlas.tensor.device
+    if N == 0:
+        z = atlas.tensor.new_zeros((0, atlas.C, size, size))
+        return z, atlas.tensor.new_zeros((0, 1, size, size)), atlas.tensor.new_zeros(0), atlas.tensor.new_zeros(0)
+    rects = rects.to(device=dev, dtype=torch.float32)
+    image_index = image_index.to(device=dev, dtype=torch.long)
+    xy, inside, sx, sy = _sample_grid(rects, size, keep_aspect)
+    x, y = xy[..., 0], xy[..., 1]
+    H, W = atlas.H, atlas.W
+    in_img = (x >= -0.5) & (x <= W - 0.5) & (y >= -0.5) & (y <= H - 0.5)
+    inside = (inside & in_img).unsqueeze(1).to(torch.float32)
+    row0 = (image_index * atlas.R).to(torch.float32)
+    if atlas.levels > 0:
+        lvl = torch.round(torch.log2(torch.maximum(sx, sy).clamp_min(1e-6))).clamp(0, atlas.levels).long()
+        f = torch.pow(2.0, lvl.to(torch.float32))[:, None, None]
+        wl = torch.as_tensor(atlas.widths, device=dev, dtype=torch.float32)[lvl][:, None, None]
+        hl = torch.as_tensor(atlas.heights, device=dev, dtype=torch.float32)[lvl][:, None, None]
+        off = torch.as_tensor(atlas.offsets, device=dev, dtype=torch.float32)[lvl]
+        x = torch.minimum(((x + 0.5) / f - 0.5).clamp_min(0), wl - 1)
+        y = torch.minimum(((y + 0.5) / f - 0.5).clamp_min(0), hl - 1) + (row0 + off)[:, None, None]
+    else:
+        x = x.clamp(0, W - 1)
+        y = y.clamp(0, H - 1) + row0[:, None, None]
+    gx = x * (2.0 / max(W - 1, 1)) - 1.0
+    gy = y * (2.0 / max(atlas.B * atlas.R - 1, 1)) - 1.0
+    grid = torch.stack([gx, gy], dim=-1).reshape(1, N * size, size, 2)
+    out = F.grid_sample(atlas.tensor, grid, mode=mode, padding_mode="border", align_corners=True)
+    crops = out.reshape(atlas.C, N, size, size).transpose(0, 1)
+    return crops, inside, sx, sy
+
+
+def crop_rectangles(images: torch.Tensor, rects: torch.Tensor, image_index: torch.Tensor,
+                    out_size: int, keep_aspect: bool = True, oversample: int = 1,
+                    mode: str = "bilinear", mipmap: bool = False):
+    """Oriented crops of all rectangles of a batch of images in one pass (Lenz steps 2, 6).
+
+    ``images`` (B,C,H,W) float; ``rects`` (N,4,2) ``(x, y)`` vertices p1..p4;
+    ``image_index`` (N,) which image each rectangle is in. Crop columns run along
+    ``p1->p2``, rows along ``p2->p3``, pixel (0,0) at ``p1``. ``keep_aspect``: the
+    long side becomes ``out_size``, the short side is zero-padded, centred;
+    otherwise the rectangle is stretched to the square.
+
+    Antialiasing (Lenz: bicubic with antialias when shrinking): samples are taken
+    at ``oversample * out_size`` with ``mode`` interpolation and area-averaged
+    (box filter, ``avg_pool2d``) down to ``out_size``; with ``mipmap=True`` they
+    are also drawn from 2x2-area-averaged image levels matched to each
+    rectangle's sampling step (what :func:`raw_rectangle_features` uses).
+
+    Returns ``(crops (N,C,S,S), inside (N,1,S,S))``: crops are zero outside the
+    rectangle/image; ``inside`` is the fraction of each output pixel's samples
+    inside both (soft only at the padding edge when ``oversample > 1``).
+    """
+    k = max(int(oversample), 1)
+    images = torch.as_tensor(images, dtype=torch.float32)
+    atlas = _Atlas(images, levels=3 if mipmap else 0)
+    crops, inside, _, _ = _sample(atlas, torch.as_tensor(rects), torch.as_tensor(image_index),
+                                  out_size * k, keep_aspect, mode)
+    crops = crops * inside
+    if k > 1:
+        crops = F.avg_pool2d(crops, k)
+        inside = F.avg_pool2d(inside, k)
+    return crops, inside
+
+
+# =========================================================================== step 5: colour
+def rgb_to_yuv(rgb: torch.Tensor) -> torch.Tensor:
+    """(B,H,W,3) RGB 0..255 -> (B,3,H,W) float32 ``Y/255, U/128, V/128`` (Lenz step 5).
+
+    Y = .3R + .5881G + .1118B, U = -.15R - .2941G + .3882B, V = .35R - .2941G - .0559B.
+    """
+    rgb = torch.as_tensor(rgb)
+    m = torch.as_tensor(YUV_MATRIX / YUV_SCALE[:, None], dtype=torch.float32, device=rgb.device)
+    yuv = rgb.to(torch.float32) @ m.T                  # (B,H,W,3)
+    return yuv.permute(0, 3, 1, 2).contiguous()
+
+
+# =========================================================================== step 3: depth
+def _masked_mean(d: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    dims = tuple(range(1, d.dim()))
+    return (d * m).sum(dims, keepdim=True) / m.sum(dims, keepdim=True).clamp_min(1.0)
+
+
+def remove_depth_outliers(d: torch.Tensor, m: torch.Tensor, sigma: float = 4.0, passes: int = 2):
+    """Lenz step 3, per rectangle: ``passes`` times {depth minus its masked mean,
+    values with |d| > sigma * masked std masked out, mean removed again}.
+
+    ``d``, ``m`` (N,...) with m in {0,1}; returns (d centred, new mask). Vectorised over N.
+    """
+    m = m.to(d.dtype)
+    dims = tuple(range(1, d.dim()))
+    for _ in range(passes):
+        d = d - _masked_mean(d, m)
+        n = m.sum(dims, keepdim=True).clamp_min(1.0)
+        std = ((d * d * m).sum(dims, keepdim=True) / n).sqrt()
+        m = m * (d.abs() <= sigma * std).to(d.dtype)
+        d = d - _masked_mean(d, m)
+    return d, m
+
+
+def fill_holes(d: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Fill masked-out pixels of (N,1,S,S) ``d`` (weights ``m``) by push-pull (Lenz step 3).
+
+    Push: masked 2x2 sums down to 1x1. Pull: from the coarsest level up, each
+    level's pixels without data take the bilinear upsampling of the coarser
+    filled level. Known pixels keep their value. All-empty patches become 0.
+    A batched stand-in for Lenz's linear-then-nearest ``griddata`` filling.
+    """
+    m = m.to(d.dtype)
+    levels = [(d * m, m)]
+    while levels[-1][1].shape[-1] > 1 or levels[-1][1].shape[-2] > 1:
+        dw, w = levels[-1]
+        levels.append((F.avg_pool2d(dw, 2, ceil_mode=True), F.avg_pool2d(w, 2, ceil_mode=True)))
+    dw, w = levels[-1]
+    filled = dw / w.clamp_min(1e-12)
+    for dw, w in reversed(levels[:-1]):
+        up = F.interpolate(filled, size=dw.shape[-2:], mode="bilinear", align_corners=False)
+        known = w > 1e-6
+        filled = torch.where(known, dw / w.clamp_min(1e-12), up)
+    return filled
+
+
+def patch_normals(d_filled_m: torch.Tensor, sx: torch.Tensor, sy: torch.Tensor) -> torch.Tensor:
+    """Surface normals (N,3,S,S) of a filled depth patch (N,1,S,S) in metres (Lenz step 4).
+
+    As MATLAB ``surfnorm`` on Lenz's native-resolution patch with depth in mm:
+    gradient (central differences, one-sided at the edges) in mm of depth per
+    *image* pixel (crop-grid gradient divided by ``sx``/``sy``, the image pixels
+    per crop pixel), ``n = (-dD/dx, -dD/dy, 1)`` L2-normalised, in the crop frame.
+    """
+    z = d_filled_m[:, 0] * 1000.0
+    gx = torch.cat([z[:, :, 1:2] - z[:, :, 0:1], (z[:, :, 2:] - z[:, :, :-2]) * 0.5,
+                    z[:, :, -1:] - z[:, :, -2:-1]], dim=2)
+    gy = torch.cat([z[:, 1:2] - z[:, 0:1], (z[:, 2:] - z[:, :-2]) * 0.5, z[:, -1:] - z[:, -2:-1]], dim=1)
+    gx = gx / sx.to(z.dtype)[:, None, None]
+    gy = gy / sy.to(z.dtype)[:, None, None]
+    inv = torch.rsqrt(gx * gx + gy * gy + 1.0)
+    return torch.stack([-gx * inv, -gy * inv, inv], dim=1)
+
+
+def fit_table_surface(depth: np.ndarray, step: int = 4, inlier_m=(0.05, 0.03, 0.02, 0.01, 0.01, 0.01)):
+    """Robust per-image table model (option ``remove_table_plane``): a quadratic surface
+    in pixel coordinates fitted to the valid depth of a ``step``-px subsample.
+
+    Seeded on the central quarter of the image (where Cornell's table is), then
+    refitted on all points within ``inlier_m`` metres of the previous fit
+    (shrinking thresholds), so the object and off-table surfaces are rejected.
+    Returns the fitted surface (H,W) float32 (metres).
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    H, W = depth.shape
+    yy, xx = np.mgrid[0:H:step, 0:W:step]
+    z = depth[::step, ::step].ravel()
+    x = (xx.ravel() - W / 2) / W
+    y = (yy.ravel() - H / 2) / H
+
+    def design(x, y):
+        return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+
+    A = design(x, y)
+    valid = z > 0
+    inl = valid & (np.abs(x) < 0.25) & (np.abs(y) < 0.25)
+    coef = np.zeros(6)
+    for th in inlier_m:
+        if inl.sum() < 12:
+            break
+        coef, *_ = np.linalg.lstsq(A[inl], z[inl], rcond=None)
+        inl = valid & (np.abs(z - A @ coef) < th)
+    Y, X = np.mgrid[0:H, 0:W]
+    return (design((X - W / 2) / W, (Y - H / 2) / H) @ coef).astype(np.float32)
+
+
+def open3d_normal_image(points: np.ndarray, radius: float = 0.01, max_nn: int = 30) -> np.ndarray:
+    """Per-pixel normals (H,W,3) from per-pixel points (H,W,3) metres, NaN = none (Lenz step 4,
+    3-D alternative): Open3D ``estimate_normals`` (hybrid radius/kNN), oriented towards the
+    camera at the origin, then negated so +z points away from the camera like
+    :func:`patch_normals`; zeros where there is no point."""
+    import open3d as o3d
+    pts = np.asarray(points, dtype=np.float64)
+    H, W, _ = pts.shape
+    flat = pts.reshape(-1, 3)
+    ok = np.isfinite(flat).all(1)
+    out = np.zeros_like(flat, dtype=np.float32)
+    if ok.sum() >= 3:
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(flat[ok]))
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+        pc.orient_normals_towards_camera_location(np.zeros(3))
+        out[ok] = -np.asarray(pc.normals, dtype=np.float32)
+    return out.reshape(H, W, 3)
+
+
+# =========================================================================== steps 1-6
+@dataclass
+class RawFeatures:
+    """Per-rectangle features before whitening: ``x`` (N,7,S,S) float32 in channel order
+    D (metres, outliers removed, mean removed), Y, U, V, Nx, Ny, Nz (crop frame);
+    ``mask`` (N,7,S,S) float32 soft in [0, 1] (depth mask for D and normals,
+    inside-rectangle mask for colour)."""
+    x: torch.Tensor
+    mask: torch.Tensor
+
+    def flat(self):
+        """(N, 7*S*S) views in the documented order (channel blocks, row-major)."""
+        n = self.x.shape[0]
+        return self.x.reshape(n, -1), self.mask.reshape(n, -1)
+
+
+def _as_batch(a, dtype, device, ndim):
+    if isinstance(a, np.ndarray):
+        a = np.ascontiguousarray(a)
+        a = a if a.flags.writeable else a.copy()
+    t = torch.as_tensor(a)
+    if t.dim() == ndim - 1:
+        t = t.unsqueeze(0)
+    return t.to(device=device, dtype=dtype)
+
+
+def _image_channels(rgb, depth, cfg: FeatureConfig, points, device):
+    """Per-image channel stack (B,C,H,W): d*valid, valid, Y, U, V [, n_x, n_y, n_z]
+    plus a per-image flag whether Open3D normals exist (Lenz steps 1, 4, 5)."""
+    depth_np = None
+    if cfg.remove_table_plane:
+        depth_np = np.asarray(depth.cpu() if torch.is_tensor(depth) else depth, dtype=np.float32)
+        if depth_np.ndim == 2:
+            depth_np = depth_np[None]
+        valid = depth_np != 0
+        depth_np = np.stack([np.where(v, d - fit_table_surface(d), 0.0) for d, v in zip(depth_np, valid)])
+        dt = torch.as_tensor(depth_np.astype(np.float32), device=device)
+        vt = torch.as_tensor(valid, device=device)
+    else:
+        dt = _as_batch(depth, torch.float32, device, 3)
+        vt = dt != 0
+    B, H, W = dt.shape
+    yuv = rgb_to_yuv(_as_batch(rgb, torch.float32, device, 4))
+    chans = [(dt * vt)[:, None], vt.to(torch.float32)[:, None], yuv]
+    has_o3d = torch.zeros(B, dtype=torch.bool, device=device)
+    if cfg.normals == "open3d":
+        if points is None:
+            points = [None] * B
+        elif not isinstance(points, (list, tuple)):
+            p = np.asarray(points.cpu() if torch.is_tensor(points) else points)
+            points = list(p[None] if p.ndim == 3 else p)
+        nimg = np.zeros((B, H, W, 3), np.float32)
+        for b, p in enumerate(points):
+            if p is not None:
+                nimg[b] = open3d_normal_image(p)
+                has_o3d[b] = True
+        chans.append(torch.as_tensor(nimg, device=device).permute(0, 3, 1, 2))
+    elif cfg.normals != "patch":
+        raise ValueError(f"cfg.normals must be 'patch' or 'open3d', not {cfg.normals!r}")
+    if cfg.antialias not in ("mipmap", "none"):
+        raise ValueError(f"cfg.antialias must be 'mipmap' or 'none', not {cfg.antialias!r}")
+    levels = cfg.mip_levels if cfg.antialias == "mipmap" else 0
+    return _Atlas(torch.cat(chans, dim=1).contiguous(), levels), has_o3d
+
+
+def _features_from_channels(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig) -> RawFeatures:
+    S = cfg.size
+    k = max(int(cfg.oversample), 1)
+    crops, inside, sx, sy = _sample(atlas, rects, image_index, S * k, keep_aspect=True)
+    dv, valid = crops[:, 0:1], crops[:, 1:2]
+    d = dv / valid.clamp_min(1e-6)
+    m = (valid > 0.5).to(d.dtype) * inside
+    d, m = remove_depth_outliers(d, m, cfg.outlier_sigma, cfg.outlier_passes)
+    d_f = fill_holes(d, m)
+    normals = patch_normals(d_f, sx, sy)
+    if atlas.C > 5:                           # Open3D normals: rotate into the crop frame
+        _, ex, ey, _, _ = _rect_frames(rects.to(crops.device, torch.float32))
+        n3 = crops[:, 5:8]
+        ncx = n3[:, 0] * ex[:, 0, None, None] + n3[:, 1] * ex[:, 1, None, None]
+        ncy = n3[:, 0] * ey[:, 0, None, None] + n3[:, 1] * ey[:, 1, None, None]
+        ncz = n3[:, 2]
+        inv = torch.rsqrt((ncx * ncx + ncy * ncy + ncz * ncz).clamp_min(1e-12))
+        nc = torch.stack([ncx * inv, ncy * inv, ncz * inv], dim=1)
+        use = has_o3d[image_index.to(crops.device)][:, None, None, None]
+        normals = torch.where(use, nc, normals)
+    x = torch.cat([d_f, crops[:, 2:5], normals], dim=1) * inside
+    both = torch.cat([x, m, inside], dim=1)
+    if k > 1:
+        both = F.avg_pool2d(both, k)
+    x, md, mc = both[:, :7], both[:, 7:8], both[:, 8:9]
+    mask = torch.cat([md, mc, mc, mc, md, md, md], dim=1)
+    return RawFeatures(x.contiguous(), mask.clamp(0, 1).contiguous())
+
+
+def raw_rectangle_features(rgb, depth, rects, image_index, cfg: FeatureConfig | None = None,
+                           points=None, device=None, chunk: int = 1024) -> RawFeatures:
+    """Lenz steps 1-6 for all rectangles of a batch of images.
+
+    ``rgb`` (B,H,W,3) uint8, ``depth`` (B,H,W) metres (0 = no data), tensors or
+    arrays (a single image without the batch axis is accepted); ``rects`` (N,4,2);
+    ``image_index`` (N,); ``points`` None, or per image (H,W,3) metres / None,
+    used when ``cfg.normals == "open3d"``. Per-image work (YUV, table surface,
+    Open3D normals) is done once; rectangles are processed ``chunk`` at a time,
+    each chunk in one batched pass. Returns :class:`RawFeatures` on ``device``.
+    """
+    cfg = _default_cfg(cfg)
+    device = _dev(device)
+    rects = torch.as_tensor(np.asarray(rects, dtype=np.float32) if not torch.is_tensor(rects) else rects)
+    rects = rects.to(device=device, dtype=torch.float32).reshape(-1, 4, 2)
+    image_index = torch.as_tensor(image_index).to(device=device, dtype=torch.long).reshape(-1)
+    if image_index.numel() != rects.shape[0]:
+        raise ValueError(f"image_index has {image_index.numel()} entries for {rects.shape[0]} rectangles")
+    if torch.isnan(rects).any():
+        raise ValueError("rectangles with NaN vertices must be dropped before feature extraction (Lenz step 2)")
+    with torch.no_grad():
+        atlas, has_o3d = _image_channels(rgb, depth, cfg, points, device)
+        if image_index.numel() and (image_index.min() < 0 or image_index.max() >= atlas.B):
+            raise ValueError("image_index out of range")
+        parts = [_features_from_channels(atlas, has_o3d, rects[i:i + chunk], image_index[i:i + chunk], cfg)
+                 for i in range(0, rects.shape[0], chunk)]
+    if not parts:
+        S = cfg.size
+        z = torch.zeros((0, 7, S, S), device=device)
+        return RawFeatures(z, z.clone())
+    if len(parts) == 1:
+        return parts[0]
+    return RawFeatures(torch.cat([p.x for p in parts]), torch.cat([p.mask for p in parts]))
+
+
+# =========================================================================== steps 7, 9
+def binarize(mask, cfg: FeatureConfig | None = None):
+    """Masks binarised at ``> cfg.mask_threshold`` (0.75, Lenz step 7), as float32."""
+    thr = _default_cfg(cfg).mask_threshold
+    return (mask > thr).to(torch.float32) if torch.is_tensor(mask) else (np.asarray(mask) > thr).astype(np.float32)
+
+
+def casewise_depth_whiten(x, mask, cfg: FeatureConfig | None = None):
+    """Lenz step 7, per rectangle: depth block minus its masked mean, divided by
+    max(masked std, ``cfg.depth_std_floor_m`` = 10 mm); mask binarised at > 0.75.
+    ``x``, ``mask`` (N,4032), numpy or torch; returns a new array of the same
+    kind, other channels unchanged."""
+    cfg = _default_cfg(cfg)
+    sl = channel_slice("D")
+    m = binarize(mask[:, sl], cfg)
+    if torch.is_tensor(x):
+        out = x.to(torch.float32).clone()
+        d = out[:, sl]
+        m = m.to(d.device)
+        n = m.sum(1, keepdim=True).clamp_min(1.0)
+        d = d - (d * m).sum(1, keepdim=True) / n
+        std = ((d * d * m).sum(1, keepdim=True) / n).sqrt().clamp_min(cfg.depth_std_floor_m)
+    else:
+        out = np.array(x, dtype=np.float32, copy=True)
+        d = out[:, sl]
+        n = np.maximum(m.sum(1, keepdims=True), 1.0)
+        d = d - (d * m).sum(1, keepdims=True) / n
+        std = np.maximum(np.sqrt((d * d * m).sum(1, keepdims=True) / n), cfg.depth_std_floor_m)
+    out[:, sl] = d / std
+    return out
+
+
+def scaled_mask(mask, cfg: FeatureConfig | None = None):
+    """Lenz step 9: per rectangle and channel, binarised mask / max(visible fraction, 0.6).
+
+    ``mask`` (N, 7*S*S) numpy or torch; returns float32 of the same kind."""
+    cfg = _default_cfg(cfg)
+    m = binarize(mask, cfg)
+    n = m.shape[0]
+    blocks = m.reshape(n, len(CHANNELS), -1)
+    frac = blocks.mean(-1, keepdims=True) if not torch.is_tensor(m) else blocks.mean(-1, keepdim=True)
+    frac = frac.clamp_min(cfg.min_visible) if torch.is_tensor(m) else np.maximum(frac, cfg.min_visible)
+    return (blocks / frac).reshape(n, -1)
+
+
+def network_input(x_white, mask, cfg: FeatureConfig | None = None):
+    """Lenz step 9: whitened data times :func:`scaled_mask` of the (soft or binary) mask."""
+    return x_white * scaled_mask(mask, cfg)
+
+
+class FeatureWhitener:
+    """Training-set whitening (Lenz step 7), fitted on training data only.
+
+    ``fit(x, mask)`` learns ``mean_`` (4032,), the masked mean of every entry
+    over the training set, and ``scale_`` (7,), the masked std of each channel
+    block after centring. ``transform(x, mask)`` gives ``(x - mean_) / scale_``
+    with entries whose mask is <= ``mask_threshold`` set to 0. Inputs numpy or
+    torch (output of the same kind). Saved with a model via ``save``/``load``.
+    """
+
+    def __init__(self, mask_threshold: float = 0.75, channels: int = len(CHANNELS), min_scale: float = 1e-6):
+        self.mask_threshold = float(mask_threshold)
+        self.channels = int(channels)
+        self.min_scale = float(min_scale)
+        self.mean_: np.ndarray | None = None
+        self.scale_: np.ndarray | None = None
+
+    def _bin(self, mask):
+        return (np.asarray(mask) > self.mask_threshold).astype(np.float64)
+
+    def fit(self, x, mask) -> "FeatureWhitener":
+        x = np.asarray(x.cpu() if torch.is_tensor(x) else x, dtype=np.float64)
+        m = self._bin(mask.cpu() if torch.is_tensor(mask) else mask)
+        cnt = m.sum(0)
+        self.mean_ = ((x * m).sum(0) / np.maximum(cnt, 1.0)).astype(np.float32)
+        c = (x - self.mean_) * m
+        n, d = x.shape
+        c2 = (c * c).reshape(n, self.channels, -1).sum((0, 2))
+        k = m.reshape(n, self.channels, -1).sum((0, 2))
+        self.scale_ = np.maximum(np.sqrt(c2 / np.maximum(k, 1.0)), self.min_scale).astype(np.float32)
+        return self
+
+    def _check(self):
+        if self.mean_ is None:
+            raise RuntimeError("FeatureWhitener is not fitted; call fit(x_train, mask_train) first")
+
+    def transform(self, x, mask):
+        self._check()
+        block = self.mean_.shape[0] // self.channels
+        if torch.is_tensor(x):
+            mean = torch.as_tensor(self.mean_, device=x.device)
+            scale = torch.as_tensor(np.repeat(self.scale_, block), device=x.device)
+            mb = (torch.as_tensor(mask, device=x.device) > self.mask_threshold).to(torch.float32)
+            return ((x.to(torch.float32) - mean) / scale) * mb
+        x = np.asarray(x, dtype=np.float32)
+        mb = (np.asarray(mask) > self.mask_threshold).astype(np.float32)
+        return ((x - self.mean_) / np.repeat(self.scale_, block)) * mb
+
+    def fit_transform(self, x, mask):
+        return self.fit(x, mask).transform(x, mask)
+
+    def state_dict(self) -> dict:
+        self._check()
+        return {"mean_": self.mean_.copy(), "scale_": self.scale_.copy(),
+                "mask_threshold": self.mask_threshold, "channels": self.channels, "min_scale": self.min_scale}
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "FeatureWhitener":
+        w = cls(mask_threshold=float(state["mask_threshold"]), channels=int(state["channels"]),
+                min_scale=float(state.get("min_scale", 1e-6)))
+        w.mean_ = np.asarray(state["mean_"], dtype=np.float32)
+        w.scale_ = np.asarray(state["scale_"], dtype=np.float32)
+        return w
+
+    def save(self, path) -> None:
+        """Write an ``.npz`` (atomically) holding :meth:`state_dict`."""
+        from .cache import atomic_path
+        st = self.state_dict()
+        with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **{k: np.asarray(v) for k, v in st.items()})
+
+    @classmethod
+    def load(cls, path) -> "FeatureWhitener":
+        with np.load(path) as z:
+            return cls.from_state_dict({k: z[k] for k in z.files})
+
+    def __repr__(self) -> str:
+        fitted = "fitted" if self.mean_ is not None else "unfitted"
+        return f"FeatureWhitener(mask_threshold={self.mask_threshold}, {fitted})"
+
+
+# =========================================================================== dataset level
+@dataclass
+class FeatureSet:
+    """Features of a dataset's rectangles: ``x`` (N,4032) float32 after case-wise depth
+    whitening, before training-set whitening; ``mask`` (N,4032) soft; labels ``y``
+    (1 graspable); provenance arrays; ``skipped``: images without (usable) depth,
+    which have no rows here (never dropped silently)."""
+    x: np.ndarray
+    mask: np.ndarray
+    y: np.ndarray
+    image_ids: np.ndarray
+    object_ids: np.ndarray
+    rect_index: np.ndarray
+    rects: np.ndarray
+    skipped: int = 0
+    skipped_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    def subset(self, idx) -> "FeatureSet":
+        idx = np.asarray(idx)
+        return FeatureSet(self.x[idx], self.mask[idx], self.y[idx], self.image_ids[idx],
+                          self.object_ids[idx], self.rect_index[idx], self.rects[idx],
+                          self.skipped, self.skipped_ids)
+
+    def _save(self, path) -> None:
+        with open(path, "wb") as fh:
+            np.savez(fh, **{f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)})
+
+    @classmethod
+    def _load(cls, path) -> "FeatureSet":
+        with np.load(path) as z:
+            kw = {f.name: z[f.name] for f in dataclasses.fields(cls)}
+        kw["skipped"] = int(kw["skipped"])
+        return cls(**kw)
+
+
+def _fingerprint(root: Path) -> str:
+    """Cheap fingerprint of a dataset root: names, sizes and mtimes of all its files."""
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            st = p.stat()
+            h.update(f"{p.relative_to(root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:20]
+
+
+def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_images: int) -> FeatureSet:
+    df = ds.rectangles()
+    all_rects = ds.all_rects().astype(np.float32)
+    starts = {}
+    ids = df["image_id"].to_numpy()
+    for i, iid in enumerate(ids):
+        starts.setdefault(int(iid), []).append(i)
+    recs = [r for r in ds.records if int(r.image_id) in starts]
+    xs, ms, rows, skipped = [], [], [], []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=len(recs), desc="features", unit="img")
+    for c0 in range(0, len(recs), chunk_images):
+        rgbs, depths, pts, rr, idx = [], [], [], [], []
+        for rec in recs[c0:c0 + chunk_images]:
+            if not rec.has_depth or (cfg.depth_source == "z" and rec.pcd_path is None):
+                skipped.append(rec.image_id)
+                continue
+            depth = ds.load_depth(rec, source=cfg.depth_source)
+            if depth is None:
+                skipped.append(rec.image_id)
+                continue
+            b = len(rgbs)
+            rgbs.append(ds.load_rgb(rec))
+            depths.append(depth)
+            pts.append(ds.load_points(rec) if cfg.normals == "open3d" else None)
+            sel = starts[int(rec.image_id)]
+            rr.append(all_rects[sel])
+            idx.append(np.full(len(sel), b))
+            rows.extend(sel)
+        if rgbs:
+            raw = raw_rectangle_features(np.stack(rgbs), np.stack(depths), np.concatenate(rr),
+                                         np.concatenate(idx), cfg, points=pts, device=device)
+            x, m = raw.flat()
+            xs.append(casewise_depth_whiten(x, m, cfg).cpu().numpy())
+            ms.append(m.cpu().numpy())
+        if bar is not None:
+            bar.update(min(chunk_images, len(recs) - c0))
+    if bar is not None:
+        bar.close()
+    rows = np.asarray(rows, dtype=np.int64)
+    D = len(CHANNELS) * cfg.size * cfg.size
+    sub = df.iloc[rows]
+    return FeatureSet(
+        x=np.concatenate(xs) if xs else np.zeros((0, D), np.float32),
+        mask=np.concatenate(ms) if ms else np.zeros((0, D), np.float32),
+        y=sub["label"].to_numpy().astype(np.int64),
+        image_ids=sub["image_id"].to_numpy().astype(np.int64),
+        object_ids=sub["object_id"].fillna(-1).to_numpy().astype(np.int64),
+        rect_index=sub["rect_index"].to_numpy().astype(np.int64),
+        rects=all_rects[rows] if len(rows) else np.zeros((0, 4, 2), np.float32),
+        skipped=len(skipped), skipped_ids=np.asarray(skipped, dtype=np.int64))
+
+
+def dataset_features(ds, cfg: FeatureConfig | None = None, device=None, cache: bool = True,
+                     progress: bool = True, chunk_images: int = 4) -> FeatureSet:
+    """Features of every usable rectangle of a :class:`~bnsae.data.cornell.CornellDataset`
+    (Lenz steps 1-7, up to the case-wise depth whitening), in ``ds.rectangles()`` order.
+
+    Images are loaded ``chunk_images`` at a time, each chunk in one batched pass.
+    Images without depth are skipped and counted in ``FeatureSet.skipped``.
+    Cached under ``cache_dir()/features`` keyed by the dataset root, a
+    fingerprint of its files (names, sizes, mtimes), the image ids and ``cfg``.
+    """
+    cfg = _default_cfg(cfg)
+    device = _dev(device)
+    if not cache:
+        return _compute_dataset(ds, cfg, device, progress, chunk_images)
+    from .cache import cached
+    root = Path(ds.root).resolve()
+    ids = ",".join(str(int(r.image_id)) for r in ds.records)
+    key = {"root": str(root), "fingerprint": _fingerprint(root),
+           "images": hashlib.sha256(ids.encode()).hexdigest()[:16],
+           "cfg": config.as_dict(cfg), "version": FEATURE_VERSION}
+    return cached("features", key, "npz",
+                  build=lambda: _compute_dataset(ds, cfg, device, progress, chunk_images),
+                  save=lambda fs, tmp: fs._save(tmp), load=FeatureSet._load)
+
+
+def prepare_inputs(train: FeatureSet, test: FeatureSet | None, cfg: FeatureConfig | None = None):
+    """Fit a :class:`FeatureWhitener` on ``train`` only and build network inputs (steps 7, 9).
+
+    Returns ``(x_train, mask_train, x_test, mask_test, whitener)``: ``x`` = whitened
+    data * scaled mask (N,4032) float32; ``mask`` = the scaled mask
+    (binarised at 0.75, divided by max(visible fraction, 0.6)); test entries None
+    when ``test`` is None.
+    """
+    cfg = _default_cfg(cfg)
+    w = FeatureWhitener(mask_threshold=cfg.mask_threshold).fit(train.x, train.mask)
+
+    def build(fs):
+        sm = scaled_mask(fs.mask, cfg).astype(np.float32)
+        return (w.transform(fs.x, fs.mask) * sm).astype(np.float32), sm
+
+    xtr, mtr = build(train)
+    xte, mte = build(test) if test is not None else (None, None)
+    return xtr, mtr, xte, mte, w
+
+
+def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: FeatureConfig | None = None,
+                             device=None, points=None, chunk: int = 1024) -> torch.Tensor:
+    """Network input (N,4032) float32 torch tensor on ``device`` for many rectangles of one
+    image (steps 1-9, training statistics from ``whitener``), e.g. detection candidates.
+    Per-image work is done once; rectangles run ``chunk`` at a time."""
+    cfg = _default_cfg(cfg)
+    device = _dev(device)
+    rects = np.asarray(rects, dtype=np.float32).reshape(-1, 4, 2)
+    pts = None if points is None else [points]
+    with torch.no_grad():
+        atlas, has_o3d = _image_channels(rgb, depth, cfg, pts, device)
+        rt = torch.as_tensor(rects, device=device)
+        out = []
+        for i in range(0, len(rects), chunk):
+            r = rt[i:i + chunk]
+            raw = _features_from_channels(atlas, has_o3d, r, torch.zeros(len(r), dtype=torch.long,
+                                                                          device=device), cfg)
+            x, m = raw.flat()
+            x = casewise_depth_whiten(x, m, cfg)
+            out.append(network_input(whitener.transform(x, m), m, cfg))
+    if not out:
+        return torch.zeros((0, len(CHANNELS) * cfg.size ** 2), device=device)
+    return torch.cat(out)

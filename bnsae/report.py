@@ -1,0 +1,219 @@
+"""REPORT.md: our results beside the paper's, with verdicts computed from the numbers.
+
+Reads what the notebooks saved through :mod:`bnsae.artifacts` (``tables/*.csv``,
+``figures/*.png``, ``facts/*.json``) and writes one Markdown page. Every number
+in it comes from those files; the paper's figures appear only in their own
+columns. A section whose inputs are missing says so instead of guessing.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .cache import atomic_write_text
+
+
+def _table(out: Path, name: str) -> pd.DataFrame | None:
+    p = out / "tables" / f"{name}.csv"
+    return pd.read_csv(p) if p.exists() else None
+
+
+def _md(out: Path, name: str) -> str:
+    p = out / "tables" / f"{name}.md"
+    return p.read_text().strip() if p.exists() else f"*(table `{name}` was not produced in this run)*"
+
+
+def _facts(out: Path, name: str) -> dict | None:
+    p = out / "facts" / f"{name}.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def _figs(out: Path, prefix: str) -> str:
+    figs = sorted((out / "figures").glob(f"{prefix}*.png"))
+    if not figs:
+        return f"*(no figure `{prefix}*` in this run)*"
+    return "\n\n".join(f"![{f.stem}](figures/{f.name})" for f in figs)
+
+
+def _verdict_table1(t: pd.DataFrame | None) -> str:
+    if t is None:
+        return "Table I was not computed."
+    t = t.set_index("method")
+    lines = []
+    if {"sae+bnsae", "sae-reg"} <= set(t.index):
+        a, b = t.loc["sae+bnsae"], t.loc["sae-reg"]
+        d = a["accuracy_%"] - b["accuracy_%"]
+        spread = max(a["std_%"], b["std_%"])
+        if d > spread and d > 0:
+            lines.append(f"SAE+BN-SAE beats the two-layer SAE by {d:.2f} points (paper: +1.81): the claim "
+                         f"reproduces in direction on this data.")
+        elif d > 0:
+            lines.append(f"SAE+BN-SAE is ahead of the two-layer SAE by {d:.2f} points, within the seed spread "
+                         f"({spread:.2f}): the paper's +1.81 points do **not** clearly reproduce.")
+        else:
+            lines.append(f"SAE+BN-SAE is {-d:.2f} points **behind** the two-layer SAE: the paper's claim does "
+                         f"not reproduce on this data.")
+        if "shape_hard_accuracy_%" in t:
+            lines.append(f"On the shape-hard rectangles: SAE+BN-SAE {a['shape_hard_accuracy_%']:.2f}%, "
+                         f"two-layer SAE {b['shape_hard_accuracy_%']:.2f}%.")
+    if "shape" in t.index:
+        lines.append(f"Rectangle shape alone scores {t.loc['shape', 'accuracy_%']:.2f}%: any method's margin "
+                     "over it is what image content adds.")
+    diffs = t["difference_pp"].dropna()
+    if len(diffs):
+        lines.append(f"Our accuracies differ from the paper's by {diffs.min():+.2f} to {diffs.max():+.2f} points "
+                     "(paper numbers are on the full real Cornell set).")
+    return " ".join(lines)
+
+
+def _verdict_table3(t: pd.DataFrame | None) -> str:
+    if t is None:
+        return "Table III was not computed."
+    t = t.set_index("method")
+    drop = t.loc["sae+bnsae", "accuracy_%"] - t.loc["bnsae+bnsae", "accuracy_%"]
+    ratio = t.loc["sae+bnsae", "train_seconds"] / t.loc["bnsae+bnsae", "train_seconds"]
+    acc = ("reproduces (two BN-SAE layers lose accuracy)" if drop > 0 else
+           "does **not** reproduce (two BN-SAE layers do not lose accuracy)")
+    speed = ("trains faster, as in the paper" if ratio > 1 else "does **not** train faster here")
+    return (f"Accuracy: {drop:+.2f} points for SAE+BN-SAE over two BN-SAE (paper 8.41): the drop {acc}. "
+            f"Time: SAE+BN-SAE / two BN-SAE = {ratio:.2f} (paper 2.52); the two-BN-SAE model {speed}. "
+            f"Absolute times: ours {t.loc['sae+bnsae', 'train_seconds']:.1f} s and "
+            f"{t.loc['bnsae+bnsae', 'train_seconds']:.1f} s against the paper's 542 s and 215 s (other hardware).")
+
+
+def _verdict_fig7(f: dict | None) -> str:
+    if not f:
+        return "Fig. 7 was not computed."
+    word = "reproduces" if f["bnsae_sparser"] else "does **not** reproduce"
+    return (f"Share of layer-2 activations below {f['threshold']}: BN-SAE {100 * f['share_below_bnsae']:.1f}%, "
+            f"plain SAE {100 * f['share_below_sae']:.1f}%. The paper's 'BN-SAE is sparser' {word}.")
+
+
+def _verdict_fig8(f: dict | None) -> str:
+    if not f:
+        return "Fig. 8 was not computed."
+    s = f["share_iterations_bnsae_above"]
+    word = "reproduces" if s >= 0.9 else ("partly reproduces" if s >= 0.5 else "does **not** reproduce")
+    return (f"SAE+BN-SAE's test accuracy is above the two-layer SAE's at {100 * s:.0f}% of supervised "
+            f"iterations (paper: at all of them): the claim {word}.")
+
+
+def _verdict_iou(t: pd.DataFrame | None, ours: str, other: str, table: str) -> str:
+    if t is None or ours not in t or other not in t:
+        return f"{table} was not computed."
+    t = t.dropna(subset=[ours, other])
+    wins = int((t[ours] > t[other]).sum())
+    good = int((t[ours] > 25).sum())
+    return (f"{ours} has the higher top-1 IoU on {wins} of {len(t)} objects; its IoU exceeds 25% on {good} of "
+            f"{len(t)} (paper: on all, above 33%). Mean IoU {t[ours].mean():.1f}% vs {t[other].mean():.1f}%.")
+
+
+def write_report(out: Path, facts: dict) -> Path:
+    out = Path(out)
+    t1 = _table(out, "table1_recognition")
+    t3 = _table(out, "table3_ablation")
+    t2 = _table(out, "table2_iou")
+    t4 = _table(out, "table4_iou")
+    det = _facts(out, "detection")
+    steps = "\n".join(f"| {s['step']} | {s['seconds']:.1f} |" for s in facts["steps"])
+    lr = facts["load_report"]
+    det_line = (f"Detection accuracy (top-1 rectangle correct, {det.get('folds')}-fold image-wise): "
+                f"{', '.join(f'{m} {100 * v[0]:.1f} ± {100 * v[1]:.1f}%' for m, v in det['accuracy'].items())} "
+                f"(Lenz et al. report 73.9% image-wise on real Cornell, recalled)."
+                if det else "Detection accuracy was not computed.")
+    text = f"""# bnsae reproduction report
+
+Shao et al., "Batch Normalization Masked Sparse Autoencoder for Robotic Grasping Detection", reproduced
+on **{facts['data']}** with the **{facts['profile']}** profile. Every number below was computed in this
+run (or read from its cache); the paper's numbers are in their own columns.
+
+## Run facts
+
+- Data: {facts['data']}; load report: {lr['images']} images, {lr['objects']} objects, {lr['positive']} positive
+  and {lr['negative']} negative usable rectangles, {lr['dropped_nan']} dropped for NaN vertices,
+  {lr['no_depth']} images without depth, {lr['empty_files']} empty rectangle files.
+- Split: {facts['split']}; seeds {facts['seeds']}.
+- Versions: {', '.join(f'{k} {v}' for k, v in facts['versions'].items())}; bnsae {facts['bnsae']}.
+- Device: {facts['device']}, {facts['threads']} threads ({facts['cpu']}).
+- Wall time: {facts['wall_seconds']:.1f} s in all.
+
+| step | seconds |
+|---|---|
+{steps}
+
+## Table I: recognition accuracy
+
+{_md(out, 'table1_recognition')}
+
+{_verdict_table1(t1)}
+
+## Table II and Figs. 5, 6: detection
+
+{det_line}
+
+{_md(out, 'table2_iou')}
+
+{_verdict_iou(t2, 'sae+bnsae', 'sae-reg', 'Table II')}
+
+{_figs(out, 'fig5')}
+
+{_figs(out, 'fig6')}
+
+## Table III: two BN-SAE layers
+
+{_md(out, 'table3_ablation')}
+
+{_verdict_table3(t3)}
+
+## Table IV and Fig. 9: detection with two BN-SAE layers
+
+{_md(out, 'table4_iou')}
+
+{_verdict_iou(t4, 'sae+bnsae', 'bnsae+bnsae', 'Table IV')}
+
+{_figs(out, 'fig9')}
+
+## Fig. 3: the BN mask
+
+{_figs(out, 'fig3')}
+
+{_md(out, 'fig3_mask_stats')}
+
+Mask threshold sweep (entries of M below tau set to 0):
+
+{_md(out, 'mask_threshold_curve')}
+
+## Fig. 7: sparsity of layer 2
+
+{_figs(out, 'fig7')}
+
+{_md(out, 'fig7_sparsity_summary')}
+
+{_verdict_fig7(_facts(out, 'fig7'))}
+
+## Fig. 8: learning curves
+
+{_figs(out, 'fig8')}
+
+{_md(out, 'fig8_final_accuracy')}
+
+{_verdict_fig8(_facts(out, 'fig8'))}
+
+## The data
+
+{_md(out, 'data_summary')}
+
+{_md(out, 'data_synthetic_vs_real')}
+
+Separability check (test accuracy, %):
+
+{_md(out, 'data_separability')}
+
+{_figs(out, 'data_')}
+"""
+    path = out / "REPORT.md"
+    atomic_write_text(path, text)
+    return path

@@ -1,0 +1,77 @@
+"""The command line: JSON contracts and one-line errors without tracebacks."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def run(*args, env=None):
+    e = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", "bnsae", "--quiet", *args], capture_output=True, text=True,
+                          env=e, timeout=600)
+
+
+@pytest.mark.parametrize("args,msg", [
+    (("data", "check", "/no/such/dir"), "no such folder"),
+    (("data", "check", __file__), "is a file"),
+    (("data", "chek", "x"), "invalid choice"),
+    (("evaluate", "--methods", "shape"), "--train"),
+    (("features", "/no/such/dir", "--out", "x.npz"), "no such folder"),
+    (("reproduce", "--profile", "nope"), "invalid choice"),
+])
+def test_errors_are_one_line(args, msg):
+    r = run(*args)
+    assert r.returncode == 2
+    assert msg in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_data_check_json(real_root):
+    r = run("data", "check", str(real_root), "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert {k: d[k] for k in ("images", "objects", "positive", "negative", "dropped_nan", "no_depth",
+                              "empty_files")} == dict(images=61, objects=16, positive=295, negative=175,
+                                                      dropped_nan=2, no_depth=0, empty_files=1)
+
+
+def test_malformed_data_is_one_line(tmp_path, real_root):
+    import shutil
+    (tmp_path / "01").mkdir()
+    for s in ("r.png", "d.tiff", "cpos.txt", "cneg.txt"):
+        shutil.copy(real_root / "01" / f"pcd0100{s}", tmp_path / "01")
+    (tmp_path / "01" / "pcd0100cneg.txt").write_text("1 2\n3 4\n5 6\n")
+    r = run("data", "check", str(tmp_path))
+    assert r.returncode == 2 and "pcd0100cneg.txt" in r.stderr and "multiple of 4" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_synth_features_evaluate(tmp_path):
+    root = tmp_path / "syn"
+    r = run("data", "synth", str(root), "--images", "14", "--seed", "5", "--pointclouds", "1",
+            env={"BNSAE_HOME": str(tmp_path / "home")})
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["images"] == 14 and rep["point_clouds"] == 1
+    r = run("features", str(root), "--out", str(tmp_path / "f.npz"), env={"BNSAE_HOME": str(tmp_path / "home")})
+    assert r.returncode == 0, r.stderr
+    with np.load(tmp_path / "f.npz") as z:
+        assert z["X"].shape == (rep["positive"] + rep["negative"], 4032)
+        assert set(np.unique(z["y"])) <= {0, 1} and np.isfinite(z["X"]).all()
+        assert len(z["image_ids"]) == len(z["object_ids"]) == len(z["y"])
+    csv = tmp_path / "pred.csv"
+    r = run("evaluate", "--train", str(root), "--methods", "chance,shape", "--seeds", "2", "--profile", "ci",
+            "--json", "--predictions", str(csv), env={"BNSAE_HOME": str(tmp_path / "home")})
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    for m in ("chance", "shape"):
+        assert set(d[m]) >= {"accuracy_mean", "accuracy_std", "accuracies", "shape_hard_accuracy_mean",
+                             "train_seconds"}
+        assert len(d[m]["accuracies"]) == 2 and 0 <= d[m]["accuracy_mean"] <= 1
+    import pandas as pd
+    p = pd.read_csv(csv)
+    assert list(p.columns) == ["image_id", "rect_index", "label", "method", "seed", "score"]
+    assert set(p.method) == {"chance", "shape"} and set(p.seed) == {0, 1}

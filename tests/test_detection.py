@@ -1,0 +1,241 @@
+"""Lenz's search (METHOD.md s.8): object region, candidate windows, eq. (3) argmax, cascade."""
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from bnsae.config import SearchConfig, profile
+from bnsae.data.cornell import rect_params, rects_from_params
+from bnsae.detection import (Evaluator, detect, detect_cascade, generate_candidates, object_mask,
+                             score_heatmap, search_windows)
+from bnsae.metrics import rect_iou, rectangle_metric
+
+H, W = 480, 640
+PAPER = SearchConfig()
+
+
+def _scene(rng, bar=((320, 240), (120, 36), 30.0)):
+    """Textured background, the same scene with a dark rotated bar on it, and the bar's mask."""
+    bg = rng.integers(150, 230, (H, W, 3)).astype(np.uint8)
+    rgb = bg.copy()
+    box = cv2.boxPoints(bar).astype(np.int32)
+    mask = np.zeros((H, W), np.uint8)
+    cv2.fillPoly(mask, [box], 1)
+    rgb[mask.astype(bool)] = (30, 40, 50)
+    return rgb, bg, mask.astype(bool)
+
+
+def _poly_mask(rect):
+    """Pixels whose centre lies inside ``rect`` (independent of the search's resampling)."""
+    x0, y0 = np.floor(rect.min(0)).astype(int)
+    x1, y1 = np.ceil(rect.max(0)).astype(int) + 1
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    p = np.stack([xs.ravel(), ys.ravel()], -1).astype(float)
+    e = np.roll(rect, -1, 0) - rect
+    cross = lambda a, b: a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    s = np.sign(cross(e[0], e[1]))
+    inside = np.all([(cross(e[k], p - rect[k]) * s) >= 0 for k in range(4)], axis=0)
+    return xs.ravel()[inside], ys.ravel()[inside]
+
+
+# --------------------------------------------------------------------------- object region
+def test_object_mask_from_background_picks_largest_blob_ignores_border():
+    rng = np.random.default_rng(0)
+    rgb, bg, bar = _scene(rng)
+    rgb[200:215, 150:160] = 0             # a small second blob: not the object
+    rgb[0:90, 0:300] = 0                  # a huge blob inside the 100 px border: ignored
+    mask, region = object_mask(rgb, background=bg, cfg=PAPER)
+    assert (mask == bar).all()
+    ys, xs = np.nonzero(bar)
+    assert region == (xs.min() - 20, ys.min() - 20, xs.max() + 21, ys.max() + 21)
+    empty, reg0 = object_mask(bg, background=bg, cfg=PAPER)
+    assert not empty.any() and reg0 == (100, 100, 540, 380)
+
+
+def test_object_mask_from_depth_above_table():
+    yy, xx = np.mgrid[0:H, 0:W]
+    table = (0.8 + 0.0012 * yy + 1e-6 * (xx - 320) ** 2).astype(np.float32)   # tilted, curved (range-like)
+    depth = table.copy()
+    box = np.zeros((H, W), bool)
+    box[220:270, 300:380] = True
+    depth[box] -= 0.03                    # a 3 cm high object
+    depth[100:120, 100:540] -= 0.2        # something cut by the border (the backboard): passed over
+    mask, region = object_mask(np.zeros((H, W, 3), np.uint8), depth=depth, cfg=PAPER)
+    assert (mask == box).all()
+    assert region == (280, 200, 400, 290)
+
+
+# --------------------------------------------------------------------------- candidates
+def test_candidates_legal_sizes_angles_stride_and_coverage():
+    rng = np.random.default_rng(1)
+    _, _, bar = _scene(rng, ((300, 250), (90, 30), 20.0))
+    mask, region = object_mask(*_scene(rng, ((300, 250), (90, 30), 20.0))[:2], cfg=PAPER)
+    assert (mask == bar).all()
+    cand = search_windows(mask, None, PAPER, region)
+    rects = cand.rects
+    assert len(rects) > 100
+    cx, cy, th, w, h = rect_params(rects)
+    assert set(np.round(w).astype(int)) <= set(PAPER.widths)
+    assert set(np.round(h).astype(int)) <= set(PAPER.heights)
+    assert (w >= h - 1e-9).all()
+    deg = np.rad2deg(th) % 15
+    assert np.allclose(np.minimum(deg, 15 - deg), 0, atol=1e-6)          # on the 15 degree grid
+    assert set(np.round(cand.angle_deg).astype(int)) <= set(PAPER.angles_deg)
+    # centres on the stride grid of the frame rotated about the region centre
+    ox, oy = cand.centre
+    s = (cx - ox) * np.cos(th) + (cy - oy) * np.sin(th)
+    t = -(cx - ox) * np.sin(th) + (cy - oy) * np.cos(th)
+    assert np.allclose(s / 10, np.round(s / 10), atol=1e-6)
+    assert np.allclose(t / 10, np.round(t / 10), atol=1e-6)
+    # every window at least half on the mask (independent rasterisation, resampling slack)
+    cov = np.array([mask[y, x].mean() for x, y in map(_poly_mask, rects[::7])])
+    assert cov.min() >= 0.45
+    # corners inside the region
+    x0, y0, x1, y1 = region
+    assert (rects[..., 0] >= x0 - 0.5).all() and (rects[..., 0] <= x1 - 0.5).all()
+    assert (rects[..., 1] >= y0 - 0.5).all() and (rects[..., 1] <= y1 - 0.5).all()
+    # the windows cover the object
+    covered = np.zeros_like(mask)
+    for r in rects:
+        x, y = _poly_mask(r)
+        ok = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+        covered[y[ok], x[ok]] = True
+    assert covered[mask].mean() > 0.99
+
+
+def test_candidates_equal_brute_force_enumeration():
+    """Vectorised coverage == window-by-window polygon coverage (away from the 50% boundary)."""
+    cfg = SearchConfig(angles_deg=(0, 45, 120), heights=(10, 30), widths=(10, 30, 50), stride=10)
+    rng = np.random.default_rng(2)
+    _, _, mask = _scene(rng, ((320, 240), (70, 26), 10.0))
+    region = (260, 190, 381, 291)
+    got = search_windows(mask, None, cfg, region)
+    ox, oy = got.centre
+    R = int(np.ceil(np.hypot(121, 101) / 2 / 10)) * 10
+    ks = np.arange(-R, R + 1, 10)
+    key = lambda a, s, t, w, h: (int(a), int(round(s)), int(round(t)), int(w), int(h))
+    have = {key(*v) for v in zip(got.angle_deg, *got.centre_st.T, got.width, got.height)}
+    must, must_not = 0, 0
+    for a in cfg.angles_deg:
+        th = np.deg2rad(a)
+        for h in cfg.heights:
+            for w in cfg.widths:
+                if w < h:
+                    continue
+                for s in ks:
+                    for t in ks:
+                        c = (ox + s * np.cos(th) - t * np.sin(th), oy + s * np.sin(th) + t * np.cos(th))
+                        r = rects_from_params(c[0], c[1], th, w, h)[0]
+                        if not ((r[:, 0] >= region[0] - .5).all() and (r[:, 0] <= region[2] - .5).all()
+                                and (r[:, 1] >= region[1] - .5).all() and (r[:, 1] <= region[3] - .5).all()):
+                            assert key(a, s, t, w, h) not in have
+                            continue
+                        x, y = _poly_mask(r)
+                        cov = mask[y, x].mean()
+                        if cov > 0.6:
+                            must += 1
+                            assert key(a, s, t, w, h) in have
+                        elif cov < 0.4:
+                            must_not += 1
+                            assert key(a, s, t, w, h) not in have
+    assert must > 50 and must_not > 50
+
+
+def test_candidates_need_valid_corners():
+    rng = np.random.default_rng(3)
+    _, _, mask = _scene(rng)
+    valid = np.ones((H, W), bool)
+    valid[:, 320:] = False
+    rects = generate_candidates(mask, valid, PAPER)
+    allr = generate_candidates(mask, None, PAPER)
+    assert 0 < len(rects) < len(allr)
+    xi = np.rint(rects[..., 0]).astype(int)
+    assert (xi < 320).all()
+
+
+# --------------------------------------------------------------------------- detection
+def _red_scene():
+    """A dark bar whose only graspable place is a red band across it."""
+    rng = np.random.default_rng(4)
+    rgb, bg, mask = _scene(rng, ((320, 240), (140, 30), 0.0))
+    grasp = rects_from_params(350, 240, np.deg2rad(90), 50, 20)     # across the bar at x = 350
+    x, y = _poly_mask(grasp[0])
+    rgb[y, x] = (220, 20, 20)
+    return rgb, bg, grasp
+
+
+def _red_scorer(rgb, depth, rects):
+    """Stand-in evaluator: share of red pixels sampled on a 7x7 grid in each rectangle,
+    favouring rectangles that fill the band (area up to the band's)."""
+    red = ((rgb[..., 0] > 150) & (rgb[..., 1] < 80)).astype(float)
+    u = (np.arange(7) + 0.5) / 7
+    p1, p2, p4 = rects[:, 0], rects[:, 1], rects[:, 3]
+    pts = (p1[:, None, None] + u[None, :, None, None] * (p2 - p1)[:, None, None]
+           + u[None, None, :, None] * (p4 - p1)[:, None, None])
+    xi = np.clip(np.rint(pts[..., 0]).astype(int), 0, W - 1)
+    yi = np.clip(np.rint(pts[..., 1]).astype(int), 0, H - 1)
+    frac = red[yi, xi].mean((1, 2))
+    area = np.linalg.norm(p2 - p1, axis=1) * np.linalg.norm(p4 - p1, axis=1)
+    return frac * np.minimum(area / 1000.0, 1.0)
+
+
+def test_detect_finds_the_only_graspable_place():
+    rgb, bg, grasp = _red_scene()
+    det = detect(rgb, None, _red_scorer, PAPER, background=bg)
+    assert det.n_candidates == len(det.rects) > 100
+    assert (np.diff(det.scores) <= 0).all()
+    assert np.array_equal(det.top, det.rects[0])
+    ok, iou = rectangle_metric(det.top, grasp)
+    assert ok and iou > 0.5
+    # eq. (3): the top is the argmax of the scorer over the candidates
+    assert _red_scorer(rgb, None, det.top[None])[0] == pytest.approx(det.scores.max())
+
+
+def test_cascade_equals_full_search_when_keeping_everything():
+    rgb, bg, grasp = _red_scene()
+    rng = np.random.default_rng(5)
+    noisy = lambda img, d, r: _red_scorer(img, d, r) + rng.normal(0, 0.3, len(r))
+    full = detect(rgb, None, _red_scorer, PAPER, background=bg)
+    cas = detect_cascade(rgb, None, noisy, _red_scorer, PAPER, keep=full.n_candidates, background=bg)
+    assert np.array_equal(cas.top, full.top)
+    assert np.array_equal(cas.rects, full.rects) and np.array_equal(cas.scores, full.scores)
+    # keeping only the small scorer's best: the top is then the small scorer's choice
+    one = detect_cascade(rgb, None, lambda i, d, r: -rect_params(r)[0], _red_scorer, PAPER, keep=1,
+                         background=bg)
+    assert len(one.rects) == 1 and one.n_candidates == full.n_candidates
+    assert rect_params(one.top[None])[0][0] == pytest.approx(rect_params(full.rects)[0].min())
+
+
+def test_no_object_gives_no_detection():
+    rgb = np.full((H, W, 3), 200, np.uint8)
+    det = detect(rgb, None, _red_scorer, PAPER, background=rgb)
+    assert det.top is None and len(det.rects) == 0
+
+
+def test_heatmap_is_max_over_candidates_per_centre():
+    r = rects_from_params([100, 100, 200], [50, 50, 60], [0, 1.0, 0], [20, 30, 20], [10, 10, 10])
+    heat = score_heatmap(r, np.array([0.2, 0.7, 0.4]), (120, 300))
+    assert heat[50, 100] == pytest.approx(0.7) and heat[60, 200] == pytest.approx(0.4)
+    assert np.isnan(heat).sum() == 120 * 300 - 2
+    assert score_heatmap(r, np.array([0.2, 0.7, 0.4]), (120, 300), spread=2)[52, 98] == pytest.approx(0.7)
+
+
+# --------------------------------------------------------------------------- with the real network
+def test_evaluator_scores_are_the_networks_probabilities():
+    import torch
+    from bnsae.features import FeatureWhitener, image_rectangle_features
+    from bnsae.models import build_model
+    rng = np.random.default_rng(6)
+    rgb, bg, mask = _scene(rng)
+    depth = np.full((H, W), 1.0, np.float32) - 0.03 * mask
+    w = FeatureWhitener()
+    w.mean_, w.scale_ = np.zeros(4032, np.float32), np.ones(7, np.float32)
+    model = build_model("sae+bnsae", hidden=(16, 8), generator=torch.Generator().manual_seed(0)).eval()
+    ev = Evaluator(w, model, batch=37, device="cpu")
+    rects = generate_candidates(mask, depth > 0, profile("ci").search)[:100]
+    s = ev.score(rgb, depth, rects)
+    ref = model.predict_proba(image_rectangle_features(rgb, depth, rects, w, device="cpu")).numpy()
+    assert s.shape == (len(rects),) and np.allclose(s, ref, atol=1e-5)
+    det = detect(rgb, depth, ev, profile("ci").search, background=bg)
+    assert det.scores[0] == pytest.approx(ev.score(rgb, depth, det.top[None])[0], abs=1e-5)

@@ -1,0 +1,341 @@
+"""Tests of bnsae.features: Lenz's rectangle features (METHOD.md s.3 steps 1-9)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from bnsae import features as fx
+from bnsae.config import CHANNELS, FeatureConfig
+
+CFG = FeatureConfig()
+
+
+def _coord_image(H=60, W=80):
+    """Channel 0 = x (column), channel 1 = y (row): bilinear crops of it are exact."""
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    return torch.as_tensor(np.stack([xx, yy])[None])
+
+
+# --------------------------------------------------------------------------- step 2: crop
+@pytest.mark.parametrize("oversample", [1, 2])
+def test_crop_axis_aligned_rectangle_is_exact(oversample):
+    img = _coord_image()
+    # p1=(10,20) -> p2=(58,20): width 48 along +x; p2 -> p3 = (58,44): height 24 along +y
+    rect = torch.tensor([[[10., 20.], [58., 20.], [58., 44.], [10., 44.]]])
+    crops, inside = fx.crop_rectangles(img, rect, torch.tensor([0]), 24, keep_aspect=True,
+                                       oversample=oversample)
+    assert crops.shape == (1, 2, 24, 24) and inside.shape == (1, 1, 24, 24)
+    j = np.arange(24)
+    # 2 image px per crop px; long side (x) fills 24 columns, short side rows 6..17 (centred)
+    rows = slice(6, 18)
+    np.testing.assert_allclose(crops[0, 0, rows].numpy(), np.tile(11 + 2 * j, (12, 1)), atol=1e-3)
+    np.testing.assert_allclose(crops[0, 1, rows].numpy(), np.tile((21 + 2 * np.arange(12))[:, None], (1, 24)),
+                               atol=1e-3)
+    expected_inside = np.zeros((24, 24))
+    expected_inside[rows] = 1
+    np.testing.assert_allclose(inside[0, 0].numpy(), expected_inside)
+    assert float(crops[0, :, :6].abs().max()) == 0.0          # zero padding
+
+
+def test_crop_rotated_90_degrees_follows_vertex_order():
+    img = _coord_image()
+    # p1=(50,10) -> p2=(50,58): crop x runs along +y image; p2 -> p3=(26,58): crop y along -x image
+    rect = torch.tensor([[[50., 10.], [50., 58.], [26., 58.], [26., 10.]]])
+    crops, inside = fx.crop_rectangles(img, rect, torch.tensor([0]), 24)
+    j = np.arange(24)
+    i = np.arange(6, 18)
+    cx = (j + 0.5) * 2                     # crop-frame coordinates from p1, image px
+    cy = (i + 0.5) * 2 - 12
+    np.testing.assert_allclose(crops[0, 0, 6:18].numpy(), np.tile((50 - cy)[:, None], (1, 24)), atol=1e-3)
+    np.testing.assert_allclose(crops[0, 1, 6:18].numpy(), np.tile(10 + cx, (12, 1)), atol=1e-3)
+    assert inside[0, 0, 6:18].min() == 1 and inside[0, 0, :6].max() == 0
+
+
+def test_crop_batches_images_without_mixing_them():
+    a = _coord_image()
+    b = a + 1000.0                         # second image: same layout, offset values
+    imgs = torch.cat([a, b])
+    rect = torch.tensor([[[1., 1.], [40., 1.], [40., 59.5], [1., 59.5]]] * 2)   # touches the bottom edge
+    crops, _ = fx.crop_rectangles(imgs, rect, torch.tensor([1, 0]), 16, keep_aspect=False)
+    assert torch.allclose(crops[0] - 1000.0, crops[1], atol=1e-2)
+
+
+def test_crop_outside_image_is_masked():
+    img = _coord_image()
+    rect = torch.tensor([[[60., 10.], [100., 10.], [100., 30.], [60., 30.]]])   # right half off-image
+    _, inside = fx.crop_rectangles(img, rect, torch.tensor([0]), 20, keep_aspect=False)
+    cols = inside[0, 0].mean(0).numpy()
+    assert cols[:9].min() == 1 and cols[11:].max() == 0
+
+
+# --------------------------------------------------------------------------- steps 3-6
+def _scene(H=96, W=128, seed=0):
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W]
+    rgb = np.stack([(xx * 2) % 256, (yy * 3) % 256, (xx + yy) % 256], -1).astype(np.uint8)
+    rgb = np.clip(rgb.astype(int) + rng.integers(-20, 20, rgb.shape), 0, 255).astype(np.uint8)
+    depth = (1.0 + 0.002 * xx + 0.001 * yy + 0.03 * np.exp(-((xx - 60) ** 2 + (yy - 50) ** 2) / 200)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.05] = 0.0           # holes
+    return rgb, depth
+
+
+def _random_rects(n, H, W, seed=1):
+    from bnsae.data.cornell import rects_from_params
+    rng = np.random.default_rng(seed)
+    return rects_from_params(rng.uniform(30, W - 30, n), rng.uniform(30, H - 30, n), rng.uniform(0, np.pi, n),
+                             rng.uniform(12, 40, n), rng.uniform(8, 30, n)).astype(np.float32)
+
+
+def test_features_invariant_to_rotating_image_and_rectangle_by_90_degrees():
+    rgb, depth = _scene()
+    H, W = depth.shape
+    rects = _random_rects(40, H, W)
+    a = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(40, int), CFG, device="cpu")
+    # np.rot90 (counter-clockwise): old pixel (x, y) -> new (y, W-1-x)
+    rects_r = np.stack([rects[..., 1], W - 1 - rects[..., 0]], -1)
+    b = fx.raw_rectangle_features(np.rot90(rgb).copy()[None], np.rot90(depth).copy()[None], rects_r,
+                                  np.zeros(40, int), CFG, device="cpu")
+    np.testing.assert_allclose(a.mask.numpy(), b.mask.numpy(), atol=1e-4)
+    diff = np.abs(a.x.numpy() - b.x.numpy())
+    assert diff.max() < 2e-3 and diff.mean() < 1e-5          # exact up to float32 rounding
+    # and the normals are not trivially constant: the bump and the slope show up
+    assert float(a.x[:, 4].std()) > 0.05
+
+
+def test_yuv_matches_hand_computed_values():
+    rgb = np.zeros((1, 40, 60, 3), np.uint8)
+    rgb[...] = (200, 100, 50)
+    depth = np.ones((1, 40, 60), np.float32)
+    rect = np.array([[[10, 10], [40, 10], [40, 30], [10, 30]]], np.float32)
+    raw = fx.raw_rectangle_features(rgb, depth, rect, [0], CFG, device="cpu")
+    y = (0.3 * 200 + 0.5881 * 100 + 0.1118 * 50) / 255
+    u = (-0.15 * 200 - 0.2941 * 100 + 0.3882 * 50) / 128
+    v = (0.35 * 200 - 0.2941 * 100 - 0.0559 * 50) / 128
+    full = raw.mask[0, 1] == 1
+    assert full.sum() > 200                                   # colour mask covers the rectangle
+    for c, want in zip((1, 2, 3), (y, u, v)):
+        np.testing.assert_allclose(raw.x[0, c][full].numpy(), want, atol=1e-5)
+    assert float(raw.mask[0, 1][:3].max()) == 0.0             # padding rows masked
+
+
+def test_outlier_removal_masks_a_spike_and_removes_the_mean():
+    rng = np.random.default_rng(0)
+    d = 1.0 + 0.001 * rng.standard_normal((2, 1, 24, 24))
+    d[0, 0, 5, 7] = 1.5                                      # spike
+    m = np.ones_like(d)
+    dc, mc = fx.remove_depth_outliers(torch.tensor(d), torch.tensor(m), sigma=4.0, passes=2)
+    assert mc[0, 0, 5, 7] == 0 and mc[0].sum() >= 24 * 24 - 3
+    assert mc[1].sum() >= 24 * 24 - 2                         # noise alone is (almost) all kept
+    kept = dc[0, 0][mc[0, 0] > 0]
+    assert abs(float(kept.mean())) < 1e-9 and float(kept.abs().max()) < 0.01
+
+
+def test_spike_in_depth_image_is_masked_in_features():
+    rgb = np.full((1, 48, 64, 3), 128, np.uint8)
+    depth = np.ones((1, 48, 64), np.float32)
+    depth[0, 22:25, 30:33] = 0.5                             # 3x3 spike towards the camera
+    rect = np.array([[[8, 8], [56, 8], [56, 40], [8, 40]]], np.float32)
+    raw = fx.raw_rectangle_features(rgb, depth, rect, [0], CFG, device="cpu")
+    md = raw.mask[0, 0].numpy()
+    assert md.min() < 0.5                                     # spike masked
+    assert (md > 0.75).sum() > 0.9 * (raw.mask[0, 1].numpy() > 0.75).sum()
+    # filled depth near the spike is close to the flat table (mean removed): no 0.5 m hole
+    assert float(raw.x[0, 0].abs().max()) < 0.05
+
+
+def test_fill_holes_interpolates_a_ramp():
+    yy, xx = np.mgrid[0:24, 0:24].astype(np.float64)
+    d = torch.tensor(0.01 * xx + 0.02 * yy)[None, None]
+    m = torch.ones_like(d)
+    m[..., 8:14, 9:15] = 0
+    f = fx.fill_holes(d * m, m)
+    err = (f - d)[..., 8:14, 9:15].abs().max()
+    assert err < 0.03                                          # ramp spans 0.7 m
+    assert torch.equal(f[m > 0], d[m > 0])
+
+
+def test_open3d_normals_are_rotated_into_the_crop_frame():
+    pytest.importorskip("open3d")
+    H, W, f = 64, 80, 400.0                                  # ~2.5 mm pixel spacing, as Cornell
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    rx, ry = (xx - W / 2) / f, (yy - H / 2) / f
+    z = 1.0 / (1.0 - 0.2 * rx)                                # plane z = 1 + 0.2 X
+    pts = np.stack([rx * z, ry * z, z], -1).astype(np.float32)
+    cfg = dataclasses.replace(CFG, normals="open3d")
+    rgb = np.zeros((1, H, W, 3), np.uint8)
+    rects = np.array([[[20, 20], [50, 20], [50, 40], [20, 40]],     # axis-aligned
+                      [[40, 15], [40, 45], [20, 45], [20, 15]]],    # p1->p2 along +y, p2->p3 along -x
+                     np.float32)
+    raw = fx.raw_rectangle_features(rgb, z[None].astype(np.float32), rects, [0, 0], cfg, points=[pts], device="cpu")
+    inside = raw.mask[:, 1] == 1
+    n = np.array([-0.2, 0.0, 1.0]) / np.hypot(0.2, 1.0)      # away from the camera
+    got0 = [float(raw.x[0, 4 + c][inside[0]].mean()) for c in range(3)]
+    got1 = [float(raw.x[1, 4 + c][inside[1]].mean()) for c in range(3)]
+    np.testing.assert_allclose(got0, n, atol=0.02)
+    np.testing.assert_allclose(got1, [0.0, -n[0], n[2]], atol=0.02)
+
+
+def test_patch_normals_sign_and_units():
+    # depth rising 1 mm per image pixel along x: n = (-1, 0, 1)/sqrt(2) in mm-per-pixel units
+    z = torch.arange(24, dtype=torch.float64).repeat(24, 1)[None, None] * 0.002   # 2 mm per crop px
+    n = fx.patch_normals(z, torch.tensor([2.0]), torch.tensor([2.0]))            # 2 image px per crop px
+    np.testing.assert_allclose(n[0, :, 5, 5].numpy(), np.array([-1, 0, 1]) / np.sqrt(2), atol=1e-9)
+
+
+def test_table_surface_fit_ignores_the_object():
+    H, W = 120, 160
+    yy, xx = np.mgrid[0:H, 0:W]
+    x, y = (xx - W / 2) / W, (yy - H / 2) / H
+    table = (1.2 + 0.3 * y + 0.05 * x + 0.1 * y * y).astype(np.float32)
+    depth = table.copy()
+    depth[50:70, 70:95] -= 0.08                                 # an object, closer than the table
+    fit = fx.fit_table_surface(depth)
+    assert np.abs(fit - table).max() < 1e-3
+
+
+def test_table_plane_option_changes_only_depth_derived_channels():
+    rgb, depth = _scene()
+    rects = _random_rects(10, *depth.shape)
+    a = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(10, int), CFG, device="cpu")
+    b = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(10, int),
+                                  dataclasses.replace(CFG, remove_table_plane=True), device="cpu")
+    assert torch.allclose(a.x[:, 1:4], b.x[:, 1:4])
+    assert not torch.allclose(a.x[:, 4:], b.x[:, 4:], atol=1e-3)   # slope removed from the normals
+
+
+# --------------------------------------------------------------------------- steps 7-9
+def test_casewise_depth_whitening_and_std_floor():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((3, 4032)).astype(np.float32)
+    x[0, :576] = 5.0 + 0.05 * rng.standard_normal(576)        # std 50 mm
+    x[1, :576] = 2.0 + 0.001 * rng.standard_normal(576)       # std 1 mm -> floor 10 mm
+    mask = np.ones_like(x)
+    mask[0, :100] = 0.5                                       # below 0.75: not used
+    x[0, :100] = 100.0
+    w = fx.casewise_depth_whiten(x, mask, CFG)
+    d0 = w[0, 100:576]
+    assert abs(d0.mean()) < 1e-4 and abs(d0.std() - 1) < 0.05
+    assert 0.05 < w[1, :576].std() < 0.15                     # 1 mm / 10 mm
+    np.testing.assert_array_equal(w[:, 576:], x[:, 576:])
+    wt = fx.casewise_depth_whiten(torch.tensor(x), torch.tensor(mask), CFG)
+    np.testing.assert_allclose(wt.numpy(), w, atol=1e-4)
+
+
+def _fake_set(n, seed, shift=0.0):
+    rng = np.random.default_rng(seed)
+    x = (rng.standard_normal((n, 4032)) * np.repeat(np.arange(1, 8), 576) + shift).astype(np.float32)
+    mask = (rng.random((n, 4032)) * 1.3).clip(0, 1).astype(np.float32)
+    return x, mask
+
+
+def test_whitener_uses_training_statistics_only():
+    xtr, mtr = _fake_set(200, 0)
+    xte, mte = _fake_set(50, 1, shift=3.0)
+    w = fx.FeatureWhitener().fit(xtr, mtr)
+    assert w.mean_.shape == (4032,) and w.scale_.shape == (7,)
+    np.testing.assert_allclose(w.scale_, np.arange(1, 8), rtol=0.05)
+    t1 = w.transform(xte, mte)
+    xte2 = xte.copy()
+    xte2[10:] += 100.0                                        # other test rows change ...
+    t2 = w.transform(xte2, mte)
+    np.testing.assert_array_equal(t1[:10], t2[:10])           # ... row 0-9 unaffected
+    assert not np.allclose(t1[10:], t2[10:])
+    assert np.all(t1[mte <= 0.75] == 0) and np.any(t1[mte > 0.75] != 0)
+    w_all = fx.FeatureWhitener().fit(np.concatenate([xtr, xte]), np.concatenate([mtr, mte]))
+    assert not np.allclose(w_all.mean_, w.mean_, atol=0.1)
+    # torch input gives the same numbers
+    np.testing.assert_allclose(w.transform(torch.tensor(xte), torch.tensor(mte)).numpy(), t1, atol=1e-5)
+
+
+def test_whitener_save_load_round_trip(tmp_path):
+    xtr, mtr = _fake_set(30, 0)
+    w = fx.FeatureWhitener(mask_threshold=0.7).fit(xtr, mtr)
+    p = tmp_path / "white.npz"
+    w.save(p)
+    w2 = fx.FeatureWhitener.load(p)
+    assert w2.mask_threshold == 0.7
+    np.testing.assert_array_equal(w2.mean_, w.mean_)
+    np.testing.assert_array_equal(w2.scale_, w.scale_)
+    np.testing.assert_array_equal(w2.transform(xtr, mtr), w.transform(xtr, mtr))
+    w3 = fx.FeatureWhitener.from_state_dict(w.state_dict())
+    np.testing.assert_array_equal(w3.transform(xtr, mtr), w.transform(xtr, mtr))
+    with pytest.raises(RuntimeError):
+        fx.FeatureWhitener().transform(xtr, mtr)
+
+
+def test_scaled_mask_and_network_input():
+    mask = np.zeros((2, 4032), np.float32)
+    mask[0] = 1.0                                              # fully visible: scale 1
+    mask[1, :288] = 0.9                                        # D half visible (0.5 < 0.6): / 0.6
+    mask[1, 576:576 + 500] = 0.8                               # Y 500/576 visible
+    mask[1, 1152:1152 + 100] = 0.7                             # U below threshold: 0
+    s = fx.scaled_mask(mask, CFG)
+    np.testing.assert_allclose(s[0], 1.0)
+    np.testing.assert_allclose(s[1, :288], 1 / 0.6, rtol=1e-6)
+    np.testing.assert_allclose(s[1, 576:1076], 576 / 500, rtol=1e-6)
+    assert s[1, 1152:].max() == 0 and s[1, 288:576].max() == 0
+    x = np.full((2, 4032), 2.0, np.float32)
+    np.testing.assert_allclose(fx.network_input(x, mask, CFG), 2.0 * s)
+
+
+def test_flatten_order_matches_lenz_graspmodes24(real_root):
+    """graspModes24.mat labels each of the 4032 entries 1..7; the 7 blocks of 576 are
+    contiguous, in the order D, Y, U, V, Nx, Ny, Nz, which is our flatten order."""
+    from scipy.io import loadmat
+    modes = loadmat(real_root / "lenz" / "graspModes24.mat")["trainModes"].ravel()
+    assert modes.shape == (4032,)
+    assert np.all(np.diff(modes.astype(int)) >= 0)            # contiguous, increasing blocks
+    for c, name in enumerate(CHANNELS):
+        assert np.all(modes[fx.channel_slice(name)] == c + 1)
+    # our (N,7,24,24) -> (N,4032) flatten puts channel c in exactly that block, row-major
+    raw = fx.RawFeatures(torch.arange(7.)[None, :, None, None].expand(1, 7, 24, 24).clone(),
+                         torch.ones(1, 7, 24, 24))
+    flat = raw.flat()[0][0].numpy()
+    np.testing.assert_array_equal(flat + 1, modes)
+    t = torch.zeros(1, 7, 24, 24)
+    t[0, 2, 3, 5] = 1
+    assert int(torch.nonzero(fx.RawFeatures(t, t).flat()[0][0])) == 2 * 576 + 3 * 24 + 5
+
+
+# --------------------------------------------------------------------------- real data
+def test_real_sample_features(real_ds, tmp_path, monkeypatch):
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+    fs = fx.dataset_features(real_ds, CFG, device="cpu", progress=False)
+    assert fs.x.shape == (470, 4032) and fs.mask.shape == (470, 4032)
+    assert fs.x.dtype == np.float32
+    assert np.isfinite(fs.x).all() and np.isfinite(fs.mask).all()
+    assert fs.mask.min() >= 0 and fs.mask.max() <= 1
+    assert fs.skipped == 0
+    assert int(fs.y.sum()) == 295 and len(np.unique(fs.image_ids)) == 61
+    np.testing.assert_allclose(fs.rects, real_ds.all_rects(), atol=1e-4)
+    # cached: a second call reads the same arrays back from BNSAE_HOME
+    assert list((tmp_path / "data" / "cache" / "features").glob("*.npz"))
+    fs2 = fx.dataset_features(real_ds, CFG, device="cpu", progress=False)
+    np.testing.assert_array_equal(fs2.x, fs.x)
+
+    # train/test inputs; whitener from train only; detection path gives the same numbers
+    tr = np.isin(fs.image_ids, np.unique(fs.image_ids)[:45])
+    xtr, mtr, xte, mte, w = fx.prepare_inputs(fs.subset(np.where(tr)[0]), fs.subset(np.where(~tr)[0]), CFG)
+    assert xtr.shape == (tr.sum(), 4032) and xte.shape == ((~tr).sum(), 4032)
+    assert np.isfinite(xtr).all() and np.isfinite(xte).all()
+    rec = real_ds.records[-1]
+    rows = np.where(fs.image_ids == rec.image_id)[0]
+    xi = fx.image_rectangle_features(real_ds.load_rgb(rec), real_ds.load_depth(rec), fs.rects[rows], w, CFG,
+                                     device="cpu")
+    sub = fs.subset(rows)
+    ref = fx.network_input(w.transform(sub.x, sub.mask), sub.mask, CFG)
+    np.testing.assert_allclose(xi.numpy(), ref, atol=1e-4)
+
+
+def test_images_without_depth_are_counted_not_dropped_silently(real_ds, tmp_path, monkeypatch):
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+    sub = real_ds.subset([r.image_id for r in real_ds.records[:3]])
+    rec = sub.records[1]
+    sub.records[1] = dataclasses.replace(rec, depth_path=None, pcd_path=None)
+    fs = fx.dataset_features(sub, CFG, device="cpu", cache=False, progress=False)
+    assert fs.skipped == 1 and list(fs.skipped_ids) == [rec.image_id]
+    assert rec.image_id not in set(fs.image_ids)
+    assert len(fs) == sum(len(r.pos) + len(r.neg) for r in sub.records) - len(rec.pos) - len(rec.neg)

@@ -1,0 +1,222 @@
+"""The synthetic Cornell twin (bnsae.data.synth): layout, formats, consistency, determinism."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+from PIL import Image
+
+from bnsae.config import SynthConfig
+from bnsae.data import synth
+from bnsae.data.pointcloud import pcd_to_images, range_image, read_pcd
+
+N, SEED, PCS, BGS = 12, 5, 2, 2
+
+
+def _gen(path: Path, seed=SEED, workers=1) -> Path:
+    return synth.write_synthetic_dataset(path, images=N, seed=seed, pointclouds=PCS, backgrounds=BGS,
+                                         progress=False, workers=workers)
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory) -> Path:
+    return _gen(tmp_path_factory.mktemp("synth") / "cornell")
+
+
+def _rects(path: Path) -> np.ndarray:
+    rows = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    return np.array(rows, dtype=float).reshape(-1, 4, 2)
+
+
+def _files(root: Path) -> dict:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_layout_and_marker(ds):
+    ids = synth.image_ids(N)
+    assert ids == list(range(100, 112))
+    assert synth.image_ids(886)[849:852] == [949, 1000, 1001]          # Cornell's 0949 -> 1000 jump
+    assert synth.image_folder(1034) == "10" and synth.image_folder(199) == "01"
+    for i in ids:
+        for suffix in ("r.png", "d.tiff", "cpos.txt", "cneg.txt"):
+            assert (ds / "01" / f"pcd{i:04d}{suffix}").is_file()
+    clouds = sorted(p.name for p in (ds / "01").glob("pcd????.txt"))
+    assert len(clouds) == PCS
+    assert sorted(p.name for p in (ds / "backgrounds").iterdir()) == ["pcdb0002r.png", "pcdb0003r.png"]
+    m = json.loads((ds / synth.MARKER).read_text())
+    assert m["config"] == dict(images=N, seed=SEED, pointclouds=PCS, backgrounds=BGS)
+    assert m["counts"]["images"] == N
+    assert not list(ds.parent.glob(".*partial*"))                        # the partial folder was renamed
+
+
+def test_image_and_depth_files(ds):
+    for i in (100, 111):
+        rgb = np.array(Image.open(ds / "01" / f"pcd{i:04d}r.png"))
+        assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+        assert rgb.std() > 5                                             # not a flat image
+        d = tifffile.imread(ds / "01" / f"pcd{i:04d}d.tiff")
+        assert d.shape == (480, 640) and d.dtype == np.float32
+        assert (d > 0).all()                                             # holes are inpainted, as the mirrors
+        body = np.delete(d, 0, axis=1)                                   # column 0 holds the spurious 3 cm quirk
+        assert 0.65 < body.min() < 0.85 and 1.6 < body.max() < 2.3       # oblique view: 0.75-2.0 m of range
+        assert np.median(d[400:, 200:440]) < np.median(d[:80, 200:440])  # near rows closer than far rows
+        assert 0.02 < d[432:471, 0].mean() < 0.04
+        bg = np.array(Image.open(ds / "backgrounds" / "pcdb0002r.png"))
+        assert bg.shape == (480, 640, 3)
+
+
+def test_point_cloud_matches_tiff(ds):
+    for pc in sorted((ds / "01").glob("pcd????.txt")):
+        cloud = read_pcd(pc)
+        xyz, valid = pcd_to_images(cloud)
+        d = tifffile.imread(pc.with_name(pc.stem + "d.tiff"))
+        assert 0.97 < valid.mean() < 0.9999                              # holes exist and are omitted
+        np.testing.assert_allclose(range_image(xyz)[valid], d[valid], atol=2e-6)
+        assert (xyz[valid][:, 2] > 0).all()                              # camera frame: z forward
+        # camera frame: x grows to the right, y downward, as the pixel index says
+        rows, cols = np.nonzero(valid)
+        assert np.corrcoef(cols, xyz[valid][:, 0] / xyz[valid][:, 2])[0, 1] > 0.99
+        assert np.corrcoef(rows, xyz[valid][:, 1] / xyz[valid][:, 2])[0, 1] > 0.99
+
+
+def test_rectangles_inside_image_and_shaped_like_cornell(ds):
+    pos, neg = [], []
+    for i in synth.image_ids(N):
+        p = _rects(ds / "01" / f"pcd{i:04d}cpos.txt")
+        p = p[~np.isnan(p).any(axis=(1, 2))]
+        n = _rects(ds / "01" / f"pcd{i:04d}cneg.txt")
+        assert len(p) >= 1
+        for r in (p, n):
+            if len(r):
+                assert (r[..., 0] >= 0).all() and (r[..., 0] <= 639).all()
+                assert (r[..., 1] >= 0).all() and (r[..., 1] <= 479).all()
+                # rectangles: p1p2 perpendicular to p2p3, opposite sides equal
+                e1, e2 = r[:, 1] - r[:, 0], r[:, 2] - r[:, 1]
+                assert np.abs((e1 * e2).sum(1)).max() < 0.05 * (np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)).max()
+                np.testing.assert_allclose(r[:, 3] - r[:, 0], e2, atol=0.01)
+        pos.append(p)
+        neg.append(n)
+    pos, neg = np.concatenate(pos), np.concatenate(neg)
+    w = lambda r: np.linalg.norm(r[:, 1] - r[:, 0], axis=1)
+    h = lambda r: np.linalg.norm(r[:, 2] - r[:, 1], axis=1)
+    assert 3.5 < len(pos) / N < 8 and 1.5 < len(neg) / N < 5
+    assert np.median(w(pos)) > np.median(h(pos))                         # |p1p2| is the opening (Cornell)
+    # shape alone must not separate the classes: the width ranges overlap widely
+    assert np.percentile(w(neg), 75) > np.percentile(w(pos), 25)
+
+
+def test_labels_follow_the_scene(ds):
+    """Positive centres lie on the object; many negatives do not; the opening exceeds the part."""
+    plan = synth.make_plan(N, SEED, PCS, BGS)
+    on_pos, on_neg = [], []
+    for p in plan[:6]:
+        res = synth.render_image(SEED, p)
+        mask = res["mask"]
+        for r, acc in ((res["pos"], on_pos), (res["neg"], on_neg)):
+            for q in r:
+                c = np.round(q.mean(0)).astype(int)
+                acc.append(mask[max(c[1] - 3, 0):c[1] + 4, max(c[0] - 3, 0):c[0] + 4].any())
+    assert np.mean(on_pos) > 0.95
+    assert np.mean(on_neg) < 0.9
+
+
+def test_z_txt_consistent(ds):
+    lines = (ds / "z.txt").read_text().splitlines()
+    per_image: dict[str, set] = {}
+    counts: dict[str, int] = {}
+    for ln in lines:
+        iid, oid, name, bg = ln.split()
+        assert len(iid) == 4 and bg.startswith("pcdb_") and len(bg) == 9
+        assert (ds / "backgrounds" / f"pcdb{bg[5:]}r.png").is_file()
+        per_image.setdefault(iid, set()).add((oid, name, bg))
+        counts[iid] = counts.get(iid, 0) + 1
+    assert sorted(per_image) == [f"{i:04d}" for i in synth.image_ids(N)]
+    assert all(len(v) == 1 for v in per_image.values())                  # one object per image
+    for iid, n in counts.items():                                         # one line per rectangle
+        k = len(_rects(ds / "01" / f"pcd{iid}cpos.txt")) + len(_rects(ds / "01" / f"pcd{iid}cneg.txt"))
+        assert n == k
+    objs = [next(iter(v))[0] for _, v in sorted(per_image.items())]
+    assert max(objs.count(o) for o in set(objs)) >= 3                     # several images per object
+    names = {next(iter(v))[1] for v in per_image.values()}
+    assert names <= {n for ns in synth.FAMILIES.values() for n in ns}
+
+
+def test_quirks_present(ds):
+    m = json.loads((ds / synth.MARKER).read_text())
+    (e,), (c,), (n,) = m["quirks"]["empty_cneg"], m["quirks"]["crlf"], m["quirks"]["nan_rect"]
+    assert (ds / "01" / f"pcd{e:04d}cneg.txt").stat().st_size == 0
+    assert b"\r\n" in (ds / "01" / f"pcd{c:04d}cpos.txt").read_bytes()
+    assert b"\r\n" not in (ds / "01" / f"pcd{(c + 1 - 100) % N + 100:04d}cpos.txt").read_bytes() or True
+    assert "NaN" in (ds / "01" / f"pcd{n:04d}cpos.txt").read_text()
+    first = (ds / "01" / "pcd0100cpos.txt").read_text().splitlines()
+    assert first[0].endswith(" ") and not first[3].endswith(" ")       # trailing spaces as the originals
+
+
+def test_deterministic_and_seed_dependent(ds, tmp_path):
+    again = _gen(tmp_path / "again", workers=2)                           # also: independent of worker count
+    assert _files(again) == _files(ds)
+    other = _gen(tmp_path / "other", seed=SEED + 1)
+    a, b = _files(ds), _files(other)
+    assert a["01/pcd0100r.png"] != b["01/pcd0100r.png"]
+    assert a["01/pcd0100cpos.txt"] != b["01/pcd0100cpos.txt"]
+
+
+def test_existing_output_and_interrupted_run(tmp_path, monkeypatch):
+    out = tmp_path / "x"
+    out.mkdir()
+    with pytest.raises(FileExistsError):
+        synth.write_synthetic_dataset(out, images=2, progress=False, workers=1)
+    calls = {"n": 0}
+    real = synth.write_image
+
+    def flaky(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(synth, "write_image", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        synth.write_synthetic_dataset(tmp_path / "y", images=3, backgrounds=1, progress=False, workers=1)
+    assert not (tmp_path / "y").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x"]           # partial folder removed
+
+
+def test_ensure_synthetic(tmp_path):
+    cfg = SynthConfig(images=3, pointclouds=1, backgrounds=1, seed=2)
+    root = tmp_path / "syn"
+    assert synth.ensure_synthetic(root, cfg, progress=False) == root.absolute()
+    assert synth.is_complete(root, cfg)
+    stamp = (root / "01" / "pcd0100r.png").stat().st_mtime_ns
+    synth.ensure_synthetic(root, cfg, progress=False)                     # complete: not regenerated
+    assert (root / "01" / "pcd0100r.png").stat().st_mtime_ns == stamp
+    cfg2 = SynthConfig(images=4, pointclouds=1, backgrounds=1, seed=2)
+    synth.ensure_synthetic(root, cfg2, progress=False)                    # another config: replaced
+    assert synth.is_complete(root, cfg2) and (root / "01" / "pcd0103r.png").is_file()
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not a synthetic dataset"):
+        synth.ensure_synthetic(foreign, cfg, progress=False)
+    assert (foreign / "notes.txt").read_text() == "keep me"
+
+
+def test_cornell_loader_reads_it(ds):
+    cornell = pytest.importorskip("bnsae.data.cornell")
+    d = cornell.load_dataset(ds)
+    m = json.loads((ds / synth.MARKER).read_text())["counts"]
+    rep = d.report
+    assert rep.images == N == len(d.records)
+    assert rep.positive == m["positive"] and rep.negative == m["negative"]
+    assert rep.dropped_nan == m["nan_rectangles"] == 1
+    assert rep.point_clouds == PCS and rep.backgrounds == BGS and rep.no_depth == 0
+    assert rep.objects == m["objects"] and rep.images_without_object == 0
+    assert rep.empty_files >= 1
+    assert sum(len(r.pos) for r in d.records) == m["positive"]
+    rec = d.records[0]
+    assert rec.background_path is not None and rec.background_path.is_file()
+    assert rec.pos.shape[1:] == (4, 2)

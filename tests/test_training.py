@@ -1,0 +1,143 @@
+"""Algorithm 1 (bnsae.training) on small constructed problems."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from bnsae import models as M
+from bnsae import training as T
+from bnsae.config import BNSAEConfig, PlainSAEConfig, SAEConfig, TrainConfig
+
+SMALL = dict(sae=SAEConfig(hidden=16), bnsae=BNSAEConfig(hidden=12), plain_sae=PlainSAEConfig(hidden=12),
+             train=TrainConfig(pretrain_iters=8, softmax_epochs=2, finetune_epochs=1, iters_per_epoch=5))
+
+
+def planted(n=400, d=4032, seed=0, strength=1.0):
+    g = torch.Generator().manual_seed(seed)
+    y = (torch.arange(n) % 2).long()[torch.randperm(n, generator=g)]
+    direction = torch.randn(d, generator=g)
+    direction /= direction.norm()
+    mask = (torch.rand(n, d, generator=g) > 0.2).float()
+    x = torch.randn(n, d, generator=g) * 0.5 + strength * 8.0 * (2.0 * y[:, None] - 1) * direction
+    return x * mask, mask, y
+
+
+@pytest.fixture(scope="module")
+def data():
+    x, mask, y = planted(500)
+    return dict(x_train=x[:400], mask_train=mask[:400], y_train=y[:400], x_test=x[400:], y_test=y[400:])
+
+
+@pytest.fixture(scope="module")
+def trained(data):
+    return {v: T.train_model(v, **data, **SMALL, seed=0, device="cpu", progress=False) for v in M.VARIANTS}
+
+
+@pytest.mark.parametrize("variant", M.VARIANTS)
+def test_each_variant_learns_planted_signal(trained, data, variant):
+    res = trained[variant]
+    model = res.model
+    assert not model.training and next(model.parameters()).device.type == "cpu"
+    acc = (model.predict(data["x_test"]) == data["y_test"]).float().mean().item()
+    assert acc > 0.9, acc
+    h = res.history
+    assert list(h.columns) == T.HISTORY_COLUMNS
+    assert h.iteration.tolist() == list(range(1, len(h) + 1))
+    n_pre = 2 * SMALL["train"].pretrain_iters
+    assert h.stage.tolist() == ["pretrain1"] * 8 + ["pretrain2"] * 8 + ["softmax"] * 10 + ["finetune"] * 5
+    assert h.iloc[:n_pre].train_acc.isna().all() and h.iloc[:n_pre].test_acc.isna().all()
+    sup = h.iloc[n_pre:]
+    assert sup.train_acc.notna().all() and sup.test_acc.notna().all() and sup.val_acc.isna().all()
+    # the last history test accuracy is the returned model's test accuracy
+    assert h.test_acc.iloc[-1] == pytest.approx(acc)
+    assert np.isfinite(h.loss).all()
+    # pretraining decreases the layer-1 objective
+    assert h[h.stage == "pretrain1"].loss.iloc[-1] < h[h.stage == "pretrain1"].loss.iloc[0]
+    assert res.seconds > 0 and res.config["variant"] == variant
+
+
+def test_sae_layer1_rescaled(trained, data):
+    l1 = trained["sae+bnsae"].model.layer1
+    with torch.no_grad():
+        pre = data["x_train"] @ l1.weight.T
+    # fine-tuning moves the weights a little; the rescale targets still hold roughly
+    assert pre.std(0).mean().item() == pytest.approx(1.5, rel=0.2)
+    assert l1(data["x_train"]).mean().item() == pytest.approx(0.15, abs=0.05)
+
+
+def test_bn_running_stats_are_full_training_set_stats(trained, data):
+    model = trained["sae+bnsae"].model
+    x = data["x_train"]
+    with torch.no_grad():
+        h1 = model.layer1(x)
+        a = model.layer2.preactivation(h1)
+    torch.testing.assert_close(model.layer2.bn.running_mean, a.mean(0), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(model.layer2.bn.running_var, a.var(0), rtol=1e-3, atol=1e-6)
+
+
+def test_same_seed_same_result_other_seed_differs(trained, data):
+    again = T.train_model("sae+bnsae", **data, **SMALL, seed=0, device="cpu", progress=False)
+    ref = trained["sae+bnsae"]
+    for k, v in ref.model.state_dict().items():
+        assert torch.equal(v, again.model.state_dict()[k]), k
+    assert ref.history.loss.tolist() == again.history.loss.tolist()
+    other = T.train_model("sae+bnsae", **data, **SMALL, seed=1, device="cpu", progress=False)
+    assert not torch.equal(ref.model.layer1.weight, other.model.layer1.weight)
+
+
+def test_adam_path_learns_and_is_deterministic(data):
+    cfg = dict(SMALL, train=TrainConfig(optimizer="adam", adam_epochs=3, adam_softmax_epochs=5,
+                                        adam_finetune_epochs=2, adam_batch=100, adam_lr=3e-3))
+    res = T.train_model("sae+bnsae", **data, **cfg, seed=0, device="cpu", progress=False)
+    assert res.history.stage.value_counts().to_dict() == {"pretrain1": 3, "pretrain2": 3, "softmax": 5,
+                                                          "finetune": 2}
+    acc = (res.model.predict(data["x_test"]) == data["y_test"]).float().mean().item()
+    assert acc > 0.9
+    again = T.train_model("sae+bnsae", **data, **cfg, seed=0, device="cpu", progress=False)
+    assert torch.equal(res.model.layer2.weight, again.model.layer2.weight)
+
+
+def test_no_finetune_and_validation_column(data):
+    cfg = dict(SMALL, train=replace(SMALL["train"], finetune=False))
+    res = T.train_model("sae-l1", data["x_train"], data["mask_train"], data["y_train"],
+                        x_val=data["x_test"], y_val=data["y_test"], **cfg, progress=False, device="cpu")
+    h = res.history
+    assert "finetune" not in set(h.stage)
+    assert h[h.stage == "softmax"].val_acc.notna().all() and h.test_acc.isna().all()
+
+
+def test_train_cached_loads_instead_of_retraining(data, tmp_path, monkeypatch):
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+    calls = []
+    real = T.train_model
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(T, "train_model", counting)
+    cfg = dict(SMALL, train=replace(SMALL["train"], finetune=False, pretrain_iters=3))
+    first = T.train_cached("sae+bnsae", **data, **cfg, seed=0, device="cpu", progress=False)
+    second = T.train_cached("sae+bnsae", **data, **cfg, seed=0, device="cpu", progress=False)
+    assert len(calls) == 1 and not first.from_cache and second.from_cache
+    assert list((tmp_path / "data" / "cache" / "models").glob("*.pt"))
+    assert torch.equal(first.model(data["x_test"]), second.model(data["x_test"]))
+    assert first.history.equals(second.history) or np.allclose(
+        first.history.loss, second.history.loss, equal_nan=True)
+    assert second.history.stage.tolist() == first.history.stage.tolist()
+    # a different seed or different data is a different entry
+    T.train_cached("sae+bnsae", **data, **cfg, seed=1, device="cpu", progress=False)
+    changed = dict(data, y_train=1 - data["y_train"])
+    T.train_cached("sae+bnsae", **changed, **cfg, seed=0, device="cpu", progress=False)
+    assert len(calls) == 3
+
+
+def test_data_fingerprint_changes_with_content():
+    a = torch.zeros(3, 4)
+    b = a.clone()
+    b[1, 2] = 1e-6
+    assert T.data_fingerprint(a) == T.data_fingerprint(a.numpy().copy())
+    assert T.data_fingerprint(a) != T.data_fingerprint(b)
+    assert T.data_fingerprint(a, None) != T.data_fingerprint(a)
