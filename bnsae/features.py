@@ -158,11 +158,18 @@ class _Atlas:
     ceil(W/2^l), left-aligned) below it. One ``grid_sample`` call then serves
     all rectangles of all images at any level; each sample is clamped to its
     own image and level so interpolation never reaches a neighbouring block.
+
+    The tensor is stored channels-last (memory ``(B*R, W, C)``): the C values
+    that one bilinear tap reads share a cache line, which makes ``grid_sample``
+    about 1.5x faster on CPU than planar storage (same values).
+    ``images`` may also be given channels-last as ``(B,H,W,C)`` with
+    ``channels_last=True`` (avoids a transpose).
     """
 
-    def __init__(self, images: torch.Tensor, levels: int = 0):
-        B, C, H, W = images.shape
-        lv = [images]
+    def __init__(self, images: torch.Tensor, levels: int = 0, channels_last: bool = False):
+        hwc = images if channels_last else images.permute(0, 2, 3, 1)       # (B,H,W,C) view
+        B, H, W, C = hwc.shape
+        lv = [hwc.permute(0, 3, 1, 2)]                                        # (B,C,H,W) views
         for _ in range(levels):
             if min(lv[-1].shape[-2:]) < 2:
                 break
@@ -172,13 +179,10 @@ class _Atlas:
         self.widths = [t.shape[-1] for t in lv]
         self.offsets = np.cumsum([0] + self.heights[:-1]).tolist()
         self.R = int(sum(self.heights))
-        if len(lv) == 1:
-            blocks = images
-        else:
-            blocks = images.new_zeros((B, C, self.R, W))
-            for t, off in zip(lv, self.offsets):
-                blocks[:, :, off:off + t.shape[-2], :t.shape[-1]] = t
-        self.tensor = blocks.transpose(0, 1).reshape(1, C, B * self.R, W) if B > 1 else blocks
+        blocks = hwc.new_zeros((B, self.R, W, C)) if len(lv) > 1 else hwc.new_empty((B, self.R, W, C))
+        for t, off in zip(lv, self.offsets):
+            blocks[:, off:off + t.shape[-2], :t.shape[-1]] = t.permute(0, 2, 3, 1)
+        self.tensor = blocks.reshape(1, B * self.R, W, C).permute(0, 3, 1, 2)   # (1,C,B*R,W), channels-last
         self.levels = len(lv) - 1
 
 
@@ -448,33 +452,193 @@ def _image_channels(rgb, depth, cfg: FeatureConfig, points, device):
     return _Atlas(torch.cat(chans, dim=1).contiguous(), levels), has_o3d
 
 
-def _features_from_channels(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig) -> RawFeatures:
+def _fast_grid(atlas: _Atlas, rects: torch.Tensor, image_index: torch.Tensor, size: int):
+    """``grid_sample`` grid (n,S,S,2) of the keep-aspect crops, inside flag (n,S,S) float32
+    and image pixels per crop pixel ``s`` (n,): the geometry of :func:`_sample_grid` and
+    :func:`_sample` (mip level, per-block clamping) folded into one per-rectangle affine map
+    and one clamp, a handful of tensor ops per chunk."""
+    dev = atlas.tensor.device
+    n = rects.shape[0]
+    p1, p2, p3 = rects[:, 0], rects[:, 1], rects[:, 2]
+    u, v = p2 - p1, p3 - p2
+    w = torch.linalg.vector_norm(u, dim=1).clamp_min(1e-6)
+    h = torch.linalg.vector_norm(v, dim=1).clamp_min(1e-6)
+    ex, ey = u / w[:, None], v / h[:, None]
+    s = torch.maximum(w, h) / size
+    offx, offy = (size * s - w) / 2, (size * s - h) / 2
+    t = torch.arange(size, device=dev, dtype=torch.float32)
+    # crop-frame coordinates of the sample centres; inside-rectangle flag is separable
+    cx = (t[None, :] + 0.5) * s[:, None] - offx[:, None]                      # (n,S) along ex
+    cy = (t[None, :] + 0.5) * s[:, None] - offy[:, None]                      # (n,S) along ey
+    ins_x = ((cx >= 0) & (cx <= w[:, None])).to(torch.float32)
+    ins_y = ((cy >= 0) & (cy <= h[:, None])).to(torch.float32)
+    inside = ins_y[:, :, None] * ins_x[:, None, :]                            # (n,S,S), rows = crop y
+    # image coordinates: xy(i, j) = a0 + j * du + i * dv
+    a0 = p1 + (0.5 * s - offx)[:, None] * ex + (0.5 * s - offy)[:, None] * ey
+    du, dv = s[:, None] * ex, s[:, None] * ey
+    # samples off the image: only rectangles with a vertex off the image need the test
+    H, W = atlas.H, atlas.W
+    vx, vy = rects[..., 0], rects[..., 1]
+    off_img = ((vx < -0.5) | (vx > W - 0.5) | (vy < -0.5) | (vy > H - 0.5)).any(1)
+    if bool(off_img.any()):
+        sel = torch.nonzero(off_img).squeeze(1)
+        xy = (a0[sel, None, None, :] + t[None, None, :, None] * du[sel, None, None, :]
+              + t[None, :, None, None] * dv[sel, None, None, :])
+        x, y = xy[..., 0], xy[..., 1]
+        in_img = (x >= -0.5) & (x <= W - 0.5) & (y >= -0.5) & (y <= H - 0.5)
+        inside[sel] = inside[sel] * in_img.to(torch.float32)
+    # mip level, level-local coordinates, block offset and normalisation as one affine map
+    row0 = (image_index * atlas.R).to(torch.float32)
+    if atlas.levels > 0:
+        lvl = torch.round(torch.log2(s.clamp_min(1e-6))).clamp(0, atlas.levels).long()
+        f = torch.pow(2.0, lvl.to(torch.float32))
+        wl = torch.as_tensor(atlas.widths, device=dev, dtype=torch.float32)[lvl]
+        hl = torch.as_tensor(atlas.heights, device=dev, dtype=torch.float32)[lvl]
+        off = torch.as_tensor(atlas.offsets, device=dev, dtype=torch.float32)[lvl] + row0
+    else:
+        f = torch.ones_like(s)
+        wl = torch.full_like(s, float(W))
+        hl = torch.full_like(s, float(H))
+        off = row0
+    ax = 2.0 / max(W - 1, 1)
+    ay = 2.0 / max(atlas.B * atlas.R - 1, 1)
+    scale = torch.stack([ax / f, ay / f], 1)                                  # (n,2)
+    shift = torch.stack([(0.5 / f - 0.5) * ax - 1.0, (0.5 / f - 0.5 + off) * ay - 1.0], 1)
+    a0n = a0 * scale + shift
+    dun, dvn = du * scale, dv * scale
+    lo = torch.stack([torch.full_like(s, -1.0), off * ay - 1.0], 1)
+    hi = torch.stack([(wl - 1) * ax - 1.0, (hl - 1 + off) * ay - 1.0], 1)
+    rows = a0n[:, None, :] + t[None, :, None] * dvn[:, None, :]               # (n,S,2)
+    grid = torch.addcmul(rows[:, :, None, :], t[None, None, :, None], dun[:, None, None, :])
+    grid.clamp_(min=lo[:, None, None, :], max=hi[:, None, None, :])
+    return grid, inside, s
+
+
+def _fill_push_pull(dm: torch.Tensor) -> torch.Tensor:
+    """Coarse part of :func:`fill_holes` for ``dm`` (n,2,P,P) = [d * m, m]: the bilinear
+    upsampling (n,1,P,P) of the filled level P/2 (level 0's holes take these values)."""
+    levels = [dm]
+    while levels[-1].shape[-1] > 1 or levels[-1].shape[-2] > 1:
+        levels.append(F.avg_pool2d(levels[-1], 2, ceil_mode=True))
+    top = levels[-1]
+    filled = top[:, 0:1] / top[:, 1:2].clamp_min(1e-12)
+    for t in reversed(levels[:-1]):
+        up = F.interpolate(filled, size=t.shape[-2:], mode="bilinear", align_corners=False)
+        if t is dm:
+            return up
+        w = t[:, 1:2]
+        filled = torch.where(w > 1e-6, t[:, 0:1] / w.clamp_min(1e-12), up)
+    return filled                                                            # P == 1
+
+
+def _extract(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig, x_out: torch.Tensor):
+    """Lenz steps 2-6 for one chunk of rectangles, written into ``x_out`` (n,7,S,S).
+
+    Returns the depth mask ``md`` and the colour (inside) mask ``mc``, (n,S,S) each, soft
+    when ``cfg.oversample > 1``. Same computation as :func:`remove_depth_outliers`,
+    :func:`fill_holes` and :func:`patch_normals` on the sampled crop, rearranged into
+    few, large, mostly in-place tensor ops on preallocated buffers.
+    """
     S = cfg.size
     k = max(int(cfg.oversample), 1)
-    crops, inside, sx, sy = _sample(atlas, rects, image_index, S * k, keep_aspect=True)
-    dv, valid = crops[:, 0:1], crops[:, 1:2]
-    d = dv / valid.clamp_min(1e-6)
-    m = (valid > 0.5).to(d.dtype) * inside
-    d, m = remove_depth_outliers(d, m, cfg.outlier_sigma, cfg.outlier_passes)
-    d_f = fill_holes(d, m)
-    normals = patch_normals(d_f, sx, sy)
+    P = S * k
+    n = rects.shape[0]
+    grid, inside, s = _fast_grid(atlas, rects, image_index, P)
+    crops = F.grid_sample(atlas.tensor, grid.view(1, n * P, P, 2), mode="bilinear", padding_mode="border",
+                          align_corners=True)[0].view(atlas.C, n, P, P)
+    xb = x_out if k == 1 else x_out.new_empty((n, 7, P, P))
+
+    # step 3: depth d = crop(d*valid)/crop(valid) where valid > 0.5 and inside; 0 elsewhere
+    dm = crops.new_empty((n, 2, P, P))                   # [d * m, m]: push-pull's level 0
+    d, mf = dm[:, 0], dm[:, 1]
+    valid = crops[1]
+    torch.gt(valid, 0.5, out=mf)
+    mf.mul_(inside)
+    valid.clamp_(min=0.5)                                # where valid <= 0.5 the sample is masked
+    torch.div(crops[0], valid, out=d)
+    d.mul_(mf)
+    # outlier removal: d is kept centred and zero outside the mask, so the masked
+    # sums are plain sums (one reduction each)
+    d2, m2 = d.reshape(n, P * P), mf.reshape(n, P * P)   # views
+    cnt = m2.sum(1).clamp_min_(1.0)
+    d2.sub_((d2.sum(1) / cnt)[:, None]).mul_(m2)
+    sigma = float(cfg.outlier_sigma)
+    for _ in range(int(cfg.outlier_passes)):
+        thr = torch.linalg.vector_norm(d2, dim=1).div_(cnt.sqrt()).mul_(sigma)
+        keep = (d2.abs() <= thr[:, None]).to(torch.float32)
+        m2.mul_(keep)
+        d2.mul_(keep)
+        cnt = m2.sum(1).clamp_min_(1.0)
+        d2.sub_((d2.sum(1) / cnt)[:, None]).mul_(m2)
+    # hole filling (push-pull): known pixels keep d, holes take the coarser level
+    up = _fill_push_pull(dm)[:, 0]
+    z = xb[:, 0]
+    torch.addcmul(d, up, 1.0 - mf, out=z)                # d + up * (1 - m), m binary, d = 0 in holes
+
+    # step 4: normals (MATLAB gradient: central differences, one-sided at the edges),
+    # mm of depth per image pixel, n = (-dz/dx, -dz/dy, 1) / |.|, written into x channels 4-6
+    nx, ny, nz = xb[:, 4], xb[:, 5], xb[:, 6]
+    if P >= 2:
+        torch.sub(z[:, :, 2:], z[:, :, :-2], out=nx[:, :, 1:-1])
+        torch.sub(z[:, :, 1:2], z[:, :, 0:1], out=nx[:, :, 0:1])
+        torch.sub(z[:, :, -1:], z[:, :, -2:-1], out=nx[:, :, -1:])
+        nx[:, :, ::P - 1].mul_(2.0)
+        torch.sub(z[:, 2:], z[:, :-2], out=ny[:, 1:-1])
+        torch.sub(z[:, 1:2], z[:, 0:1], out=ny[:, 0:1])
+        torch.sub(z[:, -1:], z[:, -2:-1], out=ny[:, -1:])
+        ny[:, ::P - 1].mul_(2.0)
+        hf = (-500.0 / s)[:, None, None]                 # -1000 mm/m * 0.5 (central) / (image px per crop px)
+        nx.mul_(hf)
+        ny.mul_(hf)
+    else:
+        nx.zero_()
+        ny.zero_()
+    torch.mul(nx, nx, out=nz)
+    nz.addcmul_(ny, ny).add_(1.0).rsqrt_()
+    nx.mul_(nz)
+    ny.mul_(nz)
     if atlas.C > 5:                           # Open3D normals: rotate into the crop frame
-        _, ex, ey, _, _ = _rect_frames(rects.to(crops.device, torch.float32))
-        n3 = crops[:, 5:8]
-        ncx = n3[:, 0] * ex[:, 0, None, None] + n3[:, 1] * ex[:, 1, None, None]
-        ncy = n3[:, 0] * ey[:, 0, None, None] + n3[:, 1] * ey[:, 1, None, None]
-        ncz = n3[:, 2]
+        _, ex, ey, _, _ = _rect_frames(rects)
+        n3 = crops[5:8]
+        ncx = n3[0] * ex[:, 0, None, None] + n3[1] * ex[:, 1, None, None]
+        ncy = n3[0] * ey[:, 0, None, None] + n3[1] * ey[:, 1, None, None]
+        ncz = n3[2]
         inv = torch.rsqrt((ncx * ncx + ncy * ncy + ncz * ncz).clamp_min(1e-12))
         nc = torch.stack([ncx * inv, ncy * inv, ncz * inv], dim=1)
-        use = has_o3d[image_index.to(crops.device)][:, None, None, None]
-        normals = torch.where(use, nc, normals)
-    x = torch.cat([d_f, crops[:, 2:5], normals], dim=1) * inside
-    both = torch.cat([x, m, inside], dim=1)
-    if k > 1:
-        both = F.avg_pool2d(both, k)
-    x, md, mc = both[:, :7], both[:, 7:8], both[:, 8:9]
-    mask = torch.cat([md, mc, mc, mc, md, md, md], dim=1)
-    return RawFeatures(x.contiguous(), mask.clamp(0, 1).contiguous())
+        use = has_o3d[image_index][:, None, None, None]
+        xb[:, 4:7] = torch.where(use, nc, xb[:, 4:7])
+
+    # step 5 colour; everything zero outside the rectangle / image
+    torch.mul(crops[2:5].transpose(0, 1), inside[:, None], out=xb[:, 1:4])
+    z.mul_(inside)
+    xb[:, 4:7].mul_(inside[:, None])
+    if k == 1:
+        return mf, inside
+    x_out.copy_(F.avg_pool2d(xb, k))
+    md = F.avg_pool2d(mf[:, None], k)[:, 0].clamp_(0, 1)
+    mc = F.avg_pool2d(inside[:, None], k)[:, 0].clamp_(0, 1)
+    return md, mc
+
+
+def _features_from_channels(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig) -> RawFeatures:
+    """Steps 2-6 for one chunk (see :func:`_extract`) as :class:`RawFeatures`."""
+    S = cfg.size
+    n = rects.shape[0]
+    x = torch.empty((n, 7, S, S), device=atlas.tensor.device)
+    mask = torch.empty_like(x)
+    rects = rects.to(device=x.device, dtype=torch.float32)
+    image_index = image_index.to(device=x.device, dtype=torch.long)
+    if n:
+        md, mc = _extract(atlas, has_o3d, rects, image_index, cfg, x)
+        _write_mask(mask, md, mc)
+    return RawFeatures(x, mask)
+
+
+def _write_mask(mask: torch.Tensor, md: torch.Tensor, mc: torch.Tensor) -> None:
+    """The 7-channel mask: depth mask for D, Nx, Ny, Nz, colour mask for Y, U, V."""
+    mask[:, 0] = md
+    mask[:, 1:4] = mc[:, None]
+    mask[:, 4:7] = md[:, None]
 
 
 def raw_rectangle_features(rgb, depth, rects, image_index, cfg: FeatureConfig | None = None,

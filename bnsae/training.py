@@ -28,9 +28,8 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pandas as pd

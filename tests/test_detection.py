@@ -239,3 +239,40 @@ def test_evaluator_scores_are_the_networks_probabilities():
     assert s.shape == (len(rects),) and np.allclose(s, ref, atol=1e-5)
     det = detect(rgb, depth, ev, profile("ci").search, background=bg)
     assert det.scores[0] == pytest.approx(ev.score(rgb, depth, det.top[None])[0], abs=1e-5)
+
+
+# --------------------------------------------------------------------------- experiment layer
+def test_detection_accuracy_cross_validation_on_synthetic(synth_root):
+    from bnsae.data.cornell import load_dataset
+    from bnsae.experiments.detection import detection_accuracy, per_object_iou
+    ds = load_dataset(synth_root)
+    per_image, summary = detection_accuracy(ds, "sae+bnsae", folds=2, split="object", seed=0, images_per_fold=None)
+    assert len(per_image) == summary["images"] == sum(1 for r in ds.records if len(r.pos) and r.has_depth)
+    assert set(per_image["fold"]) == {0, 1}
+    # object-wise: an object's images all lie in one fold
+    assert (per_image.groupby("object_id")["fold"].nunique() == 1).all()
+    acc = per_image.groupby("fold")["correct"].mean()
+    assert summary["accuracy_mean"] == pytest.approx(acc.mean())
+    assert (per_image.loc[per_image["correct"], "best_iou"] > 0.25).all()
+    for _, row in per_image[per_image["top"].notna()].iterrows():   # the recorded top re-scores as recorded
+        rec = ds.record(row["image_id"])
+        assert rectangle_metric(np.array(row["top"]), rec.pos).correct == row["correct"]
+    table = per_object_iou(per_image, table=None)
+    assert list(table.columns) == ["cornell_objects", "images", "sae+bnsae IoU %"]
+    name = per_image["object_name"].iloc[0]
+    assert table.loc[name, "sae+bnsae IoU %"] == pytest.approx(
+        100 * per_image.loc[per_image["object_name"] == name, "best_iou"].mean())
+    t2 = per_object_iou({"sae+bnsae": per_image}, table="II")
+    assert t2.loc["Shoe", "paper sae+bnsae %"] == 50.52 and t2.loc["Bulb", "paper sae-reg %"] == 51.78
+
+
+def test_detection_images_per_fold_cap(synth_root):
+    from bnsae.data.cornell import load_dataset
+    from bnsae.experiments.detection import detection_accuracy, fold_evaluator
+    ds = load_dataset(synth_root)
+    per_image, summary = detection_accuracy(ds, "sae+bnsae", folds=2, split="object", seed=0, images_per_fold=1)
+    assert len(per_image) == 2 and sorted(per_image["fold"]) == [0, 1] and summary["images_per_fold_cap"] == 1
+    again, _ = detection_accuracy(ds, "sae+bnsae", folds=2, split="object", seed=0, images_per_fold=1)
+    assert again["image_id"].tolist() == per_image["image_id"].tolist()      # seeded choice
+    ev, held_out = fold_evaluator(ds, "sae+bnsae", fold=0, folds=2, split="object")
+    assert set(per_image.loc[per_image.fold == 0, "image_id"]) <= set(held_out.tolist())

@@ -105,17 +105,13 @@ def test_writer_rejects_bad_input(tmp_path):
         format_pcd(np.full((1, 3), np.nan), [0])
 
 
-def test_large_cloud_is_fast(tmp_path):
-    """A Kinect-sized cloud (300k points) writes and parses in well under a second each (idle machine)."""
+def test_large_cloud_round_trip(tmp_path):
+    """A Kinect-sized cloud (300k points) round-trips (its speed is benchmarked, not tested)."""
     rng = np.random.default_rng(1)
     n = 300_000
     xyz = rng.normal(0, 500, (n, 3))
     index = np.sort(rng.choice(640 * 480, n, replace=False))
-    t0 = time.perf_counter()
-    p = write_pcd(tmp_path / "big.txt", xyz, index)
-    t1 = time.perf_counter()
-    cloud = read_pcd(p)
-    t2 = time.perf_counter()
+    cloud = read_pcd(write_pcd(tmp_path / "big.txt", xyz, index))
     assert len(cloud["index"]) == n
-    # generous bounds: the suite may share a busy 2-core machine (measured 0.25 s / 0.27 s idle)
-    assert t1 - t0 < 3.0 and t2 - t1 < 3.0, (t1 - t0, t2 - t1)
+    np.testing.assert_array_equal(cloud["index"], index)
+    np.testing.assert_allclose(cloud["xyz"], xyz, atol=6e-4, rtol=1e-6)

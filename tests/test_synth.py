@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -150,7 +149,8 @@ def test_quirks_present(ds):
     (e,), (c,), (n,) = m["quirks"]["empty_cneg"], m["quirks"]["crlf"], m["quirks"]["nan_rect"]
     assert (ds / "01" / f"pcd{e:04d}cneg.txt").stat().st_size == 0
     assert b"\r\n" in (ds / "01" / f"pcd{c:04d}cpos.txt").read_bytes()
-    assert b"\r\n" not in (ds / "01" / f"pcd{(c + 1 - 100) % N + 100:04d}cpos.txt").read_bytes() or True
+    crlf_files = [p for p in (ds / "01").glob("pcd*c*.txt") if b"\r\n" in p.read_bytes()]
+    assert {p.name for p in crlf_files} <= {f"pcd{c:04d}cpos.txt", f"pcd{c:04d}cneg.txt"}   # only the quirk image
     assert "NaN" in (ds / "01" / f"pcd{n:04d}cpos.txt").read_text()
     first = (ds / "01" / "pcd0100cpos.txt").read_text().splitlines()
     assert first[0].endswith(" ") and not first[3].endswith(" ")       # trailing spaces as the originals

@@ -51,5 +51,8 @@ def real_sample_root() -> Path | None:
     real = config.real_data_root()
     if real is not None and real.exists():
         return real
-    sample = config.home().parent / "shared" / "cornell"
-    return sample if (sample / "01").is_dir() else None
+    for base in (config.home(), Path(__file__).resolve().parents[2]):
+        sample = base.parent / "shared" / "cornell"
+        if (sample / "01").is_dir():
+            return sample
+    return None

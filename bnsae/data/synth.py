@@ -43,6 +43,9 @@ real sample in ``../shared/cornell``):
   trailing spaces everywhere (as the originals), a few rectangles with NaN
   vertices (the loader drops and counts them).
 
+PNGs are written by OpenCV (zlib level 1, Huffman-only), about twice as fast
+as Pillow here at ~420 kB a file, close to the originals' size.
+
 Deterministic: every image draws from ``np.random.default_rng([seed, id])``,
 backgrounds and objects from their own keyed streams, so the same seed gives
 byte-identical files whatever the number of worker processes. The dataset is
@@ -51,9 +54,7 @@ generated in ``.<name>.partial-XXXX`` beside ``out`` and renamed at the end;
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
-import io
 import json
 import math
 import os
@@ -142,7 +143,7 @@ def make_plan(images: int, seed: int, pointclouds: int, backgrounds: int) -> lis
     while k < images:
         if not order:
             order = list(rng.permutation(fams))
-        fam = order.pop()
+        fam = str(order.pop())
         names = FAMILIES[fam]
         name = names[int(rng.integers(len(names)))]
         run = int(rng.integers(3, 7))
@@ -744,19 +745,28 @@ def _kinect_depth(t_true: np.ndarray, noise: np.ndarray) -> np.ndarray:
 
 
 def render_image(seed: int, plan: ImagePlan):
-    """RGB (uint8), range tiff (float32), cloud (xyz mm, index), rectangles, object mask."""
+    """Render one image: ``dict(rgb (H,W,3) uint8, depth (H,W) float32 range m, cloud
+    ((n,3) mm, (n,) index) or None, pos/neg (K,4,2), mask (object pixels), valid
+    (measured pixels), obj, pose)``. Poses are redrawn until a positive exists."""
     import cv2
     scene = background_scene(seed, plan.background)
     obj = make_object(seed, plan.object_id, plan.family, plan.object_name)
     rng = np.random.default_rng([seed, plan.image_id])
     ren = None
-    for _ in range(20):
+    for _ in range(20):                  # a pose in view whose graspable parts are visible (>= 1 positive)
         pose = _object_pose(scene, obj, rng)
         try:
             ren = _render_object(scene, obj, pose)
         except RuntimeError:
             continue
-        if len(ren["idx"]) > 30:
+        if len(ren["idx"]) <= 30:
+            continue
+        mask = np.zeros((H, W), dtype=bool)
+        mb = mask[ren["sl"]].reshape(-1)
+        mb[ren["idx"]] = True
+        mask[ren["sl"]] = mb.reshape(ren["shape"])
+        pos, neg = grasp_rectangles(scene, obj, pose, mask, rng)
+        if len(pos):
             break
     if ren is None:
         raise RuntimeError(f"image {plan.image_id}: could not place object {plan.object_id} in view")
@@ -785,10 +795,6 @@ def render_image(seed: int, plan: ImagePlan):
     tb = t_true[sl].reshape(-1)
     tb[idx] = ren["t"]
     t_true[sl] = tb.reshape(shape)
-    mask = np.zeros((H, W), dtype=bool)
-    mb = mask[sl].reshape(-1)
-    mb[idx] = True
-    mask[sl] = mb.reshape(shape)
     zmm = _kinect_depth(t_true, _normals(seed, rng, (H, W)))
     holes = scene["holes"].copy()
     vs, us = sl
@@ -818,13 +824,13 @@ def render_image(seed: int, plan: ImagePlan):
     holes &= ~spur
     valid = ~holes
     rng_m = np.sqrt(X * X + Y * Y + Z * Z) / 1000.0                # range from the written values
-    depth = _inpaint_rows(rng_m, valid).astype(np.float32)          # exact at valid pixels
+    depth = _inpaint_rows(rng_m, valid & ~spur)                     # holes filled from real measurements only
+    depth[spur] = rng_m[spur]
+    depth = depth.astype(np.float32)                                # exact at valid pixels
     index = np.flatnonzero(valid.reshape(-1))
     cloud = None
     if plan.pointcloud:
         cloud = (np.stack([X.reshape(-1)[index], Y.reshape(-1)[index], Z.reshape(-1)[index]], axis=1), index)
-    # ---- grasp rectangles
-    pos, neg = grasp_rectangles(scene, obj, pose, mask, rng)
     return dict(rgb=rgb, depth=depth, cloud=cloud, pos=pos, neg=neg, mask=mask, valid=valid, obj=obj, pose=pose)
 
 
@@ -900,6 +906,17 @@ def _site_image(cam: Camera, pose, site: GraspSite, rng, s=None):
     return cc, math.atan2(close[1], close[0]), float(hi - lo)
 
 
+def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
+    """Projected length (px) of the stretch of the part where plates may rest."""
+    rng = np.random.default_rng(0)                                  # deterministic ends: s = s0, s1
+    c0, _, _ = _site_image(cam, pose, site, rng, s=site.geo.get("s0", 0.0))
+    c1, _, _ = _site_image(cam, pose, site, rng, s=site.geo.get("s1", 1.0))
+    seg = float(np.hypot(*(c1 - c0)))
+    if site.kind == "segment":                                      # s0..s1 covers part of the segment
+        seg /= max(1e-6, site.geo.get("s1", 1.0) - site.geo.get("s0", 0.0))
+    return seg
+
+
 def _plate_length(rng, median):
     return float(np.clip(median * math.exp(0.3 * rng.standard_normal()), 10, 60))
 
@@ -914,12 +931,14 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     pw = pw / pw.sum()
     pos: list[np.ndarray] = []
     tries = 0
-    while len(pos) < n_pos and tries < 60:
+    while len(pos) < n_pos and tries < 100:
         tries += 1
         site = psites[int(rng.choice(len(psites), p=pw))]
         cc, th, part_px = _site_image(cam, pose, site, rng)
         w = part_px + rng.uniform(7, 30)
         h = _plate_length(rng, 24)
+        if site.kind == "segment":                                  # short parts (bulb base, neck): short plates
+            h = min(h, max(10.0, _site_length_px(cam, pose, site) * rng.uniform(0.6, 1.0)))
         th += math.radians(rng.normal(0, 6))
         cc = cc + rng.normal(0, 1.5, 2)
         r = rect_from_params(cc[0], cc[1], th, w, h, rng.random() < 0.45)
@@ -1075,8 +1094,8 @@ def write_synthetic_dataset(out, images: int = 885, seed: int = 0, pointclouds: 
     Generated in ``out.parent/.<name>.partial-XXXX`` and renamed to ``out`` when
     complete (``SYNTH_COMPLETE.json`` written last, before the rename). ``out``
     must not exist unless ``overwrite`` (then it is replaced). ``workers``
-    processes (default: up to 2, the CPU count) render images in parallel; the
-    output does not depend on it.
+    processes (default: 1 below 40 images, else up to 2) render images in
+    parallel; the output does not depend on it.
     """
     out = Path(out).expanduser().absolute()
     if out.exists() and not overwrite:
@@ -1089,7 +1108,8 @@ def write_synthetic_dataset(out, images: int = 885, seed: int = 0, pointclouds: 
             (tmp / folder).mkdir()
         tasks = [("bg", str(tmp), seed, b) for b in background_ids(backgrounds)]
         tasks += [("img", str(tmp), seed, p) for p in plan]
-        workers = workers if workers is not None else min(2, os.cpu_count() or 1)
+        if workers is None:                                         # a pool only pays off for larger sets
+            workers = 1 if images < 40 else min(2, os.cpu_count() or 1)
         results = []
         bar = None
         if progress:

@@ -21,6 +21,7 @@ names the Cornell objects each row averages.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -49,14 +50,16 @@ PAPER_TABLE_IV = {
 }
 PAPER_TABLES = {"II": PAPER_TABLE_II, "IV": PAPER_TABLE_IV}
 
-# paper's object -> Cornell z.txt names averaged for it. "Shovel" is not a Cornell
-# name; Spatula is this project's guess (a flat scoop on a handle) and is labelled as such.
+# paper's object -> Cornell z.txt names averaged for it. "Shovel" and "Bottle" are not
+# real Cornell names: Spatula / Large_Spoon and Paint_Bottle / Spices_Bottle are this
+# project's guesses, shown in the `cornell_objects` column. The synthetic twin names its
+# families Shovel, Bottle, Light_Bulb, ... (bnsae.data.synth.PAPER_OBJECTS).
 PAPER_OBJECT_NAMES = {
     "Banana": ("Banana",),
-    "Shovel": ("Spatula",),
+    "Shovel": ("Shovel", "Spatula", "Large_Spoon"),
     "Shoe": ("Shoe",),
     "Brush": ("Brush", "Hair_Brush"),
-    "Bottle": ("Paint_Bottle", "Spices_Bottle"),
+    "Bottle": ("Bottle", "Paint_Bottle", "Spices_Bottle"),
     "Bulb": ("Light_Bulb",),
 }
 
@@ -79,7 +82,8 @@ def _image_folds(ds, image_ids: np.ndarray, folds: int, split: str, seed: int):
 
 
 def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, split: str = "image",
-                       prof=None, seed: int = 0, progress: bool = False, device=None):
+                       prof=None, seed: int = 0, progress: bool = False, device=None,
+                       images_per_fold: int | None | str = "profile"):
     """Cross-validated detection (METHOD.md s.8) of network variant ``method``.
 
     Returns ``(per_image, summary)``: ``per_image`` a DataFrame with one row per
@@ -89,29 +93,28 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
     with ``accuracy_mean``, ``accuracy_std`` (over folds), ``per_fold``
     accuracies, ``mean_best_iou`` and the protocol. Images without depth or
     without positive rectangles are not searched (``summary['skipped']``).
+    ``images_per_fold`` caps how many held-out images of each fold are searched
+    (a seeded random choice; default: the profile's
+    ``ExperimentConfig.detection_images_per_fold``; None: all); training always
+    uses every training image of the fold.
     """
     prof = prof or config.profile()
     folds = int(folds or prof.experiment.folds)
-    fs = dataset_features(ds, prof.features, device=device, progress=progress)
-    usable = sorted({int(i) for i in fs.image_ids})
-    usable = np.array([i for i in usable if len(ds.record(i).pos)], dtype=np.int64)
-    fold_of_image = _image_folds(ds, usable, folds, split, seed)
-    fold_of = dict(zip(usable.tolist(), fold_of_image.tolist()))
-    row_fold = np.array([fold_of.get(int(i), -1) for i in fs.image_ids])
+    cap = prof.experiment.detection_images_per_fold if images_per_fold == "profile" else images_per_fold
+    fs, usable, fold_of_image, row_fold = fold_setup(ds, folds, split, prof, seed, progress, device)
 
     rows = []
     bar = None
     if progress:
         from tqdm.auto import tqdm
-        bar = tqdm(total=len(usable), desc=f"detect {method} ({split}-wise)", unit="img")
+        n_search = sum(min(int((fold_of_image == f).sum()), cap or 10**9) for f in range(folds))
+        bar = tqdm(total=n_search, desc=f"detect {method} ({split}-wise)", unit="img")
     for f in range(folds):
-        train_rows = np.flatnonzero((row_fold != f) & (row_fold >= 0))
-        train = fs.subset(train_rows)
-        x_tr, m_tr, _, _, whitener = prepare_inputs(train, None, prof.features)
-        res = train_cached(method, x_tr, m_tr, train.y, prof=prof, seed=seed, device=device, progress=False,
-                           key={"experiment": "detection", "split": split, "folds": folds, "fold": f})
-        ev = Evaluator(whitener, res.model, prof.features, device=device, batch=prof.search.batch)
-        for iid in usable[fold_of_image == f]:
+        ev = _fold_evaluator(fs, row_fold, f, method, split, folds, prof, seed, device)
+        held_out = usable[fold_of_image == f]
+        if cap is not None and len(held_out) > cap:
+            held_out = np.sort(np.random.default_rng([seed, f]).choice(held_out, cap, replace=False))
+        for iid in held_out:
             rec = ds.record(int(iid))
             rgb, depth = ds.load_rgb(rec), ds.load_depth(rec, source=prof.features.depth_source)
             t = time.perf_counter()
@@ -135,10 +138,57 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
     acc = per_image.groupby("fold")["correct"].mean()
     summary = {"method": method, "split": split, "folds": folds, "seed": seed, "profile": prof.name,
                "images": len(per_image), "skipped": len(ds.records) - len(usable),
+               "images_per_fold_cap": cap, "held_out_images": len(usable),
                "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std(ddof=0)),
                "per_fold": acc.tolist(), "mean_best_iou": float(per_image["best_iou"].mean()),
                "lenz_recalled": {"image": 0.739, "object": 0.756}[split]}
     return per_image, summary
+
+
+def _fold_evaluator(fs, row_fold, f, method, split, folds, prof, seed, device=None, sae=None, bnsae=None,
+                    plain_sae=None, tag=None):
+    """Whitener + model trained (cached) on the rectangles of every fold but ``f``."""
+    train = fs.subset(np.flatnonzero((row_fold != f) & (row_fold >= 0)))
+    x_tr, m_tr, _, _, whitener = prepare_inputs(train, None, prof.features)
+    key = {"experiment": "detection", "split": split, "folds": folds, "fold": f}
+    if tag:
+        key["tag"] = tag
+    res = train_cached(method, x_tr, m_tr, train.y, prof=prof, sae=sae, bnsae=bnsae, plain_sae=plain_sae,
+                       seed=seed, device=device, progress=False, key=key)
+    return Evaluator(whitener, res.model, prof.features, device=device, batch=prof.search.batch)
+
+
+def fold_setup(ds, folds: int | None = None, split: str = "image", prof=None, seed: int = 0,
+               progress: bool = False, device=None):
+    """``(fs, usable_image_ids, fold_of_image, row_fold)``: the cross-validation layout
+    (images without depth or without positives are not usable)."""
+    prof = prof or config.profile()
+    folds = int(folds or prof.experiment.folds)
+    fs = dataset_features(ds, prof.features, device=device, progress=progress)
+    usable = sorted({int(i) for i in fs.image_ids})
+    usable = np.array([i for i in usable if len(ds.record(i).pos)], dtype=np.int64)
+    fold_of_image = _image_folds(ds, usable, folds, split, seed)
+    fold_of = dict(zip(usable.tolist(), fold_of_image.tolist()))
+    row_fold = np.array([fold_of.get(int(i), -1) for i in fs.image_ids])
+    return fs, usable, fold_of_image, row_fold
+
+
+def fold_evaluator(ds, method: str, fold: int = 0, folds: int | None = None, split: str = "image", prof=None,
+                   seed: int = 0, small: bool = False):
+    """The evaluator :func:`detection_accuracy` uses for ``fold`` (same cache entry), and the
+    ids of that fold's held-out images. ``small=True``: the cascade's first-pass model
+    (``SearchConfig.cascade_hidden`` units per layer), trained on the same rectangles."""
+    import dataclasses
+    prof = prof or config.profile()
+    folds = int(folds or prof.experiment.folds)
+    fs, usable, fold_of_image, row_fold = fold_setup(ds, folds, split, prof, seed)
+    kw = {}
+    if small:
+        h = prof.search.cascade_hidden
+        kw = dict(sae=dataclasses.replace(prof.sae, hidden=h), bnsae=dataclasses.replace(prof.bnsae, hidden=h),
+                  plain_sae=dataclasses.replace(prof.plain_sae, hidden=h), tag=f"cascade-small-{h}")
+    ev = _fold_evaluator(fs, row_fold, fold, method, split, folds, prof, seed, **kw)
+    return ev, usable[fold_of_image == fold]
 
 
 def per_object_iou(results, methods=None, table: str | None = "II", objects=None) -> pd.DataFrame:
@@ -177,3 +227,84 @@ def per_object_iou(results, methods=None, table: str | None = "II", objects=None
             row[f"paper {m} %"] = v
         rows.append(row)
     return pd.DataFrame(rows).set_index("object")
+
+
+# --------------------------------------------------------------------------- cached runs, CLI
+def _dataset_key(ds) -> dict:
+    from ..features import _fingerprint
+    return {"root": str(ds.root), "fingerprint": _fingerprint(Path(ds.root))}
+
+
+def detection_results(ds, methods=None, folds: int | None = None, split: str = "image", prof=None,
+                      seed: int = 0, progress: bool = True):
+    """:func:`detection_accuracy` for each method, cached per (data, method, protocol, profile).
+
+    Returns ``(per_image, summary)``: all methods' per-image rows in one
+    DataFrame (column ``method``) and one summary row per method.
+    """
+    import io
+    import json
+
+    from .. import cache
+    prof = prof or config.profile()
+    methods = list(methods or prof.experiment.detection_methods)
+    frames, sums = [], []
+    for m in methods:
+        key = {"method": m, "folds": folds or prof.experiment.folds, "split": split, "seed": seed,
+               "data": _dataset_key(ds), "profile": config.as_dict(prof)}
+
+        def build(m=m):
+            return detection_accuracy(ds, m, folds, split, prof, seed, progress)
+
+        def save(obj, tmp):
+            per_image, summary = obj
+            Path(tmp).write_text(json.dumps({"per_image": per_image.to_json(orient="split", index=False),
+                                             "summary": summary}))
+
+        def load(path):
+            d = json.loads(Path(path).read_text())
+            return pd.read_json(io.StringIO(d["per_image"]), orient="split"), d["summary"]
+
+        per_image, summary = cache.cached("detection", key, "json", build, save, load)
+        frames.append(per_image)
+        sums.append(summary)
+    return pd.concat(frames, ignore_index=True), pd.DataFrame(sums)
+
+
+def detect_on(train_ds, test_ds, method: str = "sae+bnsae", prof=None, seed: int = 0, progress: bool = True):
+    """Train ``method`` on every rectangle of ``train_ds``; detect on every image of ``test_ds``."""
+    prof = prof or config.profile()
+    fs = dataset_features(train_ds, prof.features, progress=progress)
+    x_tr, m_tr, _, _, whitener = prepare_inputs(fs, None, prof.features)
+    res = train_cached(method, x_tr, m_tr, fs.y, prof=prof, seed=seed, progress=progress,
+                       key={"experiment": "detection", "split": "train-all", "root": str(train_ds.root)})
+    ev = Evaluator(whitener, res.model, prof.features, batch=prof.search.batch)
+    rows = []
+    recs = [r for r in test_ds.records if r.has_depth and len(r.pos)]
+    if progress:
+        from tqdm.auto import tqdm
+        recs = tqdm(recs, desc=f"detect {method}", unit="img")
+    for rec in recs:
+        det = detect(test_ds.load_rgb(rec), test_ds.load_depth(rec, source=prof.features.depth_source), ev,
+                     prof.search, background=test_ds.load_background(rec))
+        ok, iou = (False, 0.0) if det.top is None else rectangle_metric(det.top, rec.pos)
+        rows.append({"method": method, "image_id": rec.image_id, "object_name": rec.object_name,
+                     "correct": bool(ok), "best_iou": float(iou), "fold": 0})
+    return pd.DataFrame(rows)
+
+
+def detect_command(train_root, test_root=None, method: str = "sae+bnsae", folds: int | None = None,
+                   profile=None, progress: bool = True) -> dict:
+    """``python -m bnsae detect``: detection accuracy, images searched, per-object top-1 IoU."""
+    from ..data.cornell import load_dataset
+    prof = config.profile(profile)
+    ds = load_dataset(train_root)
+    if test_root is not None:
+        per_image = detect_on(ds, load_dataset(test_root), method, prof, progress=progress)
+        acc, std = float(per_image.correct.mean()), 0.0
+    else:
+        per_image, summary = detection_results(ds, [method], folds, "image", prof, progress=progress)
+        acc, std = float(summary.accuracy_mean[0]), float(summary.accuracy_std[0])
+    per_object = per_image.groupby("object_name").best_iou.mean()
+    return {"method": method, "detection_accuracy": acc, "detection_accuracy_std": std,
+            "images": int(len(per_image)), "per_object": {str(k): float(v) for k, v in per_object.items()}}

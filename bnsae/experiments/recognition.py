@@ -426,3 +426,41 @@ def separability_check(study: Study, seed: int = 0) -> pd.DataFrame:
             ("linear on raw patches", float(np.mean(lin.predict(raw[te]) == y[te])))]
     return pd.DataFrame(rows, columns=["classifier", "accuracy_%"]).assign(
         **{"accuracy_%": lambda d: 100 * d["accuracy_%"]})
+
+
+def cross_validation(study: Study, methods, k: int | None = None, split: str = "image", seed: int = 0,
+                     progress: bool = True) -> pd.DataFrame:
+    """Recognition accuracy by k-fold cross-validation over images or objects (Lenz's protocols).
+
+    One row per method: mean and standard deviation over folds, per-fold
+    accuracies, and the shape-hard accuracy (test rectangles the ``shape``
+    baseline gets wrong in the same fold). Cached per (data, method, fold).
+    """
+    from ..data.splits import group_column, kfold_indices
+    k = k or study.prof.experiment.folds
+    folds = kfold_indices(group_column(study.table, split), k, seed)
+    base = list(dict.fromkeys([_base_method(m) for m in methods] + ["shape"]))
+    frames = []
+    for f, (tr, te) in enumerate(folds):
+        for m in base:
+            key = {"method": m, "fold": f, "k": k, "split": split, "seed": seed, "train_root": str(study.root),
+                   "train_data": study.fingerprint, "profile": config.as_dict(study.prof)}
+
+            def build(m=m, tr=tr, te=te, f=f):
+                out = score_method(study, m, tr, te, seed, progress,
+                                   split_key={"split": f"{split}-{k}fold", "fold": f, "seed": seed})
+                return pd.concat([pd.DataFrame({
+                    "image_id": study.table.image_id.to_numpy()[te], "rect_index": study.table.rect_index.to_numpy()[te],
+                    "object_id": study.table.object_id.to_numpy()[te], "label": study.y[te], "method": name,
+                    "seed": f, "score": s, "train_seconds": out["train_seconds"]})
+                    for name, s in out["scores"].items()], ignore_index=True)
+
+            frames.append(cache.cached("predictions", key, "json", build,
+                                       lambda df, tmp: df.to_json(tmp, orient="split", index=False),
+                                       lambda p: pd.read_json(io.StringIO(Path(p).read_text()), orient="split")))
+    acc = accuracy_table(pd.concat(frames, ignore_index=True))   # 'seed' column holds the fold here
+    acc = acc.rename(columns={"accuracies": "per_fold", "n_seeds": "folds"})
+    wanted = [m for m in methods if m in set(acc.method)] + [m for m in acc.method if m not in methods]
+    out = acc.set_index("method").loc[wanted].reset_index()
+    out.attrs["protocol"] = f"{k}-fold {split}-wise cross-validation (seed {seed})"
+    return out

@@ -1,0 +1,110 @@
+"""Detection speed: Lenz's one-pass search and the two-pass cascade on real Cornell images.
+
+For real 640x480 images of the shared Cornell sample (object region from the
+background image named in z.txt) and the paper's search (SearchConfig
+defaults: 12 angles, 45 window sizes, 10 px stride), prints per image the
+number of candidates and the seconds spent, then the median seconds per image
+and candidates per second for
+
+* the one-pass search: every candidate scored by a 200-200 SAE+BN-SAE network
+  (Lenz features + network, eq. 3 argmax);
+* the cascade: a 50-50 network scores every candidate, the 200-200 network
+  rescores the top ``cascade_keep`` (Lenz's two-pass system).
+
+Networks are randomly initialised unless trained ones are at hand: the speed
+does not depend on the weights. The whitener is fitted on the sample's own
+rectangles (only its statistics' shape matters for speed). Lenz et al.'s
+two-pass system needed about 13.5 s per image (recalled).
+
+    python benchmarks/detect.py [--images 5] [--root ../shared/cornell] [--threads N]
+
+The last line is one JSON object: candidates, seconds_per_image,
+candidates_per_s, cascade_seconds_per_image.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--root", default=str(REPO.parent / "shared" / "cornell"))
+    ap.add_argument("--images", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args(argv)
+
+    import torch
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    os.environ.setdefault("BNSAE_HOME", str(Path("/tmp") / "bnsae-bench-home"))
+    from bnsae import config
+    from bnsae.data.cornell import load_dataset
+    from bnsae.detection import Evaluator, detect, detect_cascade
+    from bnsae.features import dataset_features, prepare_inputs
+    from bnsae.models import build_model
+
+    prof = config.profile("paper")
+    cfg = prof.search
+    dev = config.device()
+    ds = load_dataset(args.root)
+    recs = [r for r in ds.records if r.background_path is not None and r.has_depth]
+    step = max(len(recs) // args.images, 1)
+    recs = recs[::step][:args.images]
+
+    fs = dataset_features(ds.subset([r.image_id for r in ds.records[:20]]), prof.features, device=dev,
+                          cache=False, progress=False)
+    whitener = prepare_inputs(fs, None, prof.features)[4]
+    gen = torch.Generator().manual_seed(0)
+    full = build_model("sae+bnsae", hidden=(200, 200), prof=prof, generator=gen).to(dev).eval()
+    small = build_model("sae+bnsae", hidden=(cfg.cascade_hidden, cfg.cascade_hidden), prof=prof,
+                        generator=gen).to(dev).eval()
+    ev_full = Evaluator(whitener, full, prof.features, device=dev, batch=cfg.batch)
+    ev_small = Evaluator(whitener, small, prof.features, device=dev, batch=cfg.batch)
+
+    print(f"device {dev}, torch threads {torch.get_num_threads()}, {len(recs)} images, paper search "
+          f"({len(cfg.angles_deg)} angles, {sum(w >= h for h in cfg.heights for w in cfg.widths)} sizes, "
+          f"stride {cfg.stride}), random weights (speed does not depend on them)")
+    # warm-up (first-call allocations)
+    r0 = recs[0]
+    detect(ds.load_rgb(r0), ds.load_depth(r0), ev_full, cfg, background=ds.load_background(r0))
+
+    one, cas, ncand, stages = [], [], [], []
+    for rec in recs:
+        rgb, depth, bg = ds.load_rgb(rec), ds.load_depth(rec), ds.load_background(rec)
+        t = time.perf_counter()
+        det = detect(rgb, depth, ev_full, cfg, background=bg)
+        one.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        det_c = detect_cascade(rgb, depth, ev_small, ev_full, cfg, background=bg)
+        cas.append(time.perf_counter() - t)
+        ncand.append(det.n_candidates)
+        stages.append(det.seconds)
+        print(f"pcd{rec.image_id:04d} {rec.object_name:>18}: {det.n_candidates:6d} candidates, one-pass "
+              f"{one[-1]:6.2f} s (mask {det.seconds['mask']:.3f}, candidates {det.seconds['candidates']:.3f}, "
+              f"scoring {det.seconds['score']:.2f}), cascade {cas[-1]:6.2f} s "
+              f"(small {det_c.seconds['score_small']:.2f}, full {det_c.seconds['score_full']:.2f})")
+    med = float(np.median(one))
+    out = {"candidates": int(np.median(ncand)), "seconds_per_image": round(med, 3),
+           "candidates_per_s": round(float(np.median(np.array(ncand) / np.array(one))), 1),
+           "cascade_seconds_per_image": round(float(np.median(cas)), 3)}
+    search_s = float(np.median([s["mask"] + s["candidates"] for s in stages]))
+    print(f"median: {out['candidates']} candidates, one-pass {med:.2f} s/image "
+          f"(of which region + candidate generation {search_s:.3f} s), cascade "
+          f"{out['cascade_seconds_per_image']:.2f} s/image; Lenz's two-pass system ~13.5 s/image (recalled); "
+          f"target < 0.5 s/image on this CPU")
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
