@@ -11,19 +11,19 @@ SHARED = Path(os.environ.get("BNSAE_SHARED", REPO.parent / "shared"))
 CORNELL = SHARED / "cornell"
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _isolated_home(tmp_path_factory):
-    """Caches and generated data go to a temporary home, never into the checkout."""
-    old = {k: os.environ.get(k) for k in ("BNSAE_HOME", "BNSAE_DATA", "BNSAE_PROFILE")}
-    os.environ["BNSAE_HOME"] = str(tmp_path_factory.mktemp("bnsae-home"))
-    os.environ.pop("BNSAE_DATA", None)
-    os.environ["BNSAE_PROFILE"] = "ci"
-    yield
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
+@pytest.fixture(scope="session")
+def _test_home(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("bnsae-home")
+
+
+@pytest.fixture(autouse=True)
+def _isolated_home(_test_home, monkeypatch):
+    """Caches and generated data of unit tests go to a temporary home, never into the
+    checkout, with the CI profile. (Function-scoped through monkeypatch, so nothing
+    leaks into the notebooks that the same pytest session runs under nbmake.)"""
+    monkeypatch.setenv("BNSAE_HOME", str(_test_home))
+    monkeypatch.delenv("BNSAE_DATA", raising=False)
+    monkeypatch.setenv("BNSAE_PROFILE", "ci")
 
 
 @pytest.fixture(scope="session")
