@@ -18,7 +18,12 @@ Measures, in one run and on the same inputs:
 sample: logistic regression on the whitened features, 5-fold image-wise CV.
 
 Last line: one JSON object (keys rects_per_s, reference_rects_per_s, speedup,
-synth_seconds, cached_load_seconds; null where a part could not run).
+synth_seconds, cached_load_seconds; null where a part could not run; load_avg_start and
+load_avg_end, the 1-minute load average around the run: with other jobs on the
+cores the rates drop, the batched extractor's more than the single-threaded reference's).
+
+Threads: ``--threads N`` sets ``torch.set_num_threads(N)``; the extractor uses that
+many chunk worker threads, each single-threaded (see ``bnsae.features._run_chunks``).
 
     .venv/bin/python benchmarks/features.py [--cornell PATH] [--no-synth] [--table-plane]
 """
@@ -205,7 +210,7 @@ def main(argv=None):
           "(timings are best-of blocks; other load on the machine lowers them)")
     cfg = FeatureConfig()
     out = dict(rects_per_s=None, reference_rects_per_s=None, speedup=None, synth_seconds=None,
-               cached_load_seconds=None)
+               cached_load_seconds=None, load_avg_start=round(os.getloadavg()[0], 2))
     if (args.cornell / "01").is_dir():
         from bnsae.data.cornell import load_dataset
         ds = load_dataset(args.cornell)
@@ -221,6 +226,7 @@ def main(argv=None):
         s, c = bench_synth(cfg)
         out.update(synth_seconds=None if s is None else round(s, 2),
                    cached_load_seconds=None if c is None else round(c, 3))
+    out["load_avg_end"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
 
 

@@ -196,7 +196,8 @@ def main(argv=None) -> int:
         return 2
     except Exception as e:
         from .data.fetch import FetchError
-        if isinstance(e, FetchError):
+        from .reproduce import NotebookFailed
+        if isinstance(e, (FetchError, NotebookFailed)):
             print(f"error: {e}", file=sys.stderr)
             return 2
         raise

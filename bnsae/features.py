@@ -67,6 +67,29 @@ Design decisions (see also the docstrings):
   mask at the sampling resolution; the 24x24 depth mask is its area average
   (soft), the colour mask is the area average of the inside-rectangle indicator
   (only the padding and off-image parts are masked). Normals share the depth mask.
+* **Speed (fast batched path, FEATURE_VERSION 2).** :func:`raw_rectangle_features`
+  and :func:`image_rectangle_features` share :func:`_extract`, which runs steps
+  2-6 on chunks of rectangles (default 1024; 512-4096 measured within a few per
+  cent) with few, large, mostly in-place float32 ops on preallocated outputs:
+  the per-image channel atlas (d*valid, valid, Y, U, V [, normals] and the mip
+  levels) is stored channels-last so one ``grid_sample`` samples all channels
+  (1.5x faster than planar); the sampling grid is one batched matrix product
+  ``[j, i, 1] @ theta`` per chunk, clamped only for rectangles near an image or
+  level border; the outlier statistics are plain sums (depth kept centred and
+  zero outside the mask); the push-pull pyramid is one matrix product for all
+  coarse levels plus one small product per upsampling level (linear maps built
+  once from ``avg_pool2d``/``interpolate``); normals are written straight into
+  the output channels. Step 7-9 (case-wise depth whitening, training
+  whitening, mask rescaling) are fused for detection. Values equal the
+  step-by-step functions up to float32 rounding (tests). **Threads**: the
+  feature code runs with one intra-op thread per thread; chunks are spread
+  over ``torch.get_num_threads()`` worker threads of the caller (chunk-level
+  parallelism; ``BNSAE_FEATURE_WORKERS`` overrides). On the 2-core machine,
+  torch's 2-thread intra-op parallelism of the same ops was 2-10x *slower*
+  than 1 thread whenever other processes loaded the cores (OpenMP barrier
+  spinning), and ``grid_sample`` parallelises only over its batch of 1; see
+  :func:`_run_chunks`. :func:`image_rectangle_features` keeps the last image's
+  atlas (keyed by a SHA-1 of its bytes), so detection's batches share it.
 * **Table plane** (``cfg.remove_table_plane``): the ``d.tiff`` range of a flat
   table is not linear in pixel coordinates, so :func:`fit_table_surface` fits a
   *quadratic* surface in pixel coordinates to a 4-px subsample, seeded on the
@@ -80,6 +103,10 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -90,7 +117,7 @@ import torch.nn.functional as F
 from . import config
 from .config import CHANNELS, FeatureConfig
 
-FEATURE_VERSION = 1          # bump when the feature computation changes (cache key)
+FEATURE_VERSION = 2          # bump when the feature computation changes (cache key); 2: fast batched path (float32 rounding-level changes)
 YUV_MATRIX = np.array([[0.30, 0.5881, 0.1118],
                        [-0.15, -0.2941, 0.3882],
                        [0.35, -0.2941, -0.0559]], dtype=np.float64)   # Lenz step 5
@@ -151,6 +178,25 @@ def _sample_grid(rects: torch.Tensor, size: int, keep_aspect: bool):
     return xy, inside, sx, sy
 
 
+_FREE_BUFFERS: list = []            # a few large scratch tensors kept for reuse (no fresh page faults)
+_FREE_LOCK = threading.Lock()
+
+
+def _take_buffer(shape, device, dtype=torch.float32) -> torch.Tensor:
+    shape = tuple(int(v) for v in shape)
+    with _FREE_LOCK:
+        for i, t in enumerate(_FREE_BUFFERS):
+            if tuple(t.shape) == shape and t.dtype == dtype and t.device == torch.device(device):
+                return _FREE_BUFFERS.pop(i)
+    return torch.empty(shape, device=device, dtype=dtype)
+
+
+def _give_buffer(t: torch.Tensor, keep: int = 2) -> None:
+    with _FREE_LOCK:
+        _FREE_BUFFERS.append(t)
+        del _FREE_BUFFERS[:-keep]
+
+
 class _Atlas:
     """B images (B,C,H,W) and their area-averaged mip levels 1..L in one (1,C,B*R,W) tensor.
 
@@ -161,29 +207,59 @@ class _Atlas:
 
     The tensor is stored channels-last (memory ``(B*R, W, C)``): the C values
     that one bilinear tap reads share a cache line, which makes ``grid_sample``
-    about 1.5x faster on CPU than planar storage (same values).
-    ``images`` may also be given channels-last as ``(B,H,W,C)`` with
-    ``channels_last=True`` (avoids a transpose).
+    about 1.5x faster on CPU than planar storage (same values). ``images`` may
+    also be given channels-last as ``(B,H,W,C)`` with ``channels_last=True``.
+    :meth:`empty` + writing :attr:`level0` + :meth:`build_levels` builds one
+    without intermediate copies.
     """
 
-    def __init__(self, images: torch.Tensor, levels: int = 0, channels_last: bool = False):
+    def __init__(self, images: torch.Tensor | None = None, levels: int = 0, channels_last: bool = False):
+        if images is None:
+            return
         hwc = images if channels_last else images.permute(0, 2, 3, 1)       # (B,H,W,C) view
         B, H, W, C = hwc.shape
-        lv = [hwc.permute(0, 3, 1, 2)]                                        # (B,C,H,W) views
+        self._alloc(B, H, W, C, levels, hwc.device, hwc.dtype)
+        self.level0.copy_(hwc)
+        self.build_levels()
+
+    @classmethod
+    def empty(cls, B: int, H: int, W: int, C: int, levels: int, device, dtype=torch.float32) -> "_Atlas":
+        at = cls()
+        at._alloc(B, H, W, C, levels, device, dtype)
+        return at
+
+    def _alloc(self, B, H, W, C, levels, device, dtype):
+        hs, ws = [H], [W]
         for _ in range(levels):
-            if min(lv[-1].shape[-2:]) < 2:
+            if min(hs[-1], ws[-1]) < 2:
                 break
-            lv.append(F.avg_pool2d(lv[-1], 2, ceil_mode=True))
+            hs.append(-(-hs[-1] // 2))
+            ws.append(-(-ws[-1] // 2))
         self.B, self.C, self.H, self.W = B, C, H, W
-        self.heights = [t.shape[-2] for t in lv]
-        self.widths = [t.shape[-1] for t in lv]
-        self.offsets = np.cumsum([0] + self.heights[:-1]).tolist()
-        self.R = int(sum(self.heights))
-        blocks = hwc.new_zeros((B, self.R, W, C)) if len(lv) > 1 else hwc.new_empty((B, self.R, W, C))
-        for t, off in zip(lv, self.offsets):
-            blocks[:, off:off + t.shape[-2], :t.shape[-1]] = t.permute(0, 2, 3, 1)
-        self.tensor = blocks.reshape(1, B * self.R, W, C).permute(0, 3, 1, 2)   # (1,C,B*R,W), channels-last
-        self.levels = len(lv) - 1
+        self.heights, self.widths = hs, ws
+        self.offsets = np.cumsum([0] + hs[:-1]).tolist()
+        self.R = int(sum(hs))
+        self.levels = len(hs) - 1
+        self.blocks = _take_buffer((B, self.R, W, C), device, dtype)
+        for h, w, off in zip(hs[1:], ws[1:], self.offsets[1:]):
+            self.blocks[:, off:off + h, w:] = 0                              # unused part of level rows
+        self.tensor = self.blocks.view(1, B * self.R, W, C).permute(0, 3, 1, 2)   # (1,C,B*R,W), channels-last
+        self.level0 = self.blocks[:, :H]                                        # (B,H,W,C) view to fill
+
+    def level(self, l: int) -> torch.Tensor:
+        off = self.offsets[l]
+        return self.blocks[:, off:off + self.heights[l], :self.widths[l]]
+
+    def build_levels(self) -> None:
+        """Levels 1..L as 2x2 area means (``avg_pool2d`` with ``ceil_mode``) of the level above."""
+        for l in range(1, self.levels + 1):
+            a, dst = self.level(l - 1), self.level(l)
+            h, w = a.shape[1:3]
+            if h % 2 == 0 and w % 2 == 0:                # 2x2 sums, in avg_pool2d's order, / 4
+                torch.add(a[:, 0::2, 0::2], a[:, 0::2, 1::2], out=dst)
+                dst.add_(a[:, 1::2, 0::2]).add_(a[:, 1::2, 1::2]).div_(4.0)
+            else:
+                dst.copy_(F.avg_pool2d(a.permute(0, 3, 1, 2), 2, ceil_mode=True).permute(0, 2, 3, 1))
 
 
 def _sample(atlas: _Atlas, rects: torch.Tensor, image_index: torch.Tensor, size: int,
@@ -429,8 +505,19 @@ def _image_channels(rgb, depth, cfg: FeatureConfig, points, device):
         dt = _as_batch(depth, torch.float32, device, 3)
         vt = dt != 0
     B, H, W = dt.shape
-    yuv = rgb_to_yuv(_as_batch(rgb, torch.float32, device, 4))
-    chans = [(dt * vt)[:, None], vt.to(torch.float32)[:, None], yuv]
+    if cfg.normals not in ("patch", "open3d"):
+        raise ValueError(f"cfg.normals must be 'patch' or 'open3d', not {cfg.normals!r}")
+    if cfg.antialias not in ("mipmap", "none"):
+        raise ValueError(f"cfg.antialias must be 'mipmap' or 'none', not {cfg.antialias!r}")
+    levels = cfg.mip_levels if cfg.antialias == "mipmap" else 0
+    C = 8 if cfg.normals == "open3d" else 5
+    atlas = _Atlas.empty(B, H, W, C, levels, device)
+    l0 = atlas.level0                                                        # (B,H,W,C), written in place
+    torch.mul(dt, vt, out=l0[..., 0])
+    l0[..., 1] = vt
+    rgb_t = _as_batch(rgb, torch.float32, device, 4)
+    m = torch.as_tensor(YUV_MATRIX / YUV_SCALE[:, None], dtype=torch.float32, device=device)
+    l0[..., 2:5] = (rgb_t.reshape(-1, 3) @ m.T).view(B, H, W, 3)             # Lenz step 5, as rgb_to_yuv
     has_o3d = torch.zeros(B, dtype=torch.bool, device=device)
     if cfg.normals == "open3d":
         if points is None:
@@ -438,18 +525,26 @@ def _image_channels(rgb, depth, cfg: FeatureConfig, points, device):
         elif not isinstance(points, (list, tuple)):
             p = np.asarray(points.cpu() if torch.is_tensor(points) else points)
             points = list(p[None] if p.ndim == 3 else p)
-        nimg = np.zeros((B, H, W, 3), np.float32)
+        l0[..., 5:8] = 0
         for b, p in enumerate(points):
             if p is not None:
-                nimg[b] = open3d_normal_image(p)
+                l0[b, ..., 5:8] = torch.as_tensor(open3d_normal_image(p), device=device)
                 has_o3d[b] = True
-        chans.append(torch.as_tensor(nimg, device=device).permute(0, 3, 1, 2))
-    elif cfg.normals != "patch":
-        raise ValueError(f"cfg.normals must be 'patch' or 'open3d', not {cfg.normals!r}")
-    if cfg.antialias not in ("mipmap", "none"):
-        raise ValueError(f"cfg.antialias must be 'mipmap' or 'none', not {cfg.antialias!r}")
-    levels = cfg.mip_levels if cfg.antialias == "mipmap" else 0
-    return _Atlas(torch.cat(chans, dim=1).contiguous(), levels), has_o3d
+    atlas.build_levels()
+    return atlas, has_o3d
+
+
+_GRID_BASES: dict = {}
+
+
+def _grid_base(size: int, device) -> torch.Tensor:
+    """(S*S, 3) rows ``[j, i, 1]`` (column, row, 1) of the S x S sample lattice, row-major."""
+    key = (int(size), str(device))
+    if key not in _GRID_BASES:
+        t = torch.arange(size, dtype=torch.float32)
+        _GRID_BASES[key] = torch.stack([t.repeat(size), t.repeat_interleave(size), torch.ones(size * size)],
+                                       1).to(device)
+    return _GRID_BASES[key]
 
 
 def _fast_grid(atlas: _Atlas, rects: torch.Tensor, image_index: torch.Tensor, size: int):
@@ -508,27 +603,96 @@ def _fast_grid(atlas: _Atlas, rects: torch.Tensor, image_index: torch.Tensor, si
     dun, dvn = du * scale, dv * scale
     lo = torch.stack([torch.full_like(s, -1.0), off * ay - 1.0], 1)
     hi = torch.stack([(wl - 1) * ax - 1.0, (hl - 1 + off) * ay - 1.0], 1)
-    rows = a0n[:, None, :] + t[None, :, None] * dvn[:, None, :]               # (n,S,2)
-    grid = torch.addcmul(rows[:, :, None, :], t[None, None, :, None], dun[:, None, None, :])
-    grid.clamp_(min=lo[:, None, None, :], max=hi[:, None, None, :])
+    # grid = [j, i, 1] @ theta, one batched matrix product; clamp only where needed
+    theta = torch.stack([dun, dvn, a0n], 1)                                   # (n,3,2)
+    base = _grid_base(size, dev)
+    grid = torch.matmul(base, theta).view(n, size, size, 2)
+    corners = torch.matmul(base[[0, size - 1, size * (size - 1), size * size - 1]], theta)   # (n,4,2)
+    clamp = ((corners < lo[:, None, :]) | (corners > hi[:, None, :])).flatten(1).any(1)
+    if bool(clamp.any()):
+        sel = torch.nonzero(clamp).squeeze(1)
+        grid[sel] = torch.maximum(torch.minimum(grid[sel], hi[sel, None, None, :]), lo[sel, None, None, :])
     return grid, inside, s
 
 
+_PYRAMIDS: dict = {}
+
+
+def _pyramid(P: int, device) -> tuple:
+    """Linear maps of :func:`fill_holes`'s push-pull on a P x P patch, built once per P by
+    pushing the identity basis through ``avg_pool2d`` / ``interpolate``: ``down``
+    (P*P, T) gives all coarser levels (2x2 means with ``ceil_mode``, P/2 ... 1x1, T
+    cells in all) in one matrix product; ``ups[l]`` (cells of level l+1, cells of
+    level l) is the bilinear upsampling from level l+1 to level l (level 0 = P x P);
+    ``spans[l]`` the columns of level l (l >= 1) in ``down``'s output."""
+    key = (int(P), str(device))
+    if key not in _PYRAMIDS:
+        with torch.no_grad():
+            eye = torch.eye(P * P, dtype=torch.float64).reshape(P * P, 1, P, P)
+            levels, t = [eye], eye
+            while t.shape[-1] > 1 or t.shape[-2] > 1:
+                t = F.avg_pool2d(t, 2, ceil_mode=True)
+                levels.append(t)
+            down = torch.cat([lv.reshape(P * P, -1) for lv in levels[1:]], 1)
+            spans, o = [None], 0
+            for lv in levels[1:]:
+                c = lv.shape[-1] * lv.shape[-2]
+                spans.append((o, o + c))
+                o += c
+            ups = []
+            for fine, coarse in zip(levels[:-1], levels[1:]):
+                hc, wc = coarse.shape[-2:]
+                basis = torch.eye(hc * wc, dtype=torch.float64).reshape(hc * wc, 1, hc, wc)
+                up = F.interpolate(basis, size=fine.shape[-2:], mode="bilinear", align_corners=False)
+                ups.append(up.reshape(hc * wc, -1).to(device=device, dtype=torch.float32))
+        _PYRAMIDS[key] = (down.to(device=device, dtype=torch.float32), ups, spans)
+    return _PYRAMIDS[key]
+
+
+def _pyramid_from1(P: int, device) -> torch.Tensor:
+    """``down`` of :func:`_pyramid` expressed on level 1 ((P/2)^2 rows; P even): level 1
+    is the identity, the coarser levels the 2x2 means of the level above."""
+    key = ("from1", int(P), str(device))
+    if key not in _PYRAMIDS:
+        h = P // 2
+        eye = torch.eye(h * h, dtype=torch.float64).reshape(h * h, 1, h, h)
+        levels, t = [eye], eye
+        while t.shape[-1] > 1 or t.shape[-2] > 1:
+            t = F.avg_pool2d(t, 2, ceil_mode=True)
+            levels.append(t)
+        _PYRAMIDS[key] = torch.cat([lv.reshape(h * h, -1) for lv in levels], 1).to(device=device,
+                                                                                   dtype=torch.float32)
+    return _PYRAMIDS[key]
+
+
 def _fill_push_pull(dm: torch.Tensor) -> torch.Tensor:
-    """Coarse part of :func:`fill_holes` for ``dm`` (n,2,P,P) = [d * m, m]: the bilinear
-    upsampling (n,1,P,P) of the filled level P/2 (level 0's holes take these values)."""
-    levels = [dm]
-    while levels[-1].shape[-1] > 1 or levels[-1].shape[-2] > 1:
-        levels.append(F.avg_pool2d(levels[-1], 2, ceil_mode=True))
-    top = levels[-1]
-    filled = top[:, 0:1] / top[:, 1:2].clamp_min(1e-12)
-    for t in reversed(levels[:-1]):
-        up = F.interpolate(filled, size=t.shape[-2:], mode="bilinear", align_corners=False)
-        if t is dm:
-            return up
-        w = t[:, 1:2]
-        filled = torch.where(w > 1e-6, t[:, 0:1] / w.clamp_min(1e-12), up)
-    return filled                                                            # P == 1
+    """Push-pull of :func:`fill_holes` for ``dm`` (n,2,P,P) = [d * m, m] with binary m,
+    as a few matrix products (:func:`_pyramid`): returns the level-0 upsampling
+    ``up`` (n,P,P) of the filled coarser level; the filled patch is
+    ``where(m, d, up)``. Coarser levels: known cells (weight > 1e-6) keep their
+    masked mean, the others take the upsampled coarser level, as in fill_holes."""
+    n, _, P, _ = dm.shape
+    down, ups, spans = _pyramid(P, dm.device)
+    if P == 1:
+        return torch.zeros((n, 1, 1), device=dm.device)
+    if P % 2 == 0 and P >= 4:                                          # level 1 by 2x2 sums (cheaper than
+        c = _pyramid_from1(P, dm.device)                                 # the P*P-row product), then the rest
+        l1 = dm[..., 0::2, 0::2] + dm[..., 0::2, 1::2]
+        l1.add_(dm[..., 1::2, 0::2]).add_(dm[..., 1::2, 1::2]).mul_(0.25)
+        pyr = (l1.reshape(2 * n, -1) @ c).view(n, 2, -1)
+    else:
+        pyr = (dm.reshape(2 * n, P * P) @ down).view(n, 2, -1)          # all levels, means of d*m and m
+    w = pyr[:, 1]
+    unknown = (w <= 1e-6).to(torch.float32)
+    ratio = pyr[:, 0] / w.clamp_min(1e-12)                              # 0 in unknown cells (d*m = 0 there)
+    L = len(spans) - 1
+    lo, hi = spans[L]
+    filled = ratio[:, lo:hi]                                            # 1x1: patch mean (0 if empty)
+    for lvl in range(L - 1, 0, -1):
+        lo, hi = spans[lvl]
+        up = filled @ ups[lvl]
+        filled = torch.addcmul(ratio[:, lo:hi], up, unknown[:, lo:hi])   # where(known, ratio, up)
+    return (filled @ ups[0]).view(n, P, P)
 
 
 def _extract(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig, x_out: torch.Tensor):
@@ -571,7 +735,7 @@ def _extract(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig, x_o
         cnt = m2.sum(1).clamp_min_(1.0)
         d2.sub_((d2.sum(1) / cnt)[:, None]).mul_(m2)
     # hole filling (push-pull): known pixels keep d, holes take the coarser level
-    up = _fill_push_pull(dm)[:, 0]
+    up = _fill_push_pull(dm)
     z = xb[:, 0]
     torch.addcmul(d, up, 1.0 - mf, out=z)                # d + up * (1 - m), m binary, d = 0 in holes
 
@@ -661,19 +825,136 @@ def raw_rectangle_features(rgb, depth, rects, image_index, cfg: FeatureConfig | 
         raise ValueError(f"image_index has {image_index.numel()} entries for {rects.shape[0]} rectangles")
     if torch.isnan(rects).any():
         raise ValueError("rectangles with NaN vertices must be dropped before feature extraction (Lenz step 2)")
-    with torch.no_grad():
+    S = cfg.size
+    N = rects.shape[0]
+    x = torch.empty((N, 7, S, S), device=device)
+    mask = torch.empty_like(x)
+    with torch.no_grad(), _feature_threads() as workers:
         atlas, has_o3d = _image_channels(rgb, depth, cfg, points, device)
         if image_index.numel() and (image_index.min() < 0 or image_index.max() >= atlas.B):
             raise ValueError("image_index out of range")
-        parts = [_features_from_channels(atlas, has_o3d, rects[i:i + chunk], image_index[i:i + chunk], cfg)
-                 for i in range(0, rects.shape[0], chunk)]
-    if not parts:
-        S = cfg.size
-        z = torch.zeros((0, 7, S, S), device=device)
-        return RawFeatures(z, z.clone())
-    if len(parts) == 1:
-        return parts[0]
-    return RawFeatures(torch.cat([p.x for p in parts]), torch.cat([p.mask for p in parts]))
+
+        def consume(i0, i1, xc, md, mc):
+            _write_mask(mask[i0:i1], md, mc)
+
+        _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x, workers)
+        _give_buffer(atlas.blocks)
+    return RawFeatures(x, mask)
+
+
+@contextmanager
+def _feature_threads():
+    """Run the feature code with one intra-op thread in the calling thread; yields the
+    caller's ``torch.get_num_threads()``, used as the number of chunk workers
+    (:func:`_run_chunks`). The caller's setting is restored afterwards."""
+    prev = torch.get_num_threads()
+    if prev > 1:
+        torch.set_num_threads(1)
+    try:
+        yield prev
+    finally:
+        if prev > 1 or torch.get_num_threads() != prev:
+            torch.set_num_threads(prev)
+
+
+_ATLAS_CACHE: dict = {}
+_ATLAS_LOCK = threading.Lock()
+
+
+def _digest(a) -> str:
+    if torch.is_tensor(a):
+        a = a.detach().cpu().numpy()
+    a = np.ascontiguousarray(a)
+    return f"{a.shape}{a.dtype}" + hashlib.sha1(memoryview(a).cast("B")).hexdigest()
+
+
+def _image_atlas_cached(rgb, depth, cfg: FeatureConfig, points, device):
+    """:func:`_image_channels` of one image, reusing the last result when the image
+    content (SHA-1 of the rgb and depth bytes), ``cfg`` and device are the same
+    (one entry; not used with point clouds)."""
+    if points is not None:
+        return _image_channels(rgb, depth, cfg, [points], device)
+    key = (_digest(rgb), _digest(depth), json.dumps(config.as_dict(cfg), sort_keys=True, default=str), str(device))
+    with _ATLAS_LOCK:
+        hit = _ATLAS_CACHE.get("last")
+        if hit is not None and hit[0] == key:
+            return hit[1]
+    res = _image_channels(rgb, depth, cfg, None, device)
+    with _ATLAS_LOCK:
+        _ATLAS_CACHE["last"] = (key, res)
+    return res
+
+
+_POOL = None
+_POOL_LOCK = threading.Lock()
+_LOCAL = threading.local()
+
+
+def _init_worker() -> None:
+    # each worker runs its chunks with one intra-op thread (OpenMP and MKL settings are
+    # per thread); torch.set_num_threads also sets the process default, which
+    # _run_chunks restores in the calling thread afterwards
+    torch.get_num_threads()
+    torch.set_num_threads(1)
+
+
+def _worker_pool(workers: int) -> ThreadPoolExecutor:
+    """The module's worker threads (recreated after a fork: threads do not survive it)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[0] != os.getpid() or _POOL[1]._max_workers < workers:
+            _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=workers, thread_name_prefix="bnsae-features",
+                                                     initializer=_init_worker))
+        return _POOL[1]
+
+
+def _workers(n_chunks: int, workers: int) -> int:
+    """Worker threads for ``n_chunks`` chunks: ``workers`` (the caller's
+    ``torch.get_num_threads()``; ``BNSAE_FEATURE_WORKERS`` overrides), at most one per chunk."""
+    env = os.environ.get("BNSAE_FEATURE_WORKERS")
+    w = int(env) if env else int(workers)
+    return max(1, min(w, n_chunks))
+
+
+def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=None, workers: int = 1):
+    """Steps 2-6 for ``rects`` ``chunk`` at a time: each chunk's features go to
+    ``x_out[i0:i1]`` (or a per-thread scratch buffer when ``x_out`` is None), then
+    ``consume(i0, i1, x_chunk, md, mc)`` is called (it writes disjoint rows).
+
+    Threads: with ``torch.get_num_threads() > 1`` and several chunks, chunks run in
+    parallel on a pool of that many worker threads, each with one intra-op thread
+    (chunk-level parallelism). Measured on the 2-core development machine this is
+    faster than torch's own intra-op threading of the same ops (most ops here are
+    small, and ``grid_sample`` parallelises only over its batch of 1), and it
+    degrades gracefully when other processes load the cores, whereas 2 OpenMP
+    threads on a busy 2-core machine were 2-4x *slower* than 1 thread. Call with
+    ``torch.set_num_threads(1)`` (or ``BNSAE_FEATURE_WORKERS=1``) for a single thread.
+    """
+    N = rects.shape[0]
+    chunk = max(int(chunk), 1)
+    S = cfg.size
+    dev = atlas.tensor.device
+    spans = [(i0, min(N, i0 + chunk)) for i0 in range(0, N, chunk)]
+
+    def run(span):
+        i0, i1 = span
+        if x_out is not None:
+            xc = x_out[i0:i1]
+        else:
+            buf = getattr(_LOCAL, "scratch", None)
+            if buf is None or buf.shape[0] < i1 - i0 or buf.device != dev or buf.shape[-1] != S:
+                buf = _LOCAL.scratch = torch.empty((i1 - i0, 7, S, S), device=dev)
+            xc = buf[:i1 - i0]
+        with torch.no_grad():
+            md, mc = _extract(atlas, has_o3d, rects[i0:i1], image_index[i0:i1], cfg, xc)
+            consume(i0, i1, xc, md, mc)
+
+    nw = _workers(len(spans), workers) if dev.type == "cpu" else 1
+    if nw <= 1:
+        for sp in spans:
+            run(sp)
+    else:
+        list(_worker_pool(nw).map(run, spans))
 
 
 # =========================================================================== steps 7, 9
@@ -959,22 +1240,55 @@ def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: 
                              device=None, points=None, chunk: int = 1024) -> torch.Tensor:
     """Network input (N,4032) float32 torch tensor on ``device`` for many rectangles of one
     image (steps 1-9, training statistics from ``whitener``), e.g. detection candidates.
-    Per-image work is done once; rectangles run ``chunk`` at a time."""
+
+    Per-image work (YUV, mip levels) is done once and kept for the next call with the
+    same image content (detection scores its candidates in batches); rectangles run
+    ``chunk`` at a time, in parallel over ``torch.get_num_threads()`` worker threads
+    (see :func:`_run_chunks`). Numerically the composition
+    ``network_input(whitener.transform(casewise_depth_whiten(x, m), m), m)`` of the
+    raw features, fused into a few in-place ops per chunk."""
     cfg = _default_cfg(cfg)
     device = _dev(device)
-    rects = np.asarray(rects, dtype=np.float32).reshape(-1, 4, 2)
-    pts = None if points is None else [points]
-    with torch.no_grad():
-        atlas, has_o3d = _image_channels(rgb, depth, cfg, pts, device)
-        rt = torch.as_tensor(rects, device=device)
-        out = []
-        for i in range(0, len(rects), chunk):
-            r = rt[i:i + chunk]
-            raw = _features_from_channels(atlas, has_o3d, r, torch.zeros(len(r), dtype=torch.long,
-                                                                          device=device), cfg)
-            x, m = raw.flat()
-            x = casewise_depth_whiten(x, m, cfg)
-            out.append(network_input(whitener.transform(x, m), m, cfg))
-    if not out:
-        return torch.zeros((0, len(CHANNELS) * cfg.size ** 2), device=device)
-    return torch.cat(out)
+    rects = torch.as_tensor(np.asarray(rects, dtype=np.float32).reshape(-1, 4, 2), device=device)
+    N, S = rects.shape[0], cfg.size
+    PP = S * S
+    out = torch.empty((N, len(CHANNELS) * PP), device=device)
+    if N == 0:
+        return out
+    whitener._check()
+    wmean = torch.as_tensor(whitener.mean_, dtype=torch.float32, device=device).view(len(CHANNELS), PP)
+    wscale = torch.as_tensor(whitener.scale_, dtype=torch.float32, device=device)
+    thr, wthr = float(cfg.mask_threshold), float(whitener.mask_threshold)
+    floor, min_vis = float(cfg.depth_std_floor_m), float(cfg.min_visible)
+    index = torch.zeros(N, dtype=torch.long, device=device)
+
+    def consume(i0, i1, xc, md, mc):
+        n = i1 - i0
+        xf = xc.view(n, 7, PP)
+        o = out[i0:i1].view(n, 7, PP)
+        bD = (md.reshape(n, PP) > thr).to(torch.float32)          # binarised masks (step 7)
+        bC = (mc.reshape(n, PP) > thr).to(torch.float32)
+        cD, cC = bD.sum(1), bC.sum(1)
+        # case-wise depth whitening: minus masked mean, / max(masked std, floor)
+        d, od = xf[:, 0], o[:, 0]
+        nD = cD.clamp_min(1.0)
+        torch.sub(d, (torch.linalg.vecdot(d, bD) / nD)[:, None], out=od)
+        std = (torch.linalg.vecdot(od * bD, od) / nD).sqrt_().clamp_min_(floor)
+        od.div_(std[:, None])
+        # training-set whitening and mask rescaling (step 9): (x - mean) / scale * mask / frac
+        od.sub_(wmean[0])
+        torch.sub(xf[:, 1:], wmean[1:], out=o[:, 1:])
+        gD = bD if wthr == thr else bD * (md.reshape(n, PP) > wthr)
+        gC = bC if wthr == thr else bC * (mc.reshape(n, PP) > wthr)
+        fD = (cD / PP).clamp_min_(min_vis)
+        fC = (cC / PP).clamp_min_(min_vis)
+        frac = torch.stack([fD, fC, fC, fC, fD, fD, fD], 1)
+        coef = 1.0 / (frac * wscale)                                   # (n,7)
+        od.mul_(gD).mul_(coef[:, 0:1])
+        o[:, 1:4].mul_(gC[:, None]).mul_(coef[:, 1:4, None])
+        o[:, 4:7].mul_(gD[:, None]).mul_(coef[:, 4:7, None])
+
+    with _feature_threads() as workers:
+        atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
+        _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers)
+    return out

@@ -30,6 +30,10 @@ from . import __version__, cache, config
 NOTEBOOKS_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 
 
+class NotebookFailed(RuntimeError):
+    """A notebook of the suite raised; the executed copy is kept for inspection."""
+
+
 def notebook_paths(folder: Path | None = None) -> list[Path]:
     folder = folder or NOTEBOOKS_DIR
     paths = sorted(p for p in folder.glob("[0-9][0-9]_*.ipynb"))
@@ -103,7 +107,14 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
     for k, p in enumerate(paths, 1):
         if progress:
             print(f"[{k}/{len(paths)}] {p.stem} ...", flush=True)
-        secs = _execute(p, out / "notebooks" / p.name, env, timeout, progress)
+        try:
+            secs = _execute(p, out / "notebooks" / p.name, env, timeout, progress)
+        except Exception as e:
+            from nbclient.exceptions import CellExecutionError
+            if not isinstance(e, CellExecutionError):
+                raise
+            raise NotebookFailed(f"{p.name} failed ({getattr(e, 'ename', '')}: {getattr(e, 'evalue', e)}); "
+                                 f"executed copy: {out / 'notebooks' / p.name}") from e
         steps.append({"step": p.stem, "seconds": round(secs, 1)})
         if progress:
             print(f"[{k}/{len(paths)}] {p.stem} done in {secs:.1f} s", flush=True)

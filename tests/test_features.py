@@ -10,7 +10,7 @@ import torch
 from bnsae import features as fx
 from bnsae.config import CHANNELS, FeatureConfig
 
-CFG = FeatureConfig()
+CFG = FeatureConfig(remove_table_plane=False)   # the core pipeline; the table option is tested on its own
 
 
 def _coord_image(H=60, W=80):
@@ -339,3 +339,71 @@ def test_images_without_depth_are_counted_not_dropped_silently(real_ds, tmp_path
     assert fs.skipped == 1 and list(fs.skipped_ids) == [rec.image_id]
     assert rec.image_id not in set(fs.image_ids)
     assert len(fs) == sum(len(r.pos) + len(r.neg) for r in sub.records) - len(rec.pos) - len(rec.neg)
+
+
+# --------------------------------------------------------------------------- fast batched path
+def test_fast_push_pull_matches_fill_holes():
+    rng = np.random.default_rng(3)
+    d = torch.tensor(rng.standard_normal((6, 1, 24, 24)), dtype=torch.float32)
+    m = torch.tensor(rng.random((6, 1, 24, 24)) > 0.4, dtype=torch.float32)
+    m[1] = 0                                                  # all empty -> 0
+    m[2, :, :12] = 0                                          # a large hole (half the patch)
+    ref = fx.fill_holes(d * m, m)
+    up = fx._fill_push_pull(torch.cat([d * m, m], 1))
+    fast = torch.where(m[:, 0] > 0, d[:, 0] * m[:, 0], up)
+    np.testing.assert_allclose(fast.numpy(), ref[:, 0].numpy(), atol=1e-5)
+    assert float(fast[1].abs().max()) == 0.0
+
+
+def test_batched_path_matches_stepwise_functions():
+    """The fused chunk code equals remove_depth_outliers + fill_holes + patch_normals on
+    the sampled crop (same sampling), and the result does not depend on chunking/threads."""
+    rgb, depth = _scene()
+    rects = _random_rects(60, *depth.shape)
+    a = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(60, int), CFG, device="cpu")
+    # stepwise on the same crops
+    atlas, _ = fx._image_channels(rgb[None], depth[None], CFG, None, torch.device("cpu"))
+    crops, inside, sx, sy = fx._sample(atlas, torch.as_tensor(rects), torch.zeros(60, dtype=torch.long), 24)
+    d = crops[:, 0:1] / crops[:, 1:2].clamp_min(1e-6)
+    m = (crops[:, 1:2] > 0.5).float() * inside
+    d, m = fx.remove_depth_outliers(d, m, CFG.outlier_sigma, CFG.outlier_passes)
+    df = fx.fill_holes(d, m)
+    nrm = fx.patch_normals(df, sx, sy)
+    np.testing.assert_array_equal(a.mask[:, 0].numpy(), m[:, 0].numpy())
+    np.testing.assert_allclose(a.x[:, 0].numpy(), (df * inside)[:, 0].numpy(), atol=1e-6)
+    np.testing.assert_allclose(a.x[:, 1:4].numpy(), (crops[:, 2:5] * inside).numpy(), atol=1e-5)
+    np.testing.assert_allclose(a.x[:, 4:].numpy(), (nrm * inside).numpy(), atol=2e-3)
+    assert float((a.x[:, 4:] - nrm * inside).abs().mean()) < 1e-5
+    # chunking and worker threads change nothing
+    prev = torch.get_num_threads()
+    b = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(60, int), CFG, device="cpu", chunk=7)
+    torch.set_num_threads(1)
+    try:
+        c = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(60, int), CFG, device="cpu", chunk=60)
+    finally:
+        torch.set_num_threads(prev)
+    assert torch.get_num_threads() == prev                    # the caller's thread setting is kept
+    for o in (b, c):
+        np.testing.assert_array_equal(o.x.numpy(), a.x.numpy())
+        np.testing.assert_array_equal(o.mask.numpy(), a.mask.numpy())
+
+
+def test_image_rectangle_features_equals_composition_of_public_steps():
+    rgb, depth = _scene()
+    rects = _random_rects(50, *depth.shape)
+    raw = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(50, int), CFG, device="cpu")
+    x, m = raw.flat()
+    xw = fx.casewise_depth_whiten(x, m, CFG)
+    w = fx.FeatureWhitener().fit(xw.numpy(), m.numpy())
+    ref = fx.network_input(w.transform(xw, m), m, CFG)
+    for chunk in (13, 1024):
+        got = fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu", chunk=chunk)
+        np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
+    depth2 = depth.copy()
+    depth2[40:60, 50:70] += 0.05                              # same shape, new content: no stale cache
+    raw2 = fx.raw_rectangle_features(rgb[None], depth2[None], rects, np.zeros(50, int), CFG, device="cpu")
+    x2, m2 = raw2.flat()
+    ref2 = fx.network_input(w.transform(fx.casewise_depth_whiten(x2, m2, CFG), m2), m2, CFG)
+    got2 = fx.image_rectangle_features(rgb, depth2, rects, w, CFG, device="cpu")
+    np.testing.assert_allclose(got2.numpy(), ref2.numpy(), atol=1e-4, rtol=1e-5)
+    assert fx.image_rectangle_features(rgb, depth, rects[:0], w, CFG, device="cpu").shape == (0, 4032)

@@ -1,0 +1,56 @@
+"""`reproduce`: executes notebooks with the run's environment, collects artifacts, writes REPORT.md."""
+import json
+
+import nbformat
+import pytest
+from nbformat.v4 import new_code_cell, new_notebook
+
+
+def _nb(path, code):
+    nb = new_notebook(cells=[new_code_cell(code)])
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nbformat.write(nb, path)
+    return path
+
+
+@pytest.mark.real_data
+def test_reproduce_runs_notebooks_and_writes_report(tmp_path, real_root):
+    from bnsae.reproduce import reproduce
+    nbdir = tmp_path / "nbs"
+    nbdir.mkdir()
+    _nb(nbdir / "01_a.ipynb", """
+import os, pandas as pd, matplotlib; matplotlib.use("Agg"); import matplotlib.pyplot as plt
+from bnsae import artifacts, config
+assert config.profile().name == "ci" and os.environ["BNSAE_DATA"].endswith("cornell")
+t = pd.DataFrame({"method": ["shape", "sae-reg", "sae+bnsae"], "accuracy_%": [80.0, 90.0, 93.0],
+                  "std_%": [0.1, 0.2, 0.3], "shape_hard_accuracy_%": [0.0, 50.0, 60.0], "paper_%": [None, 93.7, 95.51]})
+t["difference_pp"] = t["accuracy_%"] - t["paper_%"]
+artifacts.save_table(t, "table1_recognition")
+fig, ax = plt.subplots(); ax.plot([0, 1]); artifacts.save_figure(fig, "fig8_learning_curves")
+""")
+    _nb(nbdir / "02_b.ipynb", "print('second notebook')")
+    out = reproduce(data=real_root, profile="ci", out=tmp_path / "out", progress=False,
+                    notebooks=sorted(nbdir.glob("*.ipynb")))
+    report = (out / "REPORT.md").read_text()
+    assert "SAE+BN-SAE beats the two-layer SAE by 3.00 points" in report
+    assert "![fig8_learning_curves](figures/fig8_learning_curves.png)" in report
+    assert "| 01_a |" in report and "| 02_b |" in report
+    assert "61 images, 16 objects, 295 positive" in report
+    assert (out / "tables" / "table1_recognition.csv").exists()
+    executed = nbformat.read(out / "notebooks" / "02_b.ipynb", as_version=4)
+    assert executed.cells[0].outputs[0]["text"].strip() == "second notebook"
+    facts = json.loads((out / "facts" / "run.json").read_text())
+    assert facts["profile"] == "ci" and [s["step"] for s in facts["steps"]] == ["01_a", "02_b"]
+
+
+@pytest.mark.real_data
+def test_reproduce_stops_on_a_failing_notebook(tmp_path, real_root):
+    from bnsae.reproduce import NotebookFailed, reproduce
+    nbdir = tmp_path / "nbs"
+    nbdir.mkdir()
+    _nb(nbdir / "01_bad.ipynb", "raise RuntimeError('boom')")
+    with pytest.raises(NotebookFailed, match="01_bad.ipynb failed.*RuntimeError: boom"):
+        reproduce(data=real_root, profile="ci", out=tmp_path / "out", progress=False,
+                  notebooks=sorted(nbdir.glob("*.ipynb")))
+    assert (tmp_path / "out" / "notebooks" / "01_bad.ipynb").exists()      # the failure is inspectable
+    assert not (tmp_path / "out" / "REPORT.md").exists()
