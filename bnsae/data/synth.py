@@ -65,6 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cornell import PAPER_OBJECTS  # Table II/IV object -> the names standing for it
 from .pointcloud import format_pcd
 
 H, W = 480, 640
@@ -87,15 +88,6 @@ FAMILIES = {
     "bottle": ("Bottle", "Spices_Bottle", "Aluminum_Can"),
     "bulb": ("Light_Bulb",),
     "shoe": ("Shoe",),
-}
-# Table II / IV object (paper's word) -> object names that stand for it here
-PAPER_OBJECTS = {
-    "Banana": ("Banana",),
-    "Shovel": ("Shovel", "Spatula", "Large_Spoon"),
-    "Shoe": ("Shoe",),
-    "Brush": ("Brush", "Hair_Brush"),
-    "Bottle": ("Bottle", "Spices_Bottle", "Aluminum_Can"),
-    "Bulb": ("Light_Bulb",),
 }
 
 QUIRK_RATES = {"empty_cneg": 0.015, "crlf": 0.03, "nan_rect": 0.01}

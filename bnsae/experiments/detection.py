@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from .. import config
+from ..data.cornell import PAPER_OBJECTS
 from ..data.splits import kfold_indices
 from ..detection import Evaluator, detect
 from ..features import dataset_features, prepare_inputs
@@ -50,18 +51,7 @@ PAPER_TABLE_IV = {
 }
 PAPER_TABLES = {"II": PAPER_TABLE_II, "IV": PAPER_TABLE_IV}
 
-# paper's object -> Cornell z.txt names averaged for it. "Shovel" and "Bottle" are not
-# real Cornell names: Spatula / Large_Spoon and Paint_Bottle / Spices_Bottle are this
-# project's guesses, shown in the `cornell_objects` column. The synthetic twin names its
-# families Shovel, Bottle, Light_Bulb, ... (bnsae.data.synth.PAPER_OBJECTS).
-PAPER_OBJECT_NAMES = {
-    "Banana": ("Banana",),
-    "Shovel": ("Shovel", "Spatula", "Large_Spoon"),
-    "Shoe": ("Shoe",),
-    "Brush": ("Brush", "Hair_Brush"),
-    "Bottle": ("Bottle", "Paint_Bottle", "Spices_Bottle"),
-    "Bulb": ("Light_Bulb",),
-}
+PAPER_OBJECT_NAMES = PAPER_OBJECTS      # paper object -> z.txt names (bnsae.data.cornell)
 
 
 def _image_folds(ds, image_ids: np.ndarray, folds: int, split: str, seed: int):
