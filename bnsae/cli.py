@@ -94,10 +94,12 @@ def cmd_features(a) -> int:
 def cmd_evaluate(a) -> int:
     from .experiments.recognition import evaluate_methods
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
+    if a.folds and a.test:
+        raise CLIError("--folds and --test exclude each other")
     res = evaluate_methods(_existing_dir(a.train), methods,
                            test_root=_existing_dir(a.test) if a.test else None,
                            seeds=a.seeds, profile=a.profile, predictions_csv=a.predictions,
-                           progress=not a.quiet)
+                           progress=not a.quiet, folds=a.folds, split=a.split)
     if a.json:
         print(json.dumps(res))
     else:
@@ -159,6 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seeds", type=int, default=None)
     ev.add_argument("--profile", default=None)
     ev.add_argument("--predictions", help="CSV of per-rectangle scores")
+    ev.add_argument("--folds", type=int, default=None,
+                    help="k-fold cross-validation instead of the paper's 80/20 split")
+    ev.add_argument("--split", choices=("image", "object"), default="image", help="fold grouping (with --folds)")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_evaluate)
 

@@ -75,3 +75,15 @@ def test_synth_features_evaluate(tmp_path):
     p = pd.read_csv(csv)
     assert list(p.columns) == ["image_id", "rect_index", "label", "method", "seed", "score"]
     assert set(p.method) == {"chance", "shape"} and set(p.seed) == {0, 1}
+
+
+def test_evaluate_folds_on_real_sample(real_root, tmp_path):
+    r = run("evaluate", "--train", str(real_root), "--methods", "shape", "--folds", "5", "--profile", "ci",
+            "--json", env={"BNSAE_HOME": str(tmp_path)})
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)["shape"]
+    assert len(d["accuracies"]) == 5 and d["protocol"] == "5-fold image-wise"
+    assert d["accuracy_mean"] == pytest.approx(np.mean(d["accuracies"]))
+    assert d["accuracy_mean"] > 0.7          # shape alone is a strong cue on real Cornell (METHOD.md s.2)
+    r = run("evaluate", "--train", str(real_root), "--test", str(real_root), "--methods", "shape", "--folds", "2")
+    assert r.returncode == 2 and "exclude each other" in r.stderr

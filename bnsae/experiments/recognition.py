@@ -374,11 +374,23 @@ def trained(study: Study, variant: str, seed: int | None = None, progress: bool 
 
 # --------------------------------------------------------------------------- CLI backend
 def evaluate_methods(train_root, methods, test_root=None, seeds: int | None = None, profile=None,
-                     predictions_csv: str | None = None, progress: bool = True) -> dict:
-    """``python -m bnsae evaluate``: per method accuracy mean/std/per-seed, shape-hard accuracy, seconds."""
+                     predictions_csv: str | None = None, progress: bool = True, folds: int | None = None,
+                     split: str = "image") -> dict:
+    """``python -m bnsae evaluate``: per method accuracy mean/std/per-seed, shape-hard accuracy, seconds.
+
+    With ``folds``: k-fold cross-validation over images or objects (``split``);
+    ``accuracies`` are then per fold.
+    """
     prof = config.profile(profile)
     seed_list = list(prof.experiment.seeds if seeds is None else range(seeds))
     study = load_study(train_root, prof, progress)
+    if folds:
+        cv = cross_validation(study, methods, folds, split, seed_list[0], progress).set_index("method")
+        return {m: {"accuracy_mean": float(cv.loc[m, "accuracy_mean"]), "accuracy_std": float(cv.loc[m, "accuracy_std"]),
+                    "accuracies": [float(v) for v in cv.loc[m, "per_fold"]],
+                    "shape_hard_accuracy_mean": float(cv.loc[m, "shape_hard_accuracy_mean"]),
+                    "train_seconds": float(cv.loc[m, "train_seconds"]), "n_test": int(cv.loc[m, "n_test"]),
+                    "protocol": f"{folds}-fold {split}-wise"} for m in methods}
     test = load_study(test_root, prof, progress) if test_root else None
     pred = predictions(study, methods, seed_list, progress, test=test)
     acc = accuracy_table(pred).set_index("method")
