@@ -45,7 +45,7 @@ class FeatureConfig:
     # default because it measured better on the real 61-image sample: logistic
     # regression on the 4032 features, image-wise 5-fold, 82.4 +- 2.4% off vs
     # 86.2 +- 3.9% on (depth + normals only: 79.8 vs 84.0%).
-    remove_table_plane: bool = False   # TODO(lead): flip after the features speed work lands
+    remove_table_plane: bool = True
     outlier_sigma: float = 4.0          # |d - mean| > 4 std masked, twice (Lenz)
     outlier_passes: int = 2
     normals: str = "patch"              # "patch" (surfnorm-like gradient) or "open3d" (3-D points)
@@ -63,7 +63,7 @@ class FeatureConfig:
 class SynthConfig:
     """The synthetic Cornell twin written by :mod:`bnsae.data.synth`."""
     images: int = 885                   # Cornell's size (885 images, ~8000 rectangles)
-    pointclouds: int = 40               # how many images also get a pcdNNNN.txt point cloud
+    pointclouds: int = 20               # how many images also get a pcdNNNN.txt point cloud (~10 MB each; FPFH ~2.5 s each)
     backgrounds: int = 11
     seed: int = 0
 
@@ -98,11 +98,20 @@ class BNSAEConfig:
 
 @dataclass(frozen=True)
 class PlainSAEConfig:
-    """Plain layer-2 SAE for the baselines: L1 activation sparsity (METHOD.md s.5)."""
+    """Plain layer-2 SAE for the baselines: L1 activation sparsity (METHOD.md s.5).
+
+    After pretraining, Lenz's rescale (pre-activation std 1.5, mean activation
+    0.15; ``trainGraspMultiSparse.m`` applies it to both layers) unless
+    ``rescale`` is False. Without it, lambda = 3 leaves layer 2 dead (lead's
+    measurement, CI set, L-BFGS: every h2 < 0.05, softmax at chance).
+    """
     hidden: int = 200
     sparsity_lambda: float = 3.0
     sparsity_eps: float = 1e-5
     weight_l1: float = 3e-4
+    rescale: bool = True
+    target_preact_std: float = 1.5
+    target_mean_activation: float = 0.15
 
 
 @dataclass(frozen=True)
@@ -117,15 +126,49 @@ class TrainConfig:
     this 2-core CPU while other jobs shared it): L-BFGS 469 s (210+213+55+113
     function evaluations), validation accuracy 0.876; Adam 16.9 s, validation
     accuracy 0.923. Adam needs ~7x fewer full-data passes and reached the
-    better accuracy.
+    better accuracy. (Those numbers predate the changes below.)
+
+    Softmax stage: whatever ``optimizer``, full-batch float64 L-BFGS until the
+    largest gradient entry / N is below ``softmax_tol`` (or ``softmax_max_iters``):
+    the problem is convex on fixed features. Before, Adam's 10 (CI) epochs of
+    2 mini-batches left it at chance (lead, CI set: loss 234.1 -> 233.9,
+    accuracy 0.51); now the CI set's softmax test accuracy is 0.88-0.94.
+
+    ``adam_min_batches``: a training set smaller than Cornell's is cut into
+    more, smaller batches (e.g. 433 CI vectors -> 25 batches of <= 18), so a
+    stage makes as many Adam updates per epoch as on Cornell.
+
+    ``adam_finetune_lr = 3e-4`` and ``adam_finetune_epochs = 10`` (Lenz's 10)
+    were chosen by *validation* accuracy, never test: paper profile, synthetic
+    885-image set, seed-0 split, its 6395 training rows split again 80/20
+    (``rectangle_split(y[train], 0.2, 100)``: 5116 fit / 1279 validation),
+    ``BNSAE_HOME=/tmp/eng_train .venv/bin/python /tmp/eng_train/ft_sweep.py``
+    (script text in the report of this change), mean validation accuracy over
+    the four variants after 5 / 10 / 15 fine-tuning epochs:
+
+    ======  ======  ======  ======  ==========================================
+    lr      5       10      15      worst epoch (any variant)
+    ======  ======  ======  ======  ==========================================
+    3e-5    0.970   0.972   0.971   0.950
+    1e-4    0.973   0.973   0.974   0.947
+    3e-4    0.976   0.974   0.975   0.948
+    1e-3    0.958   0.969   0.972   0.804 (sae-l1/sae-reg collapse, recover)
+    ======  ======  ======  ======  ==========================================
+
+    softmax-only validation accuracy: sae-l1 0.941, sae-reg 0.952, sae+bnsae
+    0.949, bnsae+bnsae 0.951 - fine-tuning at 3e-4 adds 1-4 points to every
+    variant. 5 vs 10 vs 15 epochs differ by < 0.2 points (validation standard
+    error ~0.4 points), so Lenz's 10 is kept.
     """
     optimizer: str = "adam"             # "adam" (mini-batch) or "lbfgs" (full batch, as Lenz)
     pretrain_iters: int = 200           # L-BFGS iterations per autoencoder layer (Lenz)
-    softmax_epochs: int = 5             # Lenz: 5 epochs of softmax only ...
+    softmax_epochs: int = 5             # Lenz: 5 epochs of softmax only (unused: solved to convergence) ...
     finetune_epochs: int = 10           # ... then 10 epochs of joint fine-tuning
     iters_per_epoch: int = 10           # 10 L-BFGS iterations each
     finetune: bool = True
     softmax_l2: float = 1e-6
+    softmax_max_iters: int = 1000       # softmax stage: full-batch L-BFGS (any optimizer) until convergence ...
+    softmax_tol: float = 1e-6           # ... = largest |gradient| entry / N below this (or no progress)
     finetune_group_s: float = 300.0     # L_W sharpness in fine-tuning (Lenz)
     finetune_group_beta: float = 5e4
     finetune_l2: float = 1e-6           # * N * sum W^2 over W1, W2, W3 in fine-tuning
@@ -134,9 +177,11 @@ class TrainConfig:
     lbfgs_history: int = 50             # L-BFGS memory (pairs)
     adam_lr: float = 1e-3
     adam_batch: int = 256
+    adam_min_batches: int = 25          # smaller batch where N / adam_batch < 25 (Cornell: 6326/256 = 25)
     adam_epochs: int = 30               # epochs per autoencoder layer with Adam
-    adam_softmax_epochs: int = 30       # epochs of softmax only with Adam
+    adam_softmax_epochs: int = 30       # unused since the softmax stage is solved by L-BFGS (kept for old configs)
     adam_finetune_epochs: int = 10      # epochs of joint fine-tuning with Adam
+    adam_finetune_lr: float = 3e-4      # Adam learning rate of fine-tuning (chosen by validation, class doc)
     seed: int = 0
 
 
@@ -155,7 +200,7 @@ class SearchConfig:
     depth_min_height_m: float = 0.008                # no background: object = >= 8 mm above the fitted table
     cascade_hidden: int = 50
     cascade_keep: int = 100
-    batch: int = 4096
+    batch: int = 2048                                # candidates scored per forward pass (< 32 MB outputs)
 
 
 # --------------------------------------------------------------------------- baselines
@@ -190,7 +235,7 @@ class ExperimentConfig:
     # Detection searches every held-out image in principle; to keep the paper
     # profile inside its time budget on 2 CPU cores, at most this many held-out
     # images per fold are searched (a seeded random choice; None = all).
-    detection_images_per_fold: int | None = 30
+    detection_images_per_fold: int | None = 20
     detection_methods: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")
 
 

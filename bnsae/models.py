@@ -31,6 +31,13 @@ Decisions where the sources leave a choice:
   no input bias during pretraining, but this offset acts as one afterwards:
   it is the layer's ``bias`` parameter (zero, and not optimised, during
   pretraining; trained jointly in fine-tuning).
+* :meth:`PlainSAELayer.rescale_`: the same rescale for the baselines' plain
+  layer 2 (Lenz's ``trainGraspMultiSparse.m`` calls ``scaleAndBiasWeights(W,
+  feat, 1.5, 0.15)`` after pretraining *each* layer; the pretrained bias is
+  discarded). Without it the lambda = 3 activation sparsity leaves layer 2
+  dead after pretraining (all h2 ~ 0 on the CI set, measured by the lead).
+  The BN-SAE layer is *not* rescaled: the paper describes no rescale, and its
+  BN mask is what replaces the sparsity penalty.
 * BatchNorm: ``nn.BatchNorm1d(affine=True)``: batch statistics in training,
   running statistics in evaluation. The trainer sets the running statistics
   to the full training set's statistics at the end of every stage.
@@ -112,6 +119,31 @@ def masked_tied_reconstruction(h: Tensor, W: Tensor, x: Tensor, mask: Tensor,
     return _MaskedTiedDecoderLoss.apply(h, W, x, mask, bufs[0][:N], bufs[1][:N])
 
 
+@torch.no_grad()
+def rescale_sigmoid_units_(weight: Tensor, bias: Tensor, inp: Tensor, target_std: float, target_mean: float,
+                           batch: int = 8192) -> None:
+    """Lenz's ``scaleAndBiasWeights(W, data, 1.5, 0.15)`` for units ``sigm(W inp + b)``, in place.
+
+    Each row of ``weight (H, D)`` is scaled so that the pre-activation
+    ``W_j inp`` (without bias) has std ``target_std`` over ``inp (N, D)``; then
+    ``bias (H,)`` is set (bisection: the mean activation is increasing in
+    ``b_j``) so that ``mean_n sigm(W_j inp_n + b_j) = target_mean``. A pretrained
+    bias is discarded, as in Lenz's code.
+    """
+    pre = torch.cat([inp[i:i + batch] @ weight.t() for i in range(0, inp.shape[0], batch)])  # (N, H)
+    scale = target_std / pre.std(dim=0).clamp_min(1e-12)                                       # (H,)
+    weight.mul_(scale[:, None])
+    pre.mul_(scale)
+    lo = torch.full_like(scale, -30.0)
+    hi = torch.full_like(scale, 30.0)
+    for _ in range(50):                       # bisection: mean sigm(pre + b) is increasing in b
+        mid = 0.5 * (lo + hi)
+        above = torch.sigmoid(pre + mid).mean(dim=0) > target_mean
+        hi = torch.where(above, mid, hi)
+        lo = torch.where(above, lo, mid)
+    bias.copy_(0.5 * (lo + hi))
+
+
 # --------------------------------------------------------------------------- layers
 class SAELayer(nn.Module):
     """Layer 1 (Lenz): ``h = sigm(W x + b)``, b = 0 until :meth:`rescale_`; tied linear decoder."""
@@ -153,19 +185,8 @@ class SAELayer(nn.Module):
     @torch.no_grad()
     def rescale_(self, x: Tensor, batch: int = 8192) -> "SAELayer":
         """Lenz's rescale: pre-activation std 1.5 and mean activation 0.15 per unit (see module doc)."""
-        c = self.cfg
-        pre = torch.cat([x[i:i + batch] @ self.weight.t() for i in range(0, x.shape[0], batch)])  # (N, H)
-        scale = c.target_preact_std / pre.std(dim=0).clamp_min(1e-12)                              # (H,)
-        self.weight.mul_(scale[:, None])
-        pre.mul_(scale)
-        lo = torch.full_like(scale, -30.0)
-        hi = torch.full_like(scale, 30.0)
-        for _ in range(50):                       # bisection: mean sigm(pre + b) is increasing in b
-            mid = 0.5 * (lo + hi)
-            above = torch.sigmoid(pre + mid).mean(dim=0) > c.target_mean_activation
-            hi = torch.where(above, mid, hi)
-            lo = torch.where(above, lo, mid)
-        self.bias.copy_(0.5 * (lo + hi))
+        rescale_sigmoid_units_(self.weight, self.bias, x, self.cfg.target_preact_std,
+                               self.cfg.target_mean_activation, batch)
         return self
 
 
@@ -251,6 +272,14 @@ class PlainSAELayer(nn.Module):
         loss = 0.5 * (self.reconstruct(h2) - h1).square().sum()
         loss = loss + activation_sparsity(h2, c.sparsity_lambda, c.sparsity_eps)
         return loss + weight_l1(self.weight, N * c.weight_l1)
+
+    @torch.no_grad()
+    def rescale_(self, h1: Tensor, batch: int = 8192) -> "PlainSAELayer":
+        """Lenz's post-pretraining rescale of layer 2 (``trainGraspMultiSparse.m`` applies
+        ``scaleAndBiasWeights(.., 1.5, 0.15)`` to both layers): see :func:`rescale_sigmoid_units_`."""
+        rescale_sigmoid_units_(self.weight, self.bias, h1, self.cfg.target_preact_std,
+                               self.cfg.target_mean_activation, batch)
+        return self
 
 
 class SoftmaxClassifier(nn.Module):

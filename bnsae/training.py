@@ -4,16 +4,26 @@
    step 1; SAE: Lenz's cost with L_W, then :meth:`SAELayer.rescale_`).
 2. ``pretrain2``: layer 2 as an autoencoder of ``h1`` (steps 2-5; BN-SAE with
    gamma, beta, or the plain SAE of the baselines).
-3. ``softmax``: the classifier on the fixed ``h2`` (step 6): Lenz's
-   ``softmax_epochs x iters_per_epoch`` iterations, cross-entropy + L2 1e-6 N.
+   A plain layer 2 (baselines) is then rescaled like layer 1
+   (:meth:`PlainSAELayer.rescale_`, Lenz's ``scaleAndBiasWeights`` on both layers).
+3. ``softmax``: the classifier on the fixed ``h2`` (step 6), cross-entropy +
+   L2 1e-6 N: a strictly convex problem, solved to convergence by full-batch
+   L-BFGS whatever ``TrainConfig.optimizer`` is (Lenz uses L-BFGS here), in
+   float64 on column-standardised ``h2`` (a change of variables, not of the
+   problem: the penalty is on the original weights), until the largest
+   gradient entry per sample is below ``softmax_tol`` or ``softmax_max_iters``.
 4. ``finetune`` (optional): all layers jointly, cross-entropy + small L2/L1
    and L_W (s = 300, beta = 5e4), ``finetune_epochs x iters_per_epoch``
-   iterations.
+   iterations (L-BFGS) or ``adam_finetune_epochs`` at ``adam_finetune_lr``.
 
-Every stage runs either full-batch L-BFGS (``torch.optim.LBFGS``, strong
-Wolfe line search, one ``step`` per iteration with an evaluation cache so the
-restart of each ``step`` costs nothing) or mini-batch Adam (one history row
-per epoch), per ``TrainConfig.optimizer``. Losses are sums over the batch with
+The autoencoder and fine-tuning stages run either full-batch L-BFGS
+(``torch.optim.LBFGS``, strong Wolfe line search, one ``step`` per iteration
+with an evaluation cache so the restart of each ``step`` costs nothing) or
+mini-batch Adam (one history row per epoch), per ``TrainConfig.optimizer``.
+Adam's mini-batch is ``adam_batch``, shrunk where the training set would give
+fewer than ``adam_min_batches`` batches per epoch, so that a small training
+set (the CI profile, the 61-image real sample) still gets as many parameter
+updates per epoch as Cornell does. Losses are sums over the batch with
 weight penalties scaled by the batch size (Lenz's ``N`` factors).
 
 The history has one row per iteration (L-BFGS) or epoch (Adam): ``stage``,
@@ -28,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -41,8 +52,8 @@ from tqdm.auto import tqdm
 from . import cache as _cache
 from . import config as _config
 from .config import BNSAEConfig, PlainSAEConfig, SAEConfig, TrainConfig
-from .models import (VARIANT_SPEC, BNSAELayer, EvaluationModel, SAELayer, build_model, model_from_payload,
-                     model_payload)
+from .models import (VARIANT_SPEC, BNSAELayer, EvaluationModel, PlainSAELayer, SAELayer, build_model,
+                     model_from_payload, model_payload)
 from .penalties import weight_l1, weight_penalty
 
 HISTORY_COLUMNS = ["stage", "iteration", "loss", "train_acc", "test_acc", "val_acc"]
@@ -129,7 +140,7 @@ class _FullBatchLBFGS:
 
 
 class _MiniBatchAdam:
-    """Adam over shuffled mini-batches; one ``iteration`` = one epoch."""
+    """Adam over shuffled mini-batches of near-equal size (at most ``batch``); one ``iteration`` = one epoch."""
 
     def __init__(self, params, loss_fn, n: int, batch: int, lr: float, generator, device):
         self.params = [p for p in params]
@@ -141,8 +152,8 @@ class _MiniBatchAdam:
     def iteration(self) -> tuple[float, int | None]:
         perm = torch.randperm(self.n, generator=self.generator).to(self.device)
         total, correct = 0.0, 0
-        for i in range(0, self.n, self.batch):
-            idx = perm[i:i + self.batch]
+        # ceil(n / batch) near-equal batches (no 1-row remainder batch, which BN cannot normalise)
+        for idx in torch.tensor_split(perm, math.ceil(self.n / self.batch)):
             self.opt.zero_grad(set_to_none=True)
             loss, c = self.loss_fn(idx)
             (loss / idx.numel()).backward()
@@ -154,12 +165,55 @@ class _MiniBatchAdam:
         return total, (correct if c is not None else None)
 
 
-def _make_driver(tc: TrainConfig, params, loss_fn, model, n, generator, device):
+def adam_batch_size(tc: TrainConfig, n: int) -> int:
+    """``adam_batch``, or smaller so that an epoch of ``n`` vectors has ``adam_min_batches`` batches."""
+    if math.ceil(n / tc.adam_batch) >= tc.adam_min_batches:
+        return tc.adam_batch
+    return max(1, math.ceil(n / max(1, tc.adam_min_batches)))
+
+
+def _make_driver(tc: TrainConfig, params, loss_fn, model, n, generator, device, lr=None):
     if tc.optimizer == "lbfgs":
         return _FullBatchLBFGS(params, loss_fn, model, tc.lbfgs_history)
     if tc.optimizer == "adam":
-        return _MiniBatchAdam(params, loss_fn, n, tc.adam_batch, tc.adam_lr, generator, device)
+        return _MiniBatchAdam(params, loss_fn, n, adam_batch_size(tc, n), tc.adam_lr if lr is None else lr,
+                              generator, device)
     raise ValueError(f"unknown optimizer {tc.optimizer!r} (use 'lbfgs' or 'adam')")
+
+
+class _SoftmaxProblem(nn.Module):
+    """The softmax stage's convex problem in standardised coordinates (float64).
+
+    ``z = (h2 - mu) / sd``; logits ``z V^T + c`` equal ``h2 W^T + b`` with
+    ``W = V / sd``, ``b = c - W mu``; the penalty ``N l2 |W|^2`` is on ``W``,
+    so the minimiser is that of the original problem. Constant columns
+    (``sd`` ~ 0) keep ``sd = 1``.
+    """
+
+    def __init__(self, clf, h2: torch.Tensor, y: torch.Tensor, l2: float):
+        super().__init__()
+        dt = torch.float64
+        h = h2.detach().to(dt)
+        self.mu = h.mean(0)                                                    # (H,)
+        sd = h.std(0) if h.shape[0] > 1 else torch.ones_like(self.mu)
+        self.sd = torch.where(sd > 1e-6, sd, torch.ones_like(sd))              # (H,)
+        self.z = (h - self.mu) / self.sd                                       # (N, H)
+        self.y, self.clf = y, clf
+        self.lam = y.shape[0] * l2
+        W0, b0 = clf.weight.detach().to(dt), clf.bias.detach().to(dt)
+        self.V = nn.Parameter(W0 * self.sd)                                    # (2, H)
+        self.c = nn.Parameter(b0 + W0 @ self.mu)                               # (2,)
+
+    def loss(self, idx=None):
+        logits = self.z @ self.V.t() + self.c                                  # (N, 2)
+        loss = F.cross_entropy(logits, self.y, reduction="sum") + self.lam * (self.V / self.sd).square().sum()
+        return loss, _accuracy(logits.detach(), self.y)
+
+    @torch.no_grad()
+    def write_back(self):
+        W = self.V / self.sd
+        self.clf.weight.copy_(W.to(self.clf.weight.dtype))
+        self.clf.bias.copy_((self.c - W @ self.mu).to(self.clf.bias.dtype))
 
 
 # --------------------------------------------------------------------------- helpers
@@ -222,10 +276,10 @@ def _resolve_configs(prof, sae, bnsae, plain_sae, train):
 def _stage_iters(tc: TrainConfig) -> dict:
     if tc.optimizer == "adam":
         n = {"pretrain1": tc.adam_epochs, "pretrain2": tc.adam_epochs,
-             "softmax": tc.adam_softmax_epochs, "finetune": tc.adam_finetune_epochs}
+             "softmax": tc.softmax_max_iters, "finetune": tc.adam_finetune_epochs}
     else:
         n = {"pretrain1": tc.pretrain_iters, "pretrain2": tc.pretrain_iters,
-             "softmax": tc.softmax_epochs * tc.iters_per_epoch,
+             "softmax": tc.softmax_max_iters,
              "finetune": tc.finetune_epochs * tc.iters_per_epoch}
     if not tc.finetune:
         n["finetune"] = 0
@@ -239,6 +293,40 @@ def _as_tensor(a, dtype, device):
     return t.to(device=device, dtype=dtype)
 
 
+SMALL_BATCH_MACS = 2e7     # below this many multiply-adds per layer-1 batch matmul, train on one thread
+
+
+class _Threads:
+    """Temporarily ``torch.set_num_threads(n)`` (``n`` None: leave as is)."""
+
+    def __init__(self, n):
+        self.n, self.old = n, None
+
+    def __enter__(self):
+        if self.n is not None and self.n < torch.get_num_threads():
+            self.old = torch.get_num_threads()
+            torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            torch.set_num_threads(self.old)
+
+
+def _train_threads(tc: TrainConfig, n: int, d: int, h: int, device) -> int | None:
+    """One thread for small CPU problems (CI profile, the 61-image sample).
+
+    Measured on this 2-core machine while other jobs loaded it (load 2-5), CI
+    profile (433 x 4032, 64-64, batches of 18): one thread 1.2-2.2 s per
+    variant; two threads 2.9-36 s (OpenMP regions of a few microseconds each
+    wait for a descheduled thread). Results do not depend on it beyond
+    float rounding.
+    """
+    if torch.device(device).type != "cpu":
+        return None
+    batch = adam_batch_size(tc, n) if tc.optimizer == "adam" else n
+    return 1 if min(batch, n) * d * h < SMALL_BATCH_MACS else None
+
+
 # --------------------------------------------------------------------------- Algorithm 1
 def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=None, x_val=None, y_val=None,
                 prof=None, sae: SAEConfig | None = None, bnsae: BNSAEConfig | None = None,
@@ -250,8 +338,16 @@ def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=
     ``train.seed``) fixes initialisation and mini-batch order.
     """
     sae, bnsae, plain_sae, tc = _resolve_configs(prof, sae, bnsae, plain_sae, train)
-    seed = tc.seed if seed is None else seed
     device = torch.device(device) if device is not None else _config.device()
+    n, d = np.shape(x_train)[0], np.shape(x_train)[1]
+    with _Threads(_train_threads(tc, n, d, sae.hidden, device)):
+        return _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
+                            sae, bnsae, plain_sae, tc, seed, device, progress)
+
+
+def _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
+                 sae, bnsae, plain_sae, tc, seed, device, progress) -> TrainResult:
+    seed = tc.seed if seed is None else seed
     t0 = time.perf_counter()
 
     f32 = torch.float32
@@ -273,15 +369,18 @@ def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=
     counter = [0]
     nan = float("nan")
 
-    def run_stage(stage, params, loss_fn, n_iter, eval_fn=None):
+    def run_stage(stage, params, loss_fn, n_iter, eval_fn=None, driver=None, converged=None, lr=None):
         if n_iter <= 0:
             return
-        full_batch = tc.optimizer == "lbfgs"
+        full_batch = tc.optimizer == "lbfgs" or driver is not None
         old_mom = _set_bn_momentum(model, 1.0 if full_batch else None)
-        driver = _make_driver(tc, params, loss_fn, model, N, gen, device)
+        if driver is None:
+            driver = _make_driver(tc, params, loss_fn, model, N, gen, device, lr)
         ts = time.perf_counter()
+        done = 0
         for _ in range(n_iter):
             loss, correct = driver.iteration()
+            done += 1
             counter[0] += 1
             tr = te = va = nan
             if correct is not None:
@@ -290,9 +389,11 @@ def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=
             rows.append((stage, counter[0], loss, tr, te, va))
             bar.update(1)
             bar.set_postfix(stage=stage, loss=f"{loss:.4g}")
+            if converged is not None and converged(driver, loss):
+                break
         for bn, m in zip(_bn_modules(model), old_mom):
             bn.momentum = m
-        stats[stage] = {"evals": driver.evals, "seconds": time.perf_counter() - ts, "iters": n_iter}
+        stats[stage] = {"evals": driver.evals, "seconds": time.perf_counter() - ts, "iters": done}
 
     ws: dict = {}                                          # (N, D) workspaces of the masked decoder
 
@@ -326,6 +427,8 @@ def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=
 
     run_stage("pretrain2", list(l2.parameters()), loss2, iters["pretrain2"])
     _calibrate_bn(l2, h1)
+    if isinstance(l2, PlainSAELayer) and l2.cfg.rescale:
+        l2.rescale_(h1)                                    # Lenz: scaleAndBiasWeights on layer 2 too
     l2.eval()
 
     # ---- step 6: softmax on the fixed h2 -------------------------------------------------------
@@ -334,22 +437,28 @@ def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=
         h2t = model.layer2(model._h1(xt, None)) if xt is not None else None
         h2v = model.layer2(model._h1(xv, None)) if xv is not None else None
     clf = model.classifier
-
-    def loss3(idx):
-        logits = clf(_take(h2, idx))                       # (n, 2)
-        yy = _take(y, idx)
-        n = yy.shape[0]
-        loss = F.cross_entropy(logits, yy, reduction="sum") + n * tc.softmax_l2 * clf.weight.square().sum()
-        return loss, _accuracy(logits.detach(), yy)
+    problem = _SoftmaxProblem(clf, h2, y, tc.softmax_l2)
+    last = [float("inf")]
 
     @torch.no_grad()
     def eval3():
+        problem.write_back()
         te = float(_accuracy(clf(h2t), yt)) / len(yt) if h2t is not None else nan
         va = float(_accuracy(clf(h2v), yv)) / len(yv) if h2v is not None else nan
         return te, va
 
-    run_stage("softmax", list(clf.parameters()), loss3, iters["softmax"], eval3)
-    del h1, h2
+    def converged3(driver, loss):
+        g = driver._evaluate()[2]                          # gradient at the accepted point (cache hit)
+        gmax = max(float(t.abs().max()) for t in g) / N
+        stalled = abs(last[0] - loss) <= 1e-12 * max(1.0, abs(loss))
+        last[0] = loss
+        return gmax <= tc.softmax_tol or stalled
+
+    driver3 = _FullBatchLBFGS(list(problem.parameters()), problem.loss, problem, tc.lbfgs_history)
+    run_stage("softmax", None, None, iters["softmax"], eval3, driver=driver3, converged=converged3)
+    problem.write_back()
+    stats["softmax"]["max_grad_per_sample"] = max(float(t.abs().max()) for t in driver3._evaluate()[2]) / N
+    del h1, h2, problem, driver3
 
     # ---- fine-tuning: all layers jointly --------------------------------------------------------
     if iters["finetune"] > 0:
@@ -379,7 +488,7 @@ def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=
             model.train()
             return te, va
 
-        run_stage("finetune", list(model.parameters()), loss4, iters["finetune"], eval4)
+        run_stage("finetune", list(model.parameters()), loss4, iters["finetune"], eval4, lr=tc.adam_finetune_lr)
         with torch.no_grad():
             _calibrate_bn(model.layer1, x)
             model.layer1.eval()

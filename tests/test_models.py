@@ -159,6 +159,21 @@ def test_rescale_targets():
     torch.testing.assert_close(sae(x).mean(dim=0), torch.full((5,), 0.15), rtol=1e-4, atol=1e-4)
 
 
+def test_plain_layer2_rescale_targets_and_discards_pretrained_bias():
+    h1 = torch.rand(3000, 12, generator=gen(21)) * 0.3
+    layer = M.PlainSAELayer(12, 4, PlainSAEConfig(hidden=4), generator=gen(22))
+    with torch.no_grad():
+        layer.bias.fill_(-20.0)                        # a "dead" pretrained layer: every unit ~0
+    assert layer(h1).max().item() < 1e-6
+    direction = layer.weight.detach() / layer.weight.detach().norm(dim=1, keepdim=True)
+    layer.rescale_(h1)
+    pre = h1 @ layer.weight.detach().T
+    torch.testing.assert_close(pre.std(dim=0), torch.full((4,), 1.5), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(layer(h1).mean(dim=0), torch.full((4,), 0.15), rtol=1e-4, atol=1e-4)
+    # only the scale of each row changes, not its direction
+    torch.testing.assert_close(layer.weight.detach() / layer.weight.detach().norm(dim=1, keepdim=True), direction)
+
+
 @pytest.mark.parametrize("variant", M.VARIANTS)
 def test_build_and_save_load_round_trip(variant, tmp_path):
     model = M.build_model(variant, in_features=28, hidden=(6, 5), generator=gen(18))

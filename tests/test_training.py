@@ -1,4 +1,6 @@
 """Algorithm 1 (bnsae.training) on small constructed problems."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -55,7 +57,9 @@ def test_each_variant_learns_planted_signal(trained, data, variant):
     assert list(h.columns) == T.HISTORY_COLUMNS
     assert h.iteration.tolist() == list(range(1, len(h) + 1))
     n_pre = 2 * SMALL["train"].pretrain_iters
-    assert h.stage.tolist() == ["pretrain1"] * 8 + ["pretrain2"] * 8 + ["softmax"] * 10 + ["finetune"] * 5
+    n_soft = int((h.stage == "softmax").sum())
+    assert 1 <= n_soft <= SMALL["train"].softmax_max_iters and res.stats["softmax"]["iters"] == n_soft
+    assert h.stage.tolist() == ["pretrain1"] * 8 + ["pretrain2"] * 8 + ["softmax"] * n_soft + ["finetune"] * 5
     assert h.iloc[:n_pre].train_acc.isna().all() and h.iloc[:n_pre].test_acc.isna().all()
     sup = h.iloc[n_pre:]
     assert sup.train_acc.notna().all() and sup.test_acc.notna().all() and sup.val_acc.isna().all()
@@ -100,8 +104,10 @@ def test_adam_path_learns(data):
     cfg = dict(SMALL, train=TrainConfig(optimizer="adam", adam_epochs=3, adam_softmax_epochs=5,
                                         adam_finetune_epochs=2, adam_batch=100, adam_lr=3e-3))
     res = T.train_model("sae+bnsae", **data, **cfg, seed=0, device="cpu", progress=False)
-    assert res.history.stage.value_counts().to_dict() == {"pretrain1": 3, "pretrain2": 3, "softmax": 5,
-                                                          "finetune": 2}
+    counts = res.history.stage.value_counts().to_dict()
+    assert {k: counts[k] for k in ("pretrain1", "pretrain2", "finetune")} == {"pretrain1": 3, "pretrain2": 3,
+                                                                              "finetune": 2}
+    assert counts["softmax"] >= 1          # L-BFGS to convergence, whatever the optimizer
     acc = (res.model.predict(data["x_test"]) == data["y_test"]).float().mean().item()
     assert acc > 0.9
     assert res.stats["pretrain1"]["evals"] == 3      # one full-data pass per epoch
@@ -150,3 +156,94 @@ def test_data_fingerprint_changes_with_content():
     assert T.data_fingerprint(a) == T.data_fingerprint(a.numpy().copy())
     assert T.data_fingerprint(a) != T.data_fingerprint(b)
     assert T.data_fingerprint(a, None) != T.data_fingerprint(a)
+
+
+# --------------------------------------------------------------------------- softmax stage, layer 2 rescale, Adam batches
+def _softmax_objective(W, b, h2, y, l2):
+    """The softmax stage's objective (float64): sum cross-entropy + N l2 |W|^2."""
+    logits = h2 @ W.t() + b
+    return torch.nn.functional.cross_entropy(logits, y, reduction="sum") + len(y) * l2 * W.square().sum()
+
+
+def _reference_optimum(h2, y, l2):
+    """An independent solve: float64 L-BFGS from zero on the raw (unstandardised) h2, run long."""
+    W = torch.zeros(2, h2.shape[1], dtype=torch.float64, requires_grad=True)
+    b = torch.zeros(2, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([W, b], lr=1, max_iter=20000, max_eval=40000, history_size=100,
+                            tolerance_grad=1e-12, tolerance_change=1e-15, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = _softmax_objective(W, b, h2, y, l2)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return float(_softmax_objective(W, b, h2, y, l2).detach())
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_softmax_stage_reaches_the_convex_optimum(data, optimizer):
+    """Weak, hard-to-separate signal: the softmax optimum must be reached whatever the optimiser of the other
+    stages (with Adam's epoch schedule the old stage stayed at chance on the CI set)."""
+    x, mask, y = planted(300, d=700, seed=3, strength=0.05)
+    tc = TrainConfig(optimizer=optimizer, pretrain_iters=3, adam_epochs=2, adam_softmax_epochs=2, finetune=False,
+                     softmax_l2=1e-3)
+    small = dict(sae=SAEConfig(hidden=10), bnsae=BNSAEConfig(hidden=8), plain_sae=PlainSAEConfig(hidden=8))
+    res = T.train_model("sae+bnsae", x, mask, y, **small, train=tc, seed=0, device="cpu", progress=False)
+    model = res.model
+    with torch.no_grad():
+        h2 = model.hidden(x)[1].double()
+    W = model.classifier.weight.detach().double().requires_grad_(True)
+    b = model.classifier.bias.detach().double().requires_grad_(True)
+    f = _softmax_objective(W, b, h2, y, tc.softmax_l2)
+    f.backward()
+    ref = _reference_optimum(h2, y, tc.softmax_l2)
+    # optimal value to 1e-5 relative, and (near-)stationary: per-sample gradient tiny
+    assert f.item() == pytest.approx(ref, rel=1e-5, abs=1e-6)
+    gmax = max(W.grad.abs().max().item(), b.grad.abs().max().item()) / len(y)
+    assert gmax < 1e-4, gmax
+    assert res.stats["softmax"]["max_grad_per_sample"] <= tc.softmax_tol * 10
+    # the stage decreases the objective monotonically (L-BFGS with strong Wolfe)
+    loss = res.history[res.history.stage == "softmax"].loss.to_numpy()
+    assert (np.diff(loss) <= 1e-6 * np.abs(loss[:-1])).all()
+
+
+def test_plain_layer2_rescaled_and_alive_after_pretraining(data):
+    """Lenz's scaleAndBiasWeights on layer 2: pre-activation std 1.5 and mean activation 0.15 per unit."""
+    tc = dataclasses.replace(QUICK["train"], pretrain_iters=15)
+    cfg = dict(QUICK, train=tc)
+    res = T.train_model("sae-reg", data["x_train"], data["mask_train"], data["y_train"], **cfg, seed=0,
+                        device="cpu", progress=False)
+    l2 = res.model.layer2
+    with torch.no_grad():
+        h1 = res.model.layer1(data["x_train"])
+        pre = h1 @ l2.weight.T
+        h2 = l2(h1)
+    torch.testing.assert_close(pre.std(0), torch.full((pre.shape[1],), 1.5), rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(h2.mean(0), torch.full((pre.shape[1],), 0.15), rtol=1e-3, atol=1e-3)
+    assert (h2 < 0.05).float().mean().item() < 0.5
+
+
+def test_plain_layer2_dead_without_rescale_lenz_sparsity(data):
+    """The motivation of the rescale: lambda = 3 sparsity alone drives layer 2 towards zero."""
+    tc = dataclasses.replace(QUICK["train"], pretrain_iters=15)
+    cfg = dict(QUICK, train=tc, plain_sae=PlainSAEConfig(hidden=12, rescale=False))
+    res = T.train_model("sae-reg", data["x_train"], data["mask_train"], data["y_train"], **cfg, seed=0,
+                        device="cpu", progress=False)
+    with torch.no_grad():
+        h2 = res.model.hidden(data["x_train"])[1]
+    assert h2.mean().item() < 0.05
+
+
+def test_adam_batch_size_keeps_min_batches_and_bn_never_sees_one_row():
+    tc = TrainConfig(adam_batch=256, adam_min_batches=25)
+    assert T.adam_batch_size(tc, 6326) == 256                 # Cornell: 25 batches of <= 256
+    assert T.adam_batch_size(tc, 433) == 18                   # small set: still 25 batches an epoch
+    assert T.adam_batch_size(dataclasses.replace(tc, adam_min_batches=1), 433) == 256
+    # 433 rows in batches of <= 18: an even split never leaves a 1-row batch (BN would raise)
+    x, mask, y = planted(433, d=70, seed=5)
+    cfg = dict(sae=SAEConfig(hidden=6), bnsae=BNSAEConfig(hidden=5), plain_sae=PlainSAEConfig(hidden=5),
+               train=TrainConfig(optimizer="adam", adam_epochs=1, adam_finetune_epochs=1))
+    res = T.train_model("bnsae+bnsae", x, mask, y, **cfg, seed=0, device="cpu", progress=False)
+    assert np.isfinite(res.history.loss).all()
