@@ -18,6 +18,9 @@ same run).
 
     .venv/bin/python benchmarks/train.py                      # timing, last line JSON
     .venv/bin/python benchmarks/train.py --compare-optimizers # + L-BFGS vs Adam (validation accuracy, seconds)
+    BNSAE_HOME=/tmp/me .venv/bin/python benchmarks/train.py --finetune-sweep 3e-5,1e-4,3e-4,1e-3
+        # fine-tuning lr by VALIDATION accuracy (TrainConfig doc): paper-profile synthetic 885-image set,
+        # seed-0 split, its training rows split 80/20 again (seed 100); test rows never used
 """
 from __future__ import annotations
 
@@ -95,10 +98,37 @@ def run(variant, data, train_cfg, prof):
     return res, fl, float(sup.val_acc.iloc[-1]), float(sup.test_acc.iloc[-1])
 
 
+def finetune_sweep(lrs, variants=("sae-l1", "sae-reg", "sae+bnsae", "bnsae+bnsae"), epochs=15):
+    """Validation accuracy after each fine-tuning epoch for each Adam lr (see module doc)."""
+    from bnsae.data.splits import rectangle_split
+    from bnsae.experiments import recognition as R
+    from bnsae.features import prepare_inputs
+    s = R.load_study(profile="paper", progress=False)
+    tr, _ = s.split(0)
+    a, b = rectangle_split(s.y[tr], 0.2, 100)
+    fit, val = tr[a], tr[b]
+    xtr, mtr, xva, _, _ = prepare_inputs(s.features.subset(fit), s.features.subset(val), s.prof.features)
+    out = {}
+    for v in variants:
+        for lr in lrs:
+            tc = replace(s.prof.train, adam_finetune_lr=lr, adam_finetune_epochs=epochs)
+            res = training.train_model(v, xtr, mtr, s.y[fit], x_val=xva, y_val=s.y[val], prof=s.prof, train=tc,
+                                       seed=0, progress=False)
+            h = res.history
+            out[f"{v} {lr:g}"] = {"softmax": float(h[h.stage == "softmax"].val_acc.iloc[-1]),
+                                  "finetune": h[h.stage == "finetune"].val_acc.round(4).tolist()}
+            print(v, lr, out[f"{v} {lr:g}"], flush=True)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--compare-optimizers", action="store_true")
+    ap.add_argument("--finetune-sweep", metavar="LRS", help="comma-separated Adam fine-tuning lrs")
     args = ap.parse_args()
+    if args.finetune_sweep:
+        print(json.dumps(finetune_sweep([float(v) for v in args.finetune_sweep.split(",")])))
+        return
     torch.manual_seed(0)
     prof = config.profile("paper")
     data = cornell_sized_problem()

@@ -142,8 +142,9 @@ class TrainConfig:
     were chosen by *validation* accuracy, never test: paper profile, synthetic
     885-image set, seed-0 split, its 6395 training rows split again 80/20
     (``rectangle_split(y[train], 0.2, 100)``: 5116 fit / 1279 validation),
-    ``BNSAE_HOME=/tmp/eng_train .venv/bin/python /tmp/eng_train/ft_sweep.py``
-    (script text in the report of this change), mean validation accuracy over
+    ``BNSAE_HOME=/tmp/me .venv/bin/python benchmarks/train.py --finetune-sweep
+    3e-5,1e-4,3e-4,1e-3`` (measured with the same code as a script, before Adam
+    became ``fused``; 2-core CPU, load 2-4), mean validation accuracy over
     the four variants after 5 / 10 / 15 fine-tuning epochs:
 
     ======  ======  ======  ======  ==========================================

@@ -57,6 +57,7 @@ from .models import (VARIANT_SPEC, BNSAELayer, EvaluationModel, PlainSAELayer, S
 from .penalties import weight_l1, weight_penalty
 
 HISTORY_COLUMNS = ["stage", "iteration", "loss", "train_acc", "test_acc", "val_acc"]
+TRAIN_VERSION = 3     # bump when training code changes results (model cache key); 3: L-BFGS softmax, layer-2 rescale, fused Adam
 
 
 @dataclass
@@ -145,7 +146,10 @@ class _MiniBatchAdam:
     def __init__(self, params, loss_fn, n: int, batch: int, lr: float, generator, device):
         self.params = [p for p in params]
         self.loss_fn, self.n, self.batch = loss_fn, n, batch
-        self.opt = torch.optim.Adam(self.params, lr=lr)
+        try:          # fused: one kernel per step (2.5 -> 0.35 ms per step for 200 x 4032 on this CPU)
+            self.opt = torch.optim.Adam(self.params, lr=lr, fused=True)
+        except (RuntimeError, TypeError, ValueError):
+            self.opt = torch.optim.Adam(self.params, lr=lr)
         self.generator, self.device = generator, device
         self.evals = 0.0              # in full-data passes
 
@@ -539,7 +543,7 @@ def train_cached(variant: str, x_train, mask_train, y_train, x_test=None, y_test
     full_key = {"variant": variant, "seed": seed, "sae": asdict(sae), "bnsae": asdict(bnsae),
                 "plain_sae": asdict(plain_sae), "train": asdict(tc),
                 "data": data_fingerprint(x_train, mask_train, y_train, x_test, y_test, x_val, y_val),
-                "extra": key}
+                "extra": key, "code": TRAIN_VERSION}
 
     built = []
 

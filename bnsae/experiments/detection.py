@@ -30,9 +30,9 @@ from .. import config
 from ..data.cornell import PAPER_OBJECTS
 from ..data.splits import kfold_indices
 from ..detection import Evaluator, detect
-from ..features import dataset_features, prepare_inputs
+from ..features import FEATURE_VERSION, dataset_features, prepare_inputs
 from ..metrics import rectangle_metric
-from ..training import train_cached
+from ..training import TRAIN_VERSION, train_cached
 
 # Shao et al., Table II (%): two-layer SAE / SAE + BN-SAE
 PAPER_TABLE_II = {
@@ -241,7 +241,8 @@ def detection_results(ds, methods=None, folds: int | None = None, split: str = "
     frames, sums = [], []
     for m in methods:
         key = {"method": m, "folds": folds or prof.experiment.folds, "split": split, "seed": seed,
-               "data": _dataset_key(ds), "profile": config.as_dict(prof)}
+               "data": _dataset_key(ds), "profile": config.as_dict(prof),
+               "code": [TRAIN_VERSION, FEATURE_VERSION]}
 
         def build(m=m):
             return detection_accuracy(ds, m, folds, split, prof, seed, progress)

@@ -37,7 +37,8 @@ from ..data.default import default_root
 from ..data.splits import rectangle_split
 from ..features import FeatureSet, dataset_features, prepare_inputs
 from ..models import VARIANTS
-from ..training import TrainResult, data_fingerprint, train_cached
+from ..features import FEATURE_VERSION
+from ..training import TRAIN_VERSION, TrainResult, data_fingerprint, train_cached
 
 PAPER_TABLE1 = {            # Shao et al., Table I (%)
     "chance": 50.0, "jiang": 84.7, "jiang+fpfh": 89.6,
@@ -212,7 +213,7 @@ def _predictions_one(study: Study, method: str, seed: int, progress: bool, test:
     split_name = "paper-rect-80-20" if test is None else f"train-all-test:{test.root}"
     key = {"method": method, "seed": seed, "split": split_name, "train_root": str(study.root),
            "train_data": study.fingerprint, "test_data": test.fingerprint if test else None,
-           "profile": config.as_dict(study.prof)}
+           "profile": config.as_dict(study.prof), "code": [TRAIN_VERSION, FEATURE_VERSION]}
 
     def build():
         if test is None:
@@ -456,7 +457,8 @@ def cross_validation(study: Study, methods, k: int | None = None, split: str = "
     for f, (tr, te) in enumerate(folds):
         for m in base:
             key = {"method": m, "fold": f, "k": k, "split": split, "seed": seed, "train_root": str(study.root),
-                   "train_data": study.fingerprint, "profile": config.as_dict(study.prof)}
+                   "train_data": study.fingerprint, "profile": config.as_dict(study.prof),
+                   "code": [TRAIN_VERSION, FEATURE_VERSION]}
 
             def build(m=m, tr=tr, te=te, f=f):
                 out = score_method(study, m, tr, te, seed, progress,
