@@ -132,6 +132,8 @@ def bench_extractor(ds, cfg, per_batch=5000, batches=3, images_per_batch=4, ref_
           f"mean {batches * per_batch / sum(times):,.0f} rects/s (torch threads {torch.get_num_threads()})")
 
     rgb, dep, rects, idx = data[-1]
+    if cfg.remove_table_plane:      # same per-image table surface as the batched path (not timed: per image)
+        dep = np.stack([np.where(d != 0, d - fx.fit_table_surface(d), 0.0).astype(np.float32) for d in dep])
     reference_features(rgb[0], dep[0], rects[0], cfg)                # warm-up
     n = min(ref_rects, len(rects))
     ref, times, block = [], [], 250

@@ -117,7 +117,7 @@ import torch.nn.functional as F
 from . import config
 from .config import CHANNELS, FeatureConfig
 
-FEATURE_VERSION = 2          # bump when the feature computation changes (cache key); 2: fast batched path (float32 rounding-level changes)
+FEATURE_VERSION = 3          # bump when the feature computation changes (cache key); 2: fast batched path; 3: table fit by normal equations (rounding-level)
 YUV_MATRIX = np.array([[0.30, 0.5881, 0.1118],
                        [-0.15, -0.2941, 0.3882],
                        [0.35, -0.2941, -0.0559]], dtype=np.float64)   # Lenz step 5
@@ -438,10 +438,15 @@ def fit_table_surface(depth: np.ndarray, step: int = 4, inlier_m=(0.05, 0.03, 0.
     for th in inlier_m:
         if inl.sum() < 12:
             break
-        coef, *_ = np.linalg.lstsq(A[inl], z[inl], rcond=None)
+        Ai = A[inl]                                   # least squares via the 6x6 normal equations
+        coef = np.linalg.solve(Ai.T @ Ai + 1e-12 * np.eye(6), Ai.T @ z[inl])
         inl = valid & (np.abs(z - A @ coef) < th)
-    Y, X = np.mgrid[0:H, 0:W]
-    return (design((X - W / 2) / W, (Y - H / 2) / H) @ coef).astype(np.float32)
+    # evaluate c0 + c1 x + c2 y + c3 x^2 + c4 xy + c5 y^2 on the full grid, separably
+    xs = (np.arange(W) - W / 2) / W
+    ys = (np.arange(H) - H / 2) / H
+    col = coef[0] + coef[2] * ys + coef[5] * ys * ys                      # (H,)
+    row = coef[1] * xs + coef[3] * xs * xs                                # (W,)
+    return (col[:, None] + row[None, :] + coef[4] * ys[:, None] * xs[None, :]).astype(np.float32)
 
 
 def open3d_normal_image(points: np.ndarray, radius: float = 0.01, max_nn: int = 30) -> np.ndarray:
