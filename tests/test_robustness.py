@@ -102,3 +102,16 @@ def test_cached_model_from_other_configuration_is_not_used(tmp_path, monkeypatch
     c = T.train_cached("sae+bnsae", **data, **quick, seed=0, device="cpu", progress=False)
     assert not c.from_cache
     assert torch.equal(c.model.layer1.weight, a.model.layer1.weight)          # deterministic rebuild
+
+
+def test_default_data_resolution(tmp_path, monkeypatch, real_root):
+    from bnsae.data import default
+    monkeypatch.setenv("BNSAE_DATA", str(real_root))
+    assert default.default_root() == real_root.resolve() and default.real_sample_root() == real_root.resolve()
+    fake = tmp_path / "syn"
+    fake.mkdir()
+    (fake / "SYNTH_COMPLETE.json").write_text("{}")
+    monkeypatch.setenv("BNSAE_DATA", str(fake))       # a synthetic root is never the "real" comparison
+    assert default.default_root() == fake.resolve()
+    assert default.real_sample_root() in (None, real_root.resolve())
+    assert "synthetic twin" in default.describe_source(fake)

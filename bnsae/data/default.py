@@ -49,7 +49,7 @@ def real_sample_root() -> Path | None:
     neither exists.
     """
     real = config.real_data_root()
-    if real is not None and real.exists():
+    if real is not None and real.exists() and not (real / "SYNTH_COMPLETE.json").exists():
         return real
     for base in (config.home(), Path(__file__).resolve().parents[2]):
         sample = base.parent / "shared" / "cornell"
