@@ -26,6 +26,16 @@ def _isolated_home(_test_home, monkeypatch):
     monkeypatch.setenv("BNSAE_PROFILE", "ci")
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny tensors: one torch thread avoids oversubscription stalls on a loaded machine."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def real_root() -> Path:
     if not (CORNELL / "01").is_dir():

@@ -8,13 +8,7 @@ from bnsae import models as M
 from bnsae.config import BNSAEConfig, PlainSAEConfig, SAEConfig
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny tensors: one thread avoids oversubscription stalls on a loaded machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")   # tiny tensors: see conftest
 
 
 def gen(seed=0):

@@ -10,13 +10,7 @@ W_ROWS = [[0.5, -0.2, 0.0, 1.0],
           [0.0, 0.0, -0.3, 0.1]]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny tensors: one thread avoids oversubscription stalls on a loaded machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")   # tiny tensors: see conftest
 
 
 def hand_lw(rows, groups, s, beta):

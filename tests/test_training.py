@@ -23,13 +23,7 @@ def planted(n=400, d=4032, seed=0, strength=1.0):
     return x * mask, mask, y
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny problems: one thread is as fast and immune to a loaded machine's oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")   # tiny tensors: see conftest
 
 
 QUICK = dict(SMALL, train=TrainConfig(optimizer="lbfgs", pretrain_iters=3, softmax_epochs=1, iters_per_epoch=3, finetune=False))
