@@ -107,11 +107,13 @@ def test_cached_model_from_other_configuration_is_not_used(tmp_path, monkeypatch
 def test_default_data_resolution(tmp_path, monkeypatch, real_root):
     from bnsae.data import default
     monkeypatch.setenv("BNSAE_DATA", str(real_root))
-    assert default.default_root() == real_root.resolve() and default.real_sample_root() == real_root.resolve()
+    assert default.default_root() == real_root.resolve()
+    assert default.real_sample_root().resolve() == real_root.resolve()
     fake = tmp_path / "syn"
     fake.mkdir()
     (fake / "SYNTH_COMPLETE.json").write_text("{}")
     monkeypatch.setenv("BNSAE_DATA", str(fake))       # a synthetic root is never the "real" comparison
     assert default.default_root() == fake.resolve()
-    assert default.real_sample_root() in (None, real_root.resolve())
+    found = default.real_sample_root()
+    assert found is None or found.resolve() == real_root.resolve()
     assert "synthetic twin" in default.describe_source(fake)
