@@ -32,7 +32,6 @@ from dataclasses import replace
 import torch
 
 from bnsae import config, training
-from bnsae.models import VARIANT_SPEC
 
 
 def cornell_sized_problem(n_train=6326, n_test=1582, n_val=1582, d=4032, latent=32, seed=0):

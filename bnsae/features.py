@@ -102,7 +102,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor

@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 from . import cache as _cache
 from . import config as _config
 from .config import BNSAEConfig, PlainSAEConfig, SAEConfig, TrainConfig
-from .models import (VARIANT_SPEC, BNSAELayer, EvaluationModel, PlainSAELayer, SAELayer, build_model,
+from .models import (VARIANT_SPEC, EvaluationModel, PlainSAELayer, SAELayer, build_model,
                      model_from_payload, model_payload)
 from .penalties import weight_l1, weight_penalty
 

@@ -7,41 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-import torch
-import torch.nn.functional as F
 
 from bnsae import baselines as bl
 from bnsae import config
-
-
-# --------------------------------------------------------------------------- crop: the project's, or a stand-in
-def _standin_crop(images, rects, image_index, out_size, keep_aspect=True, oversample=1, mode="bilinear"):
-    """Test-only stand-in for features.crop_rectangles (stretched crops only; pixel centres at integers)."""
-    assert not keep_aspect
-    n, s = len(rects), out_size
-    _, c, h, w = images.shape
-    t = (torch.arange(s, dtype=torch.float32) + 0.5) / s
-    p1, p2, p3 = rects[:, 0], rects[:, 1], rects[:, 2]
-    pts = (p1[:, None, None] + t[None, None, :, None] * (p2 - p1)[:, None, None]
-           + t[None, :, None, None] * (p3 - p2)[:, None, None])                     # (N, S, S, 2) rows, cols
-    grid = torch.stack([2 * pts[..., 0] / (w - 1) - 1, 2 * pts[..., 1] / (h - 1) - 1], -1)
-    crops = torch.zeros(n, c, s, s)
-    for b in image_index.unique():
-        sel = image_index == b
-        g = grid[sel].reshape(1, -1, s, 2)
-        out = F.grid_sample(images[b:b + 1], g, mode=mode, padding_mode="zeros", align_corners=True)
-        crops[sel] = out.reshape(c, -1, s, s).transpose(0, 1)
-    x, y = pts[..., 0], pts[..., 1]
-    inside = ((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)).float()[:, None]
-    return crops, inside
-
-
-@pytest.fixture(autouse=True)
-def _crop_impl(monkeypatch):
-    try:
-        from bnsae.features import crop_rectangles  # noqa: F401
-    except ImportError:
-        monkeypatch.setattr(bl, "_crop", _standin_crop)
 
 
 @pytest.fixture(scope="module")

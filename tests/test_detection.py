@@ -1,5 +1,4 @@
 """Lenz's search (METHOD.md s.8): object region, candidate windows, eq. (3) argmax, cascade."""
-import dataclasses
 
 import cv2
 import numpy as np
@@ -9,7 +8,7 @@ from bnsae.config import SearchConfig, profile
 from bnsae.data.cornell import rect_params, rects_from_params
 from bnsae.detection import (Evaluator, detect, detect_cascade, generate_candidates, object_mask,
                              score_heatmap, search_windows)
-from bnsae.metrics import rect_iou, rectangle_metric
+from bnsae.metrics import rectangle_metric
 
 H, W = 480, 640
 PAPER = SearchConfig()

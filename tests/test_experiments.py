@@ -1,5 +1,4 @@
 """Experiment layer: accuracy tables by hand, the BN-mask readouts and explorer, the report."""
-import json
 
 import numpy as np
 import pandas as pd

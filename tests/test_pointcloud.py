@@ -1,7 +1,6 @@
 """Cornell ASCII PCD reader/writer (bnsae.data.pointcloud)."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest

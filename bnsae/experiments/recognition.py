@@ -38,7 +38,7 @@ from ..data.splits import rectangle_split
 from ..features import FeatureSet, dataset_features, prepare_inputs
 from ..models import VARIANTS
 from ..features import FEATURE_VERSION
-from ..training import TRAIN_VERSION, TrainResult, data_fingerprint, train_cached
+from ..training import TRAIN_VERSION, data_fingerprint, train_cached
 
 PAPER_TABLE1 = {            # Shao et al., Table I (%)
     "chance": 50.0, "jiang": 84.7, "jiang+fpfh": 89.6,
