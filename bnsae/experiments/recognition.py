@@ -21,7 +21,6 @@ trained models per configuration, prediction tables per (method, seed, split).
 from __future__ import annotations
 
 import io
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -411,11 +410,6 @@ def evaluate_methods(train_root, methods, test_root=None, seeds: int | None = No
         with cache.atomic_path(Path(predictions_csv)) as tmp:
             sel[cols].to_csv(tmp, index=False)
     return out
-
-
-def describe(df: pd.DataFrame) -> str:
-    """A JSON-able summary line for logs."""
-    return json.dumps(df.to_dict(orient="records"), default=float)
 
 
 def separability_check(study: Study, seed: int = 0) -> pd.DataFrame:
