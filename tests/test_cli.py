@@ -87,3 +87,15 @@ def test_evaluate_folds_on_real_sample(real_root, tmp_path):
     assert d["accuracy_mean"] > 0.7          # shape alone is a strong cue on real Cornell (METHOD.md s.2)
     r = run("evaluate", "--train", str(real_root), "--test", str(real_root), "--methods", "shape", "--folds", "2")
     assert r.returncode == 2 and "exclude each other" in r.stderr
+
+
+def test_evaluate_train_on_one_root_test_on_another(real_root, synth_root, tmp_path):
+    """--test: train on all of ROOT, test on all of ROOT2, even when their image ids overlap."""
+    r = run("evaluate", "--train", str(real_root), "--test", str(synth_root), "--methods", "shape,jiang",
+            "--profile", "ci", "--seeds", "1", "--json", env={"BNSAE_HOME": str(tmp_path)})
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    from bnsae.data.cornell import load_dataset
+    rep = load_dataset(synth_root).report
+    assert d["shape"]["n_test"] == rep.positive + rep.negative == d["jiang"]["n_test"]
+    assert 0 <= d["jiang"]["accuracy_mean"] <= 1

@@ -251,12 +251,16 @@ def _join(a: Study, b: Study) -> Study:
             fields[name] = va
     fs = type(fa)(**fields)
     ds = _JoinedDataset(a.ds, b.ds)
-    table = pd.concat([a.table, b.table], ignore_index=True)
+    # the two roots may share image ids (both start at pcd0100): b's are shifted to keep keys unique
+    table = pd.concat([a.table, b.table.assign(image_id=b.table.image_id + _JoinedDataset.ID_OFFSET)],
+                      ignore_index=True)
     return Study(a.root, ds, fs, table, a.prof, fingerprint=a.fingerprint + b.fingerprint)
 
 
 class _JoinedDataset:
     """Two datasets seen as one for baseline inputs (records of a, then of b)."""
+
+    ID_OFFSET = 10_000_000
 
     def __init__(self, a, b):
         self.records = list(a.records) + list(b.records)
@@ -264,7 +268,9 @@ class _JoinedDataset:
         self.root = a.root
 
     def rectangles(self):
-        return pd.concat([self._a.rectangles(), self._b.rectangles()], ignore_index=True)
+        rb = self._b.rectangles()
+        return pd.concat([self._a.rectangles(), rb.assign(image_id=rb.image_id + self.ID_OFFSET)],
+                         ignore_index=True)
 
     def _owner(self, rec):
         return self._a if any(rec is r for r in self._a.records) else self._b
