@@ -788,20 +788,6 @@ def _extract(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig, x_o
     return md, mc
 
 
-def _features_from_channels(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig) -> RawFeatures:
-    """Steps 2-6 for one chunk (see :func:`_extract`) as :class:`RawFeatures`."""
-    S = cfg.size
-    n = rects.shape[0]
-    x = torch.empty((n, 7, S, S), device=atlas.tensor.device)
-    mask = torch.empty_like(x)
-    rects = rects.to(device=x.device, dtype=torch.float32)
-    image_index = image_index.to(device=x.device, dtype=torch.long)
-    if n:
-        md, mc = _extract(atlas, has_o3d, rects, image_index, cfg, x)
-        _write_mask(mask, md, mc)
-    return RawFeatures(x, mask)
-
-
 def _write_mask(mask: torch.Tensor, md: torch.Tensor, mc: torch.Tensor) -> None:
     """The 7-channel mask: depth mask for D, Nx, Ny, Nz, colour mask for Y, U, V."""
     mask[:, 0] = md

@@ -462,7 +462,6 @@ def _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y
     run_stage("softmax", None, None, iters["softmax"], eval3, driver=driver3, converged=converged3)
     problem.write_back()
     stats["softmax"]["max_grad_per_sample"] = max(float(t.abs().max()) for t in driver3._evaluate()[2]) / N
-    del h1, h2, problem, driver3
 
     # ---- fine-tuning: all layers jointly --------------------------------------------------------
     if iters["finetune"] > 0:

@@ -60,8 +60,13 @@ def test_mask_panels_follow_eqs_9_10():
 
 def test_threshold_readouts():
     m, x, y = _model(1)
-    curve = bn_mask.threshold_curve(m, x, y, taus=[0, .2, .4, .5, .6, .8, .95])
-    assert (np.diff(curve.sparsity) >= 0).all()
+    taus = [0, .2, .4, .5, .6, .8, .95]
+    curve = bn_mask.threshold_curve(m, x, y, taus=taus)
+    with torch.no_grad():
+        M = m.layer2.bn_mask(m.layer1(x))
+    expected = [0.0] + [float((M < t).float().mean()) for t in taus[1:]]       # share of zeroed entries
+    np.testing.assert_allclose(curve.sparsity, expected, atol=1e-7)
+    assert curve.sparsity.iloc[-1] > curve.sparsity.iloc[1]
     plain = float((m.predict(x) == y).float().mean())
     assert curve.accuracy.iloc[0] == plain and curve.active_share.iloc[0] == 1.0
     # tau above every mask entry zeroes the mask: output sigm(0) = 0.5 for every unit

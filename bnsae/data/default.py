@@ -35,12 +35,6 @@ def describe_source(root: Path) -> str:
     return f"{'synthetic twin' if synthetic else 'Cornell-format data'} at {root}"
 
 
-def load_default(prof: config.Profile | None = None):
-    """``load_dataset(default_root())``."""
-    from .cornell import load_dataset
-    return load_dataset(default_root(prof))
-
-
 def real_sample_root() -> Path | None:
     """A real Cornell copy to compare the synthetic twin with, if one is at hand.
 

@@ -91,7 +91,7 @@ def load_study(root=None, profile: str | config.Profile | None = None, progress:
     table = table.set_index(["image_id", "rect_index"]).loc[key].reset_index()
     if not np.array_equal(table.label.to_numpy(), np.asarray(fs.y)):
         raise RuntimeError("features and rectangle table disagree on labels")
-    fp = data_fingerprint(np.asarray(fs.x[:: max(1, len(fs.y) // 64)]), np.asarray(fs.y))
+    fp = data_fingerprint(fs.x, fs.mask, fs.y, fs.rects, fs.image_ids, fs.rect_index)
     return Study(Path(root), ds, fs, table, prof, fingerprint=fp)
 
 
@@ -109,7 +109,7 @@ def _baseline_matrix(study: Study, name: str, progress: bool):
         return study._cache[name]
 
     def build():
-        X, kept, skipped = baseline_inputs(name, study.ds, progress=progress)
+        X, kept, skipped = baseline_inputs(name, study.ds, progress=progress, cfg=study.prof.baselines)
         return {"X": np.asarray(X), "kept": np.asarray(kept), "skipped": np.int64(skipped)}
 
     def save(obj, tmp):
@@ -168,7 +168,7 @@ def score_method(study: Study, method: str, train_idx, test_idx, seed: int, prog
     if method in BASELINES:
         X, has = _baseline_matrix(study, method, progress)
         tr = train_idx[has[train_idx]]
-        est = make_baseline(method, seed).fit(X[tr], y[tr])
+        est = make_baseline(method, seed, cfg=study.prof.baselines).fit(X[tr], y[tr])
         s = np.full(len(test_idx), np.nan)
         ok = has[test_idx]
         if ok.any():
@@ -179,7 +179,7 @@ def score_method(study: Study, method: str, train_idx, test_idx, seed: int, prog
     res, inp = train_network(study, method, train_idx, test_idx, seed, progress, split_key)
     with torch.no_grad():
         soft = res.model.predict_proba(_to_tensor(inp["x_test"])).cpu().numpy()
-    svm = linear_svm(seed).fit(_top_hidden(res.model, inp["x_train"]), inp["y_train"])
+    svm = linear_svm(seed, cfg=study.prof.baselines).fit(_top_hidden(res.model, inp["x_train"]), inp["y_train"])
     sv = svm.predict_proba(_top_hidden(res.model, inp["x_test"]))[:, 1]
     return {"scores": {method: soft, f"{method}/svm": sv}, "train_seconds": res.seconds,
             "result": res}
@@ -265,6 +265,7 @@ class _JoinedDataset:
     def __init__(self, a, b):
         self.records = list(a.records) + list(b.records)
         self._a, self._b = a, b
+        self._in_a = {id(r) for r in a.records}
         self.root = a.root
 
     def rectangles(self):
@@ -273,7 +274,7 @@ class _JoinedDataset:
                          ignore_index=True)
 
     def _owner(self, rec):
-        return self._a if any(rec is r for r in self._a.records) else self._b
+        return self._a if id(rec) in self._in_a else self._b
 
     def load_rgb(self, rec):
         return self._owner(rec).load_rgb(rec)
@@ -387,6 +388,8 @@ def evaluate_methods(train_root, methods, test_root=None, seeds: int | None = No
     With ``folds``: k-fold cross-validation over images or objects (``split``);
     ``accuracies`` are then per fold.
     """
+    if folds and test_root is not None:
+        raise ValueError("cross-validation folds and a separate test root exclude each other")
     prof = config.profile(profile)
     seed_list = list(prof.experiment.seeds if seeds is None else range(seeds))
     study = load_study(train_root, prof, progress)
@@ -430,8 +433,8 @@ def separability_check(study: Study, seed: int = 0) -> pd.DataFrame:
     raw = np.asarray(study.features.x) * (np.asarray(study.features.mask) > 0.75)
     lin = make_pipeline(StandardScaler(), LogisticRegression(C=0.01, max_iter=500))
     lin.fit(raw[tr], y[tr])
-    shape = make_baseline("shape", seed).fit(study.rects()[tr], y[tr])
-    chance = make_baseline("chance", seed).fit(None, None)
+    shape = make_baseline("shape", seed, cfg=study.prof.baselines).fit(study.rects()[tr], y[tr])
+    chance = make_baseline("chance", seed, cfg=study.prof.baselines).fit(None, None)
     majority = float(np.mean(y[te] == np.bincount(y[tr]).argmax()))
     rows = [("chance (random score)", float(np.mean(chance.predict(np.zeros(len(te))) == y[te]))),
             ("majority class", majority),
