@@ -252,7 +252,7 @@ class Scorer(Protocol):
     def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray) -> np.ndarray: ...
 
 
-def _as_score_fn(scorer) -> Callable:
+def _as_score_fn(scorer: Scorer | Callable) -> Callable:
     """An :class:`Evaluator`-like object (``.score``) or a plain ``f(rgb, depth, rects)``."""
     if hasattr(scorer, "score"):
         return scorer.score

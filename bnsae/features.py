@@ -115,6 +115,7 @@ import torch.nn.functional as F
 
 from . import config
 from .config import CHANNELS, FeatureConfig
+from .data.cornell import root_fingerprint
 
 FEATURE_VERSION = 3          # bump when the feature computation changes (cache key); 2: fast batched path; 3: table fit by normal equations (rounding-level)
 YUV_MATRIX = np.array([[0.30, 0.5881, 0.1118],
@@ -1116,16 +1117,6 @@ class FeatureSet:
         return cls(**kw)
 
 
-def _fingerprint(root: Path) -> str:
-    """Cheap fingerprint of a dataset root: names, sizes and mtimes of all its files."""
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            st = p.stat()
-            h.update(f"{p.relative_to(root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()[:20]
-
-
 def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_images: int) -> FeatureSet:
     df = ds.rectangles()
     all_rects = ds.all_rects().astype(np.float32)
@@ -1198,7 +1189,7 @@ def dataset_features(ds, cfg: FeatureConfig | None = None, device=None, cache: b
     from .cache import cached
     root = Path(ds.root).resolve()
     ids = ",".join(str(int(r.image_id)) for r in ds.records)
-    key = {"root": str(root), "fingerprint": _fingerprint(root),
+    key = {"root": str(root), "fingerprint": root_fingerprint(root),
            "images": hashlib.sha256(ids.encode()).hexdigest()[:16],
            "cfg": config.as_dict(cfg), "version": FEATURE_VERSION}
     return cached("features", key, "npz",

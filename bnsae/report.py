@@ -13,6 +13,8 @@ from pathlib import Path
 import pandas as pd
 
 from .cache import atomic_write_text
+from .experiments.detection import LENZ_DETECTION_RECALLED
+from .experiments.recognition import PAPER_ABLATION_DROP_PP, PAPER_GAIN_PP, PAPER_TABLE3, PAPER_TIME_RATIO
 
 
 def _table(out: Path, name: str) -> pd.DataFrame | None:
@@ -47,11 +49,11 @@ def _verdict_table1(t: pd.DataFrame | None) -> str:
         d = a["accuracy_%"] - b["accuracy_%"]
         spread = max(a["std_%"], b["std_%"])
         if d > spread and d > 0:
-            lines.append(f"SAE+BN-SAE beats the two-layer SAE by {d:.2f} points (paper: +1.81): the claim "
+            lines.append(f"SAE+BN-SAE beats the two-layer SAE by {d:.2f} points (paper: {PAPER_GAIN_PP:+.2f}): the claim "
                          f"reproduces in direction on this data.")
         elif d > 0:
             lines.append(f"SAE+BN-SAE is ahead of the two-layer SAE by {d:.2f} points, within the seed spread "
-                         f"({spread:.2f}): the paper's +1.81 points do **not** clearly reproduce.")
+                         f"({spread:.2f}): the paper's {PAPER_GAIN_PP:+.2f} points do **not** clearly reproduce.")
         else:
             lines.append(f"SAE+BN-SAE is {-d:.2f} points **behind** the two-layer SAE: the paper's claim does "
                          f"not reproduce on this data.")
@@ -77,10 +79,12 @@ def _verdict_table3(t: pd.DataFrame | None) -> str:
     acc = ("reproduces (two BN-SAE layers lose accuracy)" if drop > 0 else
            "does **not** reproduce (two BN-SAE layers do not lose accuracy)")
     speed = ("trains faster, as in the paper" if ratio > 1 else "does **not** train faster here")
-    return (f"Accuracy: {drop:+.2f} points for SAE+BN-SAE over two BN-SAE (paper 8.41): the drop {acc}. "
-            f"Time: SAE+BN-SAE / two BN-SAE = {ratio:.2f} (paper 2.52); the two-BN-SAE model {speed}. "
+    return (f"Accuracy: {drop:+.2f} points for SAE+BN-SAE over two BN-SAE (paper {PAPER_ABLATION_DROP_PP:.2f}): "
+            f"the drop {acc}. Time: SAE+BN-SAE / two BN-SAE = {ratio:.2f} (paper {PAPER_TIME_RATIO:.2f}); "
+            f"the two-BN-SAE model {speed}. "
             f"Absolute times: ours {t.loc['sae+bnsae', 'train_seconds']:.1f} s and "
-            f"{t.loc['bnsae+bnsae', 'train_seconds']:.1f} s against the paper's 542 s and 215 s (other hardware).")
+            f"{t.loc['bnsae+bnsae', 'train_seconds']:.1f} s against the paper's {PAPER_TABLE3['sae+bnsae'][1]:.0f} s "
+            f"and {PAPER_TABLE3['bnsae+bnsae'][1]:.0f} s (other hardware).")
 
 
 def _verdict_fig7(f: dict | None) -> str:
@@ -121,7 +125,8 @@ def write_report(out: Path, facts: dict) -> Path:
     lr = facts["load_report"]
     det_line = (f"Detection accuracy (top-1 rectangle correct, {det.get('folds')}-fold image-wise): "
                 f"{', '.join(f'{m} {100 * v[0]:.1f} ± {100 * v[1]:.1f}%' for m, v in det['accuracy'].items())} "
-                f"(Lenz et al. report 73.9% image-wise on real Cornell, recalled)."
+                f"(Lenz et al. report {100 * LENZ_DETECTION_RECALLED['image']:.1f}% image-wise on real Cornell, "
+                f"recalled)."
                 if det else "Detection accuracy was not computed.")
     text = f"""# bnsae reproduction report
 

@@ -57,6 +57,18 @@ class CornellFormatError(ValueError):
     """Malformed Cornell input; the message names the file and the problem."""
 
 
+def root_fingerprint(root) -> str:
+    """Cheap fingerprint of a dataset root: names, sizes and mtimes of all its files (cache keys)."""
+    import hashlib
+    root = Path(root)
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            st = p.stat()
+            h.update(f"{p.relative_to(root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:20]
+
+
 # --------------------------------------------------------------------------- rectangles
 def rect_params(rects: np.ndarray):
     """Centre, angle and side lengths of rectangles ``(K, 4, 2)``.

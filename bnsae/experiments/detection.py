@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from .. import config
-from ..data.cornell import PAPER_OBJECTS
+from ..data.cornell import PAPER_OBJECTS, root_fingerprint
 from ..data.splits import kfold_indices
 from ..detection import Evaluator, detect
 from ..features import FEATURE_VERSION, dataset_features, prepare_inputs
@@ -50,6 +50,8 @@ PAPER_TABLE_IV = {
     "Shoe": {"bnsae+bnsae": 18.89, "sae+bnsae": 50.52},
 }
 PAPER_TABLES = {"II": PAPER_TABLE_II, "IV": PAPER_TABLE_IV}
+# Lenz et al.'s detection accuracy on real Cornell, 5-fold (recalled, METHOD.md s.1)
+LENZ_DETECTION_RECALLED = {"image": 0.739, "object": 0.756}
 
 PAPER_OBJECT_NAMES = PAPER_OBJECTS      # paper object -> z.txt names (bnsae.data.cornell)
 
@@ -131,7 +133,7 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
                "images_per_fold_cap": cap, "held_out_images": len(usable),
                "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std(ddof=0)),
                "per_fold": acc.tolist(), "mean_best_iou": float(per_image["best_iou"].mean()),
-               "lenz_recalled": {"image": 0.739, "object": 0.756}[split]}
+               "lenz_recalled": LENZ_DETECTION_RECALLED[split]}
     return per_image, summary
 
 
@@ -221,8 +223,7 @@ def per_object_iou(results, methods=None, table: str | None = "II", objects=None
 
 # --------------------------------------------------------------------------- cached runs, CLI
 def _dataset_key(ds) -> dict:
-    from ..features import _fingerprint
-    return {"root": str(ds.root), "fingerprint": _fingerprint(Path(ds.root))}
+    return {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)}
 
 
 def detection_results(ds, methods=None, folds: int | None = None, split: str = "image", prof=None,

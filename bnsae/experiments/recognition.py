@@ -46,6 +46,9 @@ PAPER_TABLE1 = {            # Shao et al., Table I (%)
 PAPER_TABLE3 = {            # Shao et al., Table III: accuracy (%), training time (s)
     "bnsae+bnsae": (87.10, 215.0), "sae+bnsae": (95.51, 542.0),
 }
+PAPER_GAIN_PP = PAPER_TABLE1["sae+bnsae"] - PAPER_TABLE1["sae-reg"]               # +1.81 points
+PAPER_ABLATION_DROP_PP = PAPER_TABLE3["sae+bnsae"][0] - PAPER_TABLE3["bnsae+bnsae"][0]   # 8.41 points
+PAPER_TIME_RATIO = PAPER_TABLE3["sae+bnsae"][1] / PAPER_TABLE3["bnsae+bnsae"][1]       # 2.52
 TABLE1_METHODS = ("chance", "shape", "jiang", "jiang+fpfh", "sae-l1", "sae-reg", "sae+bnsae")
 LABELS = {
     "chance": "Chance", "shape": "Rectangle shape only (logistic regression)",
@@ -208,35 +211,41 @@ def predictions(study: Study, methods, seeds=None, progress: bool = True, test: 
     return df
 
 
+def _prediction_rows(target: Study, te, out: dict, seed: int) -> pd.DataFrame:
+    """One row per (test rectangle ``te`` of ``target``, scored name) from :func:`score_method`'s output."""
+    t = target.table
+    return pd.concat([pd.DataFrame({
+        "image_id": t.image_id.to_numpy()[te], "rect_index": t.rect_index.to_numpy()[te],
+        "object_id": t.object_id.to_numpy()[te], "label": target.y[te], "method": name,
+        "seed": seed, "score": s, "train_seconds": out["train_seconds"]})
+        for name, s in out["scores"].items()], ignore_index=True)
+
+
+def _cached_predictions(key: dict, build) -> pd.DataFrame:
+    key = dict(key, code=[TRAIN_VERSION, FEATURE_VERSION])
+    return cache.cached("predictions", key, "json", build,
+                        lambda df, tmp: df.to_json(tmp, orient="split", index=False),
+                        lambda p: pd.read_json(io.StringIO(Path(p).read_text()), orient="split"))
+
+
 def _predictions_one(study: Study, method: str, seed: int, progress: bool, test: Study | None) -> pd.DataFrame:
     split_name = "paper-rect-80-20" if test is None else f"train-all-test:{test.root}"
     key = {"method": method, "seed": seed, "split": split_name, "train_root": str(study.root),
            "train_data": study.fingerprint, "test_data": test.fingerprint if test else None,
-           "profile": config.as_dict(study.prof), "code": [TRAIN_VERSION, FEATURE_VERSION]}
+           "profile": config.as_dict(study.prof)}
 
     def build():
         if test is None:
             tr, te = study.split(seed)
-            target = study
             out = score_method(study, method, tr, te, seed, progress, split_key={"split": split_name, "seed": seed})
-        else:
-            joined = _join(study, test)
-            tr = np.arange(len(study.y))
-            te = np.arange(len(study.y), len(joined.y))
-            target = test
-            out = score_method(joined, method, tr, te, seed, progress, split_key={"split": split_name})
-            te = te - len(study.y)
-        rows = []
-        for name, s in out["scores"].items():
-            rows.append(pd.DataFrame({
-                "image_id": target.table.image_id.to_numpy()[te], "rect_index": target.table.rect_index.to_numpy()[te],
-                "object_id": target.table.object_id.to_numpy()[te], "label": target.y[te],
-                "method": name, "seed": seed, "score": s, "train_seconds": out["train_seconds"]}))
-        return pd.concat(rows, ignore_index=True)
+            return _prediction_rows(study, te, out, seed)
+        joined = _join(study, test)
+        tr = np.arange(len(study.y))
+        te = np.arange(len(study.y), len(joined.y))
+        out = score_method(joined, method, tr, te, seed, progress, split_key={"split": split_name})
+        return _prediction_rows(test, te - len(study.y), out, seed)
 
-    return cache.cached("predictions", key, "json", build,
-                        lambda df, tmp: df.to_json(tmp, orient="split", index=False),
-                        lambda p: pd.read_json(io.StringIO(Path(p).read_text()), orient="split"))
+    return _cached_predictions(key, build)
 
 
 def _join(a: Study, b: Study) -> Study:
@@ -460,22 +469,15 @@ def cross_validation(study: Study, methods, k: int | None = None, split: str = "
     for f, (tr, te) in enumerate(folds):
         for m in base:
             key = {"method": m, "fold": f, "k": k, "split": split, "seed": seed, "train_root": str(study.root),
-                   "train_data": study.fingerprint, "profile": config.as_dict(study.prof),
-                   "code": [TRAIN_VERSION, FEATURE_VERSION]}
+                   "train_data": study.fingerprint, "profile": config.as_dict(study.prof)}
 
             def build(m=m, tr=tr, te=te, f=f):
                 out = score_method(study, m, tr, te, seed, progress,
                                    split_key={"split": f"{split}-{k}fold", "fold": f, "seed": seed})
-                return pd.concat([pd.DataFrame({
-                    "image_id": study.table.image_id.to_numpy()[te], "rect_index": study.table.rect_index.to_numpy()[te],
-                    "object_id": study.table.object_id.to_numpy()[te], "label": study.y[te], "method": name,
-                    "seed": f, "score": s, "train_seconds": out["train_seconds"]})
-                    for name, s in out["scores"].items()], ignore_index=True)
+                return _prediction_rows(study, te, out, seed=f)     # 'seed' column holds the fold
 
-            frames.append(cache.cached("predictions", key, "json", build,
-                                       lambda df, tmp: df.to_json(tmp, orient="split", index=False),
-                                       lambda p: pd.read_json(io.StringIO(Path(p).read_text()), orient="split")))
-    acc = accuracy_table(pd.concat(frames, ignore_index=True))   # 'seed' column holds the fold here
+            frames.append(_cached_predictions(key, build))
+    acc = accuracy_table(pd.concat(frames, ignore_index=True))
     acc = acc.rename(columns={"accuracies": "per_fold", "n_seeds": "folds"})
     wanted = [m for m in methods if m in set(acc.method)] + [m for m in acc.method if m not in methods]
     out = acc.set_index("method").loc[wanted].reset_index()
