@@ -16,10 +16,19 @@ does not depend on the weights. The whitener is fitted on the sample's own
 rectangles (only its statistics' shape matters for speed). Lenz et al.'s
 two-pass system needed about 13.5 s per image (recalled).
 
-    python benchmarks/detect.py [--images 5] [--root ../shared/cornell] [--threads N]
+Then (unless ``--no-mining``) the evaluator trained for the search
+(``bnsae.mining``, paper profile, sae+bnsae) is trained from an empty cache on
+the sample's images of every fold but the first (image-wise 5-fold), and the
+seconds of each part are printed: search labels, feature extraction and
+Algorithm 1 per round. Speed ratios measured in the same run: the network's
+GFLOP/s while scoring candidates against the measured float32 matmul peak.
+
+    python benchmarks/detect.py [--images 5] [--root ../shared/cornell] [--threads N] [--no-mining]
 
 The last line is one JSON object: candidates, seconds_per_image,
-candidates_per_s, cascade_seconds_per_image.
+candidates_per_s, cascade_seconds_per_image, matmul_peak_gflops,
+scoring_gflops, and with mining mining_seconds (total), mining_train_seconds
+(per round), mining_search_seconds (per round), mining_rows.
 """
 from __future__ import annotations
 
@@ -41,6 +50,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--root", default=str(REPO.parent / "shared" / "cornell"))
     ap.add_argument("--images", type=int, default=5)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--no-mining", action="store_true", help="skip timing the search-trained evaluator")
     args = ap.parse_args(argv)
 
     import torch
@@ -102,6 +112,38 @@ def main(argv=None) -> dict:
           f"(of which region + candidate generation {search_s:.3f} s), cascade "
           f"{out['cascade_seconds_per_image']:.2f} s/image; Lenz's two-pass system ~13.5 s/image (recalled); "
           f"target < 0.5 s/image on this CPU")
+    # speed ratio in this run: network FLOPs while scoring vs the measured matmul peak
+    n = 8192
+    a, b = torch.randn(n, 4032, device=dev), torch.randn(4032, 200, device=dev)
+    for _ in range(2):
+        a @ b
+    t = time.perf_counter()
+    for _ in range(5):
+        a @ b
+    peak = 5 * 2 * n * 4032 * 200 / (time.perf_counter() - t) / 1e9
+    flops_per_cand = 2 * (4032 * 200 + 200 * 200 + 200 * 2)
+    scoring = [c / s["score"] for c, s in zip(ncand, stages) if s["score"] > 0]
+    out["matmul_peak_gflops"] = round(peak, 1)
+    out["scoring_gflops"] = round(float(np.median(scoring)) * flops_per_cand / 1e9, 2)
+    print(f"matmul peak {peak:.1f} GFLOP/s; network while scoring {out['scoring_gflops']:.2f} GFLOP/s "
+          f"({out['scoring_gflops'] / peak:.1%} of peak: the features, not the network, dominate)")
+
+    if not args.no_mining:
+        import tempfile
+        from bnsae.data.splits import kfold_indices
+        from bnsae.mining import train_search_evaluator
+        os.environ["BNSAE_HOME"] = tempfile.mkdtemp(prefix="bnsae-bench-mining-")   # empty cache
+        ids = np.array(sorted(r.image_id for r in ds.records if r.has_depth and len(r.pos)))
+        test = next(iter(kfold_indices(ids, 5, 0)))[1]
+        train_ids = np.setdiff1d(ids, ids[test])
+        t = time.perf_counter()
+        _, st = train_search_evaluator(ds, train_ids, "sae+bnsae", prof, seed=0, device=dev)
+        total = time.perf_counter() - t
+        out.update(mining_seconds=round(total, 1), mining_train_seconds=[round(v, 1) for v in st["train_seconds"]],
+                   mining_search_seconds=[round(v, 1) for v in st["mining_seconds"]], mining_rows=st["rows"])
+        print(f"search-trained evaluator on {len(train_ids)} training images: {total:.1f} s in all; "
+              f"Algorithm 1 per round {out['mining_train_seconds']} s, search labels / mining per round "
+              f"{out['mining_search_seconds']} s; rows {st['rows']}")
     print(json.dumps(out))
     return out
 

@@ -110,7 +110,8 @@ def cmd_evaluate(a) -> int:
 def cmd_detect(a) -> int:
     from .experiments.detection import detect_command
     res = detect_command(_existing_dir(a.train), test_root=_existing_dir(a.test) if a.test else None,
-                         method=a.method, folds=a.folds, profile=a.profile, progress=not a.quiet)
+                         method=a.method, folds=a.folds, profile=a.profile, progress=not a.quiet,
+                         detector=a.detector, split=a.split)
     print(json.dumps(res) if a.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
 
@@ -171,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--test")
     de.add_argument("--method", default="sae+bnsae")
     de.add_argument("--folds", type=int, default=None)
+    de.add_argument("--split", choices=("image", "object"), default="image", help="fold grouping")
+    de.add_argument("--detector", choices=("mined", "paper"), default=None,
+                    help="mined: trained for the search (hard-negative mining, default); paper: labelled rectangles only")
     de.add_argument("--profile", default=None)
     de.add_argument("--json", action="store_true")
     de.set_defaults(func=cmd_detect)

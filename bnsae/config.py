@@ -194,6 +194,14 @@ class SearchConfig:
     heights: tuple = tuple(range(10, 100, 10))       # 10:10:90 px
     widths: tuple = tuple(range(10, 100, 10))        # 10:10:90 px, width >= height
     stride: int = 10
+    # Which windows are kept (bnsae.detection.search_windows):
+    #   "band":     the object covers >= min_band_fraction of the window's middle band, the central
+    #               band_fraction of the opening between the plates, over the plates' full length;
+    #               the plates themselves may stand off the object (thin objects, docs/decisions.md);
+    #   "coverage": Lenz's rule, >= min_object_fraction of the whole window on the object.
+    candidate_rule: str = "band"
+    band_fraction: float = 0.5
+    min_band_fraction: float = 0.4
     min_object_fraction: float = 0.5
     background_threshold: float = 100.0              # sum |RGB - background| > 100
     border: int = 100
@@ -202,6 +210,24 @@ class SearchConfig:
     cascade_hidden: int = 50
     cascade_keep: int = 100
     batch: int = 2048                                # candidates scored per forward pass (< 32 MB outputs)
+
+
+@dataclass(frozen=True)
+class MiningConfig:
+    """The evaluator trained for the search (``bnsae.mining``): the labelled rectangles plus
+    windows of the *training* images' own search, in rounds of hard-negative mining
+    (Dalal & Triggs 2005; Felzenszwalb et al.'s DPM). Counts are per training image."""
+    rounds: int = 1                  # hard-negative rounds after the initial model
+    random_negatives: int = 30       # initial model: random search windows that fail the metric
+    hard_negatives: int = 30         # each round: the highest-margin windows that fail the metric
+    search_positives: int = 5        # search windows that pass the metric join the positives ...
+    search_positive_iou: float = 0.4  # ... when their IoU with a labelled positive is above this
+    jitter: int = 2                  # jittered copies of each labelled positive (kept only if they pass the metric)
+    jitter_px: float = 3.0           # centre shift (px, uniform in +-)
+    jitter_deg: float = 7.5          # angle change (degrees, uniform in +-)
+    jitter_scale: float = 0.1        # width and height scale (uniform in 1 +- this)
+    flips: bool = True               # the 3 other vertex orders of every positive (same rectangle, mirrored patch)
+    max_images: int | None = None    # training images mined from (a seeded choice; None = all)
 
 
 # --------------------------------------------------------------------------- baselines
@@ -238,6 +264,9 @@ class ExperimentConfig:
     # images per fold are searched (a seeded random choice; None = all).
     detection_images_per_fold: int | None = 20
     detection_methods: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")
+    # "mined": the evaluator trained for the search (bnsae.mining); "paper": labelled rectangles
+    # only. Chosen by cross-validation on the real sample (docs/decisions.md).
+    detector: str = "mined"
 
 
 @dataclass(frozen=True)
@@ -251,6 +280,7 @@ class Profile:
     plain_sae: PlainSAEConfig = field(default_factory=PlainSAEConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
+    mining: MiningConfig = field(default_factory=MiningConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)
 
@@ -267,6 +297,7 @@ PROFILES = {
                           adam_epochs=8, adam_softmax_epochs=10, adam_finetune_epochs=3),
         search=SearchConfig(angles_deg=tuple(range(0, 180, 30)), heights=(20, 40, 60),
                             widths=(20, 40, 60, 80), stride=20, cascade_hidden=16, cascade_keep=50),
+        mining=MiningConfig(random_negatives=10, hard_negatives=10, search_positives=2, jitter=1, max_images=6),
         experiment=ExperimentConfig(seeds=(0,), folds=3, detection_images_per_fold=3),
     ),
 }

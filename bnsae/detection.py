@@ -36,6 +36,7 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 from scipy import ndimage
+from scipy.special import expit
 
 from .config import SearchConfig, profile
 from .data.cornell import rects_from_params
@@ -153,6 +154,18 @@ def _rotation_frame(region) -> tuple[float, float]:
     return (x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0
 
 
+def band_width(width: int, fraction: float) -> int:
+    """Width (px, even, >= 2) of a window's middle band: the central ``fraction`` of its opening."""
+    return max(2, int(round(width * fraction / 2.0)) * 2)
+
+
+def _box_mean(integ: np.ndarray, i0: np.ndarray, j0: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Mean of the rasterised mask over every ``h x w`` box with first row ``i0[a]`` and
+    first column ``j0[b]`` -> ``(len(i0), len(j0))``, from the integral image ``integ``."""
+    I0, J0 = np.meshgrid(i0, j0, indexing="ij")
+    return (integ[I0 + h, J0 + w] - integ[I0, J0 + w] - integ[I0 + h, J0] + integ[I0, J0]) / float(w * h)
+
+
 def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: SearchConfig | None = None,
                    region=None) -> Candidates:
     """Lenz's candidate windows with their search parameters (METHOD.md s.8, step 2).
@@ -162,10 +175,20 @@ def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: S
     bilinear, so coverage is fractional at the edges), one integral image then
     gives the object coverage of every ``width x height`` window at every
     stride position at once. Window centres lie on the ``cfg.stride`` grid of
-    the rotated frame (offsets ``k * stride`` from the region centre); a window
-    is kept when its coverage is ``>= cfg.min_object_fraction``, its four
-    corners lie inside ``region`` and ``valid`` (e.g. ``depth > 0``) holds at
-    each corner. ``region`` defaults to the mask's bounding box padded by
+    the rotated frame (offsets ``k * stride`` from the region centre). A window
+    is kept when the object lies where a grasp needs it and its four corners
+    lie inside ``region`` with ``valid`` (e.g. ``depth > 0``) at each corner.
+    Where the object must lie is ``cfg.candidate_rule``:
+
+    * ``"band"`` (default): the object covers at least ``cfg.min_band_fraction``
+      of the window's *middle band*, the central ``cfg.band_fraction`` of the
+      opening (between the plates) over the plates' whole length. The plates
+      may stand on the table: a grasp straddles a thin object, so most of its
+      window is off it (a toothbrush under a 40 px opening fills a quarter).
+    * ``"coverage"``: Lenz's rule, at least ``cfg.min_object_fraction`` of the
+      whole window on the object.
+
+    ``region`` defaults to the mask's bounding box padded by
     ``cfg.pad``.
     """
     cfg = cfg or profile().search
@@ -183,6 +206,9 @@ def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: S
     cx, cy = _rotation_frame((x0, y0, x1, y1))
     sizes = [(w, h) for h in cfg.heights for w in cfg.widths if w >= h]
     stride = int(cfg.stride)
+    if cfg.candidate_rule not in ("band", "coverage"):
+        raise ValueError(f"SearchConfig.candidate_rule must be 'band' or 'coverage', not {cfg.candidate_rule!r}")
+    band = cfg.candidate_rule == "band"
     empty = Candidates(np.zeros((0, 4, 2)), *(np.zeros(0) for _ in range(4)), np.zeros((0, 2)),
                        (x0, y0, x1, y1), (cx, cy))
     if not sizes or not obj_mask[y0:y1, x0:x1].any():
@@ -206,12 +232,14 @@ def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: S
                              borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         integ = cv2.integral(rot, sdepth=cv2.CV_64F)     # (2S+1, 2S+1), integ[i, j] = sum rot[:i, :j]
         for w, h in sizes:
-            j0 = (ks - w // 2 + S)                       # (G,) first column of each window
-            i0 = (ks - h // 2 + S)                       # (G,) first row
-            I0, J0 = np.meshgrid(i0, j0, indexing="ij")  # (G, G): rows index t, cols index s
-            box = (integ[I0 + h, J0 + w] - integ[I0, J0 + w] - integ[I0 + h, J0] + integ[I0, J0])
-            cov = box / float(w * h)                     # (G, G)
-            ti, si = np.nonzero(cov >= cfg.min_object_fraction)
+            i0 = (ks - h // 2 + S)                       # (G,) first row of each window
+            cov = _box_mean(integ, i0, ks - w // 2 + S, h, w)                   # (G, G) rows t, cols s
+            if band:
+                bw = band_width(w, cfg.band_fraction)
+                keep = _box_mean(integ, i0, ks - bw // 2 + S, h, bw) >= cfg.min_band_fraction
+            else:
+                keep = cov >= cfg.min_object_fraction
+            ti, si = np.nonzero(keep)
             if len(ti) == 0:
                 continue
             out_a.append(np.full(len(ti), a, dtype=np.float64))
@@ -264,11 +292,14 @@ def _as_score_fn(scorer: Scorer | Callable) -> Callable:
 class Evaluator:
     """A trained rectangle evaluator: whitening + network + feature settings.
 
-    ``score(rgb, depth, rects)`` is ``P(y = 1 | X(G))`` of eq. (3) for every
-    rectangle ``G``: Lenz features (:func:`bnsae.features.image_rectangle_features`,
-    whitened with the training set's statistics) fed to
-    ``model.predict_proba`` in batches of ``batch`` rectangles, without
-    gradients.
+    ``margin(rgb, depth, rects)`` is the network's log-odds of graspable for
+    every rectangle ``G`` (the logit margin ``z1 - z0``, float64), the quantity
+    the search ranks on; ``score(...)`` is ``P(y = 1 | X(G)) = sigm(margin)``
+    of eq. (3). Both use Lenz features
+    (:func:`bnsae.features.image_rectangle_features`, whitened with the
+    training set's statistics) in batches of ``batch`` rectangles, without
+    gradients. A fine-tuned network gives hundreds of windows a float32
+    probability of exactly 1.0; their margins still differ.
     """
 
     def __init__(self, whitener, model, feature_cfg=None, device=None, batch: int | None = None):
@@ -278,7 +309,7 @@ class Evaluator:
         self.device = device
         self.batch = batch
 
-    def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
+    def margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
         import torch
         from . import config
         from .features import image_rectangle_features
@@ -294,11 +325,21 @@ class Evaluator:
             for s in range(0, len(rects), batch):
                 x = image_rectangle_features(rgb, depth, rects[s:s + batch], self.whitener, fcfg, dev,
                                              points=points)                      # (B, 4032)
-                p = self.model.predict_proba(x)                                   # (B,)
-                out[s:s + batch] = p.detach().cpu().numpy() if hasattr(p, "detach") else np.asarray(p)
+                out[s:s + batch] = self.model.decision_function(x).cpu().numpy()
         return out
 
+    def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
+        return expit(self.margin(rgb, depth, rects, points))
+
     __call__ = score
+
+
+def _rank_fn(scorer) -> Callable:
+    """What the search ranks on: ``scorer.margin`` where it exists (no saturation), else
+    the scorer's own output (an :class:`Evaluator`-like ``.score`` or a callable)."""
+    if hasattr(scorer, "margin"):
+        return scorer.margin
+    return _as_score_fn(scorer)
 
 
 # --------------------------------------------------------------------------- detection
@@ -307,16 +348,41 @@ class Detection:
     """Result of :func:`detect` / :func:`detect_cascade` for one image."""
     top: np.ndarray | None      # (4, 2) the detected grasp, eq. (3); None without candidates
     rects: np.ndarray           # (K, 4, 2) ranked best first
-    scores: np.ndarray          # (K,) P(graspable), sorted descending
+    scores: np.ndarray          # (K,) P(graspable) (or the scorer's output) in rank order
     region: tuple               # (x0, y0, x1, y1) search region
     mask: np.ndarray            # (H, W) bool object mask
     n_candidates: int = 0       # candidates generated (the cascade keeps fewer in ``rects``)
     seconds: dict = field(default_factory=dict)   # time of each stage
+    margins: np.ndarray | None = None             # (K,) what was ranked on: logit margins (Evaluator)
 
 
-def _rank(scores: np.ndarray) -> np.ndarray:
-    """Indices by score, best first; ties keep candidate order (stable)."""
-    return np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+def _centre_distance(rects: np.ndarray, mask: np.ndarray, region) -> np.ndarray:
+    """Distance (px) of each window's centre to the object mask's centroid (region centre
+    if the mask is empty): the search's tie-break."""
+    if mask is not None and mask.any():
+        ys, xs = np.nonzero(mask)
+        c = np.array([xs.mean(), ys.mean()])
+    else:
+        x0, y0, x1, y1 = region
+        c = np.array([(x0 + x1) / 2.0, (y0 + y1) / 2.0])
+    return np.hypot(*(np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2).mean(1) - c).T)
+
+
+def _rank(values: np.ndarray, tiebreak: np.ndarray | None = None) -> np.ndarray:
+    """Indices best first: by ``values`` descending, equal values by ``tiebreak`` ascending
+    (e.g. :func:`_centre_distance`), then by candidate order."""
+    values = np.asarray(values, dtype=np.float64)
+    tb = np.zeros(len(values)) if tiebreak is None else np.asarray(tiebreak, dtype=np.float64)
+    return np.lexsort((np.arange(len(values)), tb, -values))
+
+
+def _ranked_scores(scorer, rgb, depth, rects):
+    """``(rank_values, scores)``: margins and P = sigm(margin) for a margin scorer, else the
+    scorer's output twice."""
+    if len(rects) == 0:
+        return np.zeros(0), np.zeros(0)
+    vals = np.asarray(_rank_fn(scorer)(rgb, depth, rects), dtype=np.float64)
+    return vals, (expit(vals) if hasattr(scorer, "margin") else vals)
 
 
 def _prepare(rgb, depth, cfg, background):
@@ -330,20 +396,27 @@ def _prepare(rgb, depth, cfg, background):
 
 
 def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConfig | None = None,
-           background: np.ndarray | None = None) -> Detection:
+           background: np.ndarray | None = None, rects: np.ndarray | None = None) -> Detection:
     """Lenz's one-pass search: every candidate scored, ``G* = argmax P(y=1|X)`` (eq. 3).
 
-    ``evaluator`` is an :class:`Evaluator` or any ``f(rgb, depth, rects) -> (K,)``.
+    ``evaluator`` is an :class:`Evaluator` (ranked by its logit margin, which
+    does not saturate) or any ``f(rgb, depth, rects) -> (K,)`` (ranked by its
+    output). Equal values are ordered by the window centre's distance to the
+    object's centroid, never by candidate order alone. ``rects``: score these
+    candidates instead of generating them.
     """
     cfg = cfg or profile().search
-    mask, region, rects, secs = _prepare(rgb, depth, cfg, background)
+    if rects is None:
+        mask, region, rects, secs = _prepare(rgb, depth, cfg, background)
+    else:
+        mask, region = object_mask(rgb, background=background, depth=depth, cfg=cfg)
+        rects, secs = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2), {}
     t = time.perf_counter()
-    scores = np.asarray(_as_score_fn(evaluator)(rgb, depth, rects), dtype=np.float64) if len(rects) \
-        else np.zeros(0)
+    vals, scores = _ranked_scores(evaluator, rgb, depth, rects)
     secs["score"] = time.perf_counter() - t
-    order = _rank(scores)
+    order = _rank(vals, _centre_distance(rects, mask, region))
     return Detection(top=rects[order[0]] if len(rects) else None, rects=rects[order], scores=scores[order],
-                     region=region, mask=mask, n_candidates=len(rects), seconds=secs)
+                     region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order])
 
 
 def detect_cascade(rgb: np.ndarray, depth: np.ndarray | None, small_evaluator, full_evaluator,
@@ -353,25 +426,28 @@ def detect_cascade(rgb: np.ndarray, depth: np.ndarray | None, small_evaluator, f
     network rescores its top ``keep`` (default ``cfg.cascade_keep``) and the
     argmax of the full network's scores is the detection (eq. 3).
 
-    ``rects``/``scores`` hold only the rescored candidates, ranked by the full
-    network. The kept candidates are rescored in their original order, so with
-    ``keep >= K`` the result equals :func:`detect` with ``full_evaluator``.
+    Both passes rank as :func:`detect` does (margins, centre-distance
+    tie-break). ``rects``/``scores`` hold only the rescored candidates, ranked
+    by the full network. The kept candidates are rescored in their original
+    order, so with ``keep >= K`` the result equals :func:`detect` with
+    ``full_evaluator``.
     """
     cfg = cfg or profile().search
     keep = int(cfg.cascade_keep if keep is None else keep)
     mask, region, rects, secs = _prepare(rgb, depth, cfg, background)
     if len(rects) == 0:
-        return Detection(None, rects, np.zeros(0), region, mask, 0, secs)
+        return Detection(None, rects, np.zeros(0), region, mask, 0, secs, np.zeros(0))
+    dist = _centre_distance(rects, mask, region)
     t = time.perf_counter()
-    first = np.asarray(_as_score_fn(small_evaluator)(rgb, depth, rects), dtype=np.float64)
-    kept = np.sort(_rank(first)[:keep])
+    first, _ = _ranked_scores(small_evaluator, rgb, depth, rects)
+    kept = np.sort(_rank(first, dist)[:keep])
     t2 = time.perf_counter()
-    second = np.asarray(_as_score_fn(full_evaluator)(rgb, depth, rects[kept]), dtype=np.float64)
+    vals, scores = _ranked_scores(full_evaluator, rgb, depth, rects[kept])
     secs["score_small"], secs["score_full"] = t2 - t, time.perf_counter() - t2
     secs["score"] = secs["score_small"] + secs["score_full"]
-    order = _rank(second)
-    return Detection(top=rects[kept[order[0]]], rects=rects[kept[order]], scores=second[order],
-                     region=region, mask=mask, n_candidates=len(rects), seconds=secs)
+    order = _rank(vals, dist[kept])
+    return Detection(top=rects[kept[order[0]]], rects=rects[kept[order]], scores=scores[order],
+                     region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order])
 
 
 # --------------------------------------------------------------------------- heat map

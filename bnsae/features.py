@@ -1273,3 +1273,67 @@ def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: 
         atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
         _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers)
     return out
+
+
+# --------------------------------------------------------------------------- other vertex orders
+# Vertex orders of one physical rectangle and the patch flip each gives in the crop frame
+# (columns run along p1->p2, rows along p2->p3): swapping p1<->p2 (and p3<->p4) mirrors
+# the columns, reversing the list mirrors the rows, both give the half turn.
+VERTEX_ORDERS = {"cols": (1, 0, 3, 2), "rows": (3, 2, 1, 0), "both": (2, 3, 0, 1)}
+
+
+def flip_features(x, mask, flip: str, cfg: FeatureConfig | None = None):
+    """Features ``(N, 4032)`` of the same rectangles listed in vertex order
+    :data:`VERTEX_ORDERS` ``[flip]``, computed from the features themselves: the 24x24
+    blocks mirrored (columns, rows or both) and the normal components along a mirrored
+    axis negated (Nx for columns, Ny for rows). Exact for the crop frame of
+    :func:`raw_rectangle_features` (``tests/test_features.py`` checks it against
+    re-extraction); commutes with case-wise depth whitening. ``mask`` is flipped alike.
+    Used to augment positives for the search-trained evaluator (``bnsae.mining``)."""
+    if flip not in VERTEX_ORDERS:
+        raise ValueError(f"flip must be one of {sorted(VERTEX_ORDERS)}, not {flip!r}")
+    S = _default_cfg(cfg).size
+    x = np.asarray(x, dtype=np.float32).reshape(-1, len(CHANNELS), S, S)
+    mask = np.asarray(mask, dtype=np.float32).reshape(x.shape)
+    axes = {"cols": (-1,), "rows": (-2,), "both": (-2, -1)}[flip]
+    fx, fm = np.flip(x, axes).copy(), np.flip(mask, axes).copy()
+    if flip in ("cols", "both"):
+        fx[:, CHANNELS.index("Nx")] *= -1
+    if flip in ("rows", "both"):
+        fx[:, CHANNELS.index("Ny")] *= -1
+    n = x.shape[0]
+    return fx.reshape(n, -1), fm.reshape(n, -1)
+
+
+def rectangles_features(ds, rects_by_image: dict, cfg: FeatureConfig | None = None, device=None,
+                        chunk_images: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Lenz steps 1-7 (up to case-wise depth whitening) for arbitrary rectangles of some
+    images of ``ds``: ``rects_by_image`` maps image id -> (K, 4, 2). Returns ``(x, mask)``
+    (sum K, 4032) in the dict's order, as :func:`dataset_features` computes them for the
+    labelled rectangles. Images without depth raise (the caller chose them)."""
+    cfg = _default_cfg(cfg)
+    device = _dev(device)
+    D = len(CHANNELS) * cfg.size * cfg.size
+    items = [(int(i), np.asarray(r, dtype=np.float32).reshape(-1, 4, 2)) for i, r in rects_by_image.items()]
+    items = [(i, r) for i, r in items if len(r)]
+    xs, ms = [], []
+    for c0 in range(0, len(items), chunk_images):
+        rgbs, depths, pts, rr, idx = [], [], [], [], []
+        for b, (iid, r) in enumerate(items[c0:c0 + chunk_images]):
+            rec = ds.record(iid)
+            depth = ds.load_depth(rec, source=cfg.depth_source)
+            if depth is None:
+                raise ValueError(f"{rec.name}: no depth, cannot compute rectangle features")
+            rgbs.append(ds.load_rgb(rec))
+            depths.append(depth)
+            pts.append(ds.load_points(rec) if cfg.normals == "open3d" else None)
+            rr.append(r)
+            idx.append(np.full(len(r), b))
+        raw = raw_rectangle_features(np.stack(rgbs), np.stack(depths), np.concatenate(rr), np.concatenate(idx),
+                                     cfg, points=pts, device=device)
+        x, m = raw.flat()
+        xs.append(casewise_depth_whiten(x, m, cfg).cpu().numpy())
+        ms.append(m.cpu().numpy())
+    if not xs:
+        return np.zeros((0, D), np.float32), np.zeros((0, D), np.float32)
+    return np.concatenate(xs), np.concatenate(ms)

@@ -204,3 +204,20 @@ def point_cloud_figure(points, colors=None, n: int = 15000, seed: int = 0, title
     ax.set_title(title)
     fig.tight_layout()
     return fig
+
+
+def saturation_figure(prob32, margins, title: str = "Scores of one image's candidates"):
+    """Histograms of the same candidates' float32 P(graspable) and logit margins: where many
+    probabilities are exactly 1.0 the ranking must use the margin (bnsae.detection)."""
+    prob32, margins = np.asarray(prob32), np.asarray(margins)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    axes[0].hist(prob32, bins=50, color=sns.color_palette("colorblind")[0])
+    axes[0].set_xlabel("P(graspable), float32 softmax")
+    axes[0].set_ylabel("candidates")
+    axes[0].set_title(f"{int((prob32 == 1.0).sum())} of {len(prob32)} are exactly 1.0")
+    axes[1].hist(margins, bins=50, color=sns.color_palette("colorblind")[1])
+    axes[1].set_xlabel("logit margin z1 - z0 (log-odds)")
+    axes[1].set_title("the margins still differ")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig

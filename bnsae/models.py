@@ -328,6 +328,20 @@ class EvaluationModel(nn.Module):
         return torch.cat(out) if out else x.new_zeros(0)
 
     @torch.no_grad()
+    def decision_function(self, x: Tensor, mask_threshold: float | None = None, batch: int = 8192) -> Tensor:
+        """Logit margin ``z1 - z0`` (N,) float64: the log-odds of graspable, ``P = sigm(margin)``.
+
+        Unlike :meth:`predict_proba` it does not saturate: two rectangles whose float32
+        probabilities both round to 1.0 still have different margins, so the search
+        ranks on this (eq. 3's argmax is the same, since sigm is monotone).
+        """
+        out = []
+        for i in range(0, x.shape[0], batch):
+            z = self(x[i:i + batch], mask_threshold).double()
+            out.append(z[:, SoftmaxClassifier.GRASPABLE] - z[:, 1 - SoftmaxClassifier.GRASPABLE])
+        return torch.cat(out) if out else x.new_zeros(0, dtype=torch.float64)
+
+    @torch.no_grad()
     def predict(self, x: Tensor, mask_threshold: float | None = None) -> Tensor:
         """Class labels (N,) int64: 1 = graspable."""
         return (self.predict_proba(x, mask_threshold) > 0.5).long()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from .cache import atomic_write_text
@@ -114,6 +115,38 @@ def _verdict_iou(t: pd.DataFrame | None, ours: str, other: str, table: str) -> s
             f"{len(t)} (paper: on all, above 33%). Mean IoU {t[ours].mean():.1f}% vs {t[other].mean():.1f}%.")
 
 
+def _detection_text(det: dict | None) -> str:
+    """Detection accuracy per detector and method, and where it stands against Lenz et al."""
+    if not det:
+        return "Detection accuracy was not computed."
+    split, folds = det.get("split", "image"), det.get("folds")
+    lenz = 100 * det.get("lenz_recalled", LENZ_DETECTION_RECALLED.get(split, np.nan))
+    by = det.get("by_detector") or {det.get("detector", "paper"): {m: {"top1": v} for m, v in det["accuracy"].items()}}
+    names = {"mined": "search-trained evaluator (labelled rectangles + mined search windows)",
+             "paper": "paper protocol (labelled rectangles only)"}
+    lines = [f"Detection accuracy ({folds}-fold {split}-wise; top-1 = the top-ranked window passes the "
+             f"rectangle metric; ceiling = some candidate does), mean ± std over folds:", ""]
+    for d, ms in by.items():
+        cells = []
+        for m, v in ms.items():
+            c = f"{m} {100 * v['top1'][0]:.1f} ± {100 * v['top1'][1]:.1f}%"
+            if "top5" in v:
+                c += f" (top-5 {100 * v['top5'][0]:.1f}%, ceiling {100 * v['oracle'][0]:.1f}%)"
+            cells.append(c)
+        lines.append(f"- {names.get(d, d)}: " + "; ".join(cells) + ".")
+    best = max(((v["top1"][0], d) for d, ms in by.items() for m, v in ms.items() if m == "sae+bnsae"),
+               default=None)
+    if best is not None:
+        word = "above" if 100 * best[0] > lenz else "below"
+        lines += ["", f"Against Lenz et al. ({lenz:.1f}% {split}-wise on real Cornell with about 700 training "
+                      f"images a fold, recalled): SAE+BN-SAE's best top-1 here is {100 * best[0]:.1f}% "
+                      f"({best[1]} detector), {word} it. What separates the two detectors is what the evaluator "
+                      f"was trained on: the labelled rectangles are hand-drawn near misses, while the search "
+                      f"shows it thousands of windows on the table and on edges; ranking on the logit margin "
+                      f"(not a saturated probability) and the band candidate rule apply to both."]
+    return "\n".join(lines)
+
+
 def write_report(out: Path, facts: dict) -> Path:
     out = Path(out)
     t1 = _table(out, "table1_recognition")
@@ -123,11 +156,7 @@ def write_report(out: Path, facts: dict) -> Path:
     det = _facts(out, "detection")
     steps = "\n".join(f"| {s['step']} | {s['seconds']:.1f} |" for s in facts["steps"])
     lr = facts["load_report"]
-    det_line = (f"Detection accuracy (top-1 rectangle correct, {det.get('folds')}-fold image-wise): "
-                f"{', '.join(f'{m} {100 * v[0]:.1f} ± {100 * v[1]:.1f}%' for m, v in det['accuracy'].items())} "
-                f"(Lenz et al. report {100 * LENZ_DETECTION_RECALLED['image']:.1f}% image-wise on real Cornell, "
-                f"recalled)."
-                if det else "Detection accuracy was not computed.")
+    det_line = _detection_text(det)
     text = f"""# bnsae reproduction report
 
 Shao et al., "Batch Normalization Masked Sparse Autoencoder for Robotic Grasping Detection", reproduced

@@ -6,12 +6,13 @@ import pytest
 
 from bnsae.config import SearchConfig, profile
 from bnsae.data.cornell import rect_params, rects_from_params
-from bnsae.detection import (Evaluator, detect, detect_cascade, generate_candidates, object_mask,
+from bnsae.detection import (Evaluator, band_width, detect, detect_cascade, generate_candidates, object_mask,
                              score_heatmap, search_windows)
 from bnsae.metrics import rectangle_metric
 
 H, W = 480, 640
 PAPER = SearchConfig()
+LENZ_RULE = SearchConfig(candidate_rule="coverage")
 
 
 def _scene(rng, bar=((320, 240), (120, 36), 30.0)):
@@ -66,12 +67,13 @@ def test_object_mask_from_depth_above_table():
 
 
 # --------------------------------------------------------------------------- candidates
-def test_candidates_legal_sizes_angles_stride_and_coverage():
+@pytest.mark.parametrize("cfg", [PAPER, LENZ_RULE], ids=["band", "coverage"])
+def test_candidates_legal_sizes_angles_stride_and_coverage(cfg):
     rng = np.random.default_rng(1)
     _, _, bar = _scene(rng, ((300, 250), (90, 30), 20.0))
-    mask, region = object_mask(*_scene(rng, ((300, 250), (90, 30), 20.0))[:2], cfg=PAPER)
+    mask, region = object_mask(*_scene(rng, ((300, 250), (90, 30), 20.0))[:2], cfg=cfg)
     assert (mask == bar).all()
-    cand = search_windows(mask, None, PAPER, region)
+    cand = search_windows(mask, None, cfg, region)
     rects = cand.rects
     assert len(rects) > 100
     cx, cy, th, w, h = rect_params(rects)
@@ -87,9 +89,15 @@ def test_candidates_legal_sizes_angles_stride_and_coverage():
     t = -(cx - ox) * np.sin(th) + (cy - oy) * np.cos(th)
     assert np.allclose(s / 10, np.round(s / 10), atol=1e-6)
     assert np.allclose(t / 10, np.round(t / 10), atol=1e-6)
-    # every window at least half on the mask (independent rasterisation, resampling slack)
-    cov = np.array([mask[y, x].mean() for x, y in map(_poly_mask, rects[::7])])
-    assert cov.min() >= 0.45
+    # every window (coverage rule) or its middle band (band rule) on the mask as required
+    # (independent rasterisation, resampling slack)
+    if cfg.candidate_rule == "coverage":
+        probe, need = rects[::7], cfg.min_object_fraction
+    else:
+        bw = np.array([band_width(int(round(v)), cfg.band_fraction) for v in w[::7]])
+        probe, need = rects_from_params(cx[::7], cy[::7], th[::7], bw, h[::7]), cfg.min_band_fraction
+    cov = np.array([mask[y, x].mean() for x, y in map(_poly_mask, probe)])
+    assert cov.min() >= need - 0.05
     # corners inside the region
     x0, y0, x1, y1 = region
     assert (rects[..., 0] >= x0 - 0.5).all() and (rects[..., 0] <= x1 - 0.5).all()
@@ -103,9 +111,12 @@ def test_candidates_legal_sizes_angles_stride_and_coverage():
     assert covered[mask].mean() > 0.99
 
 
-def test_candidates_equal_brute_force_enumeration():
-    """Vectorised coverage == window-by-window polygon coverage (away from the 50% boundary)."""
-    cfg = SearchConfig(angles_deg=(0, 45, 120), heights=(10, 30), widths=(10, 30, 50), stride=10)
+@pytest.mark.parametrize("rule", ["coverage", "band"])
+def test_candidates_equal_brute_force_enumeration(rule):
+    """Vectorised coverage == window-by-window polygon coverage (away from the threshold):
+    of the whole window (Lenz's rule) or of its middle band (the band rule)."""
+    cfg = SearchConfig(angles_deg=(0, 45, 120), heights=(10, 30), widths=(10, 30, 50), stride=10,
+                       candidate_rule=rule, min_object_fraction=0.5, min_band_fraction=0.5, band_fraction=0.5)
     rng = np.random.default_rng(2)
     _, _, mask = _scene(rng, ((320, 240), (70, 26), 10.0))
     region = (260, 190, 381, 291)
@@ -130,7 +141,9 @@ def test_candidates_equal_brute_force_enumeration():
                                 and (r[:, 1] >= region[1] - .5).all() and (r[:, 1] <= region[3] - .5).all()):
                             assert key(a, s, t, w, h) not in have
                             continue
-                        x, y = _poly_mask(r)
+                        probe = r if rule == "coverage" else \
+                            rects_from_params(c[0], c[1], th, band_width(w, cfg.band_fraction), h)[0]
+                        x, y = _poly_mask(probe)
                         cov = mask[y, x].mean()
                         if cov > 0.6:
                             must += 1
@@ -275,3 +288,67 @@ def test_detection_images_per_fold_cap(synth_root):
     assert again["image_id"].tolist() == per_image["image_id"].tolist()      # seeded choice
     ev, held_out = fold_evaluator(ds, "sae+bnsae", fold=0, folds=2, split="object")
     assert set(per_image.loc[per_image.fold == 0, "image_id"]) <= set(held_out.tolist())
+
+
+# --------------------------------------------------------------------------- issue 8: ranking and thin objects
+def test_thin_object_reached_by_the_band_rule_not_by_lenz_coverage():
+    """A grasp straddles a thin object (a toothbrush): most of its window is table.
+    Lenz's 50%-coverage rule keeps no window that passes the rectangle metric;
+    the middle-band rule does."""
+    rng = np.random.default_rng(11)
+    rgb, bg, bar = _scene(rng, ((320, 240), (160, 6), 0.0))           # 160 x 6 px horizontal bar
+    grasp = rects_from_params(320, 240, np.deg2rad(90), 60, 20)       # closing across the bar, 60 px opening
+    mask, region = object_mask(rgb, bg, cfg=PAPER)
+    passing = {}
+    for name, cfg in (("band", PAPER), ("coverage", LENZ_RULE)):
+        cand = search_windows(mask, None, cfg, region)
+        passing[name] = int(rectangle_metric(cand.rects, grasp).correct.sum()) if len(cand.rects) else 0
+    assert passing["coverage"] == 0
+    assert passing["band"] > 0
+
+
+def test_saturated_probabilities_are_ranked_by_margin_not_candidate_order():
+    """Hundreds of candidates whose float32 P(graspable) is exactly 1.0: the top must be the
+    one with the largest logit margin, not the first candidate."""
+    import torch
+
+    class Saturated:
+        def __init__(self, margins):
+            self.m = margins
+
+        def margin(self, rgb, depth, rects):
+            return self.m[: len(rects)]
+
+        def score(self, rgb, depth, rects):                  # what a float32 softmax gives
+            return torch.sigmoid(torch.as_tensor(self.margin(rgb, depth, rects), dtype=torch.float32)).numpy()
+
+    rgb, bg, grasp = _red_scene()
+    cands = generate_candidates(object_mask(rgb, bg, cfg=PAPER)[0], None, PAPER)
+    K = len(cands)
+    margins = np.full(K, 30.0)                                       # all saturate ...
+    best = K // 2
+    margins[best] = 40.0                                             # ... one is more confident
+    ev = Saturated(margins)
+    assert (ev.score(rgb, None, cands) == 1.0).all()                  # probabilities cannot tell them apart
+    det = detect(rgb, None, ev, PAPER, background=bg, rects=cands)
+    assert np.array_equal(det.top, cands[best])
+    assert det.margins[0] == 40.0 and (np.diff(det.margins) <= 0).all()
+    # exact ties: the window nearest the object's centroid wins, not the first candidate
+    tie = detect(rgb, None, Saturated(np.full(K, 30.0)), PAPER, background=bg, rects=cands)
+    mask = object_mask(rgb, bg, cfg=PAPER)[0]
+    ys, xs = np.nonzero(mask)
+    d = np.hypot(cands.mean(1)[:, 0] - xs.mean(), cands.mean(1)[:, 1] - ys.mean())
+    assert np.hypot(*(tie.top.mean(0) - [xs.mean(), ys.mean()])) == pytest.approx(d.min())
+    assert not np.array_equal(tie.top, cands[0]) or d.argmin() == 0
+
+
+def test_margin_is_the_log_odds_of_the_probability():
+    import torch
+    from bnsae.models import build_model
+    model = build_model("sae+bnsae", hidden=(16, 8), generator=torch.Generator().manual_seed(0)).eval()
+    x = torch.randn(50, 4032, generator=torch.Generator().manual_seed(1))
+    m = model.decision_function(x)
+    assert m.dtype == torch.float64 and m.shape == (50,)
+    assert torch.allclose(torch.sigmoid(m).float(), model.predict_proba(x), atol=1e-6)
+    z = model(x).double()
+    assert torch.allclose(m, z[:, 1] - z[:, 0])

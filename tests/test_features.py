@@ -407,3 +407,27 @@ def test_image_rectangle_features_equals_composition_of_public_steps():
     got2 = fx.image_rectangle_features(rgb, depth2, rects, w, CFG, device="cpu")
     np.testing.assert_allclose(got2.numpy(), ref2.numpy(), atol=1e-4, rtol=1e-5)
     assert fx.image_rectangle_features(rgb, depth, rects[:0], w, CFG, device="cpu").shape == (0, 4032)
+
+
+@pytest.mark.parametrize("flip", ["cols", "rows", "both"])
+def test_flip_features_equal_reextraction_in_the_other_vertex_order(flip):
+    """Feature-space flips (used to augment positives) == features of the same rectangle
+    written in another vertex order, extracted from the image."""
+    from bnsae.features import VERTEX_ORDERS, flip_features, raw_rectangle_features
+    rng = np.random.default_rng(3)
+    H, W = 120, 160
+    rgb = rng.integers(0, 255, (H, W, 3)).astype(np.uint8)
+    yy, xx = np.mgrid[0:H, 0:W]
+    depth = (1.0 + 0.002 * xx + 0.001 * yy + 0.01 * np.sin(xx / 7.0) * np.cos(yy / 5.0)).astype(np.float32)
+    from bnsae.data.cornell import rects_from_params
+    rects = rects_from_params(np.array([60.0, 90]), np.array([50.0, 70]), np.array([0.3, 2.0]),
+                              np.array([40.0, 30]), np.array([20.0, 26])).astype(np.float32)
+    a = raw_rectangle_features(rgb, depth, rects, np.zeros(2), device="cpu")
+    b = raw_rectangle_features(rgb, depth, rects[:, list(VERTEX_ORDERS[flip])], np.zeros(2), device="cpu")
+    ax, am = a.flat()
+    bx, bm = b.flat()
+    fx, fm = flip_features(ax.numpy(), am.numpy(), flip)
+    np.testing.assert_allclose(fx, bx.numpy(), atol=2e-4)
+    np.testing.assert_allclose(fm, bm.numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="flip must be"):
+        flip_features(ax.numpy(), am.numpy(), "diagonal")

@@ -20,6 +20,7 @@ names the Cornell objects each row averages.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from ..data.splits import kfold_indices
 from ..detection import Evaluator, detect
 from ..features import FEATURE_VERSION, dataset_features, prepare_inputs
 from ..metrics import rectangle_metric
+from ..mining import MINING_VERSION, search_evaluator_cached
 from ..training import TRAIN_VERSION, train_cached
 
 # Shao et al., Table II (%): two-layer SAE / SAE + BN-SAE
@@ -53,6 +55,8 @@ PAPER_TABLES = {"II": PAPER_TABLE_II, "IV": PAPER_TABLE_IV}
 # Lenz et al.'s detection accuracy on real Cornell, 5-fold (recalled, METHOD.md s.1)
 LENZ_DETECTION_RECALLED = {"image": 0.739, "object": 0.756}
 
+DETECTION_VERSION = 2   # 2: margin ranking, band candidate rule, top-5/oracle columns, detectors
+
 PAPER_OBJECT_NAMES = PAPER_OBJECTS      # paper object -> z.txt names (bnsae.data.cornell)
 
 
@@ -73,9 +77,32 @@ def _image_folds(ds, image_ids: np.ndarray, folds: int, split: str, seed: int):
     return fold
 
 
+DETECTORS = ("mined", "paper")
+
+
+def _check_detector(detector: str) -> str:
+    if detector not in DETECTORS:
+        raise ValueError(f"detector must be one of {DETECTORS}, not {detector!r}")
+    return detector
+
+
+def judge(det, pos, top_k: int = 5) -> dict:
+    """The per-image detection figures of a :class:`~bnsae.detection.Detection` against the
+    image's positives: top-1 ``correct`` (the rectangle metric), ``top5`` (some of the
+    ``top_k`` best is correct), ``oracle`` (some candidate is: the search's ceiling),
+    ``best_iou`` of the top-1 (Tables II/IV), ``first_correct_rank`` (0-based; -1: none)."""
+    if det.top is None or len(det.rects) == 0:
+        return {"correct": False, "top5": False, "oracle": False, "best_iou": 0.0, "first_correct_rank": -1}
+    ok, iou = rectangle_metric(det.rects, pos)
+    ok = np.asarray(ok, bool)
+    first = int(np.argmax(ok)) if ok.any() else -1
+    return {"correct": bool(ok[0]), "top5": bool(ok[:top_k].any()), "oracle": bool(ok.any()),
+            "best_iou": float(iou[0]), "first_correct_rank": first}
+
+
 def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, split: str = "image",
                        prof=None, seed: int = 0, progress: bool = False, device=None,
-                       images_per_fold: int | None | str = "profile"):
+                       images_per_fold: int | None | str = "profile", detector: str | None = None):
     """Cross-validated detection (METHOD.md s.8) of network variant ``method``.
 
     Returns ``(per_image, summary)``: ``per_image`` a DataFrame with one row per
@@ -83,7 +110,11 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
     best_iou, score, n_candidates, seconds, top``; ``top`` the (4, 2) detected
     rectangle as nested lists, None without candidates); ``summary`` a dict
     with ``accuracy_mean``, ``accuracy_std`` (over folds), ``per_fold``
-    accuracies, ``mean_best_iou`` and the protocol. Images without depth or
+    accuracies, ``top5_mean``, ``oracle_mean``, ``mean_best_iou`` and the
+    protocol. ``detector``: ``"mined"`` (the evaluator trained for the search,
+    :mod:`bnsae.mining`, on the fold's training images only) or ``"paper"``
+    (trained on the labelled rectangles only, the paper's protocol); default
+    the profile's ``ExperimentConfig.detector``. Images without depth or
     without positive rectangles are not searched (``summary['skipped']``).
     ``images_per_fold`` caps how many held-out images of each fold are searched
     (a seeded random choice; default: the profile's
@@ -91,6 +122,7 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
     uses every training image of the fold.
     """
     prof = prof or config.profile()
+    detector = _check_detector(detector or prof.experiment.detector)
     folds = int(folds or prof.experiment.folds)
     cap = prof.experiment.detection_images_per_fold if images_per_fold == "profile" else images_per_fold
     fs, usable, fold_of_image, row_fold = fold_setup(ds, folds, split, prof, seed, progress, device)
@@ -100,9 +132,13 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
     if progress:
         from tqdm.auto import tqdm
         n_search = sum(min(int((fold_of_image == f).sum()), cap or 10**9) for f in range(folds))
-        bar = tqdm(total=n_search, desc=f"detect {method} ({split}-wise)", unit="img")
+        bar = tqdm(total=n_search, desc=f"detect {method} ({split}-wise, {detector})", unit="img")
     for f in range(folds):
-        ev = _fold_evaluator(fs, row_fold, f, method, split, folds, prof, seed, device)
+        if detector == "mined":
+            ev, _ = _fold_search_evaluator(ds, usable[fold_of_image != f], f, method, split, folds, prof, seed,
+                                           device, progress)
+        else:
+            ev = _fold_evaluator(fs, row_fold, f, method, split, folds, prof, seed, device)
         held_out = usable[fold_of_image == f]
         if cap is not None and len(held_out) > cap:
             held_out = np.sort(np.random.default_rng([seed, f]).choice(held_out, cap, replace=False))
@@ -112,12 +148,8 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
             t = time.perf_counter()
             det = detect(rgb, depth, ev, prof.search, background=ds.load_background(rec))
             secs = time.perf_counter() - t
-            if det.top is None:
-                ok, iou = False, 0.0
-            else:
-                ok, iou = rectangle_metric(det.top, rec.pos)
             rows.append({"image_id": int(iid), "object_id": rec.object_id, "object_name": rec.object_name,
-                         "fold": f, "correct": bool(ok), "best_iou": float(iou),
+                         "fold": f, **judge(det, rec.pos),
                          "score": float(det.scores[0]) if len(det.scores) else np.nan,
                          "n_candidates": det.n_candidates, "seconds": secs,
                          "top": None if det.top is None else det.top.tolist()})
@@ -127,14 +159,58 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
         bar.close()
     per_image = pd.DataFrame(rows)
     per_image.insert(0, "method", method)
+    per_image.insert(1, "detector", detector)
     acc = per_image.groupby("fold")["correct"].mean()
-    summary = {"method": method, "split": split, "folds": folds, "seed": seed, "profile": prof.name,
+    by_fold = per_image.groupby("fold")
+    summary = {"method": method, "detector": detector, "split": split, "folds": folds, "seed": seed,
+               "profile": prof.name,
                "images": len(per_image), "skipped": len(ds.records) - len(usable),
                "images_per_fold_cap": cap, "held_out_images": len(usable),
                "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std(ddof=0)),
                "per_fold": acc.tolist(), "mean_best_iou": float(per_image["best_iou"].mean()),
+               "top5_mean": float(by_fold["top5"].mean().mean()), "top5_std": float(by_fold["top5"].mean().std(ddof=0)),
+               "oracle_mean": float(by_fold["oracle"].mean().mean()),
+               "oracle_std": float(by_fold["oracle"].mean().std(ddof=0)),
                "lenz_recalled": LENZ_DETECTION_RECALLED[split]}
     return per_image, summary
+
+
+def search_ceiling(ds, cfg=None, prof=None, image_ids=None, progress: bool = False) -> pd.DataFrame:
+    """The search's ceiling, no model involved: per image, how many candidates the search
+    (:func:`bnsae.detection.search_windows`) yields and whether at least one of them
+    passes the rectangle metric (``oracle``), with the best candidate's IoU.
+
+    The share of images with ``oracle`` True bounds any evaluator's top-1 accuracy.
+    ``cfg``: a :class:`~bnsae.config.SearchConfig` (default the profile's).
+    """
+    from ..detection import object_mask, search_windows
+    prof = prof or config.profile()
+    cfg = cfg or prof.search
+    recs = [r for r in ds.records if r.has_depth and len(r.pos)]
+    if image_ids is not None:
+        keep = {int(i) for i in image_ids}
+        recs = [r for r in recs if r.image_id in keep]
+    if progress:
+        from tqdm.auto import tqdm
+        recs = tqdm(recs, desc="search ceiling", unit="img")
+    rows = []
+    for rec in recs:
+        rgb = ds.load_rgb(rec)
+        depth = ds.load_depth(rec, source=prof.features.depth_source)
+        mask, region = object_mask(rgb, ds.load_background(rec), depth, cfg)
+        cand = search_windows(mask, depth > 0, cfg, region)
+        ok, iou = rectangle_metric(cand.rects, rec.pos) if len(cand.rects) else (np.zeros(0, bool), np.zeros(0))
+        rows.append({"image_id": rec.image_id, "object_name": rec.object_name, "n_candidates": len(cand.rects),
+                     "n_correct": int(np.sum(ok)), "oracle": bool(np.any(ok)),
+                     "oracle_iou": float(np.max(np.where(ok, iou, 0.0))) if len(ok) else 0.0})
+    return pd.DataFrame(rows)
+
+
+def _fold_search_evaluator(ds, train_ids, f, method, split, folds, prof, seed, device=None, progress=False):
+    """The evaluator trained for the search (:mod:`bnsae.mining`) on fold ``f``'s training
+    images ``train_ids`` only (cached)."""
+    key = {"experiment": "detection", "split": split, "folds": folds, "fold": f}
+    return search_evaluator_cached(ds, train_ids, method, prof, seed, device, progress, key)
 
 
 def _fold_evaluator(fs, row_fold, f, method, split, folds, prof, seed, device=None, sae=None, bnsae=None,
@@ -166,14 +242,18 @@ def fold_setup(ds, folds: int | None = None, split: str = "image", prof=None, se
 
 
 def fold_evaluator(ds, method: str, fold: int = 0, folds: int | None = None, split: str = "image", prof=None,
-                   seed: int = 0, small: bool = False):
+                   seed: int = 0, small: bool = False, detector: str | None = None):
     """The evaluator :func:`detection_accuracy` uses for ``fold`` (same cache entry), and the
-    ids of that fold's held-out images. ``small=True``: the cascade's first-pass model
-    (``SearchConfig.cascade_hidden`` units per layer), trained on the same rectangles."""
-    import dataclasses
+    ids of that fold's held-out images. ``detector`` as there. ``small=True``: the
+    cascade's first-pass model (``SearchConfig.cascade_hidden`` units per layer), trained
+    on the fold's labelled rectangles."""
     prof = prof or config.profile()
+    detector = _check_detector(detector or prof.experiment.detector)
     folds = int(folds or prof.experiment.folds)
     fs, usable, fold_of_image, row_fold = fold_setup(ds, folds, split, prof, seed)
+    if detector == "mined" and not small:
+        ev, _ = _fold_search_evaluator(ds, usable[fold_of_image != fold], fold, method, split, folds, prof, seed)
+        return ev, usable[fold_of_image == fold]
     kw = {}
     if small:
         h = prof.search.cascade_hidden
@@ -221,32 +301,123 @@ def per_object_iou(results, methods=None, table: str | None = "II", objects=None
     return pd.DataFrame(rows).set_index("object")
 
 
+def fold_evaluator_stats(ds, method: str, fold: int = 0, folds: int | None = None, split: str = "image",
+                         prof=None, seed: int = 0):
+    """The search-trained evaluator of ``fold`` (the cache entry :func:`detection_accuracy`
+    uses) and its mining statistics (rows added per source, seconds per round)."""
+    prof = prof or config.profile()
+    folds = int(folds or prof.experiment.folds)
+    _, usable, fold_of_image, _ = fold_setup(ds, folds, split, prof, seed)
+    return _fold_search_evaluator(ds, usable[fold_of_image != fold], fold, method, split, folds, prof, seed)
+
+
+def accuracy_table(summary: pd.DataFrame) -> pd.DataFrame:
+    """One row per (method, detector): top-1 (the rectangle metric on the top-ranked window),
+    top-5 and the search's ceiling, mean and std over folds (%), mean top-1 IoU (%), and
+    Lenz et al.'s detection accuracy (recalled) for the same split."""
+    t = pd.DataFrame({
+        "method": summary["method"], "detector": summary["detector"], "split": summary["split"],
+        "folds": summary["folds"], "images": summary["images"],
+        "top-1 %": 100 * summary["accuracy_mean"], "top-1 std": 100 * summary["accuracy_std"],
+        "top-5 %": 100 * summary["top5_mean"], "top-5 std": 100 * summary["top5_std"],
+        "ceiling %": 100 * summary["oracle_mean"], "mean top-1 IoU %": 100 * summary["mean_best_iou"],
+        "Lenz et al. top-1 % (recalled)": 100 * summary["lenz_recalled"]})
+    return t.reset_index(drop=True)
+
+
+def detection_facts(summary: pd.DataFrame, split: str) -> dict:
+    """The facts the report reads: ``accuracy`` (method -> [mean, std]) of the first detector
+    in ``summary`` and ``by_detector`` (detector -> method -> top-1/top-5/ceiling/IoU)."""
+    first = summary["detector"].iloc[0]
+    by = {}
+    for d, g in summary.groupby("detector", sort=False):
+        by[d] = {m: {"top1": [float(r.accuracy_mean), float(r.accuracy_std)],
+                     "top5": [float(r.top5_mean), float(r.top5_std)],
+                     "oracle": [float(r.oracle_mean), float(r.oracle_std)],
+                     "mean_best_iou": float(r.mean_best_iou)} for m, r in zip(g["method"], g.itertuples())}
+    main = summary[summary["detector"] == first]
+    return {"folds": int(summary["folds"].iloc[0]), "split": split, "detector": first,
+            "images_per_fold_cap": summary["images_per_fold_cap"].iloc[0],
+            "lenz_recalled": LENZ_DETECTION_RECALLED[split],
+            "accuracy": {m: [float(a), float(s)] for m, a, s in
+                         zip(main["method"], main["accuracy_mean"], main["accuracy_std"])},
+            "by_detector": by}
+
+
+def iou_table(per_image: pd.DataFrame, methods, table: str, detectors=DETECTORS) -> pd.DataFrame:
+    """Table II or IV: per object, the first detector's mean top-1 IoU (%) under each method's
+    name, the other detectors' as ``<method> (<detector> detector)``, then the paper's."""
+    parts = []
+    for k, d in enumerate(detectors):
+        sub = per_image[per_image["detector"] == d]
+        if not len(sub):
+            continue
+        t = per_object_iou(sub, methods, table=table)
+        ren = {f"{m} IoU %": (m if k == 0 else f"{m} ({d} detector)") for m in methods}
+        t = t.rename(columns=ren)
+        keep = ["cornell_objects", "images"] if k == 0 else []
+        parts.append(t[keep + list(ren.values())])
+        if k == 0:
+            paper = t[[c for c in t.columns if c.startswith("paper ")]]
+    return pd.concat(parts + [paper], axis=1)
+
+
+def detection_verdict(summary: pd.DataFrame, t2: pd.DataFrame | None = None) -> str:
+    """Where detection stands, in words computed from the results: top-1 per detector against
+    Lenz et al.'s figure, and Table II's per-object comparison."""
+    split = summary["split"].iloc[0]
+    lenz = 100 * LENZ_DETECTION_RECALLED[split]
+    lines = []
+    for d, g in summary.groupby("detector", sort=False):
+        accs = ", ".join(f"{m} {100 * a:.1f} ± {100 * s:.1f}% (top-5 {100 * t5:.1f}%, ceiling {100 * o:.1f}%)"
+                         for m, a, s, t5, o in zip(g["method"], g["accuracy_mean"], g["accuracy_std"],
+                                                   g["top5_mean"], g["oracle_mean"]))
+        lines.append(f"{d} detector, {split}-wise {int(g['folds'].iloc[0])}-fold, {int(g['images'].iloc[0])} "
+                     f"images searched: {accs}.")
+    row = summary[(summary["method"] == "sae+bnsae")]
+    if len(row):
+        best = row.loc[row["accuracy_mean"].idxmax()]
+        side = "above" if 100 * best.accuracy_mean > lenz else "below"
+        lines.append(f"Best SAE+BN-SAE top-1: {100 * best.accuracy_mean:.1f}% ({best.detector} detector), "
+                     f"{side} Lenz et al.'s {lenz:.1f}% ({split}-wise, real Cornell, about 700 training "
+                     f"images a fold; recalled).")
+    if t2 is not None and {"sae+bnsae", "sae-reg"} <= set(t2.columns):
+        ok = t2.dropna(subset=["sae-reg", "sae+bnsae"])
+        wins = int((ok["sae+bnsae"] > ok["sae-reg"]).sum())
+        good = int((ok["sae+bnsae"] > 25).sum())
+        lines.append(f"Table II: SAE+BN-SAE's top-1 IoU is higher than the two-layer SAE's on {wins} of {len(ok)} "
+                     f"objects and above 25% on {good} of {len(ok)} (paper: higher on all, above 33%).")
+    return "\n".join(lines)
+
+
 # --------------------------------------------------------------------------- cached runs, CLI
 def _dataset_key(ds) -> dict:
     return {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)}
 
 
 def detection_results(ds, methods=None, folds: int | None = None, split: str = "image", prof=None,
-                      seed: int = 0, progress: bool = True):
-    """:func:`detection_accuracy` for each method, cached per (data, method, protocol, profile).
+                      seed: int = 0, progress: bool = True, detector: str | None = None):
+    """:func:`detection_accuracy` for each method, cached per (data, method, detector, protocol,
+    profile).
 
     Returns ``(per_image, summary)``: all methods' per-image rows in one
-    DataFrame (column ``method``) and one summary row per method.
+    DataFrame (columns ``method``, ``detector``) and one summary row per method.
     """
     import io
     import json
 
     from .. import cache
     prof = prof or config.profile()
+    detector = _check_detector(detector or prof.experiment.detector)
     methods = list(methods or prof.experiment.detection_methods)
     frames, sums = [], []
     for m in methods:
         key = {"method": m, "folds": folds or prof.experiment.folds, "split": split, "seed": seed,
-               "data": _dataset_key(ds), "profile": config.as_dict(prof),
-               "code": [TRAIN_VERSION, FEATURE_VERSION]}
+               "detector": detector, "data": _dataset_key(ds), "profile": config.as_dict(prof),
+               "code": [TRAIN_VERSION, FEATURE_VERSION, MINING_VERSION, DETECTION_VERSION]}
 
         def build(m=m):
-            return detection_accuracy(ds, m, folds, split, prof, seed, progress)
+            return detection_accuracy(ds, m, folds, split, prof, seed, progress, detector=detector)
 
         def save(obj, tmp):
             per_image, summary = obj
@@ -263,40 +434,58 @@ def detection_results(ds, methods=None, folds: int | None = None, split: str = "
     return pd.concat(frames, ignore_index=True), pd.DataFrame(sums)
 
 
-def detect_on(train_ds, test_ds, method: str = "sae+bnsae", prof=None, seed: int = 0, progress: bool = True):
-    """Train ``method`` on every rectangle of ``train_ds``; detect on every image of ``test_ds``."""
+def detect_on(train_ds, test_ds, method: str = "sae+bnsae", prof=None, seed: int = 0, progress: bool = True,
+              detector: str | None = None):
+    """Train ``method`` on every image of ``train_ds``; detect on every image of ``test_ds``."""
     prof = prof or config.profile()
+    detector = _check_detector(detector or prof.experiment.detector)
     fs = dataset_features(train_ds, prof.features, progress=progress)
-    x_tr, m_tr, _, _, whitener = prepare_inputs(fs, None, prof.features)
-    res = train_cached(method, x_tr, m_tr, fs.y, prof=prof, seed=seed, progress=progress,
-                       key={"experiment": "detection", "split": "train-all", "root": str(train_ds.root)})
-    ev = Evaluator(whitener, res.model, prof.features, batch=prof.search.batch)
+    if detector == "mined":
+        ev, _ = search_evaluator_cached(train_ds, sorted({int(i) for i in fs.image_ids}), method, prof, seed,
+                                        progress=progress, key={"experiment": "detection", "split": "train-all"})
+    else:
+        x_tr, m_tr, _, _, whitener = prepare_inputs(fs, None, prof.features)
+        res = train_cached(method, x_tr, m_tr, fs.y, prof=prof, seed=seed, progress=progress,
+                           key={"experiment": "detection", "split": "train-all", "root": str(train_ds.root)})
+        ev = Evaluator(whitener, res.model, prof.features, batch=prof.search.batch)
     rows = []
     recs = [r for r in test_ds.records if r.has_depth and len(r.pos)]
     if progress:
         from tqdm.auto import tqdm
-        recs = tqdm(recs, desc=f"detect {method}", unit="img")
+        recs = tqdm(recs, desc=f"detect {method} ({detector})", unit="img")
     for rec in recs:
         det = detect(test_ds.load_rgb(rec), test_ds.load_depth(rec, source=prof.features.depth_source), ev,
                      prof.search, background=test_ds.load_background(rec))
-        ok, iou = (False, 0.0) if det.top is None else rectangle_metric(det.top, rec.pos)
-        rows.append({"method": method, "image_id": rec.image_id, "object_name": rec.object_name,
-                     "correct": bool(ok), "best_iou": float(iou), "fold": 0})
+        rows.append({"method": method, "detector": detector, "image_id": rec.image_id,
+                     "object_name": rec.object_name, **judge(det, rec.pos), "fold": 0})
     return pd.DataFrame(rows)
 
 
 def detect_command(train_root, test_root=None, method: str = "sae+bnsae", folds: int | None = None,
-                   profile=None, progress: bool = True) -> dict:
-    """``python -m bnsae detect``: detection accuracy, images searched, per-object top-1 IoU."""
+                   profile=None, progress: bool = True, detector: str | None = None, split: str = "image") -> dict:
+    """``python -m bnsae detect``: top-1 detection accuracy, top-5, the search's ceiling
+    (``oracle``), images searched, per-object top-1 IoU; mean and std over folds."""
     from ..data.cornell import load_dataset
     prof = config.profile(profile)
+    detector = _check_detector(detector or prof.experiment.detector)
     ds = load_dataset(train_root)
     if test_root is not None:
-        per_image = detect_on(ds, load_dataset(test_root), method, prof, progress=progress)
+        per_image = detect_on(ds, load_dataset(test_root), method, prof, progress=progress, detector=detector)
         acc, std = float(per_image.correct.mean()), 0.0
+        top5, top5_std = float(per_image.top5.mean()), 0.0
+        oracle, oracle_std = float(per_image.oracle.mean()), 0.0
+        per_fold = [acc]
     else:
-        per_image, summary = detection_results(ds, [method], folds, "image", prof, progress=progress)
-        acc, std = float(summary.accuracy_mean[0]), float(summary.accuracy_std[0])
+        per_image, summary = detection_results(ds, [method], folds, split, prof, progress=progress,
+                                               detector=detector)
+        sm = summary.iloc[0]
+        acc, std = float(sm.accuracy_mean), float(sm.accuracy_std)
+        top5, top5_std = float(sm.top5_mean), float(sm.top5_std)
+        oracle, oracle_std = float(sm.oracle_mean), float(sm.oracle_std)
+        per_fold = [float(v) for v in sm.per_fold]
     per_object = per_image.groupby("object_name").best_iou.mean()
-    return {"method": method, "detection_accuracy": acc, "detection_accuracy_std": std,
+    return {"method": method, "detector": detector, "split": split if test_root is None else "train/test",
+            "detection_accuracy": acc, "detection_accuracy_std": std, "per_fold": per_fold,
+            "top5_accuracy": top5, "top5_accuracy_std": top5_std, "oracle": oracle, "oracle_std": oracle_std,
+            "mean_best_iou": float(per_image.best_iou.mean()),
             "images": int(len(per_image)), "per_object": {str(k): float(v) for k, v in per_object.items()}}
