@@ -1,5 +1,6 @@
-# conda-forge environment for bnsae. The pip section mirrors pyproject.toml
-# (tests/test_packaging.py keeps the two in step) and installs the project.
+# conda-forge environment for bnsae, Linux x86_64. The pip section holds the exact versions of
+# requirements.lock (bash scripts/run.sh lock rewrites them; tests/test_packaging.py keeps
+# pyproject.toml, the lock and this file in step) and installs the project.
 # Usage: conda env create -f environment.yml && conda activate bnsae
 name: bnsae
 channels:
@@ -9,27 +10,154 @@ dependencies:
   - pip
   - libusb            # open3d's wheels need libusb-1.0.so.0
   - pip:
-      - -c constraints.txt
-      - numpy>=1.24
-      - scipy>=1.10
-      - pandas>=2.0
-      - matplotlib>=3.7
-      - seaborn>=0.12
-      - torch>=2.1
-      - scikit-learn>=1.3
-      - shapely>=2.0
-      - tifffile>=2023.1
-      - Pillow>=9.5
-      - opencv-python-headless>=4.8
-      - tqdm>=4.65
-      - ipywidgets>=8.0
-      - jupyterlab>=4.0
-      - ipykernel>=6.0
-      - nbformat>=5.9
-      - nbclient>=0.8
-      - open3d-cpu>=0.18; sys_platform == 'linux' and platform_machine == 'x86_64'
-      - open3d>=0.18; sys_platform != 'linux' or platform_machine != 'x86_64'
-      - pytest>=7,<10
-      - nbmake>=1.5
-      - pytest-xdist>=3.3
+      - --extra-index-url https://download.pytorch.org/whl/cpu   # torch's CPU build (+cpu)
+      # begin pins from requirements.lock (bash scripts/run.sh lock writes them)
+      - annotated-types==0.8.0
+      - anyio==4.16.0
+      - argon2-cffi==25.1.0
+      - argon2-cffi-bindings==26.2.0
+      - arrow==1.4.0
+      - asttokens==3.0.2
+      - async-lru==2.5.0
+      - attrs==26.1.0
+      - babel==2.19.0
+      - beautifulsoup4==4.15.0
+      - blinker==1.9.0
+      - certifi==2026.10.19.post1
+      - cffi==2.1.1
+      - charset-normalizer==3.5.3
+      - click==8.5.1
+      - cloudpickle==3.1.3
+      - comm==0.2.3
+      - configargparse==1.10.2
+      - contourpy==1.3.3
+      - cycler==0.12.1
+      - dash==4.5.2
+      - debugpy==1.8.22
+      - defusedxml==0.7.1
+      - execnet==2.1.2
+      - executing==2.3.0
+      - fastjsonschema==2.22.3
+      - filelock==4.6.1
+      - flask==3.1.3
+      - fonttools==4.69.1
+      - fqdn==1.6.0
+      - fsspec==2026.9.0
+      - greenlet==3.5.6
+      - h11==0.16.0
+      - httpcore2==2.18.1
+      - httpx2==2.18.1
+      - idna==3.22
+      - importlib-metadata==10.2.0
+      - iniconfig==2.3.1
+      - ipykernel==7.4.0
+      - ipython==9.19.1
+      - ipython-pygments-lexers==1.2.0
+      - ipywidgets==8.1.9
+      - isoduration==20.11.0
+      - itsdangerous==2.2.0
+      - janus==2.1.1
+      - jedi==0.20.2
+      - jinja2==3.1.6
+      - joblib==1.6.0
+      - json5==0.17.3
+      - jsonpointer==3.12
+      - jsonschema==4.26.0
+      - jsonschema-specifications==2025.9.1
+      - jupyter-builder==1.4.0
+      - jupyter-client==8.10.0
+      - jupyter-core==5.9.1
+      - jupyter-events==0.12.1
+      - jupyter-lsp==2.3.1
+      - jupyter-server==2.21.2
+      - jupyter-server-terminals==0.5.4
+      - jupyterlab==4.7.0
+      - jupyterlab-pygments==0.3.0
+      - jupyterlab-server==2.29.0
+      - jupyterlab-widgets==3.0.17
+      - kiwisolver==1.5.1
+      - lark==1.3.1
+      - lazy-importer==0.1.0
+      - markupsafe==3.0.4
+      - matplotlib==3.11.2
+      - matplotlib-inline==0.2.2
+      - mistune==3.4.0
+      - mpmath==1.3.0
+      - narwhals==2.31.0
+      - nbclient==0.11.0
+      - nbconvert==7.18.0
+      - nbformat==5.11.1
+      - nbmake==1.5.5
+      - nest-asyncio==1.6.0
+      - nest-asyncio2==1.7.4
+      - networkx==3.6.1
+      - notebook-shim==0.2.4
+      - numpy==2.4.6
+      - open3d-cpu==0.20.0
+      - opencv-python-headless==5.1.0.95
+      - overrides==7.7.0
+      - packaging==26.4
+      - pandas==3.1.2
+      - pandocfilters==1.5.1
+      - parso==0.8.8
+      - pexpect==4.9.0
+      - pillow==13.0.0
+      - platformdirs==4.15.0
+      - playwright==1.66.0
+      - plotly==7.2.0
+      - pluggy==1.7.0
+      - prometheus-client==0.26.0
+      - prompt-toolkit==3.0.53
+      - psutil==7.2.2
+      - ptyprocess==0.7.0
+      - pure-eval==0.2.4
+      - pycparser==3.12
+      - pydantic==2.14.4
+      - pydantic-core==2.50.5
+      - pygments==2.21.0
+      - pyparsing==3.3.3
+      - pytest==9.2.0
+      - pytest-xdist==3.9.0
+      - python-dateutil==4.0.0
+      - python-json-logger==4.2.0
+      - pyyaml==6.0.5
+      - pyzmq==27.3.0
+      - referencing==0.37.0
+      - requests==2.34.2
+      - retrying==1.4.2
+      - rfc3339-validator==0.1.4
+      - rfc3986-validator==0.1.1
+      - rfc3987-syntax==1.1.0
+      - rpds-py==2026.9.1
+      - scikit-learn==1.9.1
+      - scipy==1.17.1
+      - seaborn==0.13.2
+      - send2trash==2.2.0
+      - setuptools==84.2.1
+      - shapely==2.2.0
+      - six==1.17.0
+      - soupsieve==2.10
+      - stack-data==0.6.3
+      - sympy==1.14.0
+      - terminado==0.19.0
+      - threadpoolctl==3.8.0
+      - tifffile==2026.3.3
+      - torch==2.13.0+cpu
+      - tornado==6.6.2
+      - tqdm==4.70.1
+      - traitlets==5.16.1
+      - truststore==0.10.5
+      - turbohtml==1.16.5
+      - typing-extensions==4.16.0
+      - typing-inspection==0.4.5
+      - tzdata==2026.6
+      - uri-template==1.3.0
+      - urllib3==2.8.1
+      - wcwidth==0.9.6
+      - webcolors==25.10.0
+      - websocket-client==1.9.2
+      - werkzeug==3.1.9
+      - widgetsnbextension==4.0.16
+      - zipp==4.1.2
+      # end pins
       - -e .[dev]
