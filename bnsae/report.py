@@ -114,6 +114,15 @@ def _verdict_iou(t: pd.DataFrame | None, ours: str, other: str, table: str) -> s
             f"{len(t)} (paper: on all, above 33%). Mean IoU {t[ours].mean():.1f}% vs {t[other].mean():.1f}%.")
 
 
+def _lock_line(lock: dict | None) -> str:
+    if not lock or not lock.get("sha256"):
+        return f"lock: {(lock or {}).get('note', 'not recorded')}."
+    match = ("every installed version matches it" if not lock["differ"] else
+             f"{len(lock['differ'])} installed versions differ: {', '.join(lock['differ'][:8])}"
+             + (" ..." if len(lock["differ"]) > 8 else ""))
+    return f"lock `{lock['file']}` sha256 `{lock['sha256'][:16]}…` ({lock['packages']} packages; {match})."
+
+
 def write_report(out: Path, facts: dict) -> Path:
     out = Path(out)
     t1 = _table(out, "table1_recognition")
@@ -140,7 +149,8 @@ run (or read from its cache); the paper's numbers are in their own columns.
   and {lr['negative']} negative usable rectangles, {lr['dropped_nan']} dropped for NaN vertices,
   {lr['no_depth']} images without depth, {lr['empty_files']} empty rectangle files.
 - Split: {facts['split']}; seeds {facts['seeds']}.
-- Versions: {', '.join(f'{k} {v}' for k, v in facts['versions'].items())}; bnsae {facts['bnsae']}.
+- Versions: {', '.join(f'{k} {v}' for k, v in facts['versions'].items())}; bnsae {facts['bnsae']};
+  {_lock_line(facts.get('lock'))}
 - Device: {facts['device']}, {facts['threads']} threads ({facts['cpu']}).
 - Wall time: {facts['wall_seconds']:.1f} s in all.
 

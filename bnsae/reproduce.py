@@ -7,7 +7,12 @@ that every notebook's :mod:`bnsae.artifacts` calls write PNG figures and
 CSV/Markdown tables into ``DIR``. It then writes ``DIR/REPORT.md``: each of
 the paper's Tables I-IV and Figs. 3, 5-9 with ours beside the paper's, a
 verdict in words computed from the numbers, and the run's facts (data and its
-load report, split and seeds, profile, versions, device, wall time per step).
+load report, split and seeds, profile, versions and the lock's hash, device,
+wall time per step), ``DIR/REPORT.html`` (the same page, figures embedded) and an
+HTML rendering beside each executed notebook (:mod:`bnsae.html`). While a
+notebook runs, the progress bars its long cells print in the kernel (features,
+training, cross-validation, detection) are shown in the terminal, and a cell
+quiet for a minute says it is still running.
 
 Everything expensive is cached (features, models, predictions), so a second
 run with the same configuration re-executes the notebooks against the cache
@@ -42,35 +47,113 @@ def notebook_paths(folder: Path | None = None) -> list[Path]:
     return paths
 
 
+# Run in each kernel before its first cell (``bnsae reproduce`` only; the lab and nbmake keep
+# widget bars): tqdm.auto's bars become plain text bars on stderr, which :class:`_Progress`
+# can show in the terminal, where the widget bars nbclient records would be invisible.
+KERNEL_SETUP = "import tqdm.auto as _a, tqdm.std as _s; _a.tqdm, _a.trange = _s.tqdm, _s.trange; del _a, _s"
+SILENCE_NOTE_S = 60.0        # a cell quiet for this long gets a "still running" line
+
+
+class _Progress:
+    """Terminal progress for one notebook: a cell-count bar whose postfix shows the kernel's
+    live progress text; finished stderr lines (a closed tqdm bar, a warning) are printed above it,
+    and a cell that prints nothing for :data:`SILENCE_NOTE_S` seconds gets a "still running" line."""
+
+    def __init__(self, name: str, n_code: int):
+        from tqdm.auto import tqdm
+        self._tqdm = tqdm
+        self.name, self.bar, self.buf = name, tqdm(total=n_code, desc=f"  {name}", unit="cell", leave=False), ""
+        self.cell, self.cell_t0, self.last = 0, time.monotonic(), time.monotonic()
+
+    def start_cell(self, index: int) -> None:
+        self.cell, self.cell_t0, self.last = index, time.monotonic(), time.monotonic()
+
+    def stream(self, text: str) -> None:
+        self.last = time.monotonic()
+        *done, self.buf = (self.buf + text).split("\n")
+        for line in done:
+            seg = line.split("\r")[-1].strip()
+            if seg:
+                self._tqdm.write(f"    {seg}", file=sys.stderr)
+        live = self.buf.split("\r")[-1].strip()
+        self.bar.set_postfix_str(live[:100], refresh=True)
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now - self.last >= SILENCE_NOTE_S:
+            self._tqdm.write(f"    {self.name}: cell {self.cell} still running "
+                             f"({now - self.cell_t0:.0f} s so far)", file=sys.stderr)
+            self.last = now
+
+    def done_cell(self) -> None:
+        self.bar.set_postfix_str("", refresh=False)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _client(nb, timeout: int, path: Path, progress: bool):
+    """An nbclient ``NotebookClient``; with ``progress``, one that forwards the kernel's stderr."""
+    from nbclient import NotebookClient
+
+    class ForwardingClient(NotebookClient):
+        def output(self, outs, msg, display_id, cell_index):
+            if self.progress is not None and msg["msg_type"] == "stream" and msg["content"].get("name") == "stderr":
+                self.progress.stream(msg["content"].get("text", ""))
+            return super().output(outs, msg, display_id, cell_index)
+
+    client = ForwardingClient(nb, timeout=timeout, kernel_name="python3",
+                              resources={"metadata": {"path": str(path.parent)}})
+    client.progress = None
+    if not progress:
+        return client
+    import asyncio
+    client.progress = prog = _Progress(path.stem, sum(c.cell_type == "code" for c in nb.cells))
+    orig = client.async_execute_cell
+    state = {"setup": False}
+
+    async def watched(cell, cell_index, *a, **k):
+        if not state["setup"]:
+            state["setup"] = True
+            reply = await client.async_wait_for_reply(client.kc.execute(KERNEL_SETUP, silent=True, store_history=False))
+            if reply is None or reply["content"].get("status") != "ok":
+                raise RuntimeError(f"{path.name}: the kernel refused the progress set-up: {reply}")
+        if cell.cell_type != "code":
+            return await orig(cell, cell_index, *a, **k)
+        prog.start_cell(cell_index)
+
+        async def heartbeat():
+            while True:
+                await asyncio.sleep(5)
+                prog.tick()
+        beat = asyncio.ensure_future(heartbeat())
+        try:
+            return await orig(cell, cell_index, *a, **k)
+        finally:
+            beat.cancel()
+            prog.done_cell()
+    client.async_execute_cell = watched
+    return client
+
+
 def _execute(path: Path, out_path: Path, env: dict, timeout: int, progress: bool) -> float:
     import nbformat
-    from nbclient import NotebookClient
     nb = nbformat.read(path, as_version=4)
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     t0 = time.perf_counter()
     try:
-        client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
-                                resources={"metadata": {"path": str(path.parent)}})
-        if progress:
-            from tqdm.auto import tqdm
-            n_code = sum(c.cell_type == "code" for c in nb.cells)
-            bar = tqdm(total=n_code, desc=f"  {path.stem}", unit="cell", leave=False)
-            orig = client.async_execute_cell
-
-            async def counted(cell, *a, **k):
-                r = await orig(cell, *a, **k)
-                if cell.cell_type == "code":
-                    bar.update(1)
-                return r
-            client.async_execute_cell = counted
+        client = _client(nb, timeout, path, progress)
         try:
             client.execute()
         finally:
-            if progress:
-                bar.close()
+            if client.progress is not None:
+                client.progress.close()
             with cache.atomic_path(out_path) as tmp:
                 nbformat.write(nb, tmp)
+            from .html import write_notebook_html
+            write_notebook_html(nb, out_path.with_suffix(".html"))
     finally:
         for k, v in old.items():
             if v is None:
@@ -98,7 +181,7 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
     out.mkdir(parents=True, exist_ok=True)
     (out / "notebooks").mkdir(exist_ok=True)
     env = {config.PROFILE_ENV: prof.name, config.DATA_ENV: str(root), "BNSAE_OUT": str(out.resolve()),
-           "MPLBACKEND": "Agg"}
+           "MPLBACKEND": "Agg", "TQDM_MININTERVAL": "1"}   # text bars in the kernel: one update a second
     steps = []
     paths = notebooks or notebook_paths()
     if progress:
@@ -122,7 +205,33 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
     cache.atomic_write_text(out / "facts" / "run.json", json.dumps(facts, indent=1, default=str))
     from .report import write_report
     write_report(out, facts)
+    from .html import write_report_html
+    write_report_html(out)
     return out
+
+
+LOCK_FILE = Path(__file__).resolve().parents[1] / "requirements.lock"
+
+
+def lock_facts(lock: Path = LOCK_FILE) -> dict:
+    """The lock's sha256 and whether the running environment matches it, package by package."""
+    import hashlib
+    import re
+    from importlib import metadata
+    if not lock.is_file():
+        return {"file": lock.name, "sha256": None, "note": f"{lock}: not found (not a checkout?)"}
+    text = lock.read_text()
+    pins = dict(re.findall(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s\\;]+)", text, re.M))
+    differ = []
+    for name, want in sorted(pins.items()):
+        try:
+            got = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            got = "missing"
+        if got != want:
+            differ.append(f"{name} {got} (lock {want})")
+    return {"file": lock.name, "sha256": hashlib.sha256(text.encode()).hexdigest(), "packages": len(pins),
+            "differ": differ}
 
 
 def run_facts(prof: config.Profile, root: Path, ds, steps: list, wall: float) -> dict:
@@ -143,6 +252,7 @@ def run_facts(prof: config.Profile, root: Path, ds, steps: list, wall: float) ->
                  f"detection: {prof.experiment.folds}-fold image-wise cross-validation",
         "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": numpy.__version__,
                      "pandas": pd.__version__, "scikit-learn": sklearn.__version__, "open3d": o3d},
+        "lock": lock_facts(),
         "device": str(dev) + ("" if dev.type == "cpu" else f" ({torch.cuda.get_device_name(dev)})"),
         "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
         "steps": steps, "wall_seconds": round(wall, 1), "argv": sys.argv,
