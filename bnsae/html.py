@@ -20,8 +20,10 @@ _STYLE = """
 body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; max-width: 72rem; margin: 2rem auto;
        padding: 0 1rem; line-height: 1.45; color: #1b1b1b; }
 table { border-collapse: collapse; margin: 1rem 0; font-size: 0.9rem; }
-th, td { border: 1px solid #c8c8c8; padding: 0.25rem 0.6rem; text-align: right; }
-th { background: #f1f1f1; } td:first-child, th:first-child { text-align: left; }
+th, td { border: 1px solid #c8c8c8; padding: 0.25rem 0.6rem; text-align: left; vertical-align: top; }
+th { background: #f1f1f1; }
+a.anchor-link { visibility: hidden; text-decoration: none; margin-left: 0.3rem; }
+h1:hover a.anchor-link, h2:hover a.anchor-link, h3:hover a.anchor-link { visibility: visible; }
 img { max-width: 100%; height: auto; display: block; margin: 1rem 0; }
 code { background: #f4f4f4; padding: 0 0.2rem; }
 """

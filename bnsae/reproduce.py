@@ -50,7 +50,12 @@ def notebook_paths(folder: Path | None = None) -> list[Path]:
 # Run in each kernel before its first cell (``bnsae reproduce`` only; the lab and nbmake keep
 # widget bars): tqdm.auto's bars become plain text bars on stderr, which :class:`_Progress`
 # can show in the terminal, where the widget bars nbclient records would be invisible.
-KERNEL_SETUP = "import tqdm.auto as _a, tqdm.std as _s; _a.tqdm, _a.trange = _s.tqdm, _s.trange; del _a, _s"
+# A postfix update (training's loss) then waits for the bar's next timed refresh instead of
+# printing a line per step.
+KERNEL_SETUP = ("import functools, tqdm.auto as _a, tqdm.std as _s\n"
+                "_a.tqdm, _a.trange = _s.tqdm, _s.trange\n"
+                "_s.tqdm.set_postfix = functools.partialmethod(_s.tqdm.set_postfix, refresh=False)\n"
+                "del _a, _s")
 SILENCE_NOTE_S = 60.0        # a cell quiet for this long gets a "still running" line
 
 
