@@ -74,7 +74,7 @@ case "$job" in
         echo "[setup] no chromium and not root: install Debian's 'chromium' (or set BNSAE_CHROMIUM); the browser test will be skipped" >&2
       fi
     fi
-    exec python -m pytest -p no:cacheprovider -m browser -rs -v tests/test_browser.py "$@" ;;
+    exec python -m pytest -p no:cacheprovider -m browser -rs -v -s tests/test_browser.py "$@" ;;
   lab)
     if [ "$(id -u)" = 0 ]; then
       echo "[lab] running as root (as in most containers): passing --allow-root to Jupyter"
