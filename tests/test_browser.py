@@ -160,8 +160,14 @@ def test_notebook04_explorer_in_browser(page, lab, shots):
     assert sum(c["images"] for c in state["cells"]) >= 1, "no figure among the outputs"
     assert page.locator(".jp-OutputArea-output img").count() >= 1, "no figure shown"
 
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     explorer = page.locator(".widget-interact").first
-    explorer.wait_for(state="visible")
+    try:
+        explorer.wait_for(state="visible", timeout=60_000)
+    except PlaywrightTimeout:
+        page.screenshot(path=str(shots / "04_no_explorer.png"))
+        pytest.fail("the mask-threshold explorer did not render in the lab (widgets front end missing or "
+                    f"mismatched?); screenshot {shots / '04_no_explorer.png'}")
     slider = explorer.locator(".widget-hslider")
     chooser = explorer.locator(".widget-dropdown select")
     assert slider.is_visible(), "the tau slider did not render (widgets front end missing?)"
