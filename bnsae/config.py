@@ -203,6 +203,11 @@ class SearchConfig:
     band_fraction: float = 0.5
     min_band_fraction: float = 0.4
     min_object_fraction: float = 0.5
+    # What the one-pass search ranks on (bnsae.detection.detect): "position" = each window's logit
+    # margin averaged with its neighbours one stride away (same angle and size, 3x3 in the rotated
+    # frame): a grasp that stays good when the gripper lands a little off; "none" = the margin
+    # itself. Chosen by cross-validation on the real sample (docs/decisions.md).
+    smooth: str = "position"
     background_threshold: float = 100.0              # sum |RGB - background| > 100
     border: int = 100
     pad: int = 20
@@ -227,7 +232,8 @@ class MiningConfig:
     jitter_deg: float = 7.5          # angle change (degrees, uniform in +-)
     jitter_scale: float = 0.1        # width and height scale (uniform in 1 +- this)
     flips: bool = True               # the 3 other vertex orders of every positive (same rectangle, mirrored patch)
-    max_images: int | None = None    # training images mined from (a seeded choice; None = all)
+    max_images: int | None = 60      # training images searched for windows (a seeded choice; None = all):
+                                     # the real sample's folds have ~49, the synthetic paper set ~700
 
 
 # --------------------------------------------------------------------------- baselines

@@ -353,7 +353,8 @@ class Detection:
     mask: np.ndarray            # (H, W) bool object mask
     n_candidates: int = 0       # candidates generated (the cascade keeps fewer in ``rects``)
     seconds: dict = field(default_factory=dict)   # time of each stage
-    margins: np.ndarray | None = None             # (K,) what was ranked on: logit margins (Evaluator)
+    margins: np.ndarray | None = None             # (K,) logit margins (Evaluator) or the scorer's output
+    ranked_on: np.ndarray | None = None           # (K,) what was ranked on (margins, smoothed per SearchConfig.smooth)
 
 
 def _centre_distance(rects: np.ndarray, mask: np.ndarray, region) -> np.ndarray:
@@ -385,14 +386,39 @@ def _ranked_scores(scorer, rgb, depth, rects):
     return vals, (expit(vals) if hasattr(scorer, "margin") else vals)
 
 
+def smooth_over_positions(cand: Candidates, values: np.ndarray, stride: int) -> np.ndarray:
+    """Each window's value averaged with those of its neighbours one stride away in the rotated
+    frame (same angle and size; the 3x3 block of centres, as many as exist) -> ``(K,)``.
+
+    Vectorised: windows are laid on a ``(groups, G, G)`` grid of (angle, width, height) x
+    centre offsets and box-filtered with :func:`scipy.ndimage.uniform_filter`, values and
+    presence separately, so that missing neighbours are left out of the mean."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) == 0:
+        return values.copy()
+    st = np.rint(np.asarray(cand.centre_st) / stride).astype(np.int64)
+    st -= st.min(0)
+    G = int(st.max()) + 1
+    _, grp = np.unique(np.stack([cand.angle_deg, cand.width, cand.height], 1), axis=0, return_inverse=True)
+    grp = grp.reshape(-1)
+    vol = np.zeros((int(grp.max()) + 1, G + 2, G + 2))
+    have = np.zeros_like(vol)
+    vol[grp, st[:, 1] + 1, st[:, 0] + 1] = values
+    have[grp, st[:, 1] + 1, st[:, 0] + 1] = 1.0
+    num = ndimage.uniform_filter(vol, size=(1, 3, 3), mode="constant")
+    den = ndimage.uniform_filter(have, size=(1, 3, 3), mode="constant")
+    i = (grp, st[:, 1] + 1, st[:, 0] + 1)
+    return num[i] / np.maximum(den[i], 1e-12)
+
+
 def _prepare(rgb, depth, cfg, background):
     t0 = time.perf_counter()
     mask, region = object_mask(rgb, background=background, depth=depth, cfg=cfg)
     t1 = time.perf_counter()
     valid = None if depth is None else np.asarray(depth) > 0
-    rects = generate_candidates(mask, valid, cfg, region)
+    cand = search_windows(mask, valid, cfg, region)
     t2 = time.perf_counter()
-    return mask, region, rects, {"mask": t1 - t0, "candidates": t2 - t1}
+    return mask, region, cand, {"mask": t1 - t0, "candidates": t2 - t1}
 
 
 def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConfig | None = None,
@@ -401,22 +427,32 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
 
     ``evaluator`` is an :class:`Evaluator` (ranked by its logit margin, which
     does not saturate) or any ``f(rgb, depth, rects) -> (K,)`` (ranked by its
-    output). Equal values are ordered by the window centre's distance to the
-    object's centroid, never by candidate order alone. ``rects``: score these
-    candidates instead of generating them.
+    output). With ``cfg.smooth == "position"`` the ranked value is the margin
+    averaged over the window's stride neighbours (:func:`smooth_over_positions`).
+    Equal values are ordered by the window centre's distance to the object's
+    centroid, never by candidate order alone. ``rects``: score these candidates
+    instead of generating them (no smoothing: they have no search grid).
     """
     cfg = cfg or profile().search
+    if cfg.smooth not in ("position", "none"):
+        raise ValueError(f"SearchConfig.smooth must be 'position' or 'none', not {cfg.smooth!r}")
+    cand = None
     if rects is None:
-        mask, region, rects, secs = _prepare(rgb, depth, cfg, background)
+        mask, region, cand, secs = _prepare(rgb, depth, cfg, background)
+        rects = cand.rects
     else:
         mask, region = object_mask(rgb, background=background, depth=depth, cfg=cfg)
         rects, secs = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2), {}
     t = time.perf_counter()
     vals, scores = _ranked_scores(evaluator, rgb, depth, rects)
     secs["score"] = time.perf_counter() - t
-    order = _rank(vals, _centre_distance(rects, mask, region))
+    key = vals
+    if cand is not None and cfg.smooth == "position":
+        key = smooth_over_positions(cand, vals, cfg.stride)
+    order = _rank(key, _centre_distance(rects, mask, region))
     return Detection(top=rects[order[0]] if len(rects) else None, rects=rects[order], scores=scores[order],
-                     region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order])
+                     region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order],
+                     ranked_on=key[order])
 
 
 def detect_cascade(rgb: np.ndarray, depth: np.ndarray | None, small_evaluator, full_evaluator,
@@ -426,17 +462,18 @@ def detect_cascade(rgb: np.ndarray, depth: np.ndarray | None, small_evaluator, f
     network rescores its top ``keep`` (default ``cfg.cascade_keep``) and the
     argmax of the full network's scores is the detection (eq. 3).
 
-    Both passes rank as :func:`detect` does (margins, centre-distance
-    tie-break). ``rects``/``scores`` hold only the rescored candidates, ranked
+    Both passes rank on margins with the centre-distance tie-break, without
+    position smoothing (the rescored subset has no full neighbourhoods). ``rects``/``scores`` hold only the rescored candidates, ranked
     by the full network. The kept candidates are rescored in their original
     order, so with ``keep >= K`` the result equals :func:`detect` with
     ``full_evaluator``.
     """
     cfg = cfg or profile().search
     keep = int(cfg.cascade_keep if keep is None else keep)
-    mask, region, rects, secs = _prepare(rgb, depth, cfg, background)
+    mask, region, cand, secs = _prepare(rgb, depth, cfg, background)
+    rects = cand.rects
     if len(rects) == 0:
-        return Detection(None, rects, np.zeros(0), region, mask, 0, secs, np.zeros(0))
+        return Detection(None, rects, np.zeros(0), region, mask, 0, secs, np.zeros(0), np.zeros(0))
     dist = _centre_distance(rects, mask, region)
     t = time.perf_counter()
     first, _ = _ranked_scores(small_evaluator, rgb, depth, rects)
@@ -447,7 +484,8 @@ def detect_cascade(rgb: np.ndarray, depth: np.ndarray | None, small_evaluator, f
     secs["score"] = secs["score_small"] + secs["score_full"]
     order = _rank(vals, dist[kept])
     return Detection(top=rects[kept[order[0]]], rects=rects[kept[order]], scores=scores[order],
-                     region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order])
+                     region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order],
+                     ranked_on=vals[order])
 
 
 # --------------------------------------------------------------------------- heat map

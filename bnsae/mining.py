@@ -194,6 +194,7 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
 
     ids = sorted({int(i) for i in lab.image_ids})
     ids = [i for i in ids if len(ds.record(i).pos)]
+    lab_ids = list(ids)
     if mcfg.max_images is not None and len(ids) > mcfg.max_images:
         ids = sorted(rng.choice(ids, mcfg.max_images, replace=False).tolist())
     t0 = time.perf_counter()
@@ -218,7 +219,10 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
     _add_windows(pool, ds, spos, 1, "search-positive", prof.features, device)
     _add_windows(pool, ds, rneg, 0, "random-negative", prof.features, device)
     mine_s = [time.perf_counter() - t0]
-    base_key = {"mining": dataclasses.asdict(mcfg), "version": MINING_VERSION, "extra": key}
+    mkey = dataclasses.asdict(mcfg)
+    if mcfg.max_images is not None and mcfg.max_images >= len(lab_ids):
+        mkey["max_images"] = None
+    base_key = {"mining": mkey, "version": MINING_VERSION, "extra": key}
     ev, train_s = _train(method, pool, prof, seed, device, {**base_key, "round": 0})
     train_s = [train_s]
     for r in range(1, mcfg.rounds + 1):
@@ -267,9 +271,13 @@ def search_evaluator_cached(ds, train_ids, method: str = "sae+bnsae", prof=None,
     """:func:`train_search_evaluator` through the atomic cache (kind ``detectors``), keyed by
     the data, the training image ids, the method, seed, profile and code versions."""
     prof = prof or config.profile()
+    pd_ = config.as_dict(prof)
+    pd_["search"].pop("smooth", None)          # how the search ranks does not change what is mined
+    if pd_["mining"]["max_images"] is not None and pd_["mining"]["max_images"] >= len(train_ids):
+        pd_["mining"]["max_images"] = None     # a cap above the image count changes nothing
     full = {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root),
             "train_ids": sorted(int(i) for i in train_ids), "method": method, "seed": seed,
-            "profile": config.as_dict(prof), "extra": key,
+            "profile": pd_, "extra": key,
             "code": [MINING_VERSION, TRAIN_VERSION, FEATURE_VERSION]}
     return cache.cached("detectors", full, "pt",
                         lambda: train_search_evaluator(ds, train_ids, method, prof, seed, device, progress, key),

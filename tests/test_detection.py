@@ -194,7 +194,10 @@ def _red_scorer(rgb, depth, rects):
 
 def test_detect_finds_the_only_graspable_place():
     rgb, bg, grasp = _red_scene()
-    det = detect(rgb, None, _red_scorer, PAPER, background=bg)
+    smoothed = detect(rgb, None, _red_scorer, PAPER, background=bg)
+    assert rectangle_metric(smoothed.top, grasp).correct
+    assert (np.diff(smoothed.ranked_on) <= 1e-12).all()
+    det = detect(rgb, None, _red_scorer, SearchConfig(smooth="none"), background=bg)
     assert det.n_candidates == len(det.rects) > 100
     assert (np.diff(det.scores) <= 0).all()
     assert np.array_equal(det.top, det.rects[0])
@@ -208,7 +211,7 @@ def test_cascade_equals_full_search_when_keeping_everything():
     rgb, bg, grasp = _red_scene()
     rng = np.random.default_rng(5)
     noisy = lambda img, d, r: _red_scorer(img, d, r) + rng.normal(0, 0.3, len(r))
-    full = detect(rgb, None, _red_scorer, PAPER, background=bg)
+    full = detect(rgb, None, _red_scorer, SearchConfig(smooth="none"), background=bg)
     cas = detect_cascade(rgb, None, noisy, _red_scorer, PAPER, keep=full.n_candidates, background=bg)
     assert np.array_equal(cas.top, full.top)
     assert np.array_equal(cas.rects, full.rects) and np.array_equal(cas.scores, full.scores)
@@ -352,3 +355,26 @@ def test_margin_is_the_log_odds_of_the_probability():
     assert torch.allclose(torch.sigmoid(m).float(), model.predict_proba(x), atol=1e-6)
     z = model(x).double()
     assert torch.allclose(m, z[:, 1] - z[:, 0])
+
+
+def test_position_smoothing_averages_existing_stride_neighbours():
+    from bnsae.detection import Candidates, smooth_over_positions
+    # one angle/size group on a 3x3 grid with the centre missing, plus a lone window of another size
+    st = np.array([[-10, -10], [0, -10], [10, -10], [-10, 0], [10, 0], [-10, 10], [0, 10], [10, 10], [0, 0]], float)
+    w = np.array([20.0] * 8 + [40.0])
+    vals = np.arange(9, dtype=float)
+    cand = Candidates(np.zeros((9, 4, 2)), np.zeros(9), w, np.full(9, 10.0), np.ones(9), st, (0, 0, 1, 1), (0, 0))
+    out = smooth_over_positions(cand, vals, 10)
+    # corner (-10,-10): itself (0), (0,-10) (1), (-10,0) (3) -> mean 4/3
+    assert out[0] == pytest.approx((0 + 1 + 3) / 3)
+    # edge (0,-10): 0, 1, 2, 3, 4 (the centre is missing)
+    assert out[1] == pytest.approx((0 + 1 + 2 + 3 + 4) / 5)
+    assert out[8] == pytest.approx(8.0)                              # alone in its group
+    # on the search: ranking on the smoothed margins changes nothing when all margins are equal
+    rgb, bg, grasp = _red_scene()
+    det = detect(rgb, None, _red_scorer, PAPER, background=bg)
+    raw = detect(rgb, None, _red_scorer, SearchConfig(smooth="none"), background=bg)
+    assert det.n_candidates == raw.n_candidates
+    assert (np.diff(det.ranked_on) <= 1e-12).all() and np.array_equal(raw.ranked_on, raw.margins)
+    with pytest.raises(ValueError, match="smooth"):
+        detect(rgb, None, _red_scorer, SearchConfig(smooth="gauss"), background=bg)
