@@ -88,3 +88,27 @@ def test_detect_command_reports_top5_and_oracle(synth_root):
     assert 0 <= res["detection_accuracy"] <= res["top5_accuracy"] <= res["oracle"] <= 1
     with pytest.raises(ValueError, match="detector must be"):
         detect_command(synth_root, method="sae+bnsae", folds=2, profile="ci", progress=False, detector="magic")
+
+
+def test_detection_facts_and_report_text_from_a_summary():
+    import pandas as pd
+    from bnsae.experiments.detection import accuracy_table, detection_facts, detection_verdict
+    from bnsae.report import _detection_text
+    rows = []
+    for d, acc in (("mined", 0.87), ("paper", 0.70)):
+        for m in ("sae-reg", "sae+bnsae"):
+            a = acc - (0.05 if m == "sae-reg" else 0.0)
+            rows.append({"method": m, "detector": d, "split": "image", "folds": 5, "images": 61, "accuracy_mean": a,
+                         "accuracy_std": 0.06, "top5_mean": a + 0.05, "top5_std": 0.04, "oracle_mean": 1.0,
+                         "oracle_std": 0.0, "mean_best_iou": 0.4, "lenz_recalled": 0.739, "images_per_fold_cap": None})
+    summary = pd.DataFrame(rows)
+    facts = detection_facts(summary, "image")
+    assert facts["detector"] == "mined" and facts["accuracy"]["sae+bnsae"] == [0.87, 0.06]
+    assert facts["by_detector"]["paper"]["sae-reg"]["top1"][0] == pytest.approx(0.65)
+    text = _detection_text(facts)
+    assert "sae+bnsae 87.0 ± 6.0% (top-5 92.0%, ceiling 100.0%)" in text
+    assert "87.0% (mined detector), above it" in text and "73.9%" in text
+    t = accuracy_table(summary)
+    assert list(t["top-1 %"].round(1)) == [82.0, 87.0, 65.0, 70.0]
+    low = summary.assign(accuracy_mean=summary.accuracy_mean - 0.3)
+    assert "below Lenz" in detection_verdict(low)
