@@ -32,20 +32,26 @@ def _existing_dir(p: str) -> Path:
 
 # --------------------------------------------------------------------------- data
 def cmd_data_check(a) -> int:
-    from .data.cornell import load_dataset
-    ds = load_dataset(_existing_dir(a.root))
+    from .data.check import check_root
+    ds = check_root(_existing_dir(a.root), quick=a.quick, progress=not a.quiet and not a.json)
     r = ds.report
     if a.json:
         keys = ("images", "objects", "positive", "negative", "dropped_nan", "no_depth", "empty_files")
         d = {k: getattr(r, k) for k in keys}
         d.update({k: v for k, v in r.as_dict().items() if k not in d and k != "root"})
+        d["bad_files"] = r.bad_files
         print(json.dumps(d))
     else:
-        print(f"Cornell root {r.root}")
+        print(f"Cornell root {r.root}" + (" (quick check: names and rectangle files only)" if a.quick else ""))
         print(r.summary())
         for line in r.details:
             print("  " + line)
-    return 0
+        for b in r.bad_files:
+            print(f"{b['file']}: {b['problem']}", file=sys.stderr)
+        if r.bad_files:
+            print(f"error: {r.root}: {len(r.bad_files)} bad file(s), listed above; "
+                  f"{r.bad_images} image(s) unusable", file=sys.stderr)
+    return 2 if r.bad_files else 0
 
 
 def cmd_data_synth(a) -> int:
@@ -133,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = dsub.add_parser("check", help="the load report of a Cornell root")
     c.add_argument("root")
     c.add_argument("--json", action="store_true")
+    c.add_argument("--quick", action="store_true",
+                   help="names and rectangle files only; do not open the images, depth and point clouds")
     c.set_defaults(func=cmd_data_check)
     s = dsub.add_parser("synth", help="write a synthetic Cornell-format dataset")
     s.add_argument("out")
@@ -198,6 +206,13 @@ def main(argv=None) -> int:
     except (CornellFormatError, CacheError, FileNotFoundError, NotADirectoryError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        from .cache import write_error
+        err = write_error(e, getattr(e, "filename", None))
+        if err is e:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     except Exception as e:
         from .data.fetch import FetchError
         from .reproduce import NotebookFailed
@@ -206,5 +221,5 @@ def main(argv=None) -> int:
             return 2
         raise
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("interrupted; run the same command again to resume from the cache", file=sys.stderr)
         return 130

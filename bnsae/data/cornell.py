@@ -182,13 +182,20 @@ class LoadReport:
     point_clouds: int = 0
     backgrounds: int = 0
     images_without_object: int = 0       # not listed in z.txt
+    bad_images: int = 0                  # images with a bad file: no record, rectangles not counted
     details: list = field(default_factory=list)   # one line per dropped rectangle / odd file
+    bad_files: list = field(default_factory=list)  # {"file", "problem"}: load_dataset(strict=False), data check
 
     def as_dict(self, with_details: bool = False) -> dict:
         d = dataclasses.asdict(self)
         if not with_details:
             d.pop("details")
+            d.pop("bad_files")
         return d
+
+    def add_bad(self, path, problem: str) -> None:
+        """Record a bad file (``problem`` without the path)."""
+        self.bad_files.append({"file": str(path), "problem": problem})
 
     def summary(self) -> str:
         d = self.as_dict()
@@ -350,14 +357,7 @@ class CornellDataset:
             raise CornellFormatError(f"{rec.rgb_path}: depth source 'z' needs a point cloud pcd{rec.image_id:04d}.txt")
         else:
             return None
-        bad = ~np.isfinite(depth)
-        if bad.any():
-            raise CornellFormatError(f"{where}: depth holds {int(bad.sum())} NaN/inf values")
-        if (depth < 0).any():
-            raise CornellFormatError(f"{where}: negative depth values")
-        if not depth.any():
-            raise CornellFormatError(f"{where}: depth is zero everywhere (no data)")
-        return depth
+        return check_depth_values(depth, where)
 
     @staticmethod
     def _read_tiff(path: Path) -> np.ndarray:
@@ -369,9 +369,37 @@ class CornellDataset:
         except Exception as e:
             raise CornellFormatError(f"{path}: unreadable or truncated TIFF ({e})") from None
         arr = np.squeeze(arr)
+        if arr.ndim == 3 and arr.shape[:2] == (IMAGE_HEIGHT, IMAGE_WIDTH):
+            raise CornellFormatError(f"{path}: depth has {arr.shape[2]} channels, expected one")
         if arr.shape != (IMAGE_HEIGHT, IMAGE_WIDTH):
             raise CornellFormatError(f"{path}: depth is {arr.shape}, expected ({IMAGE_HEIGHT}, {IMAGE_WIDTH})")
+        if arr.dtype.kind != "f":
+            raise CornellFormatError(f"{path}: depth is {arr.dtype}, expected float metres")
         return arr.astype(np.float32, copy=False)
+
+
+def check_depth_values(depth: np.ndarray, where) -> np.ndarray:
+    """Depth must be finite, non-negative (0 = no data) and not all 0; returns it unchanged."""
+    bad = ~np.isfinite(depth)
+    if bad.any():
+        raise CornellFormatError(f"{where}: depth holds {int(bad.sum())} NaN/inf values")
+    if (depth < 0).any():
+        raise CornellFormatError(f"{where}: negative depth values")
+    if not depth.any():
+        raise CornellFormatError(f"{where}: depth is zero everywhere (no data)")
+    return depth
+
+
+def _split_error(e: Exception) -> tuple[str, str]:
+    """``"path[:line]: problem"`` -> ``(path, problem)`` (the loaders' message format)."""
+    msg = str(e)
+    head, sep, problem = msg.partition(": ")
+    if not sep:
+        return "", msg
+    path, _, line = head.rpartition(":")
+    if path and line.isdigit():
+        return path, f"line {line}: {problem}"
+    return head, problem
 
 
 def _image_files(root: Path) -> dict[int, dict[str, Path]]:
@@ -409,10 +437,15 @@ def _check_rects(rects: np.ndarray, path: Path, report: LoadReport) -> np.ndarra
     return rects[~degenerate & ~outside]
 
 
-def load_dataset(root) -> CornellDataset:
+def load_dataset(root, strict: bool = True) -> CornellDataset:
     """Scan a Cornell-format root: parse rectangles and z.txt, count everything.
 
-    Loads no pixels (see :meth:`CornellDataset.load_rgb` and friends).
+    Loads no pixels (see :meth:`CornellDataset.load_rgb` and friends; the
+    pixel checks are :mod:`bnsae.data.check`). ``strict`` (default): a
+    malformed rectangle file or a missing RGB image raises
+    :class:`CornellFormatError`. ``strict=False``: each is listed in
+    ``report.bad_files``, its image gets no record and its rectangles are not
+    counted (``report.bad_images``), and the scan goes on.
     """
     root = Path(root).expanduser()
     if not root.exists():
@@ -431,8 +464,24 @@ def load_dataset(root) -> CornellDataset:
         f = files[iid]
         if "r.png" not in f:
             some = next(iter(f.values()))
-            raise CornellFormatError(f"{some.parent / f'pcd{iid:04d}r.png'}: RGB image missing "
+            err = CornellFormatError(f"{some.parent / f'pcd{iid:04d}r.png'}: RGB image missing "
                                      f"(other files of image {iid:04d} exist)")
+            if strict:
+                raise err
+            report.add_bad(some.parent / f"pcd{iid:04d}r.png", str(err).split(": ", 1)[1])
+            report.images += 1
+            report.bad_images += 1
+            continue
+        try:
+            parsed = {k: read_rectangles(f[k]) for k in ("cpos.txt", "cneg.txt") if k in f}
+        except CornellFormatError as e:
+            if strict:
+                raise
+            path, problem = _split_error(e)
+            report.add_bad(path, problem)
+            report.images += 1
+            report.bad_images += 1
+            continue
         rects = {}
         for kind in ("cpos.txt", "cneg.txt"):
             p = f.get(kind)
@@ -441,7 +490,7 @@ def load_dataset(root) -> CornellDataset:
                 report.details.append(f"{f['r.png'].parent / f'pcd{iid:04d}{kind}'}: missing, no rectangles")
                 rects[kind] = np.zeros((0, 4, 2))
                 continue
-            r, n_nan = read_rectangles(p)
+            r, n_nan = parsed[kind]
             if n_nan:
                 report.details.append(f"{p}: {n_nan} rectangle(s) with NaN vertices dropped")
             if len(r) == 0 and n_nan == 0:

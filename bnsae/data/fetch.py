@@ -6,8 +6,10 @@ since about 2021), web-archive copies of those archives, and a Kaggle mirror
 ("cornell-grasp", which needs a Kaggle login: download it by hand and pass the
 archive with ``--archive``). This module takes any list of archive URLs or
 local archive files, unpacks ``.tar.gz``/``.tgz``/``.tar``/``.zip`` into the
-target folder (refusing members that would escape it), then scans the result
-with :func:`bnsae.data.cornell.load_dataset` and returns its load report.
+target folder (refusing members that would escape it), then opens every file
+with :func:`bnsae.data.check.check_root` and returns its load report; bad files
+raise :class:`FetchError` and are listed in ``BAD_FILES.txt`` with the
+archives to download again, the unpacked files left in place.
 
 Each archive is downloaded to a ``.part`` file and renamed when complete, so
 an interrupted download is never mistaken for a finished one.
@@ -20,7 +22,8 @@ import urllib.request
 import zipfile
 from pathlib import Path
 
-from .cornell import CornellFormatError, load_dataset
+from .check import check_root
+from .cornell import CornellFormatError
 
 ORIGINAL_BASE = "http://pr.cs.cornell.edu/grasping/rect_data/temp/"
 ORIGINAL_ARCHIVES = [f"data{i:02d}.tar.gz" for i in range(1, 11)] + ["backgrounds.zip"]
@@ -117,7 +120,30 @@ def fetch(out, urls: list[str] | None = None, archives: list[Path] | None = None
     if not keep_archives and dl_dir.exists():
         shutil.rmtree(dl_dir)
     try:
-        ds = load_dataset(out)
+        ds = check_root(out, progress=progress)
     except CornellFormatError as e:
         raise FetchError(f"unpacked data does not look like Cornell: {e}") from None
-    return ds.report
+    report = ds.report
+    if report.bad_files:
+        raise FetchError(_redownload_note(out, report.bad_files))
+    return report
+
+
+def archive_of(path: Path, root: Path) -> str:
+    """The original archive that holds ``path`` (``01/...`` -> ``data01.tar.gz``)."""
+    top = Path(path).resolve().relative_to(Path(root).resolve()).parts[0]
+    if top == "backgrounds":
+        return "backgrounds.zip"
+    return f"data{top}.tar.gz" if top.isdigit() else "(the archive holding it)"
+
+
+def _redownload_note(out: Path, bad: list[dict]) -> str:
+    """Write ``out/BAD_FILES.txt`` (each bad file, its problem, its archive); the one-line error."""
+    from ..cache import atomic_write_text
+    archives = sorted({archive_of(b["file"], out) for b in bad})
+    lines = [f"{b['file']}: {b['problem']} (in {archive_of(b['file'], out)})" for b in bad]
+    note = out / "BAD_FILES.txt"
+    atomic_write_text(note, "\n".join(["# bad files after unpacking; re-download: " + " ".join(archives),
+                                       *lines]) + "\n")
+    return (f"{out}: {len(bad)} bad file(s) after unpacking, listed in {note}; the unpacked files are kept. "
+            f"Re-download {', '.join(archives)} and run 'python -m bnsae data fetch' again")
