@@ -67,6 +67,11 @@ def _verdict_table1(t: pd.DataFrame | None) -> str:
     if len(diffs):
         lines.append(f"Our accuracies differ from the paper's by {diffs.min():+.2f} to {diffs.max():+.2f} points "
                      "(paper numbers are on the full real Cornell set).")
+    if "note" in t:
+        missing = t["note"].fillna("").astype(str)
+        missing = missing[missing.str.startswith("not available")]
+        if len(missing):
+            lines.append("Not checked on this data: " + "; ".join(f"{m} ({n})" for m, n in missing.items()) + ".")
     return " ".join(lines)
 
 

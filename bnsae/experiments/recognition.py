@@ -59,6 +59,17 @@ LABELS = {
 }
 
 
+class MethodUnavailable(RuntimeError):
+    """A method that cannot run on this root (e.g. FPFH without point clouds); the message is the reason."""
+
+
+def unavailable_reason(ds, name: str, cfg: config.BaselineConfig) -> str | None:
+    """Why baseline ``name`` cannot run on ``ds`` at all, or None (known before computing anything)."""
+    if name == "jiang+fpfh" and cfg.fpfh_source == "cloud" and not any(r.pcd_path is not None for r in ds.records):
+        return "no point clouds (pcdNNNN.txt) in this root; FPFH needs them"
+    return None
+
+
 # --------------------------------------------------------------------------- the study
 @dataclass
 class Study:
@@ -110,6 +121,9 @@ def _baseline_matrix(study: Study, name: str, progress: bool):
     """``(X, has_row)``: baseline inputs aligned with the study's rows (rows lacking input flagged)."""
     if name in study._cache:
         return study._cache[name]
+    reason = unavailable_reason(study.ds, name, study.prof.baselines)
+    if reason:
+        raise MethodUnavailable(reason)
 
     def build():
         X, kept, skipped = baseline_inputs(name, study.ds, progress=progress, cfg=study.prof.baselines)
@@ -133,6 +147,8 @@ def _baseline_matrix(study: Study, name: str, progress: bool):
     where[got["kept"]] = np.arange(len(got["kept"]))
     rows = where[_row_positions(study)]
     X = got["X"]
+    if not (rows >= 0).any():
+        raise MethodUnavailable(f"no rectangle of this root has {name} inputs")
     out = (X[np.maximum(rows, 0)], rows >= 0)
     study._cache[name] = out
     return out
@@ -171,6 +187,9 @@ def score_method(study: Study, method: str, train_idx, test_idx, seed: int, prog
     if method in BASELINES:
         X, has = _baseline_matrix(study, method, progress)
         tr = train_idx[has[train_idx]]
+        if len(np.unique(y[tr])) < 2:
+            raise MethodUnavailable(f"{len(tr)} training rectangles have {method} inputs, "
+                                    "not both classes")
         est = make_baseline(method, seed, cfg=study.prof.baselines).fit(X[tr], y[tr])
         s = np.full(len(test_idx), np.nan)
         ok = has[test_idx]
@@ -203,11 +222,17 @@ def predictions(study: Study, methods, seeds=None, progress: bool = True, test: 
     base = list(dict.fromkeys(_base_method(m) for m in methods))
     if "shape" not in base:
         base.append("shape")                       # needed for the shape-hard column
-    frames = []
+    frames, unavailable = [], {}
     for seed in seeds:
         for m in base:
-            frames.append(_predictions_one(study, m, seed, progress, test))
+            if m in unavailable:
+                continue
+            try:
+                frames.append(_predictions_one(study, m, seed, progress, test))
+            except MethodUnavailable as e:
+                unavailable[m] = str(e)
     df = pd.concat(frames, ignore_index=True)
+    df.attrs["unavailable"] = unavailable          # method -> reason (shown as "not available: reason")
     return df
 
 
@@ -322,16 +347,33 @@ def accuracy_table(pred: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _with_unavailable(acc: pd.DataFrame, wanted, unavailable: dict) -> pd.DataFrame:
+    """``acc`` rows in ``wanted`` order; a method without a score gets a NaN row whose
+    ``note`` says "not available: <reason>" (never a crash, never a silent gap)."""
+    acc = acc.set_index("method")
+    rows = []
+    for m in wanted:
+        if m in acc.index:
+            rows.append(acc.loc[m].to_dict() | {"method": m, "note": ""})
+        else:
+            why = unavailable.get(_base_method(m), "no test rectangle has its inputs")
+            rows.append({"method": m, "accuracy_mean": np.nan, "accuracy_std": np.nan, "accuracies": [],
+                         "n_seeds": 0, "shape_hard_accuracy_mean": np.nan, "n_test": 0, "n_shape_hard": 0,
+                         "train_seconds": np.nan, "note": f"not available: {why}"})
+    return pd.DataFrame(rows, columns=["method", *acc.columns, "note"])
+
+
 def table1(study: Study | None = None, methods=TABLE1_METHODS, seeds=None, progress: bool = True) -> pd.DataFrame:
     """Table I: recognition accuracy (%) of each method, softmax and linear-SVM rows, paper beside ours."""
     study = study or load_study(progress=progress)
-    acc = accuracy_table(predictions(study, methods, seeds, progress))
+    pred = predictions(study, methods, seeds, progress)
+    acc = accuracy_table(pred)
     wanted = []
     for m in methods:
         wanted.append(m)
         if m in VARIANTS:
             wanted.append(f"{m}/svm")
-    acc = acc.set_index("method").loc[[m for m in wanted if m in set(acc.method)]].reset_index()
+    acc = _with_unavailable(acc, wanted, pred.attrs.get("unavailable", {}))
     out = pd.DataFrame({
         "method": acc.method,
         "description": [LABELS[_base_method(m)] + (" + linear SVM" if m.endswith("/svm") else
@@ -343,6 +385,7 @@ def table1(study: Study | None = None, methods=TABLE1_METHODS, seeds=None, progr
         "n_seeds": acc.n_seeds, "n_test": acc.n_test, "n_shape_hard": acc.n_shape_hard,
     })
     out["difference_pp"] = out["accuracy_%"] - out["paper_%"]
+    out["note"] = acc.note.to_numpy()
     out.attrs["split"] = f"random rectangle split, {study.prof.experiment.test_fraction:.0%} test, stratified"
     return out
 
@@ -350,8 +393,8 @@ def table1(study: Study | None = None, methods=TABLE1_METHODS, seeds=None, progr
 def table3(study: Study | None = None, seeds=None, progress: bool = True) -> pd.DataFrame:
     """Table III: two BN-SAE layers vs SAE + BN-SAE: accuracy and training wall time, one run."""
     study = study or load_study(progress=progress)
-    acc = accuracy_table(predictions(study, ["bnsae+bnsae", "sae+bnsae"], seeds, progress))
-    acc = acc.set_index("method").loc[["bnsae+bnsae", "sae+bnsae"]].reset_index()
+    pred = predictions(study, ["bnsae+bnsae", "sae+bnsae"], seeds, progress)
+    acc = _with_unavailable(accuracy_table(pred), ["bnsae+bnsae", "sae+bnsae"], pred.attrs.get("unavailable", {}))
     return pd.DataFrame({
         "method": acc.method, "description": [LABELS[m] for m in acc.method],
         "accuracy_%": 100 * acc.accuracy_mean, "std_%": 100 * acc.accuracy_std,
@@ -413,7 +456,11 @@ def evaluate_methods(train_root, methods, test_root=None, seeds: int | None = No
     pred = predictions(study, methods, seed_list, progress, test=test)
     acc = accuracy_table(pred).set_index("method")
     out = {}
+    unavailable = pred.attrs.get("unavailable", {})
     for m in methods:
+        if m in unavailable:
+            out[m] = {"not_available": unavailable[m]}
+            continue
         if m not in acc.index:
             raise ValueError(f"unknown method {m!r}")
         r = acc.loc[m]
