@@ -11,6 +11,7 @@ build it once: the second waits and then reads what the first wrote.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
@@ -25,7 +26,19 @@ CACHE_VERSION = 1
 
 
 class CacheError(RuntimeError):
-    """A cache entry exists but cannot be read (truncated or foreign)."""
+    """A cache entry exists but cannot be read (truncated or foreign), or cannot be written."""
+
+
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT, errno.ENOTDIR}
+
+
+def write_error(e: OSError, path) -> OSError | CacheError:
+    """A disk-full / read-only / no-permission error as one line naming the path; others unchanged."""
+    if e.errno not in _WRITE_ERRNOS:
+        return e
+    where = e.filename or path
+    return CacheError(f"{where}: cannot write ({e.strerror or e}); free some space or point "
+                      f"{config.HOME_ENV} to a writable folder")
 
 
 def key_hash(key: Any) -> str:
@@ -36,7 +49,10 @@ def key_hash(key: Any) -> str:
 
 def entry_path(kind: str, key: Any, ext: str) -> Path:
     d = config.cache_dir() / kind
-    d.mkdir(parents=True, exist_ok=True)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise write_error(e, d) from None
     return d / f"{key_hash(key)}.{ext}"
 
 
@@ -44,13 +60,18 @@ def entry_path(kind: str, key: Any, ext: str) -> Path:
 def atomic_path(path: Path):
     """Yield a temporary path beside ``path``; on success move it into place."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise write_error(e, path.parent) from None
     os.close(fd)
     tmp = Path(tmp)
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as e:
+        raise write_error(e, path) from None
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -63,11 +84,28 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 @contextlib.contextmanager
 def file_lock(path: Path):
-    """Exclusive inter-process lock on ``path.lock`` for the duration of the block."""
+    """Exclusive inter-process lock on ``path.lock`` for the duration of the block.
+
+    ``flock`` locks belong to the open file, so the kernel releases them when
+    the holder dies (even by SIGKILL): a lock file left behind by a dead
+    process never blocks anyone. The holder's pid is written into the file
+    for humans only.
+    """
     lock = Path(str(path) + ".lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock, "w") as fh:
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(lock, "a+")
+    except OSError as e:
+        raise write_error(e, lock) from None
+    with fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"{os.getpid()}\n")
+            fh.flush()
+        except OSError:
+            pass                              # the pid is only a hint (disk full: keep going)
         try:
             yield
         finally:

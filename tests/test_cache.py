@@ -76,3 +76,95 @@ def test_two_processes_build_one_entry(tmp_path):
     assert (tmp_path / "builds.log").read_text() == "x"      # built once
     entries = list((tmp_path / "data" / "cache" / "t").glob("*.npy"))
     assert len(entries) == 1
+
+
+def _dead_pid() -> int:
+    p = mp.get_context("fork").Process(target=os._exit, args=(0,))
+    p.start()
+    p.join()
+    return p.pid
+
+
+def test_stale_lock_of_a_dead_process_does_not_block(tmp_path, monkeypatch):
+    """A lock file left behind by a dead process (its pid inside) is taken at once."""
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+    path = cache.entry_path("t", "stale", "npy")
+    lock = path.with_name(path.name + ".lock")
+    lock.write_text(f"{_dead_pid()}\n")
+    q = mp.get_context("fork").Queue()
+    p = mp.get_context("fork").Process(target=lambda: q.put(int(cache.cached(
+        "t", "stale", "npy", lambda: np.arange(4), _save, _load).sum())))
+    p.start()
+    p.join(20)
+    alive = p.is_alive()
+    if alive:
+        p.kill()
+    assert not alive and q.get(timeout=5) == 6
+    assert lock.read_text().strip() == str(p.pid)            # the new holder wrote its pid
+
+
+def _hold_lock(home, started):
+    os.environ["BNSAE_HOME"] = home
+    with cache.file_lock(cache.entry_path("t", "held", "npy")):
+        started.set()
+        time.sleep(600)
+
+
+def test_lock_of_a_killed_holder_is_released(tmp_path, monkeypatch):
+    """SIGKILL while holding the lock (a run killed mid-build): the next builder is not blocked."""
+    import signal
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+    ctx = mp.get_context("fork")
+    started = ctx.Event()
+    holder = ctx.Process(target=_hold_lock, args=(str(tmp_path), started))
+    holder.start()
+    assert started.wait(20)
+    os.kill(holder.pid, signal.SIGKILL)
+    holder.join(10)
+    t0 = time.perf_counter()
+    out = cache.cached("t", "held", "npy", lambda: np.arange(3), _save, _load)
+    assert np.array_equal(out, np.arange(3)) and time.perf_counter() - t0 < 10
+
+
+def test_disk_full_gives_one_line_and_no_partial_entry(tmp_path, monkeypatch):
+    import errno
+
+    import pytest
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+
+    def full(obj, tmp):
+        with open(tmp, "wb") as fh:
+            fh.write(b"x" * 1000)                           # part of the entry got out
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp))
+    with pytest.raises(cache.CacheError, match="No space left on device.*BNSAE_HOME") as e:
+        cache.cached("t", "full", "npy", lambda: np.arange(10), full, _load)
+    assert "\n" not in str(e.value) and str(tmp_path) in str(e.value)
+    d = cache.entry_path("t", "full", "npy").parent
+    assert sorted(p.name for p in d.iterdir() if not p.name.endswith(".lock")) == []
+
+
+def test_read_only_home_gives_one_line(tmp_path, monkeypatch, capsys, synth_root):
+    """A read-only BNSAE_HOME: the command says which path and why, in one line, exit 2."""
+    import errno
+    import tempfile
+
+    from bnsae.cli import main
+
+    def read_only(*a, dir=None, **k):
+        raise OSError(errno.EROFS, "Read-only file system", str(dir))
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path / "home"))
+    monkeypatch.setattr(tempfile, "mkstemp", read_only)
+    r = cache.entry_path("t", "ro", "npy")
+    try:
+        cache.cached("t", "ro", "npy", lambda: np.arange(2), _save, _load)
+    except cache.CacheError as e:
+        assert str(r.parent) in str(e) and "Read-only file system" in str(e)
+    else:
+        raise AssertionError("no error on a read-only home")
+    assert [p.name for p in r.parent.iterdir() if not p.name.endswith(".lock")] == []
+    code = main(["--quiet", "features", str(synth_root), "--out", str(tmp_path / "f.npz")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert err.startswith(f"error: {tmp_path / 'home' / 'data' / 'cache' / 'features'}: cannot write "
+                          "(Read-only file system)")
+    assert not (tmp_path / "f.npz").exists()
