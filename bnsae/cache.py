@@ -131,6 +131,8 @@ def cached(kind: str, key: Any, ext: str,
         except Exception:
             pass  # fall through: rebuild under the lock
     with file_lock(path):
+        for stale in path.parent.glob(f".{path.name.split('.')[0]}.*.tmp"):
+            stale.unlink(missing_ok=True)   # left by a writer killed mid-write (writers hold this lock)
         if path.exists() and not refresh:
             try:
                 return load(path)
