@@ -109,7 +109,8 @@ def cmd_evaluate(a) -> int:
         print(json.dumps(res))
     else:
         for m, r in res.items():
-            print(f"{m:>12}: {100 * r['accuracy_mean']:.2f} +- {100 * r['accuracy_std']:.2f} %")
+            print(f"{m:>12}: not available: {r['not_available']}" if "not_available" in r else
+                  f"{m:>12}: {100 * r['accuracy_mean']:.2f} +- {100 * r['accuracy_std']:.2f} %")
     return 0
 
 

@@ -64,9 +64,17 @@ def _execute(path: Path, out_path: Path, env: dict, timeout: int, progress: bool
                     bar.update(1)
                 return r
             client.async_execute_cell = counted
+        log = open(out_path.with_suffix(".kernel.log"), "w")   # the kernel's own log lines stay off the console
         try:
-            client.execute()
+            client.execute(stdout=log, stderr=log)
+        except BaseException:
+            # On SIGINT/SIGTERM nbclient's own handler shuts the kernel down and the run
+            # then fails with a dead kernel or a cleanup error: report the interruption.
+            if getattr(client, "_async_cleanup_kernel_future", None) is not None:
+                raise KeyboardInterrupt from None
+            raise
         finally:
+            log.close()
             if progress:
                 bar.close()
             with cache.atomic_path(out_path) as tmp:
