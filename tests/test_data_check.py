@@ -79,6 +79,7 @@ def _first_background(root):
 
 CASES = {   # kind -> (file under the root, how to break it, words of the problem)
     "truncated png": (lambda r: r / "01" / "pcd0101r.png", _truncate, "truncated"),
+    "missing png": (lambda r: r / "01" / "pcd0101r.png", lambda p: p.unlink(), "RGB image missing"),
     "small png": (lambda r: r / "01" / "pcd0101r.png", _small_png, "320x240, expected 640x480"),
     "truncated tiff": (lambda r: r / "01" / "pcd0102d.tiff", _truncate, "truncated TIFF"),
     "nan tiff": (lambda r: r / "01" / "pcd0102d.tiff", _tiff_nan, "NaN/inf"),

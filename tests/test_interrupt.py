@@ -4,49 +4,11 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-
-def _start(args, home: Path, log: Path, **env):
-    e = dict(os.environ, BNSAE_HOME=str(home), BNSAE_PROFILE="ci", **env)
-    e.pop("BNSAE_DATA", None)
-    fh = open(log, "w")
-    p = subprocess.Popen([sys.executable, "-m", "bnsae", *args], stdout=fh, stderr=subprocess.STDOUT, env=e,
-                         start_new_session=True)      # its own process group: notebook kernels die with it
-    p.log = fh
-    return p
-
-
-def _wait_for(p, cond, timeout=300):
-    t0 = time.monotonic()
-    while not cond():
-        if p.poll() is not None:
-            pytest.fail(f"the run ended (status {p.returncode}) before the kill point")
-        if time.monotonic() - t0 > timeout:
-            _kill(p)
-            pytest.fail("the kill point never came")
-        time.sleep(0.05)
-
-
-def _kill(p, sig=signal.SIGKILL):
-    os.killpg(p.pid, sig)
-    p.wait(60)
-    p.log.close()
-    return p.returncode
-
-
-def _finish(p, timeout=900):
-    try:
-        p.wait(timeout)
-    finally:
-        p.log.close()
-    return p.returncode
+from procs import finish as _finish, kill as _kill, start as _start, wait_for as _wait_for
 
 
 def _features(root, out):
