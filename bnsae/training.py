@@ -156,8 +156,9 @@ class _MiniBatchAdam:
     def iteration(self) -> tuple[float, int | None]:
         perm = torch.randperm(self.n, generator=self.generator).to(self.device)
         total, correct = 0.0, 0
-        # ceil(n / batch) near-equal batches (no 1-row remainder batch, which BN cannot normalise)
-        for idx in torch.tensor_split(perm, math.ceil(self.n / self.batch)):
+        # ceil(n / batch) near-equal batches (no 1-row remainder batch, which BN cannot normalise);
+        # at most n // 2 of them, so that a tiny training set still gives batches of 2 rows or more
+        for idx in torch.tensor_split(perm, max(1, min(math.ceil(self.n / self.batch), self.n // 2))):
             self.opt.zero_grad(set_to_none=True)
             loss, c = self.loss_fn(idx)
             (loss / idx.numel()).backward()

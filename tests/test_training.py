@@ -241,3 +241,15 @@ def test_adam_batch_size_keeps_min_batches_and_bn_never_sees_one_row():
                train=TrainConfig(optimizer="adam", adam_epochs=1, adam_finetune_epochs=1))
     res = T.train_model("bnsae+bnsae", x, mask, y, **cfg, seed=0, device="cpu", progress=False)
     assert np.isfinite(res.history.loss).all()
+
+
+@pytest.mark.parametrize("n", [3, 25, 49])
+def test_adam_batches_never_have_one_row(n):
+    """Tiny training sets (a root of a handful of images): BN needs two rows per batch."""
+    from bnsae.training import _MiniBatchAdam
+    seen = []
+    w = torch.zeros(1, requires_grad=True)
+    opt = _MiniBatchAdam([w], lambda idx: (seen.append(idx.numel()) or (w * idx.numel()).sum(), None), n,
+                         batch=1, lr=0.1, generator=torch.Generator().manual_seed(0), device="cpu")
+    opt.iteration()
+    assert sum(seen) == n and min(seen) >= 2
