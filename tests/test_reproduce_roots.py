@@ -1,9 +1,8 @@
-"""`reproduce --profile ci` end to end on the roots users have: tiff-only (the real sample, as most
-public copies ship), clouds-only; killed with SIGKILL during notebook 02 and run again, it finishes
-with the same deterministic tables as an uninterrupted run.
+"""`reproduce --profile ci` end to end on the roots users have: tiff-only (the real sample's layout,
+as most public copies ship), killed with SIGKILL during notebook 02 and run again; clouds-only.
 
-The roots are small (eight images) so that three full runs fit the CI budget: a run's cost is
-mostly nine kernel starts and the CI-profile training, not the images.
+The roots are small (eight images): a run's cost is mostly nine kernel starts and the CI-profile
+training, not the images, and two runs must fit the CI budget.
 """
 from __future__ import annotations
 
@@ -12,6 +11,7 @@ import re
 import signal
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -50,40 +50,13 @@ def _assert_full_report(out: Path):
     return report
 
 
-def _deterministic(out: Path) -> dict:
-    """The tables whose every byte follows from data, seed and code (timings dropped)."""
-    keep = {}
-    for t in ("table1_recognition", "table2_iou", "table4_iou", "mask_threshold_curve", "fig3_mask_stats"):
-        keep[t] = (out / "tables" / f"{t}.csv").read_bytes()
-    t3 = pd.read_csv(out / "tables" / "table3_ablation.csv")
-    keep["table3_ablation"] = t3.drop(columns=[c for c in t3 if "seconds" in c]).to_csv(index=False).encode()
-    return keep
-
-
-@pytest.fixture(scope="module")
-def tiff_only(real_root, tmp_path_factory):
-    """The uninterrupted run on a tiff-only subset of the real sample."""
-    tmp = tmp_path_factory.mktemp("tiff-only")
-    root = _subset(real_root, tmp / "cornell")
-    p = _reproduce(root, tmp / "out", tmp / "home", tmp / "log")
-    assert _finish(p) == 0, (tmp / "log").read_text()[-3000:]
-    return root, tmp / "out"
-
-
 @pytest.mark.real_data
-def test_reproduce_on_a_tiff_only_root(tiff_only):
-    root, out = tiff_only
+def test_reproduce_on_a_tiff_only_root_killed_and_rerun(real_root, tmp_path, monkeypatch):
+    """As a new user: the real sample's layout (tiffs, no clouds); SIGKILL during notebook 02,
+    Ctrl-C during 03, run again: a full report; the features it resumed from are byte for byte
+    those of an uninterrupted computation (everything after them is deterministic under the seed)."""
+    root = _subset(real_root, tmp_path / "cornell")
     assert not list(root.rglob("pcd????.txt"))
-    report = _assert_full_report(out)
-    t1 = pd.read_csv(out / "tables" / "table1_recognition.csv").set_index("method")
-    assert t1.loc["jiang+fpfh", "note"].startswith("not available: no point clouds")
-    assert pd.isna(t1.loc["jiang+fpfh", "accuracy_%"]) and t1.loc["sae+bnsae", "accuracy_%"] > 0
-    assert "Not checked on this data: jiang+fpfh (not available: no point clouds" in report
-
-
-@pytest.mark.real_data
-def test_reproduce_killed_during_notebook_02_and_rerun(tiff_only, tmp_path):
-    root, reference = tiff_only
     out, home, log = tmp_path / "out", tmp_path / "home", tmp_path / "log"
     p = _reproduce(root, out, home, log)
     _wait_for(p, lambda: "[2/9] 02_features ..." in log.read_text(errors="replace"), timeout=600)
@@ -97,8 +70,22 @@ def test_reproduce_killed_during_notebook_02_and_rerun(tiff_only, tmp_path):
     assert "Traceback" not in text and text.count("interrupted; run the same command again") == 1, text[-2000:]
     p = _reproduce(root, out, home, log)
     assert _finish(p) == 0, log.read_text()[-3000:]
-    _assert_full_report(out)
-    assert _deterministic(out) == _deterministic(reference)
+    report = _assert_full_report(out)
+    t1 = pd.read_csv(out / "tables" / "table1_recognition.csv").set_index("method")
+    assert t1.loc["jiang+fpfh", "note"].startswith("not available: no point clouds")
+    assert pd.isna(t1.loc["jiang+fpfh", "accuracy_%"]) and t1.loc["sae+bnsae", "accuracy_%"] > 0
+    assert "Not checked on this data: jiang+fpfh (not available: no point clouds" in report
+
+    from bnsae import config, features
+    from bnsae.data.cornell import load_dataset
+    cfg = config.profile("ci").features
+    fresh = features.dataset_features(load_dataset(root), cfg, cache=False, progress=False)
+    monkeypatch.setenv("BNSAE_HOME", str(home))
+    monkeypatch.setattr(features, "_compute_dataset", lambda *a, **k: pytest.fail("not in the run's cache"))
+    used = features.dataset_features(load_dataset(root), cfg, progress=False)
+    for name in ("x", "mask", "y", "image_ids", "rect_index", "rects"):
+        a, b = np.asarray(getattr(used, name)), np.asarray(getattr(fresh, name))
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
 
 
 def test_reproduce_on_a_clouds_only_root(tmp_path):

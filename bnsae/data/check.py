@@ -29,7 +29,7 @@ from .cornell import CornellDataset, CornellFormatError, _split_error, load_data
 
 
 def _check_png(path: Path) -> None:
-    CornellDataset._read_png(path)
+    CornellDataset._read_png(path, decode_only=True)
 
 
 def _check_tiff(path: Path) -> None:
@@ -54,6 +54,8 @@ def check_file(kind: str, path) -> str | None:
         return _split_error(e)[1]
     except MemoryError:
         return "too large to decode"
+    except Exception as e:          # anything else a damaged file provokes is still one bad file
+        return f"unreadable ({type(e).__name__}: {e})"
     return None
 
 

@@ -296,19 +296,21 @@ class CornellDataset:
 
     # -- pixels -----------------------------------------------------------------
     @staticmethod
-    def _read_png(path: Path) -> np.ndarray:
+    def _read_png(path: Path, decode_only: bool = False) -> np.ndarray | None:
+        """RGB ``(480, 640, 3)`` uint8; ``decode_only``: decode every pixel, build no array (checks)."""
         from PIL import Image
         try:
             with Image.open(path) as im:
-                im.load()
-                arr = np.asarray(im.convert("RGB"))
+                size = im.size
+                if size == (IMAGE_WIDTH, IMAGE_HEIGHT):
+                    im.load()
+                    arr = None if decode_only else np.asarray(im.convert("RGB"))
         except FileNotFoundError:
             raise CornellFormatError(f"{path}: file not found") from None
         except Exception as e:  # PIL raises OSError/SyntaxError/ValueError on damage
             raise CornellFormatError(f"{path}: unreadable or truncated PNG ({e})") from None
-        if arr.shape[:2] != (IMAGE_HEIGHT, IMAGE_WIDTH):
-            raise CornellFormatError(
-                f"{path}: image is {arr.shape[1]}x{arr.shape[0]}, expected {IMAGE_WIDTH}x{IMAGE_HEIGHT}")
+        if size != (IMAGE_WIDTH, IMAGE_HEIGHT):
+            raise CornellFormatError(f"{path}: image is {size[0]}x{size[1]}, expected {IMAGE_WIDTH}x{IMAGE_HEIGHT}")
         return arr
 
     def load_rgb(self, rec: ImageRecord) -> np.ndarray:
