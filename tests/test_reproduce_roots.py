@@ -88,17 +88,23 @@ def test_reproduce_on_a_tiff_only_root_killed_and_rerun(real_root, tmp_path, mon
         assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
 
 
-def test_reproduce_on_a_clouds_only_root(tmp_path):
+def test_reproduce_on_a_clouds_only_root_without_backgrounds(tmp_path):
+    import shutil
+
     from bnsae.data.synth import write_synthetic_dataset
     root = write_synthetic_dataset(tmp_path / "clouds", images=N_IMAGES, seed=11, pointclouds=N_IMAGES,
                                    backgrounds=3, progress=False)
     for p in root.rglob("pcd*d.tiff"):
         p.unlink()
+    shutil.rmtree(root / "backgrounds")            # detection then finds the object from depth alone
     p = _reproduce(root, tmp_path / "out", tmp_path / "home", tmp_path / "log")
     assert _finish(p) == 0, (tmp_path / "log").read_text()[-3000:]
     _assert_full_report(tmp_path / "out")
     t1 = pd.read_csv(tmp_path / "out" / "tables" / "table1_recognition.csv").set_index("method")
     assert t1.loc["jiang+fpfh", "accuracy_%"] > 0 and pd.isna(t1.loc["jiang+fpfh", "note"])
+    from bnsae.data.cornell import load_dataset
+    rep = load_dataset(root).report
+    assert rep.point_clouds == rep.images == N_IMAGES and rep.backgrounds == 0
 
 
 @pytest.mark.real_data
