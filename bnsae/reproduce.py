@@ -150,9 +150,17 @@ def _execute(path: Path, out_path: Path, env: dict, timeout: int, progress: bool
     t0 = time.perf_counter()
     try:
         client = _client(nb, timeout, path, progress)
+        log = open(out_path.with_suffix(".kernel.log"), "w")   # the kernel's own log lines stay off the console
         try:
-            client.execute()
+            client.execute(stdout=log, stderr=log)
+        except BaseException:
+            # On SIGINT/SIGTERM nbclient's own handler shuts the kernel down and the run
+            # then fails with a dead kernel or a cleanup error: report the interruption.
+            if getattr(client, "_async_cleanup_kernel_future", None) is not None:
+                raise KeyboardInterrupt from None
+            raise
         finally:
+            log.close()
             if client.progress is not None:
                 client.progress.close()
             with cache.atomic_path(out_path) as tmp:
