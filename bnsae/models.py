@@ -9,6 +9,27 @@ References (METHOD.md sections 4-6):
   ``a = W h + b``; ``a_hat = (a - mu) / sqrt(var + eps)`` (eqs. 5-7);
   ``z = gamma a_hat + beta`` (eq. 8, with BN's beta named in the text);
   ``M = sigm(z)`` (eq. 9); ``h2 = sigm(M * a)`` (eq. 10).
+  The paper leaves the mask's source and its use open; the layer takes a
+  *reading* (:data:`READINGS`, named in a method as ``sae+bnsae:gate``):
+
+  - ``literal`` - eqs. (9)-(10) as printed: ``M = sigm(BN(a))``,
+    ``h2 = sigm(M * a)`` (eq. 10, ``F_masked = sigm(M_mask * WX)``). Plain
+    ``sae+bnsae`` means this reading.
+  - ``gate`` - ``M = sigm(BN(a))``, ``h2 = M * sigm(a)``: the mask multiplies
+    the activation, following "the values of features filtered by the
+    BN-based mask are mostly small" (Sec. III-A) and "the mask mechanism
+    preserves high activation values and suppresses low ones" (Sec. IV-B).
+  - ``input-mask`` - ``M = sigm(BN(h1))`` from the layer's *input*, as
+    Algorithm 1 step 3 writes (``M_mask <- sigm(BN(h^1, gamma_0, beta_0))``),
+    applied as eq. (10): ``h2 = sigm(M * a)``; needs as many inputs as
+    units (200-200).
+  - ``input-filter`` - ``M = sigm(BN(h1))`` filters the layer's input,
+    ``h2 = sigm(W (M * h1) + b)``: "the features are filtered by a mask
+    matrix generated with Batch Normalization" and "the output features of
+    the first hidden layer are used as the input of the BN-SAE layer"
+    (Sec. I, III-A), and "if the original input data is processed and
+    filtered twice by the mask matrix" (Sec. III-B) - the mask acts on the
+    data a layer receives.
 * :class:`PlainSAELayer` - the baselines' layer 2: ``sigm(W h + b)``, tied
   sigmoid decoder, L1 activation sparsity.
 * :class:`SoftmaxClassifier` - 2-class softmax (Algorithm 1 step 6); logit
@@ -58,6 +79,14 @@ from .config import BNSAEConfig, PlainSAEConfig, SAEConfig
 from .penalties import activation_sparsity, weight_l1, weight_penalty
 
 VARIANTS = ("sae-l1", "sae-reg", "sae+bnsae", "bnsae+bnsae")
+READINGS = ("literal", "gate", "input-mask", "input-filter")   # readings of eqs. (5)-(10), module doc
+DEFAULT_READING = "literal"          # what a method name without ":reading" means
+READING_FORMULAS = {                 # (mask, output) of each reading, for plots and tables
+    "literal": ("M = sigm(BN(a))", "h2 = sigm(M * a)"),
+    "gate": ("M = sigm(BN(a))", "h2 = M * sigm(a)"),
+    "input-mask": ("M = sigm(BN(h1))", "h2 = sigm(M * a)"),
+    "input-filter": ("M = sigm(BN(h1))", "h2 = sigm(W (M * h1) + b)"),
+}
 
 # variant -> (layer-1 kind, layer-1 uses L_W, layer-2 kind)
 VARIANT_SPEC = {
@@ -66,6 +95,61 @@ VARIANT_SPEC = {
     "sae+bnsae": ("sae", True, "bnsae"),      # the paper's model
     "bnsae+bnsae": ("bnsae", False, "bnsae"),  # Table III ablation: both layers BN-SAE
 }
+
+
+def parse_method(name: str) -> tuple[str, str]:
+    """``"sae+bnsae:gate"`` -> ``("sae+bnsae", "gate")``; no ``:reading`` means the literal one.
+
+    A reading is allowed only on variants with BN-SAE layers; a bad name
+    raises ``ValueError`` naming the choices.
+    """
+    base, sep, reading = str(name).partition(":")
+    if base not in VARIANT_SPEC:
+        raise ValueError(f"unknown variant {name!r}; choose from {VARIANTS} (BN-SAE variants take "
+                         f"':reading', one of {READINGS})")
+    if not sep:
+        return base, DEFAULT_READING
+    if VARIANT_SPEC[base][2] != "bnsae":
+        raise ValueError(f"{name!r}: {base!r} has no BN-SAE layer to take a reading")
+    if reading not in READINGS:
+        raise ValueError(f"{name!r}: unknown reading {reading!r}; choose from {READINGS}")
+    return base, reading
+
+
+def canonical_method(name: str) -> str:
+    """The one name of a variant: the literal reading drops its suffix (``sae+bnsae:literal`` -> ``sae+bnsae``)."""
+    base, reading = parse_method(name)
+    return base if reading == DEFAULT_READING else f"{base}:{reading}"
+
+
+def is_variant(name: str) -> bool:
+    """True for a network variant name, with or without a reading."""
+    try:
+        parse_method(name)
+    except ValueError:
+        return False
+    return True
+
+
+def method_names(readings=READINGS) -> tuple[str, ...]:
+    """Every network method name: the base variants, then each BN-SAE variant per non-literal reading."""
+    extra = [f"{b}:{r}" for b in VARIANTS if VARIANT_SPEC[b][2] == "bnsae" for r in readings
+             if r != DEFAULT_READING]
+    return VARIANTS + tuple(extra)
+
+
+def layer_readings(name: str, in_features: int, hidden1: int) -> tuple[str | None, str | None]:
+    """The reading of each layer of variant ``name`` (None for a non-BN-SAE layer).
+
+    ``input-mask`` needs a layer with as many inputs as units; a BN-SAE
+    layer 1 (4032 -> 200) cannot take it and keeps the literal reading there.
+    """
+    base, reading = parse_method(name)
+    kind1, _, kind2 = VARIANT_SPEC[base]
+    r1 = None
+    if kind1 == "bnsae":
+        r1 = DEFAULT_READING if reading == "input-mask" and in_features != hidden1 else reading
+    return r1, (reading if kind2 == "bnsae" else None)
 
 
 def _init_rows(out_features: int, in_features: int, std: float, generator) -> Tensor:
@@ -191,20 +275,31 @@ class SAELayer(nn.Module):
 
 
 class BNSAELayer(nn.Module):
-    """BN-masked SAE layer, eqs. (5)-(10): ``h2 = sigm(sigm(BN(a)) * a)``, ``a = W h1 + b``."""
+    """BN-masked SAE layer, eqs. (5)-(10), in one of :data:`READINGS` (module doc).
+
+    ``literal`` (default): ``h2 = sigm(sigm(BN(a)) * a)``, ``a = W h1 + b``.
+    """
 
     kind = "bnsae"
 
     def __init__(self, in_features: int, hidden: int, cfg: BNSAEConfig = BNSAEConfig(),
-                 decoder: str = "sigmoid", init_std: float = 0.01, generator=None):
+                 decoder: str = "sigmoid", init_std: float = 0.01, generator=None, reading: str = DEFAULT_READING):
         super().__init__()
         if decoder not in ("sigmoid", "linear"):
             raise ValueError(f"decoder must be 'sigmoid' or 'linear', not {decoder!r}")
+        if reading not in READINGS:
+            raise ValueError(f"unknown reading {reading!r}; choose from {READINGS}")
+        if reading == "input-mask" and in_features != hidden:
+            raise ValueError(f"reading 'input-mask' multiplies the {hidden} units by a mask of the "
+                             f"{in_features} inputs: it needs as many inputs as units")
         self.cfg = cfg
         self.decoder = decoder
+        self.reading = reading
+        self.masks_input = reading in ("input-mask", "input-filter")   # M from h1 (Algorithm 1 step 3)
         self.weight = nn.Parameter(_init_rows(hidden, in_features, init_std, generator))  # (H, D)
         self.bias = nn.Parameter(torch.zeros(hidden))                                      # (H,)
-        self.bn = nn.BatchNorm1d(hidden, eps=cfg.bn_eps, momentum=cfg.bn_momentum, affine=True)
+        n_bn = in_features if self.masks_input else hidden
+        self.bn = nn.BatchNorm1d(n_bn, eps=cfg.bn_eps, momentum=cfg.bn_momentum, affine=True)
         with torch.no_grad():
             self.bn.weight.fill_(cfg.gamma_init)    # gamma
             self.bn.bias.fill_(cfg.beta_init)       # beta
@@ -213,16 +308,40 @@ class BNSAELayer(nn.Module):
     def preactivation(self, h1: Tensor) -> Tensor:
         return F.linear(h1, self.weight, self.bias)                 # (N, H) a = W h1 + b
 
-    def bn_mask(self, h1: Tensor) -> Tensor:
-        """The mask M = sigm(gamma a_hat + beta), eqs. (5)-(9)."""
-        return torch.sigmoid(self.bn(self.preactivation(h1)))       # (N, H)
+    def bn_mask(self, h1: Tensor, mask_threshold: float | None = None) -> Tensor:
+        """The mask M = sigm(gamma BN(.) + beta), eqs. (5)-(9), of ``a`` or (input readings) of ``h1``.
+
+        ``mask_threshold``: entries below it set to 0 (the explorer's tau).
+        """
+        src = h1 if self.masks_input else self.preactivation(h1)
+        M = torch.sigmoid(self.bn(src))                             # (N, H) or (N, D) eq. (9)
+        if mask_threshold:
+            M = M * (M >= mask_threshold)
+        return M
+
+    def apply_mask(self, h1: Tensor, M: Tensor) -> Tensor:
+        """The layer output from its input and mask, eq. (10) in this reading."""
+        if self.reading == "input-filter":
+            return torch.sigmoid(self.preactivation(M * h1))        # (N, H) sigm(W (M * h1) + b)
+        a = self.preactivation(h1)                                  # (N, H)
+        if self.reading == "gate":
+            return M * torch.sigmoid(a)                             # (N, H) M * sigm(a)
+        return torch.sigmoid(M * a)                                 # (N, H) eq. (10)
 
     def forward(self, h1: Tensor, mask_threshold: float | None = None) -> Tensor:
-        a = self.preactivation(h1)                                  # (N, H)
-        M = torch.sigmoid(self.bn(a))                               # (N, H) eq. (9)
-        if mask_threshold:
-            M = M * (M >= mask_threshold)                           # entries below tau set to 0
-        return torch.sigmoid(M * a)                                 # (N, H) eq. (10)
+        return self.apply_mask(h1, self.bn_mask(h1, mask_threshold))
+
+    @torch.no_grad()
+    def panels(self, h1: Tensor, mask_threshold: float | None = None) -> dict:
+        """Fig. 3's quantities: features before the mask, the mask, the masked features, the output.
+
+        ``pre_mask`` is what the mask multiplies: ``a`` (literal, input-mask),
+        ``sigm(a)`` (gate) or ``h1`` (input-filter); ``masked = M * pre_mask``.
+        """
+        M = self.bn_mask(h1, mask_threshold)
+        a = self.preactivation(h1)
+        pre = {"gate": torch.sigmoid(a), "input-filter": h1}.get(self.reading, a)
+        return {"pre_mask": pre, "mask": M, "masked": M * pre, "output": self.apply_mask(h1, M)}
 
     def reconstruct(self, h2: Tensor) -> Tensor:
         if self.decoder == "linear":
@@ -337,27 +456,30 @@ class EvaluationModel(nn.Module):
 def build_model(variant: str, in_features: int = 4032, hidden=None, prof=None,
                 sae: SAEConfig | None = None, bnsae: BNSAEConfig | None = None,
                 plain_sae: PlainSAEConfig | None = None, groups=7, generator=None) -> EvaluationModel:
-    """The named variant (see :data:`VARIANTS`), freshly initialised.
+    """The named variant (see :data:`VARIANTS`, with an optional ``:reading``), freshly initialised.
 
     ``hidden=(H1, H2)``; by default layer 1 takes ``sae.hidden`` and layer 2
     the ``hidden`` of its own config (200-200 in the paper profile).
     Explicit configs override those of ``prof`` (default: the active profile).
     """
-    if variant not in VARIANT_SPEC:
-        raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
+    variant = canonical_method(variant)
+    base, _ = parse_method(variant)
     prof = prof or _config.profile()
     sae = sae or prof.sae
     bnsae = bnsae or prof.bnsae
     plain_sae = plain_sae or prof.plain_sae
-    kind1, reg1, kind2 = VARIANT_SPEC[variant]
+    kind1, reg1, kind2 = VARIANT_SPEC[base]
     cfg2 = bnsae if kind2 == "bnsae" else plain_sae
     h1, h2 = hidden if hidden is not None else (sae.hidden, cfg2.hidden)
+    r1, r2 = layer_readings(variant, in_features, h1)
     if kind1 == "sae":
         layer1 = SAELayer(in_features, h1, sae, groups=groups, group_reg=reg1, generator=generator)
     else:
-        layer1 = BNSAELayer(in_features, h1, bnsae, decoder="linear", init_std=sae.init_std, generator=generator)
+        layer1 = BNSAELayer(in_features, h1, bnsae, decoder="linear", init_std=sae.init_std, generator=generator,
+                            reading=r1)
     if kind2 == "bnsae":
-        layer2 = BNSAELayer(h1, h2, bnsae, decoder="sigmoid", init_std=sae.init_std, generator=generator)
+        layer2 = BNSAELayer(h1, h2, bnsae, decoder="sigmoid", init_std=sae.init_std, generator=generator,
+                            reading=r2)
     else:
         layer2 = PlainSAELayer(h1, h2, plain_sae, init_std=sae.init_std, generator=generator)
     meta = {"variant": variant, "in_features": in_features, "hidden": [h1, h2],
