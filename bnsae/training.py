@@ -16,6 +16,15 @@
    and L_W (s = 300, beta = 5e4), ``finetune_epochs x iters_per_epoch``
    iterations (L-BFGS) or ``adam_finetune_epochs`` at ``adam_finetune_lr``.
 
+Layer 1 is the same for every variant sharing its kind (e.g. ``sae-reg``,
+``sae+bnsae`` and each ``sae+bnsae:<reading>``: the initialisation of
+layer 1 is drawn first from the seeded generator, and its stage sees only
+``x`` and ``mask``), so :func:`train_cached` trains it once and caches it
+(``kind="layer1"``, keyed on the layer-1 kind, L_W, seed, configs, sizes and
+a sha256 of ``x`` and ``mask``) with the generator state after the stage and
+the stage's history and seconds: a later variant resumes from there as if
+it had trained layer 1 itself, and its ``seconds`` include layer 1's.
+
 The autoencoder and fine-tuning stages run either full-batch L-BFGS
 (``torch.optim.LBFGS``, strong Wolfe line search, one ``step`` per iteration
 with an evaluation cache so the restart of each ``step`` costs nothing) or
@@ -53,7 +62,7 @@ from . import cache as _cache
 from . import config as _config
 from .config import BNSAEConfig, PlainSAEConfig, SAEConfig, TrainConfig
 from .models import (VARIANT_SPEC, EvaluationModel, PlainSAELayer, SAELayer, build_model,
-                     model_from_payload, model_payload)
+                     canonical_method, layer_readings, model_from_payload, model_payload, parse_method)
 from .penalties import weight_l1, weight_penalty
 
 HISTORY_COLUMNS = ["stage", "iteration", "loss", "train_acc", "test_acc", "val_acc"]
@@ -335,22 +344,45 @@ def _train_threads(tc: TrainConfig, n: int, d: int, h: int, device) -> int | Non
 def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=None, x_val=None, y_val=None,
                 prof=None, sae: SAEConfig | None = None, bnsae: BNSAEConfig | None = None,
                 plain_sae: PlainSAEConfig | None = None, train: TrainConfig | None = None,
-                seed: int | None = None, device=None, progress: bool = True) -> TrainResult:
+                seed: int | None = None, device=None, progress: bool = True,
+                layer1_cache: bool = False) -> TrainResult:
     """Train ``variant`` by Algorithm 1 on ``x_train (N, D)``, ``mask_train (N, D)``, ``y_train (N,)``.
 
     Explicit configs override the profile's. ``seed`` (default
     ``train.seed``) fixes initialisation and mini-batch order.
+    ``layer1_cache``: take layer 1 from (or put it into) the layer-1 cache
+    (module doc).
     """
     sae, bnsae, plain_sae, tc = _resolve_configs(prof, sae, bnsae, plain_sae, train)
     device = torch.device(device) if device is not None else _config.device()
     n, d = np.shape(x_train)[0], np.shape(x_train)[1]
     with _Threads(_train_threads(tc, n, d, sae.hidden, device)):
-        return _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
-                            sae, bnsae, plain_sae, tc, seed, device, progress)
+        return _train_model(canonical_method(variant), x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
+                            sae, bnsae, plain_sae, tc, seed, device, progress, layer1_cache)
+
+
+def _layer1_key(variant, model: EvaluationModel, seed, sae, bnsae, tc, x, mask) -> dict:
+    """What layer 1's training depends on: its kind (and reading), L_W, seed, configs, sizes, x and mask."""
+    kind1, reg1, _ = VARIANT_SPEC[parse_method(variant)[0]]
+    r1, _ = layer_readings(variant, model.meta["in_features"], model.meta["hidden"][0])
+    return {"kind": kind1, "group_reg": reg1, "reading": r1, "seed": seed, "sae": asdict(sae),
+            "bnsae": asdict(bnsae) if kind1 == "bnsae" else None, "train": asdict(tc),
+            "hidden": model.meta["hidden"],
+            "data": data_fingerprint(x, mask), "code": TRAIN_VERSION}
+
+
+def _save_layer1(obj: dict, path) -> None:
+    with open(path, "wb") as fh:
+        torch.save(obj, fh)
+
+
+def _load_layer1(path) -> dict:
+    with open(path, "rb") as fh:
+        return torch.load(io.BytesIO(fh.read()), map_location="cpu", weights_only=True)
 
 
 def _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
-                 sae, bnsae, plain_sae, tc, seed, device, progress) -> TrainResult:
+                 sae, bnsae, plain_sae, tc, seed, device, progress, layer1_cache=False) -> TrainResult:
     seed = tc.seed if seed is None else seed
     t0 = time.perf_counter()
 
@@ -365,7 +397,7 @@ def _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     model = build_model(variant, D, sae=sae, bnsae=bnsae, plain_sae=plain_sae, generator=gen).to(device)
-    kind1, reg1, kind2 = VARIANT_SPEC[variant]
+    kind1, reg1, kind2 = VARIANT_SPEC[parse_method(variant)[0]]
     iters = _stage_iters(tc)
     rows: list[tuple] = []
     stats: dict = {}
@@ -403,21 +435,42 @@ def _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y
 
     # ---- step 1: layer 1 -------------------------------------------------------------------
     l1 = model.layer1
-    l1.train()
-    if isinstance(l1, SAELayer):
-        p1 = [l1.weight]                                   # Lenz: no bias during pretraining
+    l1_seconds = 0.0                                   # layer-1 time when it came from the layer-1 cache
+
+    def step1():
+        n_rows = len(rows)
+        l1.train()
+        p1 = [l1.weight] if isinstance(l1, SAELayer) else list(l1.parameters())   # Lenz: no bias in pretraining
+
+        def loss1(idx):
+            return l1.pretrain_loss(_take(x, idx), _take(mask, idx), ws), None
+
+        ts = time.perf_counter()
+        run_stage("pretrain1", p1, loss1, iters["pretrain1"])
+        with torch.no_grad():
+            if isinstance(l1, SAELayer):
+                l1.rescale_(x)
+            else:
+                _calibrate_bn(l1, x)
+        return {"state_dict": {k: v.detach().cpu().clone() for k, v in l1.state_dict().items()},
+                "generator": gen.get_state(), "rows": json.dumps(rows[n_rows:]),
+                "stats": json.dumps(stats.get("pretrain1", {})), "seconds": time.perf_counter() - ts}
+
+    if layer1_cache:
+        built = []
+        got = _cache.cached("layer1", _layer1_key(variant, model, seed, sae, bnsae, tc, x, mask), "pt",
+                            lambda: built.append(True) or step1(), _save_layer1, _load_layer1)
+        if not built:                                  # resume as if layer 1 had been trained here
+            l1.load_state_dict(got["state_dict"])
+            gen.set_state(got["generator"])
+            for r in json.loads(got["rows"]):
+                rows.append(tuple(r))
+            counter[0] += len(json.loads(got["rows"]))
+            bar.update(len(json.loads(got["rows"])))
+            stats["pretrain1"] = dict(json.loads(got["stats"]), from_cache=True)
+            l1_seconds = float(got["seconds"])
     else:
-        p1 = list(l1.parameters())
-
-    def loss1(idx):
-        return l1.pretrain_loss(_take(x, idx), _take(mask, idx), ws), None
-
-    run_stage("pretrain1", p1, loss1, iters["pretrain1"])
-    with torch.no_grad():
-        if isinstance(l1, SAELayer):
-            l1.rescale_(x)
-        else:
-            _calibrate_bn(l1, x)
+        step1()
     l1.eval()
 
     # ---- steps 2-5: layer 2 on h1 ------------------------------------------------------------
@@ -500,7 +553,7 @@ def _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y
     ws.clear()
     model.eval().cpu()
     history = pd.DataFrame(rows, columns=HISTORY_COLUMNS)
-    seconds = time.perf_counter() - t0
+    seconds = time.perf_counter() - t0 + l1_seconds
     cfg = {"variant": variant, "seed": seed, "n_train": N, "in_features": D,
            "sae": asdict(sae), "bnsae": asdict(bnsae), "plain_sae": asdict(plain_sae), "train": asdict(tc)}
     return TrainResult(model, history, seconds, cfg, stats)
@@ -539,6 +592,7 @@ def train_cached(variant: str, x_train, mask_train, y_train, x_test=None, y_test
     """
     sae, bnsae, plain_sae, tc = _resolve_configs(prof, sae, bnsae, plain_sae, train)
     seed = tc.seed if seed is None else seed
+    variant = canonical_method(variant)
     full_key = {"variant": variant, "seed": seed, "sae": asdict(sae), "bnsae": asdict(bnsae),
                 "plain_sae": asdict(plain_sae), "train": asdict(tc),
                 "data": data_fingerprint(x_train, mask_train, y_train, x_test, y_test, x_val, y_val),
@@ -550,7 +604,7 @@ def train_cached(variant: str, x_train, mask_train, y_train, x_test=None, y_test
         built.append(True)
         return train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
                            sae=sae, bnsae=bnsae, plain_sae=plain_sae, train=tc, seed=seed,
-                           device=device, progress=progress)
+                           device=device, progress=progress, layer1_cache=True)
 
     res = _cache.cached("models", full_key, "pt", build, _save_result, _load_result, refresh=refresh)
     res.from_cache = not built
