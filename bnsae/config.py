@@ -238,6 +238,10 @@ class ExperimentConfig:
     # images per fold are searched (a seeded random choice; None = all).
     detection_images_per_fold: int | None = 20
     detection_methods: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")
+    # The claims table (bnsae.experiments.claims) is scored on the paper's split and, for a
+    # dataset of at most this many images (the 61-image real sample), also by k-fold
+    # image-wise cross-validation (k = folds); larger sets skip it to keep the time budget.
+    claims_folds_max_images: int = 100
 
 
 @dataclass(frozen=True)
@@ -267,7 +271,7 @@ PROFILES = {
                           adam_epochs=8, adam_softmax_epochs=10, adam_finetune_epochs=3),
         search=SearchConfig(angles_deg=tuple(range(0, 180, 30)), heights=(20, 40, 60),
                             widths=(20, 40, 60, 80), stride=20, cascade_hidden=16, cascade_keep=50),
-        experiment=ExperimentConfig(seeds=(0,), folds=3, detection_images_per_fold=3),
+        experiment=ExperimentConfig(seeds=(0,), folds=3, detection_images_per_fold=3, claims_folds_max_images=0),
     ),
 }
 

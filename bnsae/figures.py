@@ -13,6 +13,10 @@ import seaborn as sns
 from matplotlib.patches import Polygon
 
 from .config import CHANNELS
+from .models import READING_FORMULAS
+
+_PRE_MASK = {"literal": "a = W2 h1 + b2", "gate": "sigm(a), a = W2 h1 + b2", "input-mask": "a = W2 h1 + b2",
+             "input-filter": "h1, the layer's input"}
 
 COLORS = {"pos": "red", "neg": "yellow", "sae+bnsae": "lime", "sae-reg": "magenta",
           "bnsae+bnsae": "cyan", "sae-l1": "orange"}
@@ -104,9 +108,14 @@ def show_filters(W, n: int = 16, size: int = 24, title: str = "layer-1 filters")
 
 
 def mask_panels_figure(panels: dict, case: int = 0, title: str = ""):
-    """Fig. 3: features before the mask, the mask, masked features, layer output, for one case."""
-    keys = [("pre_mask", "(a) before mask: a = W2 h1 + b2"), ("mask", "(b) mask M = sigm(BN(a))"),
-            ("masked", "(c) masked: M * a"), ("output", "(d) output sigm(M * a)")]
+    """Fig. 3: features before the mask, the mask, masked features, layer output, for one case.
+
+    The labels follow ``panels["reading"]`` (default: the literal reading).
+    """
+    r = panels.get("reading", "literal")
+    mask_f, out_f = READING_FORMULAS[r]
+    keys = [("pre_mask", f"(a) before mask: {_PRE_MASK[r]}"), ("mask", f"(b) mask {mask_f}"),
+            ("masked", "(c) masked: M * (a)"), ("output", f"(d) output {out_f}")]
     fig, axes = plt.subplots(len(keys), 1, figsize=(9, 7), sharex=True)
     for a, (k, lab) in zip(axes, keys):
         v = panels[k][case]
@@ -132,12 +141,31 @@ def sparsity_histograms(acts: dict, bins: int = 40, title: str = "Fig. 7: layer-
     return fig
 
 
+def sparsity_histogram_panels(acts: dict, reference: str, bins: int = 40,
+                              title: str = "Fig. 7: layer-2 activations per reading"):
+    """Fig. 7 per reading: one panel per entry of ``acts`` other than ``reference``, the
+    ``reference`` layer (the plain SAE) drawn in each; same axes as the paper's (value 0-1, count)."""
+    names = [n for n in acts if n != reference]
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), sharey=True, squeeze=False)
+    for ax, name in zip(axes[0], names):
+        ax.hist(np.asarray(acts[reference]).ravel(), bins=bins, range=(0, 1), alpha=0.5, label=reference,
+                color="tab:gray")
+        ax.hist(np.asarray(acts[name]).ravel(), bins=bins, range=(0, 1), alpha=0.6, label=name, color="tab:blue")
+        ax.set_xlabel("activation value")
+        ax.set_title(name, fontsize=9)
+        ax.legend(fontsize=7)
+    axes[0, 0].set_ylabel("number of activations")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
 def learning_curves_figure(df: pd.DataFrame, title: str = "Fig. 8: accuracy per iteration"):
     """Fig. 8: train (left) and test (right) accuracy per supervised iteration per variant."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for ax, col, lab in zip(axes, ["train_acc", "test_acc"], ["training accuracy", "testing accuracy"]):
         sns.lineplot(data=df, x="step", y=col, hue="variant", ax=ax,
-                     palette={v: COLORS.get(v, None) or "gray" for v in df.variant.unique()})
+                     palette={v: COLORS.get(v) or sns.color_palette("tab10")[k % 10] for k, v in enumerate(df.variant.unique())})
         ax.set_xlabel("iteration (supervised stages)")
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)

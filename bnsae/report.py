@@ -13,6 +13,7 @@ from pathlib import Path
 import pandas as pd
 
 from .cache import atomic_write_text
+from .experiments.claims import DOES_NOT, NOT_SIGNIFICANT, REPRODUCES, format_cell
 from .experiments.detection import LENZ_DETECTION_RECALLED
 from .experiments.recognition import PAPER_ABLATION_DROP_PP, PAPER_GAIN_PP, PAPER_TABLE3, PAPER_TIME_RATIO
 
@@ -114,6 +115,121 @@ def _verdict_iou(t: pd.DataFrame | None, ours: str, other: str, table: str) -> s
             f"{len(t)} (paper: on all, above 33%). Mean IoU {t[ours].mean():.1f}% vs {t[other].mean():.1f}%.")
 
 
+# --------------------------------------------------------------------------- the claims table
+CLAIM_ROWS = [   # (key, the paper's claim) in the order of the claims table
+    ("table1_order", "Table I order: SAE+BN-SAE on top (margin over the best other method, points)"),
+    ("table1_gain", "Table I gain over the two-layer SAE (paper +1.81 points)"),
+    ("fig3_mostly_small", 'Fig. 3: filtered features "mostly small" (share of outputs < 0.1, > 0.5)'),
+    ("fig7_sparser", "Fig. 7: BN-SAE layer sparser (share < 0.05, BN-SAE minus SAE)"),
+    ("fig8_always_higher", 'Fig. 8: test accuracy "always higher" than the two-layer SAE (share of iterations)'),
+    ("fig8_above_half", 'Fig. 8: "above 50% in a few iterations" (first iteration)'),
+    ("table3_gap", "Table III gap over two BN-SAE layers (paper +8.41 points)"),
+    ("table3_time_ratio", "Table III training-time ratio (paper 2.52; > 1 claimed)"),
+    ("table2_iou", "Table II: top-1 IoU above the two-layer SAE's (objects won)"),
+    ("table4_iou", "Table IV: top-1 IoU above two BN-SAE layers' (objects won)"),
+]
+SHORT = {"table1_order": "Table I order", "table1_gain": "Table I gain", "fig3_mostly_small": 'Fig. 3 "mostly small"',
+         "fig7_sparser": "Fig. 7 sparser", "fig8_always_higher": 'Fig. 8 "always higher"',
+         "fig8_above_half": 'Fig. 8 "above 50% in a few iterations"', "table3_gap": "Table III gap",
+         "table3_time_ratio": "Table III time ratio", "table2_iou": "Table II IoU", "table4_iou": "Table IV IoU"}
+CLAIM_FACTS = ("claims_table1", "claims_table3", "claims_fig3", "claims_fig7", "claims_fig8")
+
+
+def _claim_cells(out: Path) -> dict:
+    """``{protocol: {reading: {claim: cell}}}`` from the notebooks' ``facts/claims_*.json``."""
+    cells: dict = {}
+    for name in CLAIM_FACTS:
+        f = _facts(out, name) or {}
+        for proto, per in f.items():
+            if not isinstance(per, dict):
+                continue
+            for reading, cs in per.items():
+                cells.setdefault(proto, {}).setdefault(reading, {}).update(cs)
+    return cells
+
+
+def detection_claims(out: Path) -> dict:
+    """Tables II/IV cells per reading, from what the report has for detection (re-point after issue 8).
+
+    Detection scores only the literal reading's ``sae+bnsae``; the other readings get a note.
+    """
+    res = {}
+    for key, table, other in (("table2_iou", "table2_iou", "sae-reg"), ("table4_iou", "table4_iou", "bnsae+bnsae")):
+        t = _table(out, table)
+        if t is None or "sae+bnsae" not in t or other not in t:
+            res[key] = {"note": "not computed in this run"}
+            continue
+        t = t.dropna(subset=["sae+bnsae", other])
+        wins = int((t["sae+bnsae"] > t[other]).sum())
+        res[key] = {"note": f"{wins} of {len(t)} objects (no interval: one top-1 per object): "
+                            f"{REPRODUCES if len(t) and wins == len(t) else DOES_NOT}"}
+    return res
+
+
+def _fmt(c: dict | None) -> str:
+    if not c:
+        return "n/a"
+    if "note_interval" in c:
+        e = c["estimate"]
+        num = "none" if e != e else (f"{e:.0f}" if c.get("unit") == "iteration" else f"{e:.2f}")
+        return f"{num} ({c['note_interval']}): {c['verdict']}"
+    return format_cell(c)
+
+
+def claims_section(out: Path) -> str:
+    """One claims table per protocol (rows: the paper's claims; columns: readings) and the closing note."""
+    cells = _claim_cells(out)
+    if not cells:
+        return "*(no claims were computed in this run)*"
+    det = detection_claims(out)
+    readings = list(dict.fromkeys(r for per in cells.values() for r in per))
+    parts = []
+    score: dict = {r: {} for r in readings}
+    for proto, per in cells.items():
+        lines = ["| claim | " + " | ".join(readings) + " |", "|---|" + "---|" * len(readings)]
+        for key, text in CLAIM_ROWS:
+            row = []
+            for r in readings:
+                c = per.get(r, {}).get(key)
+                if key in det and c is None:
+                    txt = det[key]["note"] if r == "literal" else "not run (detection scores the literal reading)"
+                    if proto != "paper split":
+                        txt = "see the paper-split table"
+                else:
+                    txt = _fmt(c) if c is not None else ("see the paper-split table" if proto != "paper split"
+                                                          else "n/a")
+                if c is not None:
+                    score[r].setdefault(key, []).append(c["verdict"])
+                elif key in det and r == "literal" and proto == "paper split":
+                    score[r].setdefault(key, []).append(REPRODUCES if det[key]["note"].endswith(REPRODUCES)
+                                                        else DOES_NOT)
+                row.append(txt)
+            lines.append(f"| {text} | " + " | ".join(row) + " |")
+        parts.append(f"**Protocol: {proto}.** Each cell: our number [95% interval], the share of bootstrap "
+                     f"resamples on the claimed side, and the verdict the interval gives.\n\n" + "\n".join(lines))
+    parts.append(_closing_note(score))
+    return "\n\n".join(parts)
+
+
+def _closing_note(score: dict) -> str:
+    lines = ["**Which readings reproduce which claims.**"]
+    best, best_key = None, None
+    for r, per in score.items():
+        rep = sorted(k for k, v in per.items() if v and all(w == REPRODUCES for w in v))
+        same = sorted(k for k, v in per.items() if v and k not in rep and all(w in (REPRODUCES, NOT_SIGNIFICANT)
+                                                                               for w in v))
+        lines.append(f"- `{r}`: reproduces {', '.join(SHORT[k] for k in rep) or 'none'}"
+                     + (f"; same direction, not significant: {', '.join(SHORT[k] for k in same)}" if same else "") + ".")
+        k = (len(rep), len(same))
+        if best_key is None or k > best_key:
+            best, best_key = r, k
+    if best is not None:
+        lines.append(f"\nThe reading that reproduces the most claims here is `{best}` ({best_key[0]} reproduced, "
+                     f"{best_key[1]} more in the same direction without significance); a claim counts as "
+                     "reproduced only when its interval (every protocol it was scored on) lies on the claimed side.")
+    return "\n".join(lines)
+
+
 def write_report(out: Path, facts: dict) -> Path:
     out = Path(out)
     t1 = _table(out, "table1_recognition")
@@ -147,6 +263,18 @@ run (or read from its cache); the paper's numbers are in their own columns.
 | step | seconds |
 |---|---|
 {steps}
+
+## The paper's claims, per reading of the BN mask
+
+The BN mask of eqs. (5)-(10) is read four ways (`bnsae.models.READINGS`, notebook 04): `literal`
+(h2 = sigm(M * a), M = sigm(BN(a)); plain `sae+bnsae`), `gate` (h2 = M * sigm(a)), `input-mask`
+(M = sigm(BN(h1)), Algorithm 1 step 3) and `input-filter` (h2 = sigm(W2 (M * h1) + b2)). Accuracy
+differences: paired bootstrap over images, seeds averaged inside each resample; time ratio: bootstrap
+over the paired training runs; Fig. 3/7 shares: bootstrap over test cases. "reproduces": the 95%
+interval lies on the claimed side; "same direction, not significant": only the estimate does; "does not
+reproduce": the estimate is on the other side.
+
+{claims_section(out)}
 
 ## Table I: recognition accuracy
 

@@ -117,3 +117,29 @@ def test_report_verdicts(tmp_path):
     assert "BN-SAE 60.0%" in text and "reproduces." in text
     assert "| sae+bnsae | 89.00 |" in text
     assert "Table III was not computed" in text
+
+
+def test_report_claims_table_per_reading(tmp_path):
+    from bnsae import artifacts
+    from bnsae.experiments import claims as C
+    from bnsae.report import claims_section
+    import os
+    os.environ[artifacts.OUT_ENV] = str(tmp_path)
+    try:
+        sig = {"estimate": 2.0, "low": 0.5, "high": 3.5, "share_claimed_side": 0.99, "reference": 0.0,
+               "direction": 1, "unit": "points", "verdict": C.verdict(2.0, 0.5, 3.5)}
+        flat = dict(sig, low=-1.0, verdict=C.verdict(2.0, -1.0, 3.5))
+        artifacts.save_facts("claims_table1", {"paper split": {"literal": {"table1_gain": flat},
+                                                               "gate": {"table1_gain": sig}}})
+        artifacts.save_table(pd.DataFrame({"object": ["a", "b"], "sae+bnsae": [40.0, 30.0],
+                                           "sae-reg": [20.0, 35.0]}), "table2_iou")
+    finally:
+        os.environ.pop(artifacts.OUT_ENV)
+    text = claims_section(tmp_path)
+    row = next(line for line in text.splitlines() if line.startswith("| Table I gain"))
+    assert "+2.00 [-1.00, +3.50], 99% > 0: same direction, not significant" in row
+    assert "+2.00 [+0.50, +3.50], 99% > 0: reproduces" in row
+    t2 = next(line for line in text.splitlines() if line.startswith("| Table II:"))
+    assert "1 of 2 objects" in t2 and "not run (detection scores the literal reading)" in t2
+    assert "- `gate`: reproduces Table I gain." in text
+    assert "- `literal`: reproduces none; same direction, not significant: Table I gain." in text

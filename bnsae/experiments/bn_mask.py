@@ -3,7 +3,9 @@
 * Fig. 3 (Shao et al. Sec. III-A): for a test case, the layer-2 features
   before the mask (the pre-activation ``a = W2 h1 + b2``, the paper's ``WX``),
   the mask ``M = sigm(BN(a))`` (eq. 9), the masked features ``M * a`` and the
-  layer output ``sigm(M * a)`` (eq. 10).
+  layer output ``sigm(M * a)`` (eq. 10) - in the literal reading; every
+  reading of :data:`bnsae.models.READINGS` gives its own four panels
+  (:meth:`bnsae.models.BNSAELayer.panels`).
 * Fig. 7 (Sec. IV-B): the distribution of layer-2 activations over 100 test
   cases x all units, plain SAE layer (``sae-reg``) against BN-SAE layer
   (``sae+bnsae``), with two sparsity figures per layer: the share of
@@ -36,8 +38,10 @@ def _bn_layer(model: EvaluationModel) -> BNSAELayer:
 def mask_panels(model: EvaluationModel, x, cases=None, tau: float = 0.0) -> dict:
     """Fig. 3 arrays for the chosen rows of ``x``: each ``(len(cases), H)``.
 
-    Keys: ``pre_mask`` (a), ``mask`` (M, thresholded at ``tau``), ``masked``
-    (M * a) and ``output`` (sigm(M * a)).
+    Keys: ``pre_mask`` (what the mask multiplies; ``a`` in the literal
+    reading), ``mask`` (M, thresholded at ``tau``), ``masked`` (M * pre_mask)
+    and ``output`` (the layer's output, ``sigm(M * a)`` in the literal
+    reading), plus ``reading``.
     """
     model.eval()
     x = _t(x)
@@ -45,12 +49,9 @@ def mask_panels(model: EvaluationModel, x, cases=None, tau: float = 0.0) -> dict
         x = x[torch.as_tensor(np.atleast_1d(cases), dtype=torch.long)]
     layer = _bn_layer(model)
     h1 = model.hidden(x, tau or None)[0]
-    a = layer.preactivation(h1)                            # (C, H)
-    M = layer.bn_mask(h1)                                  # (C, H)
-    if tau:
-        M = M * (M >= tau)
-    return {"pre_mask": a.numpy(), "mask": M.numpy(), "masked": (M * a).numpy(),
-            "output": torch.sigmoid(M * a).numpy()}
+    out = {k: v.numpy() for k, v in layer.panels(h1, tau or None).items()}
+    out["reading"] = layer.reading
+    return out
 
 
 @torch.no_grad()

@@ -13,7 +13,10 @@ Methods (names used everywhere): baselines ``chance``, ``shape``, ``jiang``,
 ``jiang+fpfh`` (:mod:`bnsae.baselines`, approximations of Jiang et al.), and
 the network variants ``sae-l1``, ``sae-reg``, ``sae+bnsae``, ``bnsae+bnsae``
 (:mod:`bnsae.models`), each scored by its softmax and, as ``NAME/svm``, by a
-linear SVM on its top hidden layer (the paper's Table I protocol).
+linear SVM on its top hidden layer (the paper's Table I protocol). The BN-SAE
+variants take a reading of eqs. (5)-(10) (:data:`bnsae.models.READINGS`):
+``sae+bnsae:gate``, ``bnsae+bnsae:input-mask``, ...; plain ``sae+bnsae`` is
+the literal reading. Tables I and III carry a ``reading`` column.
 
 Everything expensive is cached (:mod:`bnsae.cache`): features per dataset,
 trained models per configuration, prediction tables per (method, seed, split).
@@ -35,7 +38,7 @@ from ..data.cornell import CornellDataset, load_dataset
 from ..data.default import default_root
 from ..data.splits import rectangle_split
 from ..features import FeatureSet, dataset_features, prepare_inputs
-from ..models import VARIANTS
+from ..models import DEFAULT_READING, READINGS, VARIANTS, canonical_method, is_variant, parse_method
 from ..features import FEATURE_VERSION
 from ..training import TRAIN_VERSION, data_fingerprint, train_cached
 
@@ -49,7 +52,10 @@ PAPER_TABLE3 = {            # Shao et al., Table III: accuracy (%), training tim
 PAPER_GAIN_PP = PAPER_TABLE1["sae+bnsae"] - PAPER_TABLE1["sae-reg"]               # +1.81 points
 PAPER_ABLATION_DROP_PP = PAPER_TABLE3["sae+bnsae"][0] - PAPER_TABLE3["bnsae+bnsae"][0]   # 8.41 points
 PAPER_TIME_RATIO = PAPER_TABLE3["sae+bnsae"][1] / PAPER_TABLE3["bnsae+bnsae"][1]       # 2.52
-TABLE1_METHODS = ("chance", "shape", "jiang", "jiang+fpfh", "sae-l1", "sae-reg", "sae+bnsae")
+TABLE1_METHODS = ("chance", "shape", "jiang", "jiang+fpfh", "sae-l1", "sae-reg", "sae+bnsae") + tuple(
+    f"sae+bnsae:{r}" for r in READINGS if r != DEFAULT_READING)
+TABLE3_METHODS = tuple(f"{b}{'' if r == DEFAULT_READING else ':' + r}" for r in READINGS
+                       for b in ("bnsae+bnsae", "sae+bnsae"))
 LABELS = {
     "chance": "Chance", "shape": "Rectangle shape only (logistic regression)",
     "jiang": "Jiang et al. style features (approximation)",
@@ -57,6 +63,30 @@ LABELS = {
     "sae-l1": "Two-layer SAE, L1", "sae-reg": "Two-layer SAE, group reg. (Lenz)",
     "sae+bnsae": "SAE + BN-SAE (proposed)", "bnsae+bnsae": "Two BN-SAE layers",
 }
+
+
+def label(method: str) -> str:
+    """The description of a method name (a reading other than the literal one is named)."""
+    base = _base_method(method)
+    if is_variant(base):
+        v, r = parse_method(base)
+        return LABELS[v] + ("" if r == DEFAULT_READING else f", {r} reading")
+    return LABELS[base]
+
+
+def reading_of(method: str) -> str:
+    """The reading of a BN-SAE method (``literal`` for plain names), '' for other methods."""
+    base = _base_method(method)
+    if not is_variant(base):
+        return ""
+    v, r = parse_method(base)
+    return r if "bnsae" in v else ""
+
+
+def paper_method(method: str) -> str:
+    """The paper's row a method is compared with: every reading of a variant against the variant."""
+    base = _base_method(method)
+    return parse_method(base)[0] if is_variant(base) else base
 
 
 # --------------------------------------------------------------------------- the study
@@ -177,8 +207,12 @@ def score_method(study: Study, method: str, train_idx, test_idx, seed: int, prog
         if ok.any():
             s[ok] = est.predict_proba(X[test_idx[ok]])[:, 1]
         return {"scores": {method: s}, "train_seconds": time.perf_counter() - t0}
-    if method not in VARIANTS:
-        raise ValueError(f"unknown method {method!r}; choose from {BASELINES + VARIANTS}")
+    if not is_variant(method):
+        if ":" in method:
+            parse_method(method)                        # raises, naming the bad variant or reading
+        raise ValueError(f"unknown method {method!r}; choose from {BASELINES + VARIANTS} "
+                         f"(BN-SAE variants also as NAME:reading, reading one of {READINGS})")
+    method = canonical_method(method)
     res, inp = train_network(study, method, train_idx, test_idx, seed, progress, split_key)
     with torch.no_grad():
         soft = res.model.predict_proba(_to_tensor(inp["x_test"])).cpu().numpy()
@@ -189,7 +223,9 @@ def score_method(study: Study, method: str, train_idx, test_idx, seed: int, prog
 
 
 def _base_method(name: str) -> str:
-    return name.split("/")[0]
+    """The method a score name belongs to (``sae+bnsae:literal/svm`` -> ``sae+bnsae``)."""
+    base = name.split("/")[0]
+    return canonical_method(base) if is_variant(base) else base
 
 
 def predictions(study: Study, methods, seeds=None, progress: bool = True, test: Study | None = None) -> pd.DataFrame:
@@ -328,18 +364,19 @@ def table1(study: Study | None = None, methods=TABLE1_METHODS, seeds=None, progr
     acc = accuracy_table(predictions(study, methods, seeds, progress))
     wanted = []
     for m in methods:
+        m = _base_method(m)
         wanted.append(m)
-        if m in VARIANTS:
+        if is_variant(m):
             wanted.append(f"{m}/svm")
     acc = acc.set_index("method").loc[[m for m in wanted if m in set(acc.method)]].reset_index()
     out = pd.DataFrame({
-        "method": acc.method,
-        "description": [LABELS[_base_method(m)] + (" + linear SVM" if m.endswith("/svm") else
-                                                   " + softmax" if _base_method(m) in VARIANTS else "")
+        "method": acc.method, "reading": [reading_of(m) for m in acc.method],
+        "description": [label(m) + (" + linear SVM" if m.endswith("/svm") else
+                                    " + softmax" if is_variant(_base_method(m)) else "")
                         for m in acc.method],
         "accuracy_%": 100 * acc.accuracy_mean, "std_%": 100 * acc.accuracy_std,
         "shape_hard_accuracy_%": 100 * acc.shape_hard_accuracy_mean,
-        "paper_%": [PAPER_TABLE1.get(_base_method(m), np.nan) for m in acc.method],
+        "paper_%": [PAPER_TABLE1.get(paper_method(m), np.nan) for m in acc.method],
         "n_seeds": acc.n_seeds, "n_test": acc.n_test, "n_shape_hard": acc.n_shape_hard,
     })
     out["difference_pp"] = out["accuracy_%"] - out["paper_%"]
@@ -347,18 +384,21 @@ def table1(study: Study | None = None, methods=TABLE1_METHODS, seeds=None, progr
     return out
 
 
-def table3(study: Study | None = None, seeds=None, progress: bool = True) -> pd.DataFrame:
-    """Table III: two BN-SAE layers vs SAE + BN-SAE: accuracy and training wall time, one run."""
+def table3(study: Study | None = None, seeds=None, progress: bool = True,
+           methods=TABLE3_METHODS) -> pd.DataFrame:
+    """Table III: two BN-SAE layers vs SAE + BN-SAE, per reading: accuracy and training wall time."""
     study = study or load_study(progress=progress)
-    acc = accuracy_table(predictions(study, ["bnsae+bnsae", "sae+bnsae"], seeds, progress))
-    acc = acc.set_index("method").loc[["bnsae+bnsae", "sae+bnsae"]].reset_index()
+    methods = [canonical_method(m) for m in methods]
+    acc = accuracy_table(predictions(study, methods, seeds, progress))
+    acc = acc.set_index("method").loc[methods].reset_index()
     return pd.DataFrame({
-        "method": acc.method, "description": [LABELS[m] for m in acc.method],
+        "method": acc.method, "reading": [reading_of(m) for m in acc.method],
+        "description": [label(m) for m in acc.method],
         "accuracy_%": 100 * acc.accuracy_mean, "std_%": 100 * acc.accuracy_std,
         "shape_hard_accuracy_%": 100 * acc.shape_hard_accuracy_mean,
         "train_seconds": acc.train_seconds,
-        "paper_accuracy_%": [PAPER_TABLE3[m][0] for m in acc.method],
-        "paper_train_seconds": [PAPER_TABLE3[m][1] for m in acc.method],
+        "paper_accuracy_%": [PAPER_TABLE3[paper_method(m)][0] for m in acc.method],
+        "paper_train_seconds": [PAPER_TABLE3[paper_method(m)][1] for m in acc.method],
     })
 
 
@@ -400,30 +440,38 @@ def evaluate_methods(train_root, methods, test_root=None, seeds: int | None = No
     if folds and test_root is not None:
         raise ValueError("cross-validation folds and a separate test root exclude each other")
     prof = config.profile(profile)
+    for m in methods:                                   # a bad name fails before any feature is computed
+        if _base_method(m) not in BASELINES and not is_variant(_base_method(m)):
+            if ":" in m:
+                parse_method(m.split("/")[0])
+            raise ValueError(f"unknown method {m!r}; choose from {BASELINES + VARIANTS} "
+                             f"(BN-SAE variants also as NAME:reading, reading one of {READINGS})")
     seed_list = list(prof.experiment.seeds if seeds is None else range(seeds))
     study = load_study(train_root, prof, progress)
     if folds:
         cv = cross_validation(study, methods, folds, split, seed_list[0], progress).set_index("method")
-        return {m: {"accuracy_mean": float(cv.loc[m, "accuracy_mean"]), "accuracy_std": float(cv.loc[m, "accuracy_std"]),
-                    "accuracies": [float(v) for v in cv.loc[m, "per_fold"]],
-                    "shape_hard_accuracy_mean": float(cv.loc[m, "shape_hard_accuracy_mean"]),
-                    "train_seconds": float(cv.loc[m, "train_seconds"]), "n_test": int(cv.loc[m, "n_test"]),
+        b = _base_method
+        return {m: {"accuracy_mean": float(cv.loc[b(m), "accuracy_mean"]),
+                    "accuracy_std": float(cv.loc[b(m), "accuracy_std"]),
+                    "accuracies": [float(v) for v in cv.loc[b(m), "per_fold"]],
+                    "shape_hard_accuracy_mean": float(cv.loc[b(m), "shape_hard_accuracy_mean"]),
+                    "train_seconds": float(cv.loc[b(m), "train_seconds"]), "n_test": int(cv.loc[b(m), "n_test"]),
                     "protocol": f"{folds}-fold {split}-wise"} for m in methods}
     test = load_study(test_root, prof, progress) if test_root else None
     pred = predictions(study, methods, seed_list, progress, test=test)
     acc = accuracy_table(pred).set_index("method")
     out = {}
     for m in methods:
-        if m not in acc.index:
+        if _base_method(m) not in acc.index:
             raise ValueError(f"unknown method {m!r}")
-        r = acc.loc[m]
+        r = acc.loc[_base_method(m)]
         out[m] = {"accuracy_mean": float(r.accuracy_mean), "accuracy_std": float(r.accuracy_std),
                   "accuracies": [float(a) for a in r.accuracies],
                   "shape_hard_accuracy_mean": None if np.isnan(r.shape_hard_accuracy_mean)
                   else float(r.shape_hard_accuracy_mean),
                   "train_seconds": float(r.train_seconds), "n_test": int(r.n_test)}
     if predictions_csv:
-        sel = pred[pred.method.isin(methods)]
+        sel = pred[pred.method.isin([_base_method(m) for m in methods])]
         cols = ["image_id", "rect_index", "label", "method", "seed", "score"]
         with cache.atomic_path(Path(predictions_csv)) as tmp:
             sel[cols].to_csv(tmp, index=False)
@@ -461,6 +509,19 @@ def cross_validation(study: Study, methods, k: int | None = None, split: str = "
     accuracies, and the shape-hard accuracy (test rectangles the ``shape``
     baseline gets wrong in the same fold). Cached per (data, method, fold).
     """
+    k = k or study.prof.experiment.folds
+    acc = accuracy_table(cross_validation_predictions(study, methods, k, split, seed, progress))
+    acc = acc.rename(columns={"accuracies": "per_fold", "n_seeds": "folds"})
+    methods = list(dict.fromkeys(_base_method(m) for m in methods))
+    wanted = [m for m in methods if m in set(acc.method)] + [m for m in acc.method if m not in methods]
+    out = acc.set_index("method").loc[wanted].reset_index()
+    out.attrs["protocol"] = f"{k}-fold {split}-wise cross-validation (seed {seed})"
+    return out
+
+
+def cross_validation_predictions(study: Study, methods, k: int | None = None, split: str = "image", seed: int = 0,
+                                 progress: bool = True) -> pd.DataFrame:
+    """The per-rectangle predictions behind :func:`cross_validation` (column ``seed`` holds the fold)."""
     from ..data.splits import group_column, kfold_indices
     k = k or study.prof.experiment.folds
     folds = kfold_indices(group_column(study.table, split), k, seed)
@@ -477,9 +538,4 @@ def cross_validation(study: Study, methods, k: int | None = None, split: str = "
                 return _prediction_rows(study, te, out, seed=f)     # 'seed' column holds the fold
 
             frames.append(_cached_predictions(key, build))
-    acc = accuracy_table(pd.concat(frames, ignore_index=True))
-    acc = acc.rename(columns={"accuracies": "per_fold", "n_seeds": "folds"})
-    wanted = [m for m in methods if m in set(acc.method)] + [m for m in acc.method if m not in methods]
-    out = acc.set_index("method").loc[wanted].reset_index()
-    out.attrs["protocol"] = f"{k}-fold {split}-wise cross-validation (seed {seed})"
-    return out
+    return pd.concat(frames, ignore_index=True)
