@@ -75,3 +75,12 @@ def test_format_cell():
     cell = C.paired_accuracy_bootstrap(preds([True] * 4, [False] * 4, [0, 1, 2, 3]), "a", "b", n_boot=20)
     assert C.format_cell(cell) == "+100.00 [+100.00, +100.00], 100% > 0: reproduces"
     assert C.format_cell(None) == "n/a"
+
+
+def test_one_run_has_no_interval_and_rivals_need_coverage():
+    c = C.ratio_bootstrap([2.0], [1.0], n_boot=50)
+    assert c["estimate"] == 2.0 and np.isnan(c["low"]) and c["verdict"] == C.NOT_SIGNIFICANT
+    p = preds([True] * 10, [False] * 10, np.arange(10)).replace({"method": {"a": "sae+bnsae", "b": "sae-reg"}})
+    rival = p[p.method == "sae-reg"].head(3).assign(method="jiang+fpfh", score=0.9)   # 3 of 10 rectangles, all right
+    got = C.table1_claims(pd.concat([p, rival]), ["literal"], n_boot=50)["literal"]
+    assert got["table1_order"]["b"] == "sae-reg" and got["table1_gain"]["estimate"] == 100.0

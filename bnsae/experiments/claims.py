@@ -116,13 +116,19 @@ def paired_accuracy_bootstrap(pred: pd.DataFrame, a: str, b: str, n_boot: int = 
 
 
 def ratio_bootstrap(times_a, times_b, n_boot: int = N_BOOT, seed: int = 0, reference: float = 1.0) -> dict:
-    """``mean(times_a) / mean(times_b)`` with a bootstrap over the paired runs (seeds or folds)."""
+    """``mean(times_a) / mean(times_b)`` with a bootstrap over the paired runs (seeds or folds).
+
+    A single run gives no interval (NaN bounds): its verdict can only be
+    "same direction, not significant" or "does not reproduce".
+    """
     ta, tb = np.asarray(times_a, float), np.asarray(times_b, float)
     if ta.shape != tb.shape or not len(ta):
         raise ValueError("ratio_bootstrap needs the same number (> 0) of paired runs for both methods")
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, len(ta), size=(n_boot, len(ta)))
     samples = ta[idx].mean(1) / tb[idx].mean(1)
+    if len(ta) < 2:                    # one run: no interval, so at most "same direction, not significant"
+        samples = np.full(n_boot, np.nan)
     return _cell(ta.mean() / tb.mean(), samples, reference, 1, "ratio", n_runs=int(len(ta)))
 
 
@@ -152,6 +158,7 @@ def format_cell(c: dict | None, digits: int = 2) -> str:
 
 
 # --------------------------------------------------------------------------- the recognition claims per reading
+MIN_COVERAGE = 0.9       # a Table I rival must score this share of the test rectangles
 TABLE1_OTHERS = ("chance", "jiang", "jiang+fpfh", "sae-l1", "sae-reg")    # the paper's Table I rows besides ours
 
 
@@ -164,11 +171,11 @@ def table1_claims(pred: pd.DataFrame, readings, n_boot: int = N_BOOT, pool_seeds
     """Per reading: the gain over ``sae-reg`` (paper +1.81) and the margin over the best other Table I row.
 
     The "order" claim is that SAE+BN-SAE tops Table I: its margin over the
-    best other method present (by point accuracy, softmax rows), with the
-    paired interval.
+    best other method present (by point accuracy, softmax rows) among those
+    scoring at least ``MIN_COVERAGE`` of the test rectangles (``jiang+fpfh``
+    scores only images with a point cloud), with the paired interval.
     """
     have = set(pred.method)
-    acc = {m: float(_correct(pred, m).mean()) for m in TABLE1_OTHERS if m in have}
     out = {}
     for r in readings:
         m = _name("sae+bnsae", r)
@@ -177,6 +184,9 @@ def table1_claims(pred: pd.DataFrame, readings, n_boot: int = N_BOOT, pool_seeds
         cells = {}
         if "sae-reg" in have:
             cells["table1_gain"] = paired_accuracy_bootstrap(pred, m, "sae-reg", n_boot, pool_seeds=pool_seeds)
+        n = len(_correct(pred, m))
+        acc = {o: float(c.mean()) for o in TABLE1_OTHERS if o in have
+               for c in [_correct(pred, o)] if len(c) >= MIN_COVERAGE * n}
         if acc:
             best = max(acc, key=acc.get)
             cells["table1_order"] = paired_accuracy_bootstrap(pred, m, best, n_boot, pool_seeds=pool_seeds)
