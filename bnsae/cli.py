@@ -156,7 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="recognition accuracy of methods (Table I)")
     ev.add_argument("--train", required=True)
     ev.add_argument("--test")
-    ev.add_argument("--methods", required=True, help="comma-separated, e.g. shape,sae-reg,sae+bnsae")
+    ev.add_argument("--methods", required=True, help="comma-separated, e.g. shape,sae-reg,sae+bnsae; BN-SAE "
+                    "variants take a reading of the mask: sae+bnsae:gate, bnsae+bnsae:input-mask, ...")
     ev.add_argument("--seeds", type=int, default=None)
     ev.add_argument("--profile", default=None)
     ev.add_argument("--predictions", help="CSV of per-rectangle scores")

@@ -21,6 +21,8 @@ def run(*args, env=None):
     (("evaluate", "--methods", "shape"), "--train"),
     (("features", "/no/such/dir", "--out", "x.npz"), "no such folder"),
     (("reproduce", "--profile", "nope"), "invalid choice"),
+    (("evaluate", "--train", "/", "--methods", "shape,sae+bnsae:bogus"), "unknown reading 'bogus'"),
+    (("evaluate", "--train", "/", "--methods", "sae-reg:gate"), "no BN-SAE layer"),
 ])
 def test_errors_are_one_line(args, msg):
     r = run(*args)
