@@ -143,3 +143,14 @@ def test_report_claims_table_per_reading(tmp_path):
     assert "1 of 2 objects" in t2 and "not run (detection scores the literal reading)" in t2
     assert "- `gate`: reproduces Table I gain." in text
     assert "- `literal`: reproduces none; same direction, not significant: Table I gain." in text
+
+
+def test_baseline_without_any_input_gives_nan_scores(monkeypatch):
+    # jiang+fpfh on a root without point clouds: no row has input, so no scores (not a crash)
+    from types import SimpleNamespace
+    from bnsae import config
+    from bnsae.experiments import recognition as R
+    study = SimpleNamespace(y=np.array([0, 1] * 5), prof=config.profile("ci"))
+    monkeypatch.setattr(R, "_baseline_matrix", lambda s, name, progress: (np.zeros((10, 3)), np.zeros(10, bool)))
+    out = R.score_method(study, "jiang+fpfh", np.arange(6), np.arange(6, 10), seed=0, progress=False)
+    assert np.isnan(out["scores"]["jiang+fpfh"]).all() and len(out["scores"]["jiang+fpfh"]) == 4

@@ -163,6 +163,8 @@ def _baseline_matrix(study: Study, name: str, progress: bool):
     where[got["kept"]] = np.arange(len(got["kept"]))
     rows = where[_row_positions(study)]
     X = got["X"]
+    if not len(X):                                  # e.g. jiang+fpfh on a root without point clouds
+        X = np.zeros((1,) + X.shape[1:], dtype=X.dtype if X.size else np.float32)
     out = (X[np.maximum(rows, 0)], rows >= 0)
     study._cache[name] = out
     return out
@@ -201,6 +203,8 @@ def score_method(study: Study, method: str, train_idx, test_idx, seed: int, prog
     if method in BASELINES:
         X, has = _baseline_matrix(study, method, progress)
         tr = train_idx[has[train_idx]]
+        if not len(tr) or len(np.unique(y[tr])) < 2:     # no usable training input: no scores
+            return {"scores": {method: np.full(len(test_idx), np.nan)}, "train_seconds": time.perf_counter() - t0}
         est = make_baseline(method, seed, cfg=study.prof.baselines).fit(X[tr], y[tr])
         s = np.full(len(test_idx), np.nan)
         ok = has[test_idx]
