@@ -82,5 +82,6 @@ def test_one_run_has_no_interval_and_rivals_need_coverage():
     assert c["estimate"] == 2.0 and np.isnan(c["low"]) and c["verdict"] == C.NOT_SIGNIFICANT
     p = preds([True] * 10, [False] * 10, np.arange(10)).replace({"method": {"a": "sae+bnsae", "b": "sae-reg"}})
     rival = p[p.method == "sae-reg"].head(3).assign(method="jiang+fpfh", score=0.9)   # 3 of 10 rectangles, all right
-    got = C.table1_claims(pd.concat([p, rival]), ["literal"], n_boot=50)["literal"]
+    unscored = p[p.method == "sae-reg"].assign(method="jiang", score=np.nan)          # no input rows at all
+    got = C.table1_claims(pd.concat([p, rival, unscored]), ["literal"], n_boot=50)["literal"]
     assert got["table1_order"]["b"] == "sae-reg" and got["table1_gain"]["estimate"] == 100.0

@@ -162,6 +162,11 @@ MIN_COVERAGE = 0.9       # a Table I rival must score this share of the test rec
 TABLE1_OTHERS = ("chance", "jiang", "jiang+fpfh", "sae-l1", "sae-reg")    # the paper's Table I rows besides ours
 
 
+def _scored(pred: pd.DataFrame) -> set:
+    """Methods with at least one finite score (a baseline without input rows has none)."""
+    return set(pred.method[np.isfinite(pred.score)])
+
+
 def _name(base: str, reading: str) -> str:
     from ..models import canonical_method
     return canonical_method(f"{base}:{reading}")
@@ -175,7 +180,7 @@ def table1_claims(pred: pd.DataFrame, readings, n_boot: int = N_BOOT, pool_seeds
     scoring at least ``MIN_COVERAGE`` of the test rectangles (``jiang+fpfh``
     scores only images with a point cloud), with the paired interval.
     """
-    have = set(pred.method)
+    have = _scored(pred)
     out = {}
     for r in readings:
         m = _name("sae+bnsae", r)
@@ -196,7 +201,7 @@ def table1_claims(pred: pd.DataFrame, readings, n_boot: int = N_BOOT, pool_seeds
 
 def table3_claims(pred: pd.DataFrame, readings, n_boot: int = N_BOOT, pool_seeds: bool = False) -> dict:
     """Per reading: SAE+BN-SAE minus two BN-SAE layers (paper +8.41 points) and the time ratio (paper 2.52)."""
-    have = set(pred.method)
+    have = _scored(pred)
     out = {}
     for r in readings:
         a, b = _name("sae+bnsae", r), _name("bnsae+bnsae", r)
