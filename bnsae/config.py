@@ -273,6 +273,10 @@ class ExperimentConfig:
     # "mined": the evaluator trained for the search (bnsae.mining); "paper": labelled rectangles
     # only. Chosen by cross-validation on the real sample (docs/decisions.md).
     detector: str = "mined"
+    # The claims table (bnsae.experiments.claims) is scored on the paper's split and, for a
+    # dataset of at most this many images (the 61-image real sample), also by k-fold
+    # image-wise cross-validation (k = folds); larger sets skip it to keep the time budget.
+    claims_folds_max_images: int = 100
 
 
 @dataclass(frozen=True)
@@ -304,7 +308,7 @@ PROFILES = {
         search=SearchConfig(angles_deg=tuple(range(0, 180, 30)), heights=(20, 40, 60),
                             widths=(20, 40, 60, 80), stride=20, cascade_hidden=16, cascade_keep=50),
         mining=MiningConfig(random_negatives=10, hard_negatives=10, search_positives=2, jitter=1, max_images=6),
-        experiment=ExperimentConfig(seeds=(0,), folds=3, detection_images_per_fold=3),
+        experiment=ExperimentConfig(seeds=(0,), folds=3, detection_images_per_fold=3, claims_folds_max_images=0),
     ),
 }
 
