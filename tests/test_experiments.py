@@ -145,12 +145,13 @@ def test_report_claims_table_per_reading(tmp_path):
     assert "- `literal`: reproduces none; same direction, not significant: Table I gain." in text
 
 
-def test_baseline_without_any_input_gives_nan_scores(monkeypatch):
-    # jiang+fpfh on a root without point clouds: no row has input, so no scores (not a crash)
+def test_baseline_without_any_input_is_unavailable(monkeypatch):
+    # jiang+fpfh on a root without point clouds: no row has input, so the method is reported
+    # "not available" (MethodUnavailable, turned into a table row by predictions), not a crash
     from types import SimpleNamespace
     from bnsae import config
     from bnsae.experiments import recognition as R
     study = SimpleNamespace(y=np.array([0, 1] * 5), prof=config.profile("ci"))
     monkeypatch.setattr(R, "_baseline_matrix", lambda s, name, progress: (np.zeros((10, 3)), np.zeros(10, bool)))
-    out = R.score_method(study, "jiang+fpfh", np.arange(6), np.arange(6, 10), seed=0, progress=False)
-    assert np.isnan(out["scores"]["jiang+fpfh"]).all() and len(out["scores"]["jiang+fpfh"]) == 4
+    with pytest.raises(R.MethodUnavailable, match="training rectangles have jiang\\+fpfh inputs"):
+        R.score_method(study, "jiang+fpfh", np.arange(6), np.arange(6, 10), seed=0, progress=False)
