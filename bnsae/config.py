@@ -205,8 +205,9 @@ class SearchConfig:
     min_object_fraction: float = 0.5
     # What the one-pass search ranks on (bnsae.detection.detect): "position" = each window's logit
     # margin averaged with its neighbours one stride away (same angle and size, 3x3 in the rotated
-    # frame): a grasp that stays good when the gripper lands a little off; "none" = the margin
-    # itself. Chosen by cross-validation on the real sample (docs/decisions.md).
+    # frame): a grasp that stays good when the gripper lands a little off; "plates" = the two
+    # neighbours along the plates only; "none" = the margin itself. Chosen by cross-validation on
+    # the real sample (docs/decisions.md).
     smooth: str = "position"
     background_threshold: float = 100.0              # sum |RGB - background| > 100
     border: int = 100

@@ -386,9 +386,11 @@ def _ranked_scores(scorer, rgb, depth, rects):
     return vals, (expit(vals) if hasattr(scorer, "margin") else vals)
 
 
-def smooth_over_positions(cand: Candidates, values: np.ndarray, stride: int) -> np.ndarray:
+def smooth_over_positions(cand: Candidates, values: np.ndarray, stride: int, along: str = "both") -> np.ndarray:
     """Each window's value averaged with those of its neighbours one stride away in the rotated
-    frame (same angle and size; the 3x3 block of centres, as many as exist) -> ``(K,)``.
+    frame (same angle and size; as many as exist) -> ``(K,)``: ``along="both"`` the 3x3 block of
+    centres, ``along="plates"`` only the two neighbours along the plates (``p2->p3``), where a
+    shift keeps the object between the plates.
 
     Vectorised: windows are laid on a ``(groups, G, G)`` grid of (angle, width, height) x
     centre offsets and box-filtered with :func:`scipy.ndimage.uniform_filter`, values and
@@ -405,8 +407,9 @@ def smooth_over_positions(cand: Candidates, values: np.ndarray, stride: int) -> 
     have = np.zeros_like(vol)
     vol[grp, st[:, 1] + 1, st[:, 0] + 1] = values
     have[grp, st[:, 1] + 1, st[:, 0] + 1] = 1.0
-    num = ndimage.uniform_filter(vol, size=(1, 3, 3), mode="constant")
-    den = ndimage.uniform_filter(have, size=(1, 3, 3), mode="constant")
+    size = (1, 3, 3) if along == "both" else (1, 3, 1)          # axes: group, t (plates), s (closing)
+    num = ndimage.uniform_filter(vol, size=size, mode="constant")
+    den = ndimage.uniform_filter(have, size=size, mode="constant")
     i = (grp, st[:, 1] + 1, st[:, 0] + 1)
     return num[i] / np.maximum(den[i], 1e-12)
 
@@ -434,8 +437,8 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
     instead of generating them (no smoothing: they have no search grid).
     """
     cfg = cfg or profile().search
-    if cfg.smooth not in ("position", "none"):
-        raise ValueError(f"SearchConfig.smooth must be 'position' or 'none', not {cfg.smooth!r}")
+    if cfg.smooth not in ("position", "plates", "none"):
+        raise ValueError(f"SearchConfig.smooth must be 'position', 'plates' or 'none', not {cfg.smooth!r}")
     cand = None
     if rects is None:
         mask, region, cand, secs = _prepare(rgb, depth, cfg, background)
@@ -447,8 +450,8 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
     vals, scores = _ranked_scores(evaluator, rgb, depth, rects)
     secs["score"] = time.perf_counter() - t
     key = vals
-    if cand is not None and cfg.smooth == "position":
-        key = smooth_over_positions(cand, vals, cfg.stride)
+    if cand is not None and cfg.smooth != "none":
+        key = smooth_over_positions(cand, vals, cfg.stride, "both" if cfg.smooth == "position" else "plates")
     order = _rank(key, _centre_distance(rects, mask, region))
     return Detection(top=rects[order[0]] if len(rects) else None, rects=rects[order], scores=scores[order],
                      region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order],

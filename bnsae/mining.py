@@ -271,8 +271,12 @@ def search_evaluator_cached(ds, train_ids, method: str = "sae+bnsae", prof=None,
     """:func:`train_search_evaluator` through the atomic cache (kind ``detectors``), keyed by
     the data, the training image ids, the method, seed, profile and code versions."""
     prof = prof or config.profile()
-    pd_ = config.as_dict(prof)
-    pd_["search"].pop("smooth", None)          # how the search ranks does not change what is mined
+    # only what changes the detector: not how the search ranks (smooth), its batch, the cascade,
+    # the experiment settings or the synthetic twin's
+    full_prof = config.as_dict(prof)
+    pd_ = {k: full_prof[k] for k in ("features", "sae", "bnsae", "plain_sae", "train", "search", "mining")}
+    for k in ("smooth", "batch", "cascade_hidden", "cascade_keep"):
+        pd_["search"].pop(k, None)
     if pd_["mining"]["max_images"] is not None and pd_["mining"]["max_images"] >= len(train_ids):
         pd_["mining"]["max_images"] = None     # a cap above the image count changes nothing
     full = {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root),

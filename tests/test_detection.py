@@ -370,6 +370,8 @@ def test_position_smoothing_averages_existing_stride_neighbours():
     # edge (0,-10): 0, 1, 2, 3, 4 (the centre is missing)
     assert out[1] == pytest.approx((0 + 1 + 2 + 3 + 4) / 5)
     assert out[8] == pytest.approx(8.0)                              # alone in its group
+    plates = smooth_over_positions(cand, vals, 10, along="plates")   # neighbours along t (p2->p3) only
+    assert plates[0] == pytest.approx((0 + 3) / 2) and plates[1] == pytest.approx(1.0)   # (0, 0) is missing
     # on the search: ranking on the smoothed margins changes nothing when all margins are equal
     rgb, bg, grasp = _red_scene()
     det = detect(rgb, None, _red_scorer, PAPER, background=bg)

@@ -1,5 +1,7 @@
 """End to end: a model trained on synthetic scenes finds the only graspable place of a
 constructed image (features -> Algorithm 1 -> Lenz search -> rectangle metric)."""
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -78,7 +80,9 @@ def test_trained_model_detects_the_only_graspable_place():
     rng = np.random.default_rng(123)
     cx, cy, ang = 330.0, 250.0, 30.0            # the bar; every grasp across it is a correct answer
     rgb, depth, bg, bar = _scene(rng, cx, cy, ang)
-    det = detect(rgb, depth, ev, prof.search, background=bg)
+    # the evaluator and the search, without ranking smoothing: at the CI profile's 20 px stride a
+    # smoothing neighbourhood is as wide as this 22 px bar (smoothing is tested in test_detection.py)
+    det = detect(rgb, depth, ev, dataclasses.replace(prof.search, smooth="none"), background=bg)
     gt = _grasps(cx, cy, ang, np.arange(-60, 61, 10.0))
     match = rectangle_metric(det.top, gt)
     assert match.correct, (det.top, match)
