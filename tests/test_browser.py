@@ -169,9 +169,11 @@ def test_notebook04_explorer_in_browser(page, lab, shots):
         pytest.fail("the mask-threshold explorer did not render in the lab (widgets front end missing or "
                     f"mismatched?); screenshot {shots / '04_no_explorer.png'}")
     slider = explorer.locator(".widget-hslider")
-    chooser = explorer.locator(".widget-dropdown select")
+    chooser = explorer.get_by_label("test case")                # beside it: the reading chooser
+    reading = explorer.get_by_label("reading")
     assert slider.is_visible(), "the tau slider did not render (widgets front end missing?)"
     assert chooser.is_visible(), "the case chooser did not render"
+    assert reading.is_visible(), "the reading chooser did not render"
     explorer.scroll_into_view_if_needed()
     readout = slider.locator(".widget-readout")
     printed = explorer.locator(".jp-OutputArea-output pre")
