@@ -1117,6 +1117,19 @@ class FeatureSet:
         return cls(**kw)
 
 
+def _images_features(ds, chunk, cfg: FeatureConfig, device) -> tuple[np.ndarray, np.ndarray]:
+    """Steps 1-7 (to case-wise depth whitening) for ``chunk`` = [(record, depth, rects (K,4,2))]
+    in one batched pass: ``(x, mask)`` numpy (sum K, 4032) in chunk order."""
+    rgbs = [ds.load_rgb(rec) for rec, _, _ in chunk]
+    pts = [ds.load_points(rec) if cfg.normals == "open3d" else None for rec, _, _ in chunk]
+    rects = np.concatenate([r for _, _, r in chunk]).astype(np.float32)
+    idx = np.concatenate([np.full(len(r), b) for b, (_, _, r) in enumerate(chunk)])
+    raw = raw_rectangle_features(np.stack(rgbs), np.stack([d for _, d, _ in chunk]), rects, idx, cfg,
+                                 points=pts, device=device)
+    x, m = raw.flat()
+    return casewise_depth_whiten(x, m, cfg).cpu().numpy(), m.cpu().numpy()
+
+
 def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_images: int) -> FeatureSet:
     df = ds.rectangles()
     all_rects = ds.all_rects().astype(np.float32)
@@ -1131,7 +1144,7 @@ def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_image
         from tqdm.auto import tqdm
         bar = tqdm(total=len(recs), desc="features", unit="img")
     for c0 in range(0, len(recs), chunk_images):
-        rgbs, depths, pts, rr, idx = [], [], [], [], []
+        chunk = []
         for rec in recs[c0:c0 + chunk_images]:
             if not rec.has_depth or (cfg.depth_source == "z" and rec.pcd_path is None):
                 skipped.append(rec.image_id)
@@ -1140,20 +1153,13 @@ def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_image
             if depth is None:
                 skipped.append(rec.image_id)
                 continue
-            b = len(rgbs)
-            rgbs.append(ds.load_rgb(rec))
-            depths.append(depth)
-            pts.append(ds.load_points(rec) if cfg.normals == "open3d" else None)
             sel = starts[int(rec.image_id)]
-            rr.append(all_rects[sel])
-            idx.append(np.full(len(sel), b))
+            chunk.append((rec, depth, all_rects[sel]))
             rows.extend(sel)
-        if rgbs:
-            raw = raw_rectangle_features(np.stack(rgbs), np.stack(depths), np.concatenate(rr),
-                                         np.concatenate(idx), cfg, points=pts, device=device)
-            x, m = raw.flat()
-            xs.append(casewise_depth_whiten(x, m, cfg).cpu().numpy())
-            ms.append(m.cpu().numpy())
+        if chunk:
+            x, m = _images_features(ds, chunk, cfg, device)
+            xs.append(x)
+            ms.append(m)
         if bar is not None:
             bar.update(min(chunk_images, len(recs) - c0))
     if bar is not None:
@@ -1318,22 +1324,16 @@ def rectangles_features(ds, rects_by_image: dict, cfg: FeatureConfig | None = No
     items = [(i, r) for i, r in items if len(r)]
     xs, ms = [], []
     for c0 in range(0, len(items), chunk_images):
-        rgbs, depths, pts, rr, idx = [], [], [], [], []
-        for b, (iid, r) in enumerate(items[c0:c0 + chunk_images]):
+        chunk = []
+        for iid, r in items[c0:c0 + chunk_images]:
             rec = ds.record(iid)
             depth = ds.load_depth(rec, source=cfg.depth_source)
             if depth is None:
                 raise ValueError(f"{rec.name}: no depth, cannot compute rectangle features")
-            rgbs.append(ds.load_rgb(rec))
-            depths.append(depth)
-            pts.append(ds.load_points(rec) if cfg.normals == "open3d" else None)
-            rr.append(r)
-            idx.append(np.full(len(r), b))
-        raw = raw_rectangle_features(np.stack(rgbs), np.stack(depths), np.concatenate(rr), np.concatenate(idx),
-                                     cfg, points=pts, device=device)
-        x, m = raw.flat()
-        xs.append(casewise_depth_whiten(x, m, cfg).cpu().numpy())
-        ms.append(m.cpu().numpy())
+            chunk.append((rec, depth, r))
+        x, m = _images_features(ds, chunk, cfg, device)
+        xs.append(x)
+        ms.append(m)
     if not xs:
         return np.zeros((0, D), np.float32), np.zeros((0, D), np.float32)
     return np.concatenate(xs), np.concatenate(ms)

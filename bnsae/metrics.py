@@ -20,6 +20,8 @@ from typing import NamedTuple
 import numpy as np
 
 _EPS = 1e-9
+ANGLE_TOL_DEG = 30.0     # the rectangle metric: angle within 30 degrees ...
+IOU_THRESH = 0.25        # ... and Jaccard index above 25% (Jiang et al. 2011)
 
 
 # --------------------------------------------------------------------------- polygon helpers
@@ -145,7 +147,7 @@ class RectangleMatch(NamedTuple):
     best_iou: np.ndarray | float    # max IoU over all positives (Tables II / IV)
 
 
-def rectangle_metric(pred, gt_pos, angle_tol_deg: float = 30.0, iou_thresh: float = 0.25) -> RectangleMatch:
+def rectangle_metric(pred, gt_pos, angle_tol_deg: float = ANGLE_TOL_DEG, iou_thresh: float = IOU_THRESH) -> RectangleMatch:
     """The rectangle metric of METHOD.md s.8 for one or many predicted rectangles.
 
     ``pred`` is ``(4, 2)`` (returns Python ``bool``/``float``) or ``(N, 4, 2)``

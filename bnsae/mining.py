@@ -43,7 +43,7 @@ from .data.cornell import rect_params, rects_from_params, root_fingerprint
 from .detection import Evaluator, object_mask, search_windows
 from .features import (FEATURE_VERSION, FeatureSet, FeatureWhitener, dataset_features, flip_features,
                        prepare_inputs, rectangles_features)
-from .metrics import rectangle_metric
+from .metrics import ANGLE_TOL_DEG, IOU_THRESH, angle_difference, rect_angle, rect_iou, rectangle_metric
 from .models import model_from_payload, model_payload
 from .training import TRAIN_VERSION, train_cached
 
@@ -103,7 +103,10 @@ def jitter_positives(pos: np.ndarray, copies: int, mcfg, rng: np.random.Generato
     out = rects_from_params(cx + u(mcfg.jitter_px), cy + u(mcfg.jitter_px), th + np.deg2rad(u(mcfg.jitter_deg)),
                             w * (1 + u(mcfg.jitter_scale)), h * (1 + u(mcfg.jitter_scale)))
     src = np.repeat(np.arange(len(pos)), copies)
-    keep = np.array([bool(rectangle_metric(out[k], pos[src[k]][None]).correct) for k in range(n)])
+    # the rectangle metric of each copy against its own source positive, all pairs at once
+    iou = rect_iou(out, pos)[np.arange(n), src]
+    dang = angle_difference(rect_angle(out), rect_angle(pos)[src])
+    keep = (iou > IOU_THRESH) & (dang <= np.deg2rad(ANGLE_TOL_DEG) + 1e-9)
     return out[keep]
 
 
@@ -122,16 +125,14 @@ def hard_negatives(ev, ds, labels: SearchLabels, k: int, taken: np.ndarray | Non
 
 
 def _training_rows(fs: FeatureSet, train_ids) -> np.ndarray:
-    ids = {int(i) for i in train_ids}
-    return np.array([k for k, i in enumerate(fs.image_ids) if int(i) in ids], dtype=np.int64)
+    return np.flatnonzero(np.isin(fs.image_ids, np.asarray(list(train_ids), dtype=np.int64)))
 
 
 class _Pool:
     """The growing training set: feature rows, labels, image ids and what each came from."""
 
-    def __init__(self, D: int):
+    def __init__(self):
         self.x, self.m, self.y, self.img, self.src = [], [], [], [], []
-        self.D = D
 
     def add(self, x, m, y, img, src: str):
         if len(x):
@@ -183,8 +184,7 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
     fs = dataset_features(ds, prof.features, device=device, progress=False)
     rows = _training_rows(fs, train_ids)
     lab = fs.subset(rows)
-    D = fs.x.shape[1]
-    pool = _Pool(D)
+    pool = _Pool()
     pool.add(lab.x, lab.mask, lab.y, lab.image_ids, "labelled")
     posx, posm = lab.x[lab.y == 1], lab.mask[lab.y == 1]
     if mcfg.flips:

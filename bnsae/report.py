@@ -15,7 +15,7 @@ import pandas as pd
 
 from .cache import atomic_write_text
 from .experiments.claims import DOES_NOT, NOT_SIGNIFICANT, REPRODUCES, format_cell
-from .experiments.detection import LENZ_DETECTION_RECALLED
+from .experiments.detection import LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD
 from .experiments.recognition import PAPER_ABLATION_DROP_PP, PAPER_GAIN_PP, PAPER_TABLE3, PAPER_TIME_RATIO
 
 
@@ -144,8 +144,8 @@ def _detection_text(det: dict | None) -> str:
                default=None)
     if best is not None:
         word = "above" if 100 * best[0] > lenz else "below"
-        lines += ["", f"Against Lenz et al. ({lenz:.1f}% {split}-wise on real Cornell with about 700 training "
-                      f"images a fold, recalled): SAE+BN-SAE's best top-1 here is {100 * best[0]:.1f}% "
+        lines += ["", f"Against Lenz et al. ({lenz:.1f}% {split}-wise on real Cornell with {LENZ_TRAIN_IMAGES_PER_FOLD} "
+                      f"training images a fold, recalled): SAE+BN-SAE's best top-1 here is {100 * best[0]:.1f}% "
                       f"({best[1]} detector), {word} it. What separates the two detectors is what the evaluator "
                       f"was trained on: the labelled rectangles are hand-drawn near misses, while the search "
                       f"shows it thousands of windows on the table and on edges; ranking on the logit margin "

@@ -54,6 +54,7 @@ PAPER_TABLE_IV = {
 PAPER_TABLES = {"II": PAPER_TABLE_II, "IV": PAPER_TABLE_IV}
 # Lenz et al.'s detection accuracy on real Cornell, 5-fold (recalled, METHOD.md s.1)
 LENZ_DETECTION_RECALLED = {"image": 0.739, "object": 0.756}
+LENZ_TRAIN_IMAGES_PER_FOLD = "about 700"   # 4/5 of Cornell's 885 images (what Lenz's figures were trained on)
 
 DETECTION_VERSION = 2   # 2: margin ranking, band candidate rule, top-5/oracle columns, detectors
 
@@ -347,7 +348,7 @@ def detection_facts(summary: pd.DataFrame, split: str) -> dict:
 def iou_table(per_image: pd.DataFrame, methods, table: str, detectors=DETECTORS) -> pd.DataFrame:
     """Table II or IV: per object, the first detector's mean top-1 IoU (%) under each method's
     name, the other detectors' as ``<method> (<detector> detector)``, then the paper's."""
-    parts = []
+    parts, paper = [], None
     for k, d in enumerate(detectors):
         sub = per_image[per_image["detector"] == d]
         if not len(sub):
@@ -355,11 +356,11 @@ def iou_table(per_image: pd.DataFrame, methods, table: str, detectors=DETECTORS)
         t = per_object_iou(sub, methods, table=table)
         ren = {f"{m} IoU %": (m if k == 0 else f"{m} ({d} detector)") for m in methods}
         t = t.rename(columns=ren)
-        keep = ["cornell_objects", "images"] if k == 0 else []
-        parts.append(t[keep + list(ren.values())])
-        if k == 0:
+        first = paper is None
+        parts.append(t[(["cornell_objects", "images"] if first else []) + list(ren.values())])
+        if first:
             paper = t[[c for c in t.columns if c.startswith("paper ")]]
-    return pd.concat(parts + [paper], axis=1)
+    return pd.concat(parts + ([paper] if paper is not None else []), axis=1)
 
 
 def detection_verdict(summary: pd.DataFrame, t2: pd.DataFrame | None = None) -> str:
@@ -379,8 +380,8 @@ def detection_verdict(summary: pd.DataFrame, t2: pd.DataFrame | None = None) -> 
         best = row.loc[row["accuracy_mean"].idxmax()]
         side = "above" if 100 * best.accuracy_mean > lenz else "below"
         lines.append(f"Best SAE+BN-SAE top-1: {100 * best.accuracy_mean:.1f}% ({best.detector} detector), "
-                     f"{side} Lenz et al.'s {lenz:.1f}% ({split}-wise, real Cornell, about 700 training "
-                     f"images a fold; recalled).")
+                     f"{side} Lenz et al.'s {lenz:.1f}% ({split}-wise, real Cornell, {LENZ_TRAIN_IMAGES_PER_FOLD} "
+                     f"training images a fold; recalled).")
     if t2 is not None and {"sae+bnsae", "sae-reg"} <= set(t2.columns):
         ok = t2.dropna(subset=["sae-reg", "sae+bnsae"])
         wins = int((ok["sae+bnsae"] > ok["sae-reg"]).sum())
