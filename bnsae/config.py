@@ -209,6 +209,10 @@ class SearchConfig:
     # neighbours along the plates only; "none" = the margin itself. Chosen by cross-validation on
     # the real sample (docs/decisions.md).
     smooth: str = "position"
+    # Then the best rerank_top windows are rescored by the mean logit margin over the rectangle's
+    # four vertex orders (the same grasp listed from each corner: the search-trained evaluator saw
+    # every positive in all four) and ranked on that; 0 = off. Measured in docs/decisions.md.
+    rerank_top: int = 300
     background_threshold: float = 100.0              # sum |RGB - background| > 100
     border: int = 100
     pad: int = 20

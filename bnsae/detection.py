@@ -414,6 +414,26 @@ def smooth_over_positions(cand: Candidates, values: np.ndarray, stride: int, alo
     return num[i] / np.maximum(den[i], 1e-12)
 
 
+def rerank_by_vertex_orders(evaluator, rgb, depth, rects, margins, order, top: int, key=None, tiebreak=None):
+    """The ``top`` best windows of ``order`` rescored by the mean logit margin over the
+    rectangle's four vertex orders (itself and :data:`bnsae.features.VERTEX_ORDERS`: the same
+    grasp listed from each corner, the orders the search-trained evaluator is trained on) and
+    ranked on that mean; the rest keep their place behind them -> the new order. ``margins``
+    are the windows' own margins (order 1-2-3-4, not rescored); ``key`` (if given) gets the
+    mean written in for the reranked windows; ``tiebreak`` orders equal means."""
+    from .features import VERTEX_ORDERS
+    top_i = np.asarray(order[:top])
+    sub = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)[top_i]
+    mean = np.asarray(margins, dtype=np.float64)[top_i].copy()
+    for perm in VERTEX_ORDERS.values():
+        mean += evaluator.margin(rgb, depth, sub[:, list(perm)])
+    mean /= len(VERTEX_ORDERS) + 1
+    if key is not None:
+        key[top_i] = mean
+    tb = None if tiebreak is None else np.asarray(tiebreak)[top_i]
+    return np.concatenate([top_i[_rank(mean, tb)], np.asarray(order[top:])])
+
+
 def _prepare(rgb, depth, cfg, background):
     t0 = time.perf_counter()
     mask, region = object_mask(rgb, background=background, depth=depth, cfg=cfg)
@@ -431,7 +451,9 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
     ``evaluator`` is an :class:`Evaluator` (ranked by its logit margin, which
     does not saturate) or any ``f(rgb, depth, rects) -> (K,)`` (ranked by its
     output). With ``cfg.smooth == "position"`` the ranked value is the margin
-    averaged over the window's stride neighbours (:func:`smooth_over_positions`).
+    averaged over the window's stride neighbours (:func:`smooth_over_positions`);
+    then the best ``cfg.rerank_top`` are rescored by their mean margin over the four
+    vertex orders (:func:`rerank_by_vertex_orders`; ``ranked_on`` holds that mean for them).
     Equal values are ordered by the window centre's distance to the object's
     centroid, never by candidate order alone. ``rects``: score these candidates
     instead of generating them (no smoothing: they have no search grid).
@@ -452,7 +474,13 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
     key = vals
     if cand is not None and cfg.smooth != "none":
         key = smooth_over_positions(cand, vals, cfg.stride, "both" if cfg.smooth == "position" else "plates")
-    order = _rank(key, _centre_distance(rects, mask, region))
+    dist = _centre_distance(rects, mask, region)
+    order = _rank(key, dist)
+    if cfg.rerank_top > 0 and hasattr(evaluator, "margin") and len(rects):
+        t = time.perf_counter()
+        key = key.copy()
+        order = rerank_by_vertex_orders(evaluator, rgb, depth, rects, vals, order, cfg.rerank_top, key, dist)
+        secs["rerank"] = time.perf_counter() - t
     return Detection(top=rects[order[0]] if len(rects) else None, rects=rects[order], scores=scores[order],
                      region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order],
                      ranked_on=key[order])

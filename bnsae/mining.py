@@ -13,7 +13,8 @@ mining in rounds as Dalal & Triggs (2005) and Felzenszwalb et al.'s DPM do:
    by the rectangle metric against the image's positives: a window that
    fails it against *every* positive is a negative; a window that passes it
    with IoU above ``MiningConfig.search_positive_iou`` may join the positives.
-2. **initial set**: the labelled rectangles, each positive also in its three
+2. **initial set**: the labelled rectangles; each positive of a searched image
+   (``MiningConfig.max_images`` of them, all on the real sample's folds) also in its three
    other vertex orders (:func:`bnsae.features.flip_features`: the same
    rectangle, a mirrored or half-turned patch) and in ``jitter`` small random
    perturbations that still pass the metric, the best-matching search windows
@@ -186,17 +187,20 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
     lab = fs.subset(rows)
     pool = _Pool()
     pool.add(lab.x, lab.mask, lab.y, lab.image_ids, "labelled")
-    posx, posm = lab.x[lab.y == 1], lab.mask[lab.y == 1]
-    if mcfg.flips:
-        for f in ("cols", "rows", "both"):
-            fx, fm = flip_features(posx, posm, f, prof.features)
-            pool.add(fx, fm, 1, lab.image_ids[lab.y == 1], "flips")
 
     ids = sorted({int(i) for i in lab.image_ids})
     ids = [i for i in ids if len(ds.record(i).pos)]
     lab_ids = list(ids)
     if mcfg.max_images is not None and len(ids) > mcfg.max_images:
         ids = sorted(rng.choice(ids, mcfg.max_images, replace=False).tolist())
+    # every augmentation (flips, jitter, search windows) is drawn from the searched images only,
+    # so that a cap on them bounds the training set (on the synthetic paper set, flips of all
+    # ~700 images' positives would triple its size and its training time)
+    aug = (lab.y == 1) & np.isin(lab.image_ids, np.asarray(ids, dtype=np.int64))
+    if mcfg.flips:
+        for f in ("cols", "rows", "both"):
+            fx, fm = flip_features(lab.x[aug], lab.mask[aug], f, prof.features)
+            pool.add(fx, fm, 1, lab.image_ids[aug], "flips")
     t0 = time.perf_counter()
     it = ids
     if progress:
@@ -275,10 +279,12 @@ def search_evaluator_cached(ds, train_ids, method: str = "sae+bnsae", prof=None,
     # the experiment settings or the synthetic twin's
     full_prof = config.as_dict(prof)
     pd_ = {k: full_prof[k] for k in ("features", "sae", "bnsae", "plain_sae", "train", "search", "mining")}
-    for k in ("smooth", "batch", "cascade_hidden", "cascade_keep"):
+    for k in ("smooth", "rerank_top", "batch", "cascade_hidden", "cascade_keep"):
         pd_["search"].pop(k, None)
     if pd_["mining"]["max_images"] is not None and pd_["mining"]["max_images"] >= len(train_ids):
         pd_["mining"]["max_images"] = None     # a cap above the image count changes nothing
+    else:
+        pd_["mining"]["augmented"] = "searched images only"   # since MINING_VERSION 1: flips too
     full = {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root),
             "train_ids": sorted(int(i) for i in train_ids), "method": method, "seed": seed,
             "profile": pd_, "extra": key,

@@ -380,3 +380,34 @@ def test_position_smoothing_averages_existing_stride_neighbours():
     assert (np.diff(det.ranked_on) <= 1e-12).all() and np.array_equal(raw.ranked_on, raw.margins)
     with pytest.raises(ValueError, match="smooth"):
         detect(rgb, None, _red_scorer, SearchConfig(smooth="gauss"), background=bg)
+
+
+def test_rerank_ranks_the_top_windows_by_their_mean_margin_over_vertex_orders():
+    """A scorer whose margin is the x of the rectangle's first vertex: averaged over the four
+    vertex orders it is the centre's x, so the reranked top is the rightmost window centre
+    among the ``rerank_top`` best, while without reranking it is the rightmost first vertex."""
+    class FirstVertexX:
+        calls = 0
+
+        def margin(self, rgb, depth, rects):
+            FirstVertexX.calls += 1
+            return np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)[:, 0, 0].copy()
+
+    rgb, bg, _ = _red_scene()
+    cands = generate_candidates(object_mask(rgb, bg, cfg=PAPER)[0], None, PAPER)
+    K = len(cands)
+    plain = detect(rgb, None, FirstVertexX(), SearchConfig(smooth="none", rerank_top=0), background=bg, rects=cands)
+    assert plain.top[0, 0] == pytest.approx(cands[:, 0, 0].max())
+    FirstVertexX.calls = 0
+    full = detect(rgb, None, FirstVertexX(), SearchConfig(smooth="none", rerank_top=K), background=bg, rects=cands)
+    assert FirstVertexX.calls == 1 + 3                               # the search, then the 3 other orders
+    centre_x = cands.mean(1)[:, 0]
+    assert full.top.mean(0)[0] == pytest.approx(centre_x.max())
+    assert full.ranked_on[0] == pytest.approx(centre_x.max())         # what was ranked on: the mean
+    assert not np.allclose(plain.top, full.top)
+    # only the best 5 by the first vertex's x are reranked: the top is the one of them whose centre is rightmost
+    five = detect(rgb, None, FirstVertexX(), SearchConfig(smooth="none", rerank_top=5), background=bg, rects=cands)
+    best5 = plain.rects[:5]                                          # (ties in x ordered as the search orders them)
+    assert five.top.mean(0)[0] == pytest.approx(best5.mean(1)[:, 0].max())
+    assert set(map(bytes, five.rects[:5].round(6))) == set(map(bytes, best5.round(6)))
+    np.testing.assert_allclose(five.rects[5:], plain.rects[5:])      # the rest keep their order

@@ -77,6 +77,9 @@ def test_search_evaluator_mines_only_training_images(synth_root, monkeypatch):
     _, st = mining.train_search_evaluator(ds, train_ids, "sae-reg", capped, seed=0, device="cpu")
     assert len(seen) == 3 and set(seen) <= set(train_ids) and st["images_mined"] == 3
     assert "hard-negative-1" not in st["rows"]
+    # ... and the augmentations: flips only of the searched images' positives
+    assert st["rows"]["flips"] == 3 * sum(len(ds.record(i).pos) for i in set(seen))
+    assert st["rows"]["labelled"] == rows["labelled"]
 
 
 def test_detect_command_reports_top5_and_oracle(synth_root):
