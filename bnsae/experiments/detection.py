@@ -56,7 +56,7 @@ PAPER_TABLES = {"II": PAPER_TABLE_II, "IV": PAPER_TABLE_IV}
 LENZ_DETECTION_RECALLED = {"image": 0.739, "object": 0.756}
 LENZ_TRAIN_IMAGES_PER_FOLD = "about 700"   # 4/5 of Cornell's 885 images (what Lenz's figures were trained on)
 
-DETECTION_VERSION = 2   # 2: margin ranking, band candidate rule, top-5/oracle columns, detectors
+DETECTION_VERSION = 3   # 2: margin ranking, band candidate rule, top-5/oracle columns, detectors; 3: vertex-order rerank
 
 PAPER_OBJECT_NAMES = PAPER_OBJECTS      # paper object -> z.txt names (bnsae.data.cornell)
 
@@ -167,6 +167,7 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
                "profile": prof.name,
                "images": len(per_image), "skipped": len(ds.records) - len(usable),
                "images_per_fold_cap": cap, "held_out_images": len(usable),
+               "train_images_per_fold": float(np.mean([(fold_of_image != f).sum() for f in range(folds)])),
                "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std(ddof=0)),
                "per_fold": acc.tolist(), "mean_best_iou": float(per_image["best_iou"].mean()),
                "top5_mean": float(by_fold["top5"].mean().mean()), "top5_std": float(by_fold["top5"].mean().std(ddof=0)),
@@ -379,9 +380,21 @@ def detection_verdict(summary: pd.DataFrame, t2: pd.DataFrame | None = None) -> 
     if len(row):
         best = row.loc[row["accuracy_mean"].idxmax()]
         side = "above" if 100 * best.accuracy_mean > lenz else "below"
-        lines.append(f"Best SAE+BN-SAE top-1: {100 * best.accuracy_mean:.1f}% ({best.detector} detector), "
-                     f"{side} Lenz et al.'s {lenz:.1f}% ({split}-wise, real Cornell, {LENZ_TRAIN_IMAGES_PER_FOLD} "
-                     f"training images a fold; recalled).")
+        n_train = best.get("train_images_per_fold", np.nan)
+        n_train = f"{n_train:.0f}" if pd.notna(n_train) else "?"
+        lines.append(f"Best SAE+BN-SAE top-1: {100 * best.accuracy_mean:.1f}% ({best.detector} detector, "
+                     f"{n_train} training images a fold), {side} Lenz et al.'s {lenz:.1f}% ({split}-wise, real "
+                     f"Cornell, {LENZ_TRAIN_IMAGES_PER_FOLD} training images a fold; recalled).")
+        by_det = row.set_index("detector")["accuracy_mean"]
+        if {"mined", "paper"} <= set(by_det.index):
+            lines.append(
+                "Why: the search ranks on the logit margin (a float32 probability saturates at 1.0 and "
+                "then candidate order decides), keeps windows whose middle band lies on the object (the "
+                f"ceiling above), reranks its best windows over the four vertex orders, and the search-"
+                f"trained evaluator adds {100 * (by_det['mined'] - by_det['paper']):+.1f} points over the "
+                "paper-protocol one trained on labelled rectangles only. Lenz et al.'s figure had about 14 "
+                "times the training images but a network trained on labelled rectangles only and the "
+                "coverage candidate rule.")
     if t2 is not None and {"sae+bnsae", "sae-reg"} <= set(t2.columns):
         ok = t2.dropna(subset=["sae-reg", "sae+bnsae"])
         wins = int((ok["sae+bnsae"] > ok["sae-reg"]).sum())
