@@ -37,7 +37,19 @@ CHANNELS = ("D", "Y", "U", "V", "Nx", "Ny", "Nz")   # feature block order, as gr
 # --------------------------------------------------------------------------- features
 @dataclass(frozen=True)
 class FeatureConfig:
-    """Lenz's rectangle features (METHOD.md section 3)."""
+    """Lenz's rectangle features (METHOD.md section 3); presets in docs/features.md.
+
+    Build a preset with :func:`feature_preset` (``"lenz"`` also switches off the table
+    surface, which Lenz's code does not have)."""
+    # "default": this project's batched pipeline (mip-mapped sampling on the 24x24 grid,
+    # push-pull holes, normals on the grid); "lenz": Lenz's MATLAB code as it runs (1-based
+    # pixel reading, forward rotation at native resolution, outliers, hole filling and
+    # normals there, Octave/MATLAB imresize bicubic + antialias, his soft masks)
+    preset: str = "default"
+    # lenz preset: the forward rotation leaves crop pixels without a source pixel; Lenz
+    # keeps them as zeros in Y, U, V and masks them in depth (True). False fills each
+    # from the mean of its assigned 3x3 neighbours, in colour and depth, before step 3.
+    lenz_rotation_holes: bool = True
     size: int = 24                      # output patch side; 24*24*7 = 4032 inputs
     depth_source: str = "range"         # "range" (what d.tiff holds) or "z" (Lenz; needs a point cloud)
     # Subtract a per-image fitted table surface from the range depth before cropping
@@ -56,6 +68,18 @@ class FeatureConfig:
     antialias: str = "mipmap"           # "mipmap": sample 2x2-area-averaged image levels matched to the
                                         # rectangle's scale (Lenz: bicubic + antialias); "none"
     mip_levels: int = 3                 # levels 1/2, 1/4, 1/8 (rectangles up to ~8*24 px long)
+
+
+FEATURE_PRESETS = ("default", "lenz")
+
+
+def feature_preset(name: str = "default", **overrides) -> FeatureConfig:
+    """The :class:`FeatureConfig` of a named preset (``"default"`` or ``"lenz"``), with
+    ``overrides`` (e.g. ``remove_table_plane=True``) applied on top."""
+    if name not in FEATURE_PRESETS:
+        raise ValueError(f"unknown feature preset {name!r}; choose from {FEATURE_PRESETS}")
+    base = {"lenz": {"preset": "lenz", "remove_table_plane": False}}.get(name, {})
+    return FeatureConfig(**{**base, **overrides})
 
 
 # --------------------------------------------------------------------------- synthetic data
@@ -316,6 +340,8 @@ PROFILES = {
 
 def profile(name: str | None = None) -> Profile:
     """The active profile: ``name``, else ``$BNSAE_PROFILE``, else ``paper``."""
+    if isinstance(name, Profile):
+        return name
     name = name or os.environ.get(PROFILE_ENV, "paper")
     try:
         return PROFILES[name]

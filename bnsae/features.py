@@ -20,8 +20,13 @@ Lenz step   here
 
 Design decisions (see also the docstrings):
 
-* **Crop geometry.** Crop x (columns) runs along ``p1->p2``, crop y (rows) along
-  ``p2->p3``, crop pixel (0, 0) has its corner at ``p1`` (docs/architecture.md).
+* **Crop geometry** (docs/features.md). The crop is always a proper rotation of the
+  image, never its mirror image, whatever the file's vertex winding: crop x
+  (columns) runs along ``p2->p1`` (Lenz's rotation angle ``atan2(y1-y2, x1-x2)``),
+  crop y (rows) along ``ex`` turned by +90 degrees in image coordinates,
+  ``ey = (-ex_y, ex_x)``; crop pixel (0, 0) has its corner at the p2-side corner
+  with the smaller ``ey`` coordinate (:func:`_rect_frames`). Before FEATURE_VERSION 4
+  rows ran along ``p2->p3``, which mirrored the patch for one winding.
   With ``keep_aspect`` one crop pixel spans ``max(w, h) / S`` image pixels in both
   directions and the content is centred, the short side zero-padded (Lenz step 6).
   Image pixel ``(col, row)`` has its centre at ``x = col, y = row``.
@@ -55,7 +60,7 @@ Design decisions (see also the docstrings):
   differences, one-sided at the edges) is divided by the crop's image pixels per
   crop pixel, depth is converted to mm, and ``n = (-dD/dx, -dD/dy, 1) / |.|``
   (pointing to larger depth, as ``surfnorm`` on a depth map). Components are in
-  the crop frame (x along ``p1->p2``, y along ``p2->p3``), so rotating image and
+  the crop frame (x along ``ex``, y along ``ey``), so rotating image and
   rectangle together leaves them unchanged. With ``cfg.normals == "open3d"``
   normals estimated on the point cloud are oriented towards the camera, negated
   to the same convention (+z away from the camera), rasterised per pixel and
@@ -117,7 +122,7 @@ from . import config
 from .config import CHANNELS, FeatureConfig
 from .data.cornell import root_fingerprint
 
-FEATURE_VERSION = 3          # bump when the feature computation changes (cache key); 2: fast batched path; 3: table fit by normal equations (rounding-level)
+FEATURE_VERSION = 4          # bump when the feature computation changes (cache key); 2: fast batched path; 3: table fit by normal equations (rounding-level); 4: crop frame a proper rotation (no mirrored crops), presets
 YUV_MATRIX = np.array([[0.30, 0.5881, 0.1118],
                        [-0.15, -0.2941, 0.3882],
                        [0.35, -0.2941, -0.0559]], dtype=np.float64)   # Lenz step 5
@@ -148,18 +153,28 @@ def channel_slice(name_or_index) -> slice:
 
 # =========================================================================== step 2: crop
 def _rect_frames(rects: torch.Tensor):
-    """Origin p1, unit axes ex (p1->p2), ey (p2->p3), width |p1p2|, height |p2p3|."""
+    """The crop frame of each rectangle, a proper rotation of the image whatever the file's
+    vertex winding (Lenz's ``orientedRGBDRectangle``): ``ex`` the unit vector p2->p1
+    (Lenz rotates by ``atan2(y1 - y2, x1 - x2)``), ``ey = (-ex_y, ex_x)`` (his
+    ``imPoints * rotMat2D(angle)``: the image's own handedness), width ``w = |p1p2|``,
+    height ``h = |p2p3|``, and the origin: the corner on the p2 side with the smaller
+    ``ey`` coordinate (p2, or p2 - h ey when p3 lies on the -ey side). Returns
+    ``(origin, ex, ey, w, h)``."""
     p1, p2, p3 = rects[:, 0], rects[:, 1], rects[:, 2]
-    u, v = p2 - p1, p3 - p2
-    w = torch.linalg.norm(u, dim=1).clamp_min(1e-6)
-    h = torch.linalg.norm(v, dim=1).clamp_min(1e-6)
-    return p1, u / w[:, None], v / h[:, None], w, h
+    u, v = p1 - p2, p3 - p2
+    w = torch.linalg.vector_norm(u, dim=1).clamp_min(1e-6)
+    h = torch.linalg.vector_norm(v, dim=1).clamp_min(1e-6)
+    ex = u / w[:, None]
+    ey = torch.stack([-ex[:, 1], ex[:, 0]], 1)
+    below = (v * ey).sum(1) < 0
+    origin = p2 - torch.where(below, h, torch.zeros_like(h))[:, None] * ey
+    return origin, ex, ey, w, h
 
 
 def _sample_grid(rects: torch.Tensor, size: int, keep_aspect: bool):
     """Image coordinates (N,S,S,2) of the S x S sample centres, inside-rectangle flag,
     and image pixels per crop pixel along crop x and y (Lenz step 2 + 6 geometry)."""
-    p1, ex, ey, w, h = _rect_frames(rects)
+    o, ex, ey, w, h = _rect_frames(rects)
     t = torch.arange(size, device=rects.device, dtype=rects.dtype) + 0.5
     if keep_aspect:
         s = torch.maximum(w, h) / size
@@ -173,7 +188,7 @@ def _sample_grid(rects: torch.Tensor, size: int, keep_aspect: bool):
     ins_x = (cx >= 0) & (cx <= w[:, None])
     ins_y = (cy >= 0) & (cy <= h[:, None])
     inside = ins_y[:, :, None] & ins_x[:, None, :]        # (N,S,S) rows = crop y
-    xy = (p1[:, None, None, :] + cx[:, None, :, None] * ex[:, None, None, :]
+    xy = (o[:, None, None, :] + cx[:, None, :, None] * ex[:, None, None, :]
           + cy[:, :, None, None] * ey[:, None, None, :])  # (N,S,S,2)
     return xy, inside, sx, sy
 
@@ -310,8 +325,8 @@ def crop_rectangles(images: torch.Tensor, rects: torch.Tensor, image_index: torc
     """Oriented crops of all rectangles of a batch of images in one pass (Lenz steps 2, 6).
 
     ``images`` (B,C,H,W) float; ``rects`` (N,4,2) ``(x, y)`` vertices p1..p4;
-    ``image_index`` (N,) which image each rectangle is in. Crop columns run along
-    ``p1->p2``, rows along ``p2->p3``, pixel (0,0) at ``p1``. ``keep_aspect``: the
+    ``image_index`` (N,) which image each rectangle is in. Crop frame of
+    :func:`_rect_frames` (columns along ``p2->p1``, a proper rotation). ``keep_aspect``: the
     long side becomes ``out_size``, the short side is zero-padded, centred;
     otherwise the rectangle is stretched to the square.
 
@@ -514,7 +529,11 @@ def _image_channels(rgb, depth, cfg: FeatureConfig, points, device):
         raise ValueError(f"cfg.normals must be 'patch' or 'open3d', not {cfg.normals!r}")
     if cfg.antialias not in ("mipmap", "none"):
         raise ValueError(f"cfg.antialias must be 'mipmap' or 'none', not {cfg.antialias!r}")
-    levels = cfg.mip_levels if cfg.antialias == "mipmap" else 0
+    if cfg.preset not in config.FEATURE_PRESETS:
+        raise ValueError(f"cfg.preset must be one of {config.FEATURE_PRESETS}, not {cfg.preset!r}")
+    if cfg.preset == "lenz" and cfg.normals != "patch":
+        raise ValueError("the 'lenz' feature preset computes normals from the depth patch (cfg.normals='patch')")
+    levels = cfg.mip_levels if cfg.antialias == "mipmap" and cfg.preset == "default" else 0
     C = 8 if cfg.normals == "open3d" else 5
     atlas = _Atlas.empty(B, H, W, C, levels, device)
     l0 = atlas.level0                                                        # (B,H,W,C), written in place
@@ -559,11 +578,7 @@ def _fast_grid(atlas: _Atlas, rects: torch.Tensor, image_index: torch.Tensor, si
     and one clamp, a handful of tensor ops per chunk."""
     dev = atlas.tensor.device
     n = rects.shape[0]
-    p1, p2, p3 = rects[:, 0], rects[:, 1], rects[:, 2]
-    u, v = p2 - p1, p3 - p2
-    w = torch.linalg.vector_norm(u, dim=1).clamp_min(1e-6)
-    h = torch.linalg.vector_norm(v, dim=1).clamp_min(1e-6)
-    ex, ey = u / w[:, None], v / h[:, None]
+    o, ex, ey, w, h = _rect_frames(rects)
     s = torch.maximum(w, h) / size
     offx, offy = (size * s - w) / 2, (size * s - h) / 2
     t = torch.arange(size, device=dev, dtype=torch.float32)
@@ -574,7 +589,7 @@ def _fast_grid(atlas: _Atlas, rects: torch.Tensor, image_index: torch.Tensor, si
     ins_y = ((cy >= 0) & (cy <= h[:, None])).to(torch.float32)
     inside = ins_y[:, :, None] * ins_x[:, None, :]                            # (n,S,S), rows = crop y
     # image coordinates: xy(i, j) = a0 + j * du + i * dv
-    a0 = p1 + (0.5 * s - offx)[:, None] * ex + (0.5 * s - offy)[:, None] * ey
+    a0 = o + (0.5 * s - offx)[:, None] * ex + (0.5 * s - offy)[:, None] * ey
     du, dv = s[:, None] * ex, s[:, None] * ey
     # samples off the image: only rectangles with a vertex off the image need the test
     H, W = atlas.H, atlas.W
@@ -708,6 +723,9 @@ def _extract(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig, x_o
     :func:`fill_holes` and :func:`patch_normals` on the sampled crop, rearranged into
     few, large, mostly in-place tensor ops on preallocated buffers.
     """
+    if cfg.preset == "lenz":                               # Lenz's own steps (bnsae.lenz)
+        from .lenz import extract_lenz
+        return extract_lenz(atlas.level0, rects, image_index, cfg, x_out)
     S = cfg.size
     k = max(int(cfg.oversample), 1)
     P = S * k
@@ -1282,32 +1300,35 @@ def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: 
 
 
 # --------------------------------------------------------------------------- other vertex orders
-# Vertex orders of one physical rectangle and the patch flip each gives in the crop frame
-# (columns run along p1->p2, rows along p2->p3): swapping p1<->p2 (and p3<->p4) mirrors
-# the columns, reversing the list mirrors the rows, both give the half turn.
+# Vertex orders of one physical rectangle and what each does to the patch in the crop
+# frame of _rect_frames (a proper rotation, columns along p2->p1): swapping p1<->p2 (and
+# p3<->p4) reverses ex and ey, a half turn; reversing the list keeps ex, ey and the
+# origin, the same patch; both together: the half turn. (Before FEATURE_VERSION 4 the
+# frame followed the winding and these orders gave mirror images.)
 VERTEX_ORDERS = {"cols": (1, 0, 3, 2), "rows": (3, 2, 1, 0), "both": (2, 3, 0, 1)}
+HALF_TURN = {"cols": True, "rows": False, "both": True}
 
 
 def flip_features(x, mask, flip: str, cfg: FeatureConfig | None = None):
     """Features ``(N, 4032)`` of the same rectangles listed in vertex order
-    :data:`VERTEX_ORDERS` ``[flip]``, computed from the features themselves: the 24x24
-    blocks mirrored (columns, rows or both) and the normal components along a mirrored
-    axis negated (Nx for columns, Ny for rows). Exact for the crop frame of
-    :func:`raw_rectangle_features` (``tests/test_features.py`` checks it against
-    re-extraction); commutes with case-wise depth whitening. ``mask`` is flipped alike.
-    Used to augment positives for the search-trained evaluator (``bnsae.mining``)."""
+    :data:`VERTEX_ORDERS` ``[flip]``, computed from the features themselves: for
+    ``"cols"`` and ``"both"`` the half turn (24x24 blocks rotated by 180 degrees, Nx and
+    Ny negated), for ``"rows"`` the features unchanged (:data:`HALF_TURN`). Exact for the
+    ``default`` preset's crop frame on true rectangles (``tests/test_features.py`` checks
+    it against re-extraction); the ``lenz`` preset rounds pixel positions, so there it
+    holds up to a pixel. Commutes with case-wise depth whitening. ``mask`` is turned
+    alike. Used to augment positives for the search-trained evaluator (``bnsae.mining``)."""
     if flip not in VERTEX_ORDERS:
         raise ValueError(f"flip must be one of {sorted(VERTEX_ORDERS)}, not {flip!r}")
     S = _default_cfg(cfg).size
     x = np.asarray(x, dtype=np.float32).reshape(-1, len(CHANNELS), S, S)
     mask = np.asarray(mask, dtype=np.float32).reshape(x.shape)
-    axes = {"cols": (-1,), "rows": (-2,), "both": (-2, -1)}[flip]
-    fx, fm = np.flip(x, axes).copy(), np.flip(mask, axes).copy()
-    if flip in ("cols", "both"):
-        fx[:, CHANNELS.index("Nx")] *= -1
-    if flip in ("rows", "both"):
-        fx[:, CHANNELS.index("Ny")] *= -1
     n = x.shape[0]
+    if not HALF_TURN[flip]:
+        return x.reshape(n, -1).copy(), mask.reshape(n, -1).copy()
+    fx, fm = np.flip(x, (-2, -1)).copy(), np.flip(mask, (-2, -1)).copy()
+    fx[:, CHANNELS.index("Nx")] *= -1
+    fx[:, CHANNELS.index("Ny")] *= -1
     return fx.reshape(n, -1), fm.reshape(n, -1)
 
 

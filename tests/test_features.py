@@ -23,8 +23,8 @@ def _coord_image(H=60, W=80):
 @pytest.mark.parametrize("oversample", [1, 2])
 def test_crop_axis_aligned_rectangle_is_exact(oversample):
     img = _coord_image()
-    # p1=(10,20) -> p2=(58,20): width 48 along +x; p2 -> p3 = (58,44): height 24 along +y
-    rect = torch.tensor([[[10., 20.], [58., 20.], [58., 44.], [10., 44.]]])
+    # p2=(10,20) -> p1=(58,20): crop x along +x, width 48; p2 -> p3 = (10,44): height 24 along +y
+    rect = torch.tensor([[[58., 20.], [10., 20.], [10., 44.], [58., 44.]]])
     crops, inside = fx.crop_rectangles(img, rect, torch.tensor([0]), 24, keep_aspect=True,
                                        oversample=oversample)
     assert crops.shape == (1, 2, 24, 24) and inside.shape == (1, 1, 24, 24)
@@ -40,18 +40,39 @@ def test_crop_axis_aligned_rectangle_is_exact(oversample):
     assert float(crops[0, :, :6].abs().max()) == 0.0          # zero padding
 
 
-def test_crop_rotated_90_degrees_follows_vertex_order():
+def test_crop_rotated_90_degrees_follows_lenz_frame():
     img = _coord_image()
-    # p1=(50,10) -> p2=(50,58): crop x runs along +y image; p2 -> p3=(26,58): crop y along -x image
+    # p2=(50,58) -> p1=(50,10): crop x runs along -y image; ey = (-ex_y, ex_x) = +x image;
+    # p3=(26,58) lies on the -ey side, so the origin is p2 - 24 ey = (26,58)
     rect = torch.tensor([[[50., 10.], [50., 58.], [26., 58.], [26., 10.]]])
     crops, inside = fx.crop_rectangles(img, rect, torch.tensor([0]), 24)
     j = np.arange(24)
     i = np.arange(6, 18)
-    cx = (j + 0.5) * 2                     # crop-frame coordinates from p1, image px
+    cx = (j + 0.5) * 2                     # crop-frame coordinates from the origin, image px
     cy = (i + 0.5) * 2 - 12
-    np.testing.assert_allclose(crops[0, 0, 6:18].numpy(), np.tile((50 - cy)[:, None], (1, 24)), atol=1e-3)
-    np.testing.assert_allclose(crops[0, 1, 6:18].numpy(), np.tile(10 + cx, (12, 1)), atol=1e-3)
+    np.testing.assert_allclose(crops[0, 0, 6:18].numpy(), np.tile((26 + cy)[:, None], (1, 24)), atol=1e-3)
+    np.testing.assert_allclose(crops[0, 1, 6:18].numpy(), np.tile(58 - cx, (12, 1)), atol=1e-3)
     assert inside[0, 0, 6:18].min() == 1 and inside[0, 0, :6].max() == 0
+
+
+@pytest.mark.parametrize("preset", ["default", "lenz"])
+def test_both_windings_of_a_rectangle_give_identical_features(preset):
+    """The same rectangle written clockwise and anticlockwise (the file lists both kinds)
+    gives the same patch: every crop is a rotation of the image, never a mirror image."""
+    from bnsae.config import feature_preset
+    cfg = feature_preset(preset, remove_table_plane=False)
+    rgb, depth = _scene()
+    # p1-p2 is one plate; p4-p3 = p1-p2 exactly, so the reversed list is the same rectangle
+    # (dyadic offsets: no pixel centre lies exactly on an edge, where Lenz's inside test
+    # would depend on float rounding)
+    a = np.array([[[80., 30.], [40., 50.], [50., 70.], [90., 50.]]], dtype=np.float32) + np.float32([0.375, 0.125])
+    b = a[:, ::-1].copy()                                    # other winding, same rectangle
+    ra = fx.raw_rectangle_features(rgb, depth, a, np.zeros(1), cfg, device="cpu")
+    rb = fx.raw_rectangle_features(rgb, depth, b, np.zeros(1), cfg, device="cpu")
+    np.testing.assert_allclose(ra.x.numpy(), rb.x.numpy(), atol=1e-5)
+    np.testing.assert_allclose(ra.mask.numpy(), rb.mask.numpy(), atol=1e-6)
+    # the mirror image would differ: the patch is not left-right symmetric
+    assert np.abs(ra.x.numpy()[0, 1] - ra.x.numpy()[0, 1, :, ::-1]).max() > 0.05
 
 
 def test_crop_batches_images_without_mixing_them():
@@ -65,7 +86,7 @@ def test_crop_batches_images_without_mixing_them():
 
 def test_crop_outside_image_is_masked():
     img = _coord_image()
-    rect = torch.tensor([[[60., 10.], [100., 10.], [100., 30.], [60., 30.]]])   # right half off-image
+    rect = torch.tensor([[[100., 10.], [60., 10.], [60., 30.], [100., 30.]]])   # right half off-image
     _, inside = fx.crop_rectangles(img, rect, torch.tensor([0]), 20, keep_aspect=False)
     cols = inside[0, 0].mean(0).numpy()
     assert cols[:9].min() == 1 and cols[11:].max() == 0
@@ -166,16 +187,16 @@ def test_open3d_normals_are_rotated_into_the_crop_frame():
     pts = np.stack([rx * z, ry * z, z], -1).astype(np.float32)
     cfg = dataclasses.replace(CFG, normals="open3d")
     rgb = np.zeros((1, H, W, 3), np.uint8)
-    rects = np.array([[[20, 20], [50, 20], [50, 40], [20, 40]],     # axis-aligned
-                      [[40, 15], [40, 45], [20, 45], [20, 15]]],    # p1->p2 along +y, p2->p3 along -x
+    rects = np.array([[[20, 20], [50, 20], [50, 40], [20, 40]],     # axis-aligned: crop x = p2->p1 = -x image
+                      [[40, 15], [40, 45], [20, 45], [20, 15]]],    # crop x = -y image, crop y = +x image
                      np.float32)
     raw = fx.raw_rectangle_features(rgb, z[None].astype(np.float32), rects, [0, 0], cfg, points=[pts], device="cpu")
     inside = raw.mask[:, 1] == 1
     n = np.array([-0.2, 0.0, 1.0]) / np.hypot(0.2, 1.0)      # away from the camera
     got0 = [float(raw.x[0, 4 + c][inside[0]].mean()) for c in range(3)]
     got1 = [float(raw.x[1, 4 + c][inside[1]].mean()) for c in range(3)]
-    np.testing.assert_allclose(got0, n, atol=0.02)
-    np.testing.assert_allclose(got1, [0.0, -n[0], n[2]], atol=0.02)
+    np.testing.assert_allclose(got0, [-n[0], 0.0, n[2]], atol=0.02)
+    np.testing.assert_allclose(got1, [0.0, n[0], n[2]], atol=0.02)
 
 
 def test_patch_normals_sign_and_units():
