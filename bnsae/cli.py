@@ -75,35 +75,65 @@ def cmd_data_fetch(a) -> int:
 
 
 # --------------------------------------------------------------------------- features
+def _with_features(prof, a):
+    """``prof`` with the feature preset / table option of ``--preset`` / ``--table-plane``."""
+    import dataclasses
+    from . import config
+    preset = getattr(a, "preset", None)
+    table = getattr(a, "table_plane", None)
+    if preset is None and table is None:
+        return prof
+    over = {} if table is None else {"remove_table_plane": table}
+    base = prof.features
+    if preset is not None:
+        keep = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)
+                if f.name in ("size", "depth_source", "mask_threshold", "depth_std_floor_m", "min_visible")}
+        feats = config.feature_preset(preset, **{**keep, **over})
+    else:
+        feats = dataclasses.replace(base, **over)
+    return dataclasses.replace(prof, features=feats)
+
+
 def cmd_features(a) -> int:
     import numpy as np
     from . import config
     from .data.cornell import load_dataset
     from .features import dataset_features, prepare_inputs
     ds = load_dataset(_existing_dir(a.root))
-    prof = config.profile(a.profile)
-    fs = dataset_features(ds, prof.features, progress=not a.quiet)
-    x, _, _, _, _ = prepare_inputs(fs, None, prof.features)   # whitened with ROOT's own statistics
+    prof = _with_features(config.profile(a.profile), a)
+    fs = dataset_features(ds, prof.features, progress=not a.quiet, raw=a.raw)
+    if a.raw:       # steps 1-6 only: no case-wise or dataset whitening
+        x, mask = fs.x, fs.mask
+    else:
+        x, _, _, _, _ = prepare_inputs(fs, None, prof.features)   # whitened with ROOT's own statistics
+        mask = None
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     from .cache import atomic_path
+    arrays = dict(X=np.asarray(x, dtype=np.float32), y=fs.y, image_ids=fs.image_ids,
+                  object_ids=fs.object_ids, rect_index=fs.rect_index)
+    if a.raw:
+        arrays.update(masks=np.asarray(mask, dtype=np.float32), rects=fs.rects.astype(np.float32))
     with atomic_path(out) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, X=np.asarray(x, dtype=np.float32), y=fs.y, image_ids=fs.image_ids,
-                 object_ids=fs.object_ids, rect_index=fs.rect_index)
+        np.savez(fh, **arrays)
     print(json.dumps({"out": str(out), "rectangles": int(len(fs.y)), "features": int(x.shape[1]),
+                      "raw": bool(a.raw), "preset": prof.features.preset,
+                      "remove_table_plane": bool(prof.features.remove_table_plane),
                       "skipped_images": int(getattr(fs, "skipped", 0))}))
     return 0
 
 
 # --------------------------------------------------------------------------- models
 def cmd_evaluate(a) -> int:
+    from . import config
     from .experiments.recognition import evaluate_methods
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
     if a.folds and a.test:
         raise CLIError("--folds and --test exclude each other")
     res = evaluate_methods(_existing_dir(a.train), methods,
                            test_root=_existing_dir(a.test) if a.test else None,
-                           seeds=a.seeds, profile=a.profile, predictions_csv=a.predictions,
+                           seeds=a.seeds, profile=_with_features(config.profile(a.profile), a),
+                           predictions_csv=a.predictions,
                            progress=not a.quiet, folds=a.folds, split=a.split)
     if a.json:
         print(json.dumps(res))
@@ -131,6 +161,14 @@ def cmd_reproduce(a) -> int:
 
 
 # --------------------------------------------------------------------------- parser
+def _feature_options(p) -> None:
+    from .config import FEATURE_PRESETS
+    p.add_argument("--preset", choices=FEATURE_PRESETS, default=None,
+                   help="feature preset (docs/features.md; default: the profile's)")
+    p.add_argument("--table-plane", dest="table_plane", action=argparse.BooleanOptionalAction, default=None,
+                   help="subtract the fitted table surface before cropping (default: the preset's)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m bnsae", description=__doc__.splitlines()[0])
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -161,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     fe.add_argument("root")
     fe.add_argument("--out", required=True)
     fe.add_argument("--profile", default=None)
+    fe.add_argument("--raw", action="store_true",
+                    help="features before any whitening (steps 1-6), with masks and the file's rectangles")
+    _feature_options(fe)
     fe.set_defaults(func=cmd_features)
 
     ev = sub.add_parser("evaluate", help="recognition accuracy of methods (Table I)")
@@ -175,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="k-fold cross-validation instead of the paper's 80/20 split")
     ev.add_argument("--split", choices=("image", "object"), default="image", help="fold grouping (with --folds)")
     ev.add_argument("--json", action="store_true")
+    _feature_options(ev)
     ev.set_defaults(func=cmd_evaluate)
 
     de = sub.add_parser("detect", help="grasp detection accuracy (Lenz search)")

@@ -1135,9 +1135,10 @@ class FeatureSet:
         return cls(**kw)
 
 
-def _images_features(ds, chunk, cfg: FeatureConfig, device) -> tuple[np.ndarray, np.ndarray]:
-    """Steps 1-7 (to case-wise depth whitening) for ``chunk`` = [(record, depth, rects (K,4,2))]
-    in one batched pass: ``(x, mask)`` numpy (sum K, 4032) in chunk order."""
+def _images_features(ds, chunk, cfg: FeatureConfig, device, raw_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Steps 1-7 (to case-wise depth whitening; 1-6 with ``raw_only``) for ``chunk`` =
+    [(record, depth, rects (K,4,2))] in one batched pass (``raw_only``: no whitening): ``(x, mask)`` numpy (sum K, 4032)
+    in chunk order."""
     rgbs = [ds.load_rgb(rec) for rec, _, _ in chunk]
     pts = [ds.load_points(rec) if cfg.normals == "open3d" else None for rec, _, _ in chunk]
     rects = np.concatenate([r for _, _, r in chunk]).astype(np.float32)
@@ -1145,10 +1146,13 @@ def _images_features(ds, chunk, cfg: FeatureConfig, device) -> tuple[np.ndarray,
     raw = raw_rectangle_features(np.stack(rgbs), np.stack([d for _, d, _ in chunk]), rects, idx, cfg,
                                  points=pts, device=device)
     x, m = raw.flat()
-    return casewise_depth_whiten(x, m, cfg).cpu().numpy(), m.cpu().numpy()
+    if not raw_only:
+        x = casewise_depth_whiten(x, m, cfg)
+    return x.cpu().numpy(), m.cpu().numpy()
 
 
-def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_images: int) -> FeatureSet:
+def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_images: int,
+                     raw: bool = False) -> FeatureSet:
     df = ds.rectangles()
     all_rects = ds.all_rects().astype(np.float32)
     starts = {}
@@ -1175,7 +1179,7 @@ def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_image
             chunk.append((rec, depth, all_rects[sel]))
             rows.extend(sel)
         if chunk:
-            x, m = _images_features(ds, chunk, cfg, device)
+            x, m = _images_features(ds, chunk, cfg, device, raw_only=raw)
             xs.append(x)
             ms.append(m)
         if bar is not None:
@@ -1197,27 +1201,31 @@ def _compute_dataset(ds, cfg: FeatureConfig, device, progress: bool, chunk_image
 
 
 def dataset_features(ds, cfg: FeatureConfig | None = None, device=None, cache: bool = True,
-                     progress: bool = True, chunk_images: int = 4) -> FeatureSet:
+                     progress: bool = True, chunk_images: int = 4, raw: bool = False) -> FeatureSet:
     """Features of every usable rectangle of a :class:`~bnsae.data.cornell.CornellDataset`
     (Lenz steps 1-7, up to the case-wise depth whitening), in ``ds.rectangles()`` order.
 
     Images are loaded ``chunk_images`` at a time, each chunk in one batched pass.
     Images without depth are skipped and counted in ``FeatureSet.skipped``.
     Cached under ``cache_dir()/features`` keyed by the dataset root, a
-    fingerprint of its files (names, sizes, mtimes), the image ids and ``cfg``.
+    fingerprint of its files (names, sizes, mtimes), the image ids and ``cfg``
+    (its ``preset`` included). ``raw``: steps 1-6 only (depth not case-wise whitened),
+    as ``python -m bnsae features --raw`` writes them.
     """
     cfg = _default_cfg(cfg)
     device = _dev(device)
     if not cache:
-        return _compute_dataset(ds, cfg, device, progress, chunk_images)
+        return _compute_dataset(ds, cfg, device, progress, chunk_images, raw)
     from .cache import cached
     root = Path(ds.root).resolve()
     ids = ",".join(str(int(r.image_id)) for r in ds.records)
     key = {"root": str(root), "fingerprint": root_fingerprint(root),
            "images": hashlib.sha256(ids.encode()).hexdigest()[:16],
            "cfg": config.as_dict(cfg), "version": FEATURE_VERSION}
+    if raw:
+        key["raw"] = True
     return cached("features", key, "npz",
-                  build=lambda: _compute_dataset(ds, cfg, device, progress, chunk_images),
+                  build=lambda: _compute_dataset(ds, cfg, device, progress, chunk_images, raw),
                   save=lambda fs, tmp: fs._save(tmp), load=FeatureSet._load)
 
 
