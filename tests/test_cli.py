@@ -101,3 +101,38 @@ def test_evaluate_train_on_one_root_test_on_another(real_root, synth_root, tmp_p
     rep = load_dataset(synth_root).report
     assert d["shape"]["n_test"] == rep.positive + rep.negative == d["jiang"]["n_test"]
     assert 0 <= d["jiang"]["accuracy_mean"] <= 1
+
+
+@pytest.mark.parametrize("preset", ["lenz", "default"])
+def test_features_raw_writes_unwhitened_blocks_masks_and_rects(synth_root, tmp_path, preset):
+    """``features --raw``: X (N, 4032) before any whitening, channel blocks D, Y, U, V, Nx,
+    Ny, Nz of 24x24 row-major, masks alike, the file's rectangles; equal to the library's
+    raw features of the same rectangles."""
+    from bnsae.config import feature_preset
+    from bnsae.data.cornell import load_dataset
+    from bnsae.features import raw_rectangle_features
+    out = tmp_path / "f.npz"
+    r = run("features", str(synth_root), "--raw", "--preset", preset, "--out", str(out),
+            env={"BNSAE_HOME": str(tmp_path / "home")})
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["raw"] and info["preset"] == preset and info["remove_table_plane"] == (preset == "default")
+    z = np.load(out)
+    n = len(z["y"])
+    assert z["X"].shape == (n, 4032) and z["masks"].shape == (n, 4032) and z["rects"].shape == (n, 4, 2)
+    ds = load_dataset(synth_root)
+    iid = int(z["image_ids"][0])
+    sel = z["image_ids"] == iid
+    rec = ds.record(iid)
+    df = ds.rectangles()
+    file_rects = ds.all_rects()[(df["image_id"] == iid).to_numpy()]
+    np.testing.assert_array_equal(z["rects"][sel], file_rects.astype(np.float32))
+    cfg = feature_preset(preset)
+    raw = raw_rectangle_features(ds.load_rgb(rec), ds.load_depth(rec), file_rects, np.zeros(sel.sum(), int), cfg,
+                                 device="cpu")
+    # (the CLI batches 4 images per atlas: float32 sampling coordinates differ slightly, and the
+    # normals, gradients over the grid, amplify that to ~1e-3)
+    np.testing.assert_allclose(z["X"][sel].reshape(-1, 7, 24, 24), raw.x.numpy(), atol=3e-3)
+    np.testing.assert_allclose(z["masks"][sel].reshape(-1, 7, 24, 24), raw.mask.numpy(), atol=1e-3)
+    d = z["X"][sel][:, :576]
+    assert np.abs(d).max() < 0.5          # metres, mean removed, not divided by the patch std
