@@ -25,7 +25,7 @@ cores the rates drop, the batched extractor's more than the single-threaded refe
 Threads: ``--threads N`` sets ``torch.set_num_threads(N)``; the extractor uses that
 many chunk worker threads, each single-threaded (see ``bnsae.features._run_chunks``).
 
-    .venv/bin/python benchmarks/features.py [--cornell PATH] [--no-synth] [--table-plane]
+    .venv/bin/python benchmarks/features.py [--cornell PATH] [--no-synth] [--table-plane] [--preset lenz]
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ import cv2  # noqa: E402
 import torch  # noqa: E402
 
 from bnsae import features as fx  # noqa: E402
-from bnsae.config import FeatureConfig  # noqa: E402
+from bnsae.config import FEATURE_PRESETS, FeatureConfig, feature_preset  # noqa: E402
 
 DEFAULT_CORNELL = Path(__file__).resolve().parents[2] / "shared" / "cornell"
 
@@ -57,13 +57,15 @@ def reference_features(rgb: np.ndarray, depth: np.ndarray, rect: np.ndarray, cfg
     from scipy.ndimage import distance_transform_edt
     S = cfg.size
     p1, p2, p3 = rect[0].astype(np.float64), rect[1].astype(np.float64), rect[2].astype(np.float64)
-    u, v = p2 - p1, p3 - p2
+    u, v = p1 - p2, p3 - p2                             # crop frame: columns p2->p1, rows at +90 deg
     w, h = max(np.hypot(*u), 1e-6), max(np.hypot(*v), 1e-6)
-    ex, ey = u / w, v / h
+    ex = u / w
+    ey = np.array([-ex[1], ex[0]])
+    o = p2 - (h * ey if v @ ey < 0 else 0.0)
     wi, hi = max(int(round(w)), 1), max(int(round(h)), 1)
     a, b = ex * (w / wi), ey * (h / hi)                 # dst pixel -> src step along x and y
-    M = np.array([[a[0], b[0], p1[0] + 0.5 * (a[0] + b[0])],
-                  [a[1], b[1], p1[1] + 0.5 * (a[1] + b[1])]])
+    M = np.array([[a[0], b[0], o[0] + 0.5 * (a[0] + b[0])],
+                  [a[1], b[1], o[1] + 0.5 * (a[1] + b[1])]])
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     prgb = cv2.warpAffine(rgb, M, (wi, hi), flags=flags, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
     valid = (depth != 0).astype(np.float32)
@@ -205,13 +207,16 @@ def main(argv=None):
     ap.add_argument("--table-plane", action="store_true")
     ap.add_argument("--per-batch", type=int, default=5000)
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--preset", choices=FEATURE_PRESETS, default="default",
+                    help="feature preset measured (the reference is the same per-rectangle OpenCV path)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs "
           "(timings are best-of blocks; other load on the machine lowers them)")
-    cfg = FeatureConfig()
-    out = dict(rects_per_s=None, reference_rects_per_s=None, speedup=None, synth_seconds=None,
+    cfg = feature_preset(args.preset) if args.preset != "default" else FeatureConfig()
+    print(f"feature preset: {cfg.preset} (remove_table_plane={cfg.remove_table_plane})")
+    out = dict(preset=cfg.preset, rects_per_s=None, reference_rects_per_s=None, speedup=None, synth_seconds=None,
                cached_load_seconds=None, load_avg_start=round(os.getloadavg()[0], 2))
     if (args.cornell / "01").is_dir():
         from bnsae.data.cornell import load_dataset

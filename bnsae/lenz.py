@@ -88,33 +88,35 @@ def _forward_rotate(level0: torch.Tensor, image_index: torch.Tensor, rects: torc
     cc, ss = c[:, None, None], s[:, None, None]
     xr = X * cc + Y * ss                                          # (n,bh,bw)
     yr = -X * ss + Y * cc
-    inr = ok & (torch.sign(xr - q1[0][:, None, None]) != torch.sign(xr - q3[0][:, None, None])) \
-        & (torch.sign(yr - q1[1][:, None, None]) != torch.sign(yr - q3[1][:, None, None]))
-    big = torch.tensor(float("inf"), dtype=torch.float64, device=dev)
-    mx = torch.where(inr, xr, big).flatten(1).min(1).values
-    my = torch.where(inr, yr, big).flatten(1).min(1).values
-    nxp = xr - mx[:, None, None] + 1
-    nyp = yr - my[:, None, None] + 1
+    # pointsInAARect: sign(a - b) ~= sign(a - c), i.e. a between b and c, ends included
+    lox, hix = torch.minimum(q1[0], q3[0])[:, None, None], torch.maximum(q1[0], q3[0])[:, None, None]
+    loy, hiy = torch.minimum(q1[1], q3[1])[:, None, None], torch.maximum(q1[1], q3[1])[:, None, None]
+    inr = ok & (xr >= lox) & (xr <= hix) & (yr >= loy) & (yr <= hiy)
+    inf = torch.tensor(float("inf"), dtype=torch.float64, device=dev)
+    mx = torch.where(inr, xr, inf).flatten(1).amin(1)
+    my = torch.where(inr, yr, inf).flatten(1).amin(1)
     any_in = inr.flatten(1).any(1)
-    Wc = torch.where(any_in, _mround(torch.where(inr, nxp, -big).flatten(1).max(1).values), torch.zeros_like(mx))
-    Hc = torch.where(any_in, _mround(torch.where(inr, nyp, -big).flatten(1).max(1).values), torch.zeros_like(my))
-    Wc, Hc = Wc.long(), Hc.long()
+    zero = torch.zeros_like(mx)
+    Wc = torch.where(any_in, _mround(torch.where(inr, xr, -inf).flatten(1).amax(1) - mx + 1), zero).long()
+    Hc = torch.where(any_in, _mround(torch.where(inr, yr, -inf).flatten(1).amax(1) - my + 1), zero).long()
     Wm, Hm = max(int(Wc.max().item()) if n else 1, 1), max(int(Hc.max().item()) if n else 1, 1)
-    col = (_mround(nxp) - 1).long().clamp(0, Wm - 1)
-    row = (_mround(nyp) - 1).long().clamp(0, Hm - 1)
+    col = torch.floor(xr - (mx - 0.5)[:, None, None]).long().clamp_(0, Wm - 1)   # round(newPoints) - 1
+    row = torch.floor(yr - (my - 0.5)[:, None, None]).long().clamp_(0, Hm - 1)
+    # scatter over all bounding-box pixels, those outside the rectangle to a dump cell; of
+    # several pixels on one crop pixel the largest column-major position wins (MATLAB's
+    # last assignment), and that position gives the source pixel back
     ridx = torch.arange(n, device=dev)[:, None, None]
-    target = ((ridx * Hm + row) * Wm + col)[inr]
-    Xi, Yi = X.long().expand_as(xr), Y.long().expand_as(xr)
-    order = ((Xi - 1) * H + (Yi - 1))[inr]                          # MATLAB's column-major position
-    src = ((image_index[:, None, None] * H + (Yi - 1)) * W + (Xi - 1))[inr]
-    prio = torch.full((n * Hm * Wm,), -1, dtype=torch.long, device=dev)
-    prio.scatter_reduce_(0, target, order, reduce="amax", include_self=True)
-    # the source pixel of each crop pixel: the winning order value identifies it
-    win = torch.full((n * Hm * Wm,), -1, dtype=torch.long, device=dev)
-    keep = prio[target] == order
-    win[target[keep]] = src[keep]
-    assigned = win >= 0
-    vals = level0.reshape(-1, C)[win.clamp_min(0)] * assigned[:, None].to(level0.dtype)
+    dump = n * Hm * Wm
+    target = row.mul_(Wm).add_(col).add_(ridx * (Hm * Wm)).masked_fill_(~inr, dump).view(-1)
+    order = ((X.long() - 1) * H + (Y.long() - 1)).expand_as(col)       # MATLAB's column-major position
+    prio = torch.full((dump + 1,), -1, dtype=torch.long, device=dev)
+    prio.scatter_reduce_(0, target, order.reshape(-1), reduce="amax", include_self=True)
+    prio = prio[:dump]
+    assigned = prio >= 0
+    pr = prio.clamp_min(0)
+    b = torch.arange(n, device=dev).repeat_interleave(Hm * Wm)
+    src = (image_index[b] * H + pr % H) * W + pr // H
+    vals = level0.reshape(-1, C)[src] * assigned[:, None].to(level0.dtype)
     crops = vals.view(n, Hm, Wm, C).permute(0, 3, 1, 2).contiguous()
     return crops, assigned.view(n, Hm, Wm), Hc, Wc
 
@@ -123,10 +125,9 @@ def _neighbour_mean(v: torch.Tensor, w: torch.Tensor):
     """3x3 mean of ``v`` (n,C,H,W) over the cells with weight ``w`` (n,1,H,W) = 1; and
     whether any such neighbour exists (n,1,H,W)."""
     C = v.shape[1]
-    k = torch.ones((C + 1, 1, 3, 3), device=v.device, dtype=v.dtype)
-    s = F.conv2d(torch.cat([v * w, w], 1), k, padding=1, groups=C + 1)
+    s = F.avg_pool2d(torch.cat([v * w, w], 1), 3, stride=1, padding=1, count_include_pad=True)
     cnt = s[:, C:]
-    return s[:, :C] / cnt.clamp_min(1e-12), cnt > 0.5
+    return s[:, :C] / cnt.clamp_min(1e-12), cnt > 0.5 / 9
 
 
 def _remove_outliers(d: torch.Tensor, m: torch.Tensor, sigma: float, passes: int):
@@ -143,7 +144,7 @@ def _remove_outliers(d: torch.Tensor, m: torch.Tensor, sigma: float, passes: int
     return d, m
 
 
-def _fill(d: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+def _fill(d: torch.Tensor, m: torch.Tensor, incrop: torch.Tensor) -> torch.Tensor:
     """``smartInterpMaskedData`` stand-in on (n,H,W): each unknown cell with a known
     3x3 neighbour takes their mean (the isolated rotation holes, where Lenz's linear
     interpolation is a local average too), the rest the push-pull filling of
@@ -151,9 +152,13 @@ def _fill(d: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     from .features import fill_holes
     v, has = _neighbour_mean(d[:, None], m[:, None])
     known = m[:, None] > 0.5
-    d1 = torch.where(known, d[:, None], torch.where(has, v, torch.zeros_like(v)))
-    m1 = (known | has).to(d.dtype)
-    return fill_holes(d1, m1)[:, 0]
+    d1 = torch.where(known, d[:, None], torch.where(has, v, torch.zeros_like(v)))[:, 0]
+    m1 = (known | has)[:, 0]
+    left = ((~m1) & incrop).flatten(1).any(1)          # larger holes: push-pull, only where needed
+    if bool(left.any()):
+        sel = torch.nonzero(left).squeeze(1)
+        d1[sel] = fill_holes(d1[sel, None], m1[sel, None].to(d.dtype))[:, 0]
+    return d1
 
 
 def _surfnorm(z: torch.Tensor, Hc: torch.Tensor, Wc: torch.Tensor) -> torch.Tensor:
@@ -246,16 +251,23 @@ def extract_lenz(level0: torch.Tensor, rects: torch.Tensor, image_index: torch.T
     mc = x_out.new_zeros((n, S, S))
     if n == 0:
         return md, mc
-    H, W = level0.shape[1:3]
-    # sub-chunks bounded by bounding-box pixels (the scatter's memory)
-    ext = (rects[..., 0].amax(1) - rects[..., 0].amin(1) + 2) * (rects[..., 1].amax(1) - rects[..., 1].amin(1) + 2)
-    csum = torch.cumsum(ext.to(torch.float64), 0)
+    # sub-chunks of rectangles of similar size (little padding in the common canvas),
+    # bounded by bounding-box pixels (the scatter's memory)
+    bw = rects[..., 0].amax(1) - rects[..., 0].amin(1) + 2
+    bh = rects[..., 1].amax(1) - rects[..., 1].amin(1) + 2
+    order = torch.argsort(torch.maximum(bw, bh))
+    ext = torch.maximum(bw, bh)[order].to(torch.float64) ** 2
+    csum = torch.cumsum(ext, 0)
     i0 = 0
     while i0 < n:
         base = float(csum[i0 - 1]) if i0 else 0.0
         i1 = int(torch.searchsorted(csum, torch.tensor(base + PIXEL_BUDGET, dtype=torch.float64)).item())
         i1 = min(max(i1, i0 + 1), n)
-        _extract_part(level0, rects[i0:i1], image_index[i0:i1], cfg, x_out[i0:i1], md[i0:i1], mc[i0:i1])
+        sel = order[i0:i1]
+        xo, mdo, mco = (x_out.new_empty((len(sel),) + x_out.shape[1:]), md.new_empty((len(sel), S, S)),
+                        mc.new_empty((len(sel), S, S)))
+        _extract_part(level0, rects[sel], image_index[sel], cfg, xo, mdo, mco)
+        x_out[sel], md[sel], mc[sel] = xo, mdo, mco
         i0 = i1
     return md, mc
 
@@ -279,7 +291,7 @@ def _extract_part(level0, rects, image_index, cfg, x_out, md_out, mc_out):
     m = valid.to(dt)
     d = crops[:, 0] * 1000.0 * m                    # mm, Lenz's unit
     d, m = _remove_outliers(d, m, float(cfg.outlier_sigma), int(cfg.outlier_passes))
-    z = _fill(d, m) * incrop.to(dt)
+    z = _fill(d, m, incrop) * incrop.to(dt)
     nrm = _surfnorm(z, Hc, Wc) * incrop[:, None].to(dt)
     Rr, Rc, colour_mask = _imresize_matrices(Hc, Wc, S, Hm, Wm)
     stack = torch.cat([z[:, None], m[:, None], nrm, crops[:, 2:5] * incrop[:, None].to(dt)], 1)   # (n,8,Hm,Wm)

@@ -169,7 +169,7 @@ def _baseline_matrix(study: Study, name: str, progress: bool):
 
     if name in ("jiang", "jiang+fpfh"):
         key = {"baseline": name, "root": str(study.root), "data": study.fingerprint,
-               "cfg": config.as_dict(study.prof.baselines)}
+               "cfg": config.as_dict(study.prof.baselines), "crop_frame": FEATURE_VERSION}
         got = cache.cached("baseline-features", key, "npz", build, save, load)
     else:
         got = build()
