@@ -77,21 +77,10 @@ def cmd_data_fetch(a) -> int:
 # --------------------------------------------------------------------------- features
 def _with_features(prof, a):
     """``prof`` with the feature preset / table option of ``--preset`` / ``--table-plane``."""
-    import dataclasses
     from . import config
-    preset = getattr(a, "preset", None)
     table = getattr(a, "table_plane", None)
-    if preset is None and table is None:
-        return prof
-    over = {} if table is None else {"remove_table_plane": table}
-    base = prof.features
-    if preset is not None:
-        keep = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)
-                if f.name in ("size", "depth_source", "mask_threshold", "depth_std_floor_m", "min_visible")}
-        feats = config.feature_preset(preset, **{**keep, **over})
-    else:
-        feats = dataclasses.replace(base, **over)
-    return dataclasses.replace(prof, features=feats)
+    return config.with_feature_preset(prof, getattr(a, "preset", None),
+                                      **({} if table is None else {"remove_table_plane": table}))
 
 
 def cmd_features(a) -> int:

@@ -82,6 +82,20 @@ def feature_preset(name: str = "default", **overrides) -> FeatureConfig:
     return FeatureConfig(**{**base, **overrides})
 
 
+def with_feature_preset(prof: "Profile", preset: str | None = None, **overrides) -> "Profile":
+    """``prof`` with its features switched to ``preset`` (keeping the profile's patch size,
+    depth source and whitening constants) and ``overrides`` applied; unchanged when both
+    are empty."""
+    if preset is None and not overrides:
+        return prof
+    base = prof.features
+    if preset is None:
+        return dataclasses.replace(prof, features=dataclasses.replace(base, **overrides))
+    keep = {k: getattr(base, k) for k in ("size", "depth_source", "mask_threshold", "depth_std_floor_m",
+                                          "min_visible")}
+    return dataclasses.replace(prof, features=feature_preset(preset, **{**keep, **overrides}))
+
+
 # --------------------------------------------------------------------------- synthetic data
 @dataclass(frozen=True)
 class SynthConfig:

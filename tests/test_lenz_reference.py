@@ -17,7 +17,7 @@ def table(real_ds):
     path = REF / "lenz_features_matlab_surfnorm.npz"
     if not path.is_file():
         pytest.skip(f"Lenz reference features not found at {path}")
-    from bnsae.experiments.lenz_reference import reference_correlations
+    from bnsae.experiments.presets import reference_correlations
     return reference_correlations(real_ds, path)
 
 
@@ -38,7 +38,7 @@ def test_default_preset_is_further_from_lenz_code(real_ds):
     if not path.is_file():
         pytest.skip(f"Lenz reference features not found at {path}")
     from bnsae.config import feature_preset
-    from bnsae.experiments.lenz_reference import reference_correlations
+    from bnsae.experiments.presets import reference_correlations
     t = reference_correlations(real_ds, path, feature_preset("default", remove_table_plane=False))
     lenz = reference_correlations(real_ds, path)
     assert t["median_r"]["U"] < lenz["median_r"]["U"] - 0.01

@@ -1,4 +1,5 @@
-"""The ``lenz`` feature preset checked against Lenz's own code (docs/features.md).
+"""Feature presets (docs/features.md): the ``lenz`` preset checked against Lenz's own
+code, and the presets compared by recognition accuracy.
 
 The Cornell root may hold ``lenz/reference/lenz_features_*.npz``: raw patches that Lenz
 et al.'s MATLAB release (``getNewFeatFromRGBD`` after ``orientedRGBDRectangle``) wrote
@@ -19,7 +20,12 @@ from ..config import CHANNELS, FeatureConfig, feature_preset
 REFERENCE_FILES = {"matlab-surfnorm": "lenz_features_matlab_surfnorm.npz",
                    "octave-surfnorm": "lenz_features_octave_surfnorm.npz"}
 
-__all__ = ["REFERENCE_FILES", "reference_path", "load_reference", "reference_correlations"]
+__all__ = ["REFERENCE_FILES", "reference_path", "load_reference", "reference_correlations", "PRESET_VARIANTS",
+           "reference_table", "compare_presets"]
+
+# the settings compared by docs/features.md: name -> (preset, overrides)
+PRESET_VARIANTS = {"lenz": ("lenz", {}), "lenz+table": ("lenz", {"remove_table_plane": True}),
+                   "default": ("default", {})}
 
 
 def reference_path(root, variant: str = "matlab-surfnorm") -> Path:
@@ -85,3 +91,47 @@ def reference_correlations(ds, path, cfg: FeatureConfig | None = None, device="c
             "per_rect": per,
             "depth_mask_agree": float(((m[:, 0] > thr) == (ref["depth_mask"] > thr)).mean()),
             "colour_mask_agree": float(((m[:, 1] > thr) == (ref["colour_mask"] > thr)).mean())}
+
+
+def reference_table(ds, root=None) -> "pd.DataFrame | None":
+    """Median per-rectangle correlation per channel and mask agreement, for the ``lenz``
+    preset against both reference files and the ``default`` preset (table surface off)
+    against the MATLAB-surfnorm one; None when ``root`` holds no reference."""
+    import pandas as pd
+    root = Path(root if root is not None else ds.root)
+    rows = []
+    for name, variant, cfg in (("lenz", "matlab-surfnorm", feature_preset("lenz")),
+                               ("lenz", "octave-surfnorm", feature_preset("lenz")),
+                               ("default (no table)", "matlab-surfnorm",
+                                feature_preset("default", remove_table_plane=False))):
+        path = reference_path(root, variant)
+        if not path.is_file():
+            return None
+        t = reference_correlations(ds, path, cfg)
+        rows.append({"preset": name, "reference": variant, **t["median_r"],
+                     "depth mask agree": t["depth_mask_agree"], "colour mask agree": t["colour_mask_agree"]})
+    return pd.DataFrame(rows)
+
+
+def compare_presets(root, prof, methods=("sae-reg", "sae+bnsae"), folds: int = 5, split: str = "image",
+                    variants=None, progress: bool = False) -> "pd.DataFrame":
+    """Recognition accuracy of ``methods`` by ``folds``-fold cross-validation (image- or
+    object-wise) for each feature setting of :data:`PRESET_VARIANTS`: one row per
+    (setting, method) with mean, std and per-fold accuracies. Cached like
+    :func:`bnsae.experiments.recognition.cross_validation` (the profile, features
+    included, is part of every key)."""
+    import pandas as pd
+    from ..config import with_feature_preset
+    from .recognition import cross_validation, load_study
+    rows = []
+    for name in (variants or PRESET_VARIANTS):
+        preset, over = PRESET_VARIANTS[name]
+        p = with_feature_preset(prof, preset, **over)
+        study = load_study(root, p, progress)
+        cv = cross_validation(study, list(methods), folds, split, 0, progress)
+        for _, r in cv.iterrows():
+            if r["method"] in methods:
+                rows.append({"features": name, "method": r["method"], "accuracy_mean": float(r["accuracy_mean"]),
+                             "accuracy_std": float(r["accuracy_std"]),
+                             "per_fold": [float(v) for v in r["per_fold"]]})
+    return pd.DataFrame(rows)
