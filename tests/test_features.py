@@ -409,6 +409,21 @@ def test_batched_path_matches_stepwise_functions():
         np.testing.assert_array_equal(o.mask.numpy(), a.mask.numpy())
 
 
+def test_image_rectangle_features_of_the_lenz_preset_equal_its_raw_features():
+    """Detection's fused path runs the lenz preset's own steps (chunked as it likes)."""
+    from bnsae.config import feature_preset
+    cfg = feature_preset("lenz")
+    rgb, depth = _scene()
+    rects = _random_rects(30, *depth.shape)
+    raw = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(30, int), cfg, device="cpu")
+    x, m = raw.flat()
+    xw = fx.casewise_depth_whiten(x, m, cfg)
+    w = fx.FeatureWhitener().fit(xw.numpy(), m.numpy())
+    ref = fx.network_input(w.transform(xw, m), m, cfg)
+    got = fx.image_rectangle_features(rgb, depth, rects, w, cfg, device="cpu", chunk=7)
+    np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
+
+
 def test_image_rectangle_features_equals_composition_of_public_steps():
     rgb, depth = _scene()
     rects = _random_rects(50, *depth.shape)
