@@ -20,6 +20,11 @@ Lenz step   here
 
 Design decisions (see also the docstrings):
 
+* **Presets** (``cfg.preset``, docs/features.md). ``"default"``: the batched pipeline
+  described below. ``"lenz"``: steps 2-6 as Lenz's MATLAB code runs them
+  (:mod:`bnsae.lenz`, native resolution, 1-based pixels), through the same entry points;
+  whitening (steps 7-9) is shared.
+
 * **Crop geometry** (docs/features.md). The crop is always a proper rotation of the
   image, never its mirror image, whatever the file's vertex winding: crop x
   (columns) runs along ``p2->p1`` (Lenz's rotation angle ``atan2(y1-y2, x1-x2)``),
