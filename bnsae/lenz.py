@@ -301,3 +301,8 @@ def _extract_part(level0, rects, image_index, cfg, x_out, md_out, mc_out):
     x_out[:, 4:7] = out[:, 2:5]
     md_out.copy_(out[:, 1])
     mc_out.copy_(colour_mask)
+    empty = (Hc < 1) | (Wc < 1)                     # no pixel inside (Lenz's loader rejects these)
+    if bool(empty.any()):
+        x_out[empty] = 0
+        md_out[empty] = 0
+        mc_out[empty] = 0

@@ -75,3 +75,15 @@ def test_surfnorm_of_a_plane_is_exact_up_to_the_edges():
     gx, gy = 3.0 + xx, torch.full_like(xx, -2.0)
     ref = torch.stack([-gx, -gy, torch.ones_like(xx)]) / torch.sqrt(gx * gx + gy * gy + 1)
     np.testing.assert_allclose(n.numpy(), ref.numpy(), atol=1e-9)
+
+
+def test_rectangles_without_pixels_are_fully_masked():
+    rgb = np.random.default_rng(0).integers(0, 255, (96, 128, 3)).astype(np.uint8)
+    depth = np.ones((96, 128), np.float32)
+    rects = np.array([[[200, 200], [180, 200], [180, 220], [200, 220]],          # off the image
+                      [[5.2, 5.2], [5.0, 5.2], [5.0, 5.4], [5.2, 5.4]],          # no pixel centre inside
+                      [[130, 50], [100, 50], [100, 70], [130, 70]]], np.float32)  # partly off the image
+    r = fx.raw_rectangle_features(rgb, depth, rects, np.zeros(3, int), feature_preset("lenz"), device="cpu")
+    assert float(r.mask[:2].abs().max()) == 0 and float(r.x[:2].abs().max()) == 0
+    # x 100..130, only columns 100..128 exist (W = 128, 1-based): 29 x 21 pixels -> 24 x ceil(21 * 24 / 29) = 18
+    assert float(r.mask[2, 1].sum()) == 24 * 18
