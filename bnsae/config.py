@@ -247,9 +247,9 @@ class SearchConfig:
     # neighbours along the plates only; "none" = the margin itself. Chosen by cross-validation on
     # the real sample (docs/decisions.md).
     smooth: str = "position"
-    # Then the best rerank_top windows are rescored by the mean logit margin over the rectangle's
-    # four vertex orders (the same grasp listed from each corner: the search-trained evaluator saw
-    # every positive in all four) and ranked on that; 0 = off. Measured in docs/decisions.md.
+    # Then the best rerank_top windows are rescored by the mean logit margin over the patch, its
+    # two mirrors and its half turn (the search-trained evaluator is taught all four as the same
+    # grasp) and ranked on that; 0 = off. Measured in docs/decisions.md.
     rerank_top: int = 300
     background_threshold: float = 100.0              # sum |RGB - background| > 100
     border: int = 100
@@ -274,7 +274,7 @@ class MiningConfig:
     jitter_px: float = 3.0           # centre shift (px, uniform in +-)
     jitter_deg: float = 7.5          # angle change (degrees, uniform in +-)
     jitter_scale: float = 0.1        # width and height scale (uniform in 1 +- this)
-    flips: bool = True               # the 3 other vertex orders of every positive (same rectangle, mirrored patch)
+    flips: bool = True               # every positive also mirrored (left-right, top-bottom) and half-turned
     max_images: int | None = 60      # training images searched for windows (a seeded choice; None = all):
                                      # the real sample's folds have ~49, the synthetic paper set ~700
 

@@ -328,6 +328,40 @@ class Evaluator:
                 out[s:s + batch] = self.model.decision_function(x).cpu().numpy()
         return out
 
+    def symmetric_margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray,
+                         points=None) -> np.ndarray:
+        """The mean logit margin over each rectangle's patch and its three symmetries
+        (:data:`bnsae.features.PATCH_SYMMETRIES`: mirrored left-right, top-bottom, half-turned),
+        computed from one feature extraction -> ``(K,)`` float64. The search-trained evaluator
+        is taught all four as the same grasp; the search reranks its best windows on this."""
+        import torch
+        from . import config
+        from .features import (PATCH_SYMMETRIES, casewise_depth_whiten, network_input, raw_rectangle_features,
+                               transform_patch)
+
+        rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+        fcfg = self.feature_cfg or profile().features
+        dev = self.device or config.device()
+        batch = int(self.batch or profile().search.batch)
+        out = np.zeros(len(rects), dtype=np.float64)
+        if hasattr(self.model, "eval"):
+            self.model.eval()
+        with torch.no_grad():
+            for s in range(0, len(rects), batch):
+                r = rects[s:s + batch]
+                raw = raw_rectangle_features(rgb, depth, r, np.zeros(len(r), np.int64), fcfg, points=points,
+                                             device=dev)
+                n = len(r)
+                x = casewise_depth_whiten(raw.x.reshape(n, -1), raw.mask.reshape(n, -1), fcfg)
+                m = raw.mask.reshape(n, -1)
+                total = self.model.decision_function(network_input(self.whitener.transform(x, m), m, fcfg))
+                for kind in PATCH_SYMMETRIES:
+                    xs, ms = transform_patch(x, m, kind, fcfg)
+                    total = total + self.model.decision_function(network_input(self.whitener.transform(xs, ms), ms,
+                                                                               fcfg))
+                out[s:s + batch] = (total / (len(PATCH_SYMMETRIES) + 1)).cpu().numpy()
+        return out
+
     def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
         return expit(self.margin(rgb, depth, rects, points))
 
@@ -414,20 +448,14 @@ def smooth_over_positions(cand: Candidates, values: np.ndarray, stride: int, alo
     return num[i] / np.maximum(den[i], 1e-12)
 
 
-def rerank_by_vertex_orders(evaluator, rgb, depth, rects, margins, order, top: int, key=None, tiebreak=None):
-    """The ``top`` best windows of ``order`` rescored by the mean logit margin over the
-    rectangle's four vertex orders (itself and :data:`bnsae.features.VERTEX_ORDERS`: the same
-    grasp listed from each corner, the orders the search-trained evaluator is trained on) and
-    ranked on that mean; the rest keep their place behind them -> the new order. ``margins``
-    are the windows' own margins (order 1-2-3-4, not rescored); ``key`` (if given) gets the
-    mean written in for the reranked windows; ``tiebreak`` orders equal means."""
-    from .features import VERTEX_ORDERS
+def rerank_by_symmetries(evaluator, rgb, depth, rects, order, top: int, key=None, tiebreak=None):
+    """The ``top`` best windows of ``order`` rescored by ``evaluator.symmetric_margin`` (the
+    mean margin over the patch, its two mirrors and its half turn) and ranked on that; the
+    rest keep their place behind them -> the new order. ``key`` (if given) gets the mean
+    written in for the reranked windows; ``tiebreak`` orders equal means."""
     top_i = np.asarray(order[:top])
-    sub = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)[top_i]
-    mean = np.asarray(margins, dtype=np.float64)[top_i].copy()
-    for perm in VERTEX_ORDERS.values():
-        mean += evaluator.margin(rgb, depth, sub[:, list(perm)])
-    mean /= len(VERTEX_ORDERS) + 1
+    mean = np.asarray(evaluator.symmetric_margin(rgb, depth, np.asarray(rects, dtype=np.float64)
+                                                 .reshape(-1, 4, 2)[top_i]), dtype=np.float64)
     if key is not None:
         key[top_i] = mean
     tb = None if tiebreak is None else np.asarray(tiebreak)[top_i]
@@ -452,8 +480,8 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
     does not saturate) or any ``f(rgb, depth, rects) -> (K,)`` (ranked by its
     output). With ``cfg.smooth == "position"`` the ranked value is the margin
     averaged over the window's stride neighbours (:func:`smooth_over_positions`);
-    then the best ``cfg.rerank_top`` are rescored by their mean margin over the four
-    vertex orders (:func:`rerank_by_vertex_orders`; ``ranked_on`` holds that mean for them).
+    then the best ``cfg.rerank_top`` are rescored by their mean margin over the patch and
+    its symmetries (:func:`rerank_by_symmetries`; ``ranked_on`` holds that mean for them).
     Equal values are ordered by the window centre's distance to the object's
     centroid, never by candidate order alone. ``rects``: score these candidates
     instead of generating them (no smoothing: they have no search grid).
@@ -476,10 +504,10 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
         key = smooth_over_positions(cand, vals, cfg.stride, "both" if cfg.smooth == "position" else "plates")
     dist = _centre_distance(rects, mask, region)
     order = _rank(key, dist)
-    if cfg.rerank_top > 0 and hasattr(evaluator, "margin") and len(rects):
+    if cfg.rerank_top > 0 and hasattr(evaluator, "symmetric_margin") and len(rects):
         t = time.perf_counter()
         key = key.copy()
-        order = rerank_by_vertex_orders(evaluator, rgb, depth, rects, vals, order, cfg.rerank_top, key, dist)
+        order = rerank_by_symmetries(evaluator, rgb, depth, rects, order, cfg.rerank_top, key, dist)
         secs["rerank"] = time.perf_counter() - t
     return Detection(top=rects[order[0]] if len(rects) else None, rects=rects[order], scores=scores[order],
                      region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order],

@@ -1345,6 +1345,40 @@ def flip_features(x, mask, flip: str, cfg: FeatureConfig | None = None):
     return fx.reshape(n, -1), fm.reshape(n, -1)
 
 
+PATCH_SYMMETRIES = ("mirror-cols", "mirror-rows", "half-turn")
+
+
+def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
+    """Features ``(N, 4032)`` of the rectangles' patches mirrored or turned, computed from
+    the features: ``"mirror-cols"`` mirrors the 24x24 blocks left-right and negates Nx,
+    ``"mirror-rows"`` mirrors them top-bottom and negates Ny, ``"half-turn"`` does both (the
+    same rectangle listed from the opposite corner: :func:`flip_features` ``"cols"``). A mirror
+    is the patch of the mirror-image scene: no vertex order of the rectangle gives it (the crop
+    is a rotation), but the grasp is as good there. Numpy or torch in, the same kind out;
+    commutes with case-wise depth whitening. ``mask`` is transformed alike. Used to augment
+    positives (``bnsae.mining``) and to average the search's margins
+    (:meth:`bnsae.detection.Evaluator.symmetric_margin`)."""
+    if kind not in PATCH_SYMMETRIES:
+        raise ValueError(f"kind must be one of {PATCH_SYMMETRIES}, not {kind!r}")
+    S = _default_cfg(cfg).size
+    axes = {"mirror-cols": (-1,), "mirror-rows": (-2,), "half-turn": (-2, -1)}[kind]
+    neg = {"mirror-cols": ("Nx",), "mirror-rows": ("Ny",), "half-turn": ("Nx", "Ny")}[kind]
+    sign = np.ones((len(CHANNELS), 1, 1), np.float32)
+    for c in neg:
+        sign[CHANNELS.index(c)] = -1.0
+    if torch.is_tensor(x):
+        n = x.shape[0]
+        xb = x.reshape(n, len(CHANNELS), S, S)
+        fx = torch.flip(xb, axes) * torch.as_tensor(sign, device=x.device)
+        fm = torch.flip(torch.as_tensor(mask, device=x.device).reshape(xb.shape), axes)
+        return fx.reshape(n, -1), fm.reshape(n, -1)
+    xb = np.asarray(x, dtype=np.float32).reshape(-1, len(CHANNELS), S, S)
+    n = xb.shape[0]
+    fx = np.flip(xb, axes) * sign
+    fm = np.flip(np.asarray(mask, dtype=np.float32).reshape(xb.shape), axes)
+    return np.ascontiguousarray(fx).reshape(n, -1), np.ascontiguousarray(fm).reshape(n, -1)
+
+
 def rectangles_features(ds, rects_by_image: dict, cfg: FeatureConfig | None = None, device=None,
                         chunk_images: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Lenz steps 1-7 (up to case-wise depth whitening) for arbitrary rectangles of some

@@ -14,9 +14,10 @@ mining in rounds as Dalal & Triggs (2005) and Felzenszwalb et al.'s DPM do:
    fails it against *every* positive is a negative; a window that passes it
    with IoU above ``MiningConfig.search_positive_iou`` may join the positives.
 2. **initial set**: the labelled rectangles; each positive of a searched image
-   (``MiningConfig.max_images`` of them, all on the real sample's folds) also in its three
-   other vertex orders (:func:`bnsae.features.flip_features`: the same
-   rectangle, a mirrored or half-turned patch) and in ``jitter`` small random
+   (``MiningConfig.max_images`` of them, all on the real sample's folds) also mirrored
+   left-right, top-bottom and half-turned (:func:`bnsae.features.transform_patch`: the
+   half turn is the same rectangle from the opposite corner, a mirror the patch of the
+   mirror-image scene) and in ``jitter`` small random
    perturbations that still pass the metric, the best-matching search windows
    as positives, and ``random_negatives`` random failing windows per image.
 3. **rounds**: the model scores every training image's candidates (logit
@@ -42,13 +43,13 @@ import torch
 from . import cache, config
 from .data.cornell import rect_params, rects_from_params, root_fingerprint
 from .detection import Evaluator, object_mask, search_windows
-from .features import (FEATURE_VERSION, FeatureSet, FeatureWhitener, dataset_features, flip_features,
-                       prepare_inputs, rectangles_features)
+from .features import (FEATURE_VERSION, PATCH_SYMMETRIES, FeatureSet, FeatureWhitener, dataset_features,
+                       prepare_inputs, rectangles_features, transform_patch)
 from .metrics import ANGLE_TOL_DEG, IOU_THRESH, angle_difference, rect_angle, rect_iou, rectangle_metric
 from .models import model_from_payload, model_payload
 from .training import TRAIN_VERSION, train_cached
 
-MINING_VERSION = 1      # bump when the mining changes results (detector cache key)
+MINING_VERSION = 2      # bump when the mining changes results (detector cache key); 2: patch symmetries
 
 
 @dataclasses.dataclass
@@ -198,8 +199,8 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
     # ~700 images' positives would triple its size and its training time)
     aug = (lab.y == 1) & np.isin(lab.image_ids, np.asarray(ids, dtype=np.int64))
     if mcfg.flips:
-        for f in ("cols", "rows", "both"):
-            fx, fm = flip_features(lab.x[aug], lab.mask[aug], f, prof.features)
+        for kind in PATCH_SYMMETRIES:
+            fx, fm = transform_patch(lab.x[aug], lab.mask[aug], kind, prof.features)
             pool.add(fx, fm, 1, lab.image_ids[aug], "flips")
     t0 = time.perf_counter()
     it = ids
@@ -283,8 +284,6 @@ def search_evaluator_cached(ds, train_ids, method: str = "sae+bnsae", prof=None,
         pd_["search"].pop(k, None)
     if pd_["mining"]["max_images"] is not None and pd_["mining"]["max_images"] >= len(train_ids):
         pd_["mining"]["max_images"] = None     # a cap above the image count changes nothing
-    else:
-        pd_["mining"]["augmented"] = "searched images only"   # since MINING_VERSION 1: flips too
     full = {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root),
             "train_ids": sorted(int(i) for i in train_ids), "method": method, "seed": seed,
             "profile": pd_, "extra": key,

@@ -382,25 +382,27 @@ def test_position_smoothing_averages_existing_stride_neighbours():
         detect(rgb, None, _red_scorer, SearchConfig(smooth="gauss"), background=bg)
 
 
-def test_rerank_ranks_the_top_windows_by_their_mean_margin_over_vertex_orders():
-    """A scorer whose margin is the x of the rectangle's first vertex: averaged over the four
-    vertex orders it is the centre's x, so the reranked top is the rightmost window centre
-    among the ``rerank_top`` best, while without reranking it is the rightmost first vertex."""
+def test_rerank_ranks_the_top_windows_by_their_symmetric_margin():
+    """A scorer whose margin is the x of the rectangle's first vertex and whose symmetric
+    margin is the x of its centre: the reranked top is the rightmost window centre among the
+    ``rerank_top`` best, while without reranking it is the rightmost first vertex."""
     class FirstVertexX:
         calls = 0
 
         def margin(self, rgb, depth, rects):
-            FirstVertexX.calls += 1
             return np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)[:, 0, 0].copy()
+
+        def symmetric_margin(self, rgb, depth, rects):
+            FirstVertexX.calls += 1
+            return np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2).mean(1)[:, 0]
 
     rgb, bg, _ = _red_scene()
     cands = generate_candidates(object_mask(rgb, bg, cfg=PAPER)[0], None, PAPER)
     K = len(cands)
     plain = detect(rgb, None, FirstVertexX(), SearchConfig(smooth="none", rerank_top=0), background=bg, rects=cands)
-    assert plain.top[0, 0] == pytest.approx(cands[:, 0, 0].max())
-    FirstVertexX.calls = 0
+    assert plain.top[0, 0] == pytest.approx(cands[:, 0, 0].max()) and FirstVertexX.calls == 0
     full = detect(rgb, None, FirstVertexX(), SearchConfig(smooth="none", rerank_top=K), background=bg, rects=cands)
-    assert FirstVertexX.calls == 1 + 3                               # the search, then the 3 other orders
+    assert FirstVertexX.calls == 1
     centre_x = cands.mean(1)[:, 0]
     assert full.top.mean(0)[0] == pytest.approx(centre_x.max())
     assert full.ranked_on[0] == pytest.approx(centre_x.max())         # what was ranked on: the mean
@@ -411,3 +413,39 @@ def test_rerank_ranks_the_top_windows_by_their_mean_margin_over_vertex_orders():
     assert five.top.mean(0)[0] == pytest.approx(best5.mean(1)[:, 0].max())
     assert set(map(bytes, five.rects[:5].round(6))) == set(map(bytes, best5.round(6)))
     np.testing.assert_allclose(five.rects[5:], plain.rects[5:])      # the rest keep their order
+
+
+def test_symmetric_margin_is_the_same_for_every_vertex_order_and_the_mirrored_scene():
+    """The mean margin over a patch and its symmetries (two mirrors, the half turn) depends on
+    the grasp only: every listing of the rectangle and the left-right mirror image of the
+    scene give the same value, while the plain margin of the patch differs from it."""
+    import torch
+    from bnsae.features import VERTEX_ORDERS, FeatureWhitener, casewise_depth_whiten, raw_rectangle_features
+    from bnsae.models import build_model
+
+    cfg = profile("paper").features
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:H, 0:W]
+    rgb = np.stack([(xx * 3 + yy) % 256, (xx * yy // 50) % 256, (yy * 2) % 256], -1).astype(np.uint8)
+    depth = (0.7 + 0.02 * np.sin(xx / 17.0) + 0.01 * np.cos(yy / 11.0)
+             + 0.03 * ((xx - 300) ** 2 + (yy - 250) ** 2 < 60 ** 2)).astype(np.float32)
+    rects = rects_from_params(rng.uniform(250, 350, 6), rng.uniform(200, 300, 6), rng.uniform(0, np.pi, 6),
+                              rng.uniform(30, 70, 6), rng.uniform(15, 30, 6))
+    raw = raw_rectangle_features(rgb, depth, rects, np.zeros(6, int), cfg, device="cpu")
+    x = casewise_depth_whiten(raw.x.reshape(6, -1), raw.mask.reshape(6, -1), cfg).numpy()
+    w = FeatureWhitener(mask_threshold=cfg.mask_threshold).fit(x + rng.normal(0, 0.1, x.shape),
+                                                               raw.mask.reshape(6, -1).numpy())
+    model = build_model("sae+bnsae", hidden=(16, 8), generator=torch.Generator().manual_seed(0)).eval()
+    ev = Evaluator(w, model, cfg, device="cpu")
+    sym = ev.symmetric_margin(rgb, depth, rects)
+    plain = ev.margin(rgb, depth, rects)
+    spread = np.ptp(plain)
+    assert spread > 0 and np.abs(sym - plain).max() > 0.1 * spread    # not the patch's own margin
+    for order in VERTEX_ORDERS.values():
+        np.testing.assert_allclose(ev.symmetric_margin(rgb, depth, rects[:, list(order)]), sym,
+                                   atol=1e-3 * spread)
+    mirrored = rects.copy()
+    mirrored[..., 0] = W - 1 - mirrored[..., 0]
+    np.testing.assert_allclose(ev.symmetric_margin(np.ascontiguousarray(rgb[:, ::-1]),
+                                                   np.ascontiguousarray(depth[:, ::-1]), mirrored),
+                               sym, atol=1e-3 * spread)

@@ -467,3 +467,34 @@ def test_flip_features_equal_reextraction_in_the_other_vertex_order(flip):
     np.testing.assert_allclose(fm, bm.numpy(), atol=1e-5)
     with pytest.raises(ValueError, match="flip must be"):
         flip_features(ax.numpy(), am.numpy(), "diagonal")
+
+
+def test_transform_patch_mirrors_and_half_turn():
+    """Mirrors reverse the block's columns (rows) and negate Nx (Ny); applied twice they are the
+    identity; the half turn is both mirrors and equals the other-corner vertex order's
+    ``flip_features``; numpy and torch give the same."""
+    import torch
+    from bnsae.features import CHANNELS, PATCH_SYMMETRIES, flip_features, transform_patch
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(4, 4032)).astype(np.float32)
+    m = rng.uniform(size=(4, 4032)).astype(np.float32)
+    blk = x.reshape(4, 7, 24, 24)
+    fx, fm = transform_patch(x, m, "mirror-cols")
+    f = fx.reshape(4, 7, 24, 24)
+    nx = CHANNELS.index("Nx")
+    assert f[1, 0, 5, 0] == blk[1, 0, 5, 23] and f[1, nx, 2, 3] == -blk[1, nx, 2, 20]
+    assert f[1, CHANNELS.index("Ny"), 2, 3] == blk[1, CHANNELS.index("Ny"), 2, 20]
+    np.testing.assert_array_equal(fm.reshape(4, 7, 24, 24)[..., ::-1], m.reshape(4, 7, 24, 24))
+    for kind in PATCH_SYMMETRIES:
+        twice = transform_patch(*transform_patch(x, m, kind), kind)
+        np.testing.assert_array_equal(twice[0], x)
+        np.testing.assert_array_equal(twice[1], m)
+        tx, tm = transform_patch(torch.as_tensor(x), torch.as_tensor(m), kind)
+        np.testing.assert_array_equal(tx.numpy(), transform_patch(x, m, kind)[0])
+        np.testing.assert_array_equal(tm.numpy(), transform_patch(x, m, kind)[1])
+    both = transform_patch(*transform_patch(x, m, "mirror-cols"), "mirror-rows")
+    half = transform_patch(x, m, "half-turn")
+    np.testing.assert_array_equal(both[0], half[0])
+    np.testing.assert_array_equal(flip_features(x, m, "cols")[0], half[0])
+    with pytest.raises(ValueError, match="kind"):
+        transform_patch(x, m, "quarter-turn")
