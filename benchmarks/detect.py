@@ -101,7 +101,7 @@ def main(argv=None) -> dict:
         stages.append(det.seconds)
         print(f"pcd{rec.image_id:04d} {rec.object_name:>18}: {det.n_candidates:6d} candidates, one-pass "
               f"{one[-1]:6.2f} s (mask {det.seconds['mask']:.3f}, candidates {det.seconds['candidates']:.3f}, "
-              f"scoring {det.seconds['score']:.2f}), cascade {cas[-1]:6.2f} s "
+              f"scoring {det.seconds['score']:.2f}, rerank {det.seconds.get('rerank', 0.0):.2f}), cascade {cas[-1]:6.2f} s "
               f"(small {det_c.seconds['score_small']:.2f}, full {det_c.seconds['score_full']:.2f})")
     med = float(np.median(one))
     out = {"candidates": int(np.median(ncand)), "seconds_per_image": round(med, 3),
