@@ -309,10 +309,11 @@ class Evaluator:
         self.device = device
         self.batch = batch
 
-    def margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
+    def _per_batch(self, rects: np.ndarray, margins_of) -> np.ndarray:
+        """``margins_of(rects_batch, feature_cfg, device) -> (B,)`` tensor over ``rects`` in
+        batches of ``self.batch``, without gradients -> ``(K,)`` float64."""
         import torch
         from . import config
-        from .features import image_rectangle_features
 
         rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
         fcfg = self.feature_cfg or profile().features
@@ -323,10 +324,16 @@ class Evaluator:
             self.model.eval()
         with torch.no_grad():
             for s in range(0, len(rects), batch):
-                x = image_rectangle_features(rgb, depth, rects[s:s + batch], self.whitener, fcfg, dev,
-                                             points=points)                      # (B, 4032)
-                out[s:s + batch] = self.model.decision_function(x).cpu().numpy()
+                out[s:s + batch] = margins_of(rects[s:s + batch], fcfg, dev).cpu().numpy()
         return out
+
+    def margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
+        from .features import image_rectangle_features
+
+        def margins_of(r, fcfg, dev):
+            x = image_rectangle_features(rgb, depth, r, self.whitener, fcfg, dev, points=points)   # (B, 4032)
+            return self.model.decision_function(x)
+        return self._per_batch(rects, margins_of)
 
     def symmetric_margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray,
                          points=None) -> np.ndarray:
@@ -334,33 +341,18 @@ class Evaluator:
         (:data:`bnsae.features.PATCH_SYMMETRIES`: mirrored left-right, top-bottom, half-turned),
         computed from one feature extraction -> ``(K,)`` float64. The search-trained evaluator
         is taught all four as the same grasp; the search reranks its best windows on this."""
-        import torch
-        from . import config
         from .features import (PATCH_SYMMETRIES, casewise_depth_whiten, network_input, raw_rectangle_features,
                                transform_patch)
 
-        rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
-        fcfg = self.feature_cfg or profile().features
-        dev = self.device or config.device()
-        batch = int(self.batch or profile().search.batch)
-        out = np.zeros(len(rects), dtype=np.float64)
-        if hasattr(self.model, "eval"):
-            self.model.eval()
-        with torch.no_grad():
-            for s in range(0, len(rects), batch):
-                r = rects[s:s + batch]
-                raw = raw_rectangle_features(rgb, depth, r, np.zeros(len(r), np.int64), fcfg, points=points,
-                                             device=dev)
-                n = len(r)
-                x = casewise_depth_whiten(raw.x.reshape(n, -1), raw.mask.reshape(n, -1), fcfg)
-                m = raw.mask.reshape(n, -1)
-                total = self.model.decision_function(network_input(self.whitener.transform(x, m), m, fcfg))
-                for kind in PATCH_SYMMETRIES:
-                    xs, ms = transform_patch(x, m, kind, fcfg)
-                    total = total + self.model.decision_function(network_input(self.whitener.transform(xs, ms), ms,
-                                                                               fcfg))
-                out[s:s + batch] = (total / (len(PATCH_SYMMETRIES) + 1)).cpu().numpy()
-        return out
+        def margins_of(r, fcfg, dev):
+            x, m = raw_rectangle_features(rgb, depth, r, np.zeros(len(r), np.int64), fcfg, points=points,
+                                          device=dev).flat()
+            x = casewise_depth_whiten(x, m, fcfg)
+            total = 0.0
+            for xs, ms in [(x, m)] + [transform_patch(x, m, kind, fcfg) for kind in PATCH_SYMMETRIES]:
+                total = total + self.model.decision_function(network_input(self.whitener.transform(xs, ms), ms, fcfg))
+            return total / (len(PATCH_SYMMETRIES) + 1)
+        return self._per_batch(rects, margins_of)
 
     def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
         return expit(self.margin(rgb, depth, rects, points))
