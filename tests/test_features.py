@@ -409,17 +409,23 @@ def test_batched_path_matches_stepwise_functions():
         np.testing.assert_array_equal(o.mask.numpy(), a.mask.numpy())
 
 
+def _composed_input(rgb, depth, rects, cfg, w=None):
+    """Network input by the public steps (raw features, case-wise whitening, training-set
+    whitening fitted here unless given, mask scaling) and the whitener."""
+    raw = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(len(rects), int), cfg, device="cpu")
+    x, m = raw.flat()
+    xw = fx.casewise_depth_whiten(x, m, cfg)
+    w = w or fx.FeatureWhitener().fit(xw.numpy(), m.numpy())
+    return fx.network_input(w.transform(xw, m), m, cfg), w
+
+
 def test_image_rectangle_features_of_the_lenz_preset_equal_its_raw_features():
     """Detection's fused path runs the lenz preset's own steps (chunked as it likes)."""
     from bnsae.config import feature_preset
     cfg = feature_preset("lenz")
     rgb, depth = _scene()
     rects = _random_rects(30, *depth.shape)
-    raw = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(30, int), cfg, device="cpu")
-    x, m = raw.flat()
-    xw = fx.casewise_depth_whiten(x, m, cfg)
-    w = fx.FeatureWhitener().fit(xw.numpy(), m.numpy())
-    ref = fx.network_input(w.transform(xw, m), m, cfg)
+    ref, w = _composed_input(rgb, depth, rects, cfg)
     got = fx.image_rectangle_features(rgb, depth, rects, w, cfg, device="cpu", chunk=7)
     np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
 
@@ -427,19 +433,13 @@ def test_image_rectangle_features_of_the_lenz_preset_equal_its_raw_features():
 def test_image_rectangle_features_equals_composition_of_public_steps():
     rgb, depth = _scene()
     rects = _random_rects(50, *depth.shape)
-    raw = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(50, int), CFG, device="cpu")
-    x, m = raw.flat()
-    xw = fx.casewise_depth_whiten(x, m, CFG)
-    w = fx.FeatureWhitener().fit(xw.numpy(), m.numpy())
-    ref = fx.network_input(w.transform(xw, m), m, CFG)
+    ref, w = _composed_input(rgb, depth, rects, CFG)
     for chunk in (13, 1024):
         got = fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu", chunk=chunk)
         np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
     depth2 = depth.copy()
     depth2[40:60, 50:70] += 0.05                              # same shape, new content: no stale cache
-    raw2 = fx.raw_rectangle_features(rgb[None], depth2[None], rects, np.zeros(50, int), CFG, device="cpu")
-    x2, m2 = raw2.flat()
-    ref2 = fx.network_input(w.transform(fx.casewise_depth_whiten(x2, m2, CFG), m2), m2, CFG)
+    ref2, _ = _composed_input(rgb, depth2, rects, CFG, w)
     got2 = fx.image_rectangle_features(rgb, depth2, rects, w, CFG, device="cpu")
     np.testing.assert_allclose(got2.numpy(), ref2.numpy(), atol=1e-4, rtol=1e-5)
     assert fx.image_rectangle_features(rgb, depth, rects[:0], w, CFG, device="cpu").shape == (0, 4032)
