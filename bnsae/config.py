@@ -281,6 +281,16 @@ class ExperimentConfig:
 
 
 @dataclass(frozen=True)
+class CalibrationConfig:
+    """Calibration of a root against the real sample (:mod:`bnsae.experiments.calibration`, issue 12)."""
+    folds: int = 5                      # image-wise k-fold recognition rows (Lenz's protocol)
+    seed: int = 0                       # fold assignment and image samples
+    depth_images: int | None = 60       # images whose depth statistics are measured (a seeded sample; None = all)
+    logreg_C: float = 0.01              # logistic regression on the 4032 features (as benchmarks/features.py)
+    networks: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")   # network rows of the recognition table
+
+
+@dataclass(frozen=True)
 class Profile:
     """A named bundle of the configs above."""
     name: str
@@ -312,6 +322,16 @@ PROFILES = {
         experiment=ExperimentConfig(seeds=(0,), folds=3, detection_images_per_fold=3, claims_folds_max_images=0),
     ),
 }
+
+# Kept beside PROFILES, not inside Profile: every prediction cache key holds the whole profile,
+# and a new Profile field would invalidate them all.
+CALIBRATION = {"paper": CalibrationConfig(), "ci": CalibrationConfig(depth_images=12, networks=())}
+
+
+def calibration(prof: "Profile | None" = None) -> CalibrationConfig:
+    """The calibration settings of a profile (by its name; unknown names get the paper's)."""
+    prof = prof or profile()
+    return CALIBRATION.get(prof.name, CalibrationConfig())
 
 
 def profile(name: str | None = None) -> Profile:

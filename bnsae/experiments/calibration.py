@@ -1,0 +1,328 @@
+"""Calibration of a Cornell-format root against another: the synthetic twin beside the real sample.
+
+The same statistics are measured on both roots and set side by side, one row
+per statistic, with the gap, a tolerance and a pass/fail (issue 12;
+docs/twin.md records the design, the tolerances and the measured table):
+
+* **rectangles** (METHOD.md s.2 conventions, :func:`bnsae.data.cornell.rect_params`):
+  positives and negatives per image; medians of the opening ``w = |p1 p2|``,
+  the plate length ``h = |p2 p3|`` and the aspect ``w / h`` of positives and
+  negatives; the concentration of their angles (mean resultant length of
+  ``2 theta``: 0 = every orientation equally often, 1 = one orientation); the
+  overlap of the positives' and negatives' aspect distributions (histogram
+  intersection on ``log(w / h)``; 1 = same distribution, 0 = disjoint);
+* **depth** (on a seeded sample of images): object size in pixels (Lenz's
+  object region from depth, :func:`bnsae.detection.object_mask`), the table's
+  residual rms after a robust polynomial fit (:func:`bnsae.detection.table_surface`),
+  the pixel-to-pixel noise on the table, the share of pixels whose depth is
+  exactly linear along the row (the signature of inpainted holes in tiff-only
+  mirrors), the share of depth jumps above 2 cm (edge artefacts) and the
+  share of pixels without depth (holes left open);
+* **features**: per channel of Lenz's 7 (METHOD.md s.3, after the case-wise
+  depth whitening, inside the binarised mask) and per class, the mean (as a gap
+  in units of the reference's standard deviation) and the standard deviation;
+* **recognition** by the image-wise k-fold protocol
+  (:func:`bnsae.experiments.recognition.cross_validation`): chance, shape only,
+  logistic regression on the 4032 whitened features (as
+  ``benchmarks/features.py`` measures the table-plane option), and the network
+  variants the profile's :class:`~bnsae.config.CalibrationConfig` names
+  (:func:`bnsae.config.calibration`).
+
+Features follow the profile's :class:`~bnsae.config.FeatureConfig`, whatever
+its preset: calibration never fixes its own.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .. import config
+from ..config import CHANNELS
+from ..data.cornell import CornellDataset, load_dataset, rect_params
+from ..data.splits import group_column, kfold_indices
+from ..features import dataset_features, prepare_inputs
+from ..training import data_fingerprint
+from .recognition import Study, cross_validation
+
+CALIBRATION_VERSION = 1
+JUMP_M = 0.02                  # a depth step above 2 cm between neighbours counts as an edge artefact
+LINEAR_TOL_M = 2e-6            # |second difference| below this: the pixel is on an exactly linear run
+TABLE_BAND_M = 0.01            # table pixels: within 1 cm of the fitted table surface, off the object
+BORDER = 100                   # Lenz's 100 px frame, ignored for the depth statistics
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """``relative``: |a - b| <= value * |b|; ``absolute``: |a - b| <= value (in the row's units)."""
+    kind: str
+    value: float
+
+    def passes(self, a: float, b: float) -> bool:
+        if not (np.isfinite(a) and np.isfinite(b)):
+            return False
+        gap = abs(a - b)
+        return bool(gap <= self.value * abs(b) + 1e-12) if self.kind == "relative" else bool(gap <= self.value + 1e-12)
+
+    def __str__(self) -> str:
+        return f"±{100 * self.value:.0f}%" if self.kind == "relative" else f"±{self.value:g}"
+
+
+REL15, REL20, REL30, REL50 = (Tolerance("relative", v) for v in (0.15, 0.20, 0.30, 0.50))
+POINTS3 = Tolerance("absolute", 3.0)
+
+
+def _tolerance(name: str) -> Tolerance:
+    """The tolerance of a statistic (issue 12: recognition within 3 points, size and aspect
+    medians within 15%; the rest are this module's choices, docs/twin.md)."""
+    if name.startswith("accuracy"):
+        return POINTS3
+    if name.endswith("median"):
+        return REL15
+    if "per image" in name:
+        return REL20
+    if "angle concentration" in name or "overlap" in name:
+        return Tolerance("absolute", 0.15)
+    if name.startswith("feature") and "mean gap" in name:
+        return Tolerance("absolute", 0.5)
+    if name.startswith("feature"):
+        return REL30
+    if "fraction" in name:
+        return Tolerance("absolute", 0.05)
+    return REL50
+
+
+# --------------------------------------------------------------------------- per-rectangle and per-image
+def rectangle_statistics(ds: CornellDataset) -> pd.DataFrame:
+    """One row per usable rectangle (``ds.rectangles()`` order): image_id, label, width,
+    height, aspect (``w / h``), angle (degrees of ``p1->p2``, modulo 180)."""
+    t = ds.rectangles()
+    _, _, theta, w, h = rect_params(ds.all_rects())
+    return pd.DataFrame({"image_id": t.image_id.to_numpy(), "label": t.label.to_numpy(), "width": w,
+                         "height": h, "aspect": w / np.maximum(h, 1e-9),
+                         "angle_deg": np.degrees(theta) % 180.0})
+
+
+def angle_concentration(angle_deg) -> float:
+    """Mean resultant length of ``2 theta`` (axial data): 0 = uniform over orientations, 1 = one orientation."""
+    a = np.radians(np.asarray(angle_deg, dtype=np.float64)) * 2
+    if a.size == 0:
+        return float("nan")
+    return float(np.hypot(np.cos(a).mean(), np.sin(a).mean()))
+
+
+def distribution_overlap(a, b, bins: int = 24, lo: float = math.log(0.2), hi: float = math.log(5.0)) -> float:
+    """Histogram intersection of ``log(a)`` and ``log(b)`` on common bins (values clipped to [lo, hi])."""
+    a, b = np.log(np.asarray(a, dtype=np.float64)), np.log(np.asarray(b, dtype=np.float64))
+    if a.size == 0 or b.size == 0:
+        return float("nan")
+    edges = np.linspace(lo, hi, bins + 1)
+    ha = np.histogram(np.clip(a, lo, hi), edges)[0] / a.size
+    hb = np.histogram(np.clip(b, lo, hi), edges)[0] / b.size
+    return float(np.minimum(ha, hb).sum())
+
+
+def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None) -> dict:
+    """Depth-noise statistics of one range image (metres, 0 = no depth); see the module doc."""
+    from ..detection import object_mask, table_surface
+    d = np.asarray(depth, dtype=np.float32)
+    H, W = d.shape
+    b = BORDER
+    rgb = np.zeros((H, W, 3), np.uint8) if rgb is None else rgb
+    mask, _ = object_mask(rgb, None, d, dataclasses.replace(config.SearchConfig(), border=b))
+    inner = (slice(b, H - b), slice(b, W - b))
+    res = (d - table_surface(d, border=b))[inner]
+    table = (np.abs(res) < TABLE_BAND_M) & ~mask[inner] & (d[inner] > 0)
+    r = res[table]
+    rms = 1.4826 * np.median(np.abs(r - np.median(r))) if r.size else np.nan
+    dx = np.diff(d[inner], axis=1)[table[:, 1:] & table[:, :-1]]
+    pix = 1.4826 * np.median(np.abs(dx - np.median(dx))) / math.sqrt(2) if dx.size else np.nan
+    d2 = np.abs(np.diff(d.astype(np.float64), 2, axis=1))
+    return {"object_px": float(mask.sum()), "table_rms_mm": 1000 * float(rms), "pixel_noise_mm": 1000 * float(pix),
+            "linear_fraction": float((d2 < LINEAR_TOL_M).mean()),
+            "jump_fraction": float((np.abs(np.diff(d, axis=1)) > JUMP_M).mean()),
+            "hole_fraction": float((~(d > 0)).mean())}
+
+
+def _sample_records(ds: CornellDataset, n: int | None, seed: int):
+    recs = [r for r in ds.records if r.has_depth]
+    if n is None or n >= len(recs):
+        return recs
+    pick = np.sort(np.random.default_rng(seed).choice(len(recs), size=n, replace=False))
+    return [recs[i] for i in pick]
+
+
+def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 0) -> pd.DataFrame:
+    """One row per image of a seeded sample of ``images`` (None: all): counts and depth statistics."""
+    rows = []
+    for rec in _sample_records(ds, images, seed):
+        depth = ds.load_depth(rec)
+        if depth is None:
+            continue
+        rows.append({"image_id": rec.image_id, "positives": len(rec.pos), "negatives": len(rec.neg),
+                     **depth_image_statistics(depth, ds.load_rgb(rec))})
+    return pd.DataFrame(rows)
+
+
+def feature_statistics(x, mask, y, threshold: float = 0.75) -> pd.DataFrame:
+    """Per (channel, class): mean and std of feature entries inside the binarised mask."""
+    x, m, y = np.asarray(x), np.asarray(mask) > threshold, np.asarray(y)
+    S = x.shape[1] // len(CHANNELS)
+    rows = []
+    for c, name in enumerate(CHANNELS):
+        sl = slice(c * S, (c + 1) * S)
+        for lab in (1, 0):
+            v = x[y == lab, sl][m[y == lab, sl]].astype(np.float64)
+            rows.append({"channel": name, "label": lab, "mean": v.mean() if v.size else np.nan,
+                         "std": v.std() if v.size else np.nan, "n": int(v.size)})
+    return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------- recognition
+def study_of(root, prof: config.Profile, images: int | None = None, seed: int = 0,
+             progress: bool = False) -> Study:
+    """A :class:`~bnsae.experiments.recognition.Study` of ``root`` (or of a seeded sample of
+    ``images`` of its images, for cheap iteration), features from ``prof.features``."""
+    ds = load_dataset(root)
+    if images is not None and images < len(ds):
+        ds = ds.subset([r.image_id for r in _sample_records(ds, images, seed)])
+    fs = dataset_features(ds, prof.features, progress=progress)
+    table = ds.rectangles()
+    key = pd.MultiIndex.from_arrays([np.asarray(fs.image_ids), np.asarray(fs.rect_index)])
+    table = table.set_index(["image_id", "rect_index"]).loc[key].reset_index()
+    fp = data_fingerprint(fs.x, fs.mask, fs.y, fs.rects, fs.image_ids, fs.rect_index)
+    return Study(Path(root), ds, fs, table, prof, fingerprint=fp)
+
+
+def logistic_regression_cv(study: Study, k: int = 5, seed: int = 0, C: float = 0.01) -> pd.DataFrame:
+    """Logistic regression on the 4032 whitened features (training-fold whitening), image-wise k folds.
+
+    One row per fold: fold, accuracy, n_test. The folds are
+    :func:`bnsae.data.splits.kfold_indices` over image ids with ``seed``, the same
+    as :func:`~bnsae.experiments.recognition.cross_validation`'s.
+    """
+    from sklearn.linear_model import LogisticRegression
+    fs = study.features
+    rows = []
+    for f, (tr, te) in enumerate(kfold_indices(group_column(study.table, "image"), k, seed)):
+        xtr, _, xte, _, _ = prepare_inputs(fs.subset(tr), fs.subset(te), study.prof.features)
+        clf = LogisticRegression(C=C, max_iter=2000).fit(np.asarray(xtr), study.y[tr])
+        rows.append({"fold": f, "accuracy": float(clf.score(np.asarray(xte), study.y[te])), "n_test": len(te)})
+    return pd.DataFrame(rows)
+
+
+def recognition_statistics(study: Study, networks=(), k: int = 5, seed: int = 0, C: float = 0.01,
+                           progress: bool = False) -> pd.DataFrame:
+    """Image-wise k-fold accuracy (%) of chance, shape, logistic regression and ``networks``:
+    one row per method with mean and std over folds."""
+    cv = cross_validation(study, ["chance", "shape", *networks], k, "image", seed, progress)
+    rows = [{"method": m, "accuracy_%": 100 * float(cv.set_index("method").loc[m, "accuracy_mean"]),
+             "std_%": 100 * float(cv.set_index("method").loc[m, "accuracy_std"])}
+            for m in ["chance", "shape", *networks]]
+    lr = logistic_regression_cv(study, k, seed, C)
+    rows.insert(2, {"method": "logreg", "accuracy_%": 100 * lr.accuracy.mean(), "std_%": 100 * lr.accuracy.std(ddof=0)})
+    return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------- all statistics of a root
+def statistics(root, prof: config.Profile | None = None, recognition: bool = True, networks=None,
+               images: int | None = None, progress: bool = False) -> pd.DataFrame:
+    """Every calibration statistic of ``root``: rows ``group, statistic, value``.
+
+    ``images``: a seeded sample of the root's images for every statistic (None: all);
+    the depth statistics use at most ``config.calibration(prof).depth_images`` of them.
+    ``networks``: the network variants of the recognition rows (default: the profile's).
+    """
+    prof = prof or config.profile()
+    cal = config.calibration(prof)
+    networks = cal.networks if networks is None else tuple(networks)
+    study = study_of(root, prof, images, cal.seed, progress)
+    ds = study.ds
+    rows = []
+
+    def add(group, name, value):
+        rows.append({"group": group, "statistic": name, "value": float(value)})
+
+    rs = rectangle_statistics(ds)
+    n_img = len(ds)
+    add("rectangles", "positives per image", rs.label.sum() / n_img)
+    add("rectangles", "negatives per image", (rs.label == 0).sum() / n_img)
+    for lab, who in ((1, "positive"), (0, "negative")):
+        g = rs[rs.label == lab]
+        add("rectangles", f"{who} width (opening, px) median", g.width.median())
+        add("rectangles", f"{who} height (plates, px) median", g.height.median())
+        add("rectangles", f"{who} aspect w/h median", g.aspect.median())
+        add("rectangles", f"{who} angle concentration", angle_concentration(g.angle_deg))
+    add("rectangles", "aspect overlap of positives and negatives",
+        distribution_overlap(rs.aspect[rs.label == 1], rs.aspect[rs.label == 0]))
+    im = image_statistics(ds, cal.depth_images, cal.seed)
+    add("depth", "object size (px) median", im.object_px.median())
+    add("depth", "table residual rms (mm)", im.table_rms_mm.median())
+    add("depth", "pixel noise on the table (mm)", im.pixel_noise_mm.median())
+    add("depth", "linear-run (inpainted) fraction", im.linear_fraction.mean())
+    add("depth", "depth jump (> 2 cm) fraction", im.jump_fraction.mean())
+    add("depth", "hole (no depth) fraction", im.hole_fraction.mean())
+    fst = feature_statistics(study.features.x, study.features.mask, study.y, prof.features.mask_threshold)
+    for r in fst.itertuples():
+        who = "positive" if r.label == 1 else "negative"
+        rows.append({"group": "features", "statistic": f"feature {r.channel} {who} mean", "value": float(r.mean),
+                     "scale": float(r.std)})
+        add("features", f"feature {r.channel} {who} std", r.std)
+    if recognition:
+        rec = recognition_statistics(study, networks, cal.folds, cal.seed, cal.logreg_C, progress)
+        for _, r in rec.iterrows():
+            rows.append({"group": "recognition", "statistic": f"accuracy {r['method']} (%)",
+                         "value": float(r["accuracy_%"]), "spread": float(r["std_%"])})
+    out = pd.DataFrame(rows)
+    out.attrs.update(root=str(root), images=n_img, rectangles=len(rs),
+                     protocol=f"image-wise {cal.folds}-fold (seed {cal.seed})")
+    return out
+
+
+def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.DataFrame:
+    """Two :func:`statistics` tables side by side: ``group, statistic, <a>, <b>, gap, tolerance, pass``.
+
+    ``gap = a - b`` (for a feature mean: ``(a - b) / std_b``, the row renamed
+    "... mean gap (std)"); a statistic missing on one side has a NaN there and fails.
+    Recognition rows also give each side's spread over folds.
+    """
+    na, nb = names
+    A = a.set_index("statistic")
+    B = b.set_index("statistic")
+    order = list(dict.fromkeys(list(b.statistic) + list(a.statistic)))
+    rows = []
+    for s in order:
+        va = float(A.value.get(s, np.nan))
+        vb = float(B.value.get(s, np.nan))
+        group = (B.group.get(s) if s in B.index else A.group.get(s))
+        name, gap = s, va - vb
+        if group == "features" and s.endswith(" mean"):
+            scale = float(B["scale"].get(s, np.nan)) if "scale" in B else np.nan
+            name = s + " gap (std)"
+            gap = (va - vb) / scale if scale and np.isfinite(scale) else np.nan
+            tol = _tolerance(name)
+            ok = tol.passes(gap, 0.0)
+        else:
+            tol = _tolerance(name)
+            ok = tol.passes(va, vb)
+        row = {"group": group, "statistic": name, na: va, nb: vb, "gap": gap, "tolerance": str(tol), "pass": ok}
+        if group == "recognition":
+            row[f"{na} spread"] = float(A["spread"].get(s, np.nan)) if "spread" in A else np.nan
+            row[f"{nb} spread"] = float(B["spread"].get(s, np.nan)) if "spread" in B else np.nan
+        rows.append(row)
+    out = pd.DataFrame(rows)
+    out.attrs.update({na: a.attrs, nb: b.attrs})
+    return out
+
+
+def calibration_table(twin_root, real_root, prof: config.Profile | None = None, recognition: bool = True,
+                      networks=None, images: int | None = None, progress: bool = False) -> pd.DataFrame:
+    """:func:`compare` of the twin at ``twin_root`` against the real sample at ``real_root``."""
+    prof = prof or config.profile()
+    a = statistics(twin_root, prof, recognition, networks, images, progress)
+    b = statistics(real_root, prof, recognition, networks, None, progress)
+    return compare(a, b, ("twin", "real"))

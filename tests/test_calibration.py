@@ -1,0 +1,131 @@
+"""Calibration statistics (bnsae.experiments.calibration) on a constructed root with known values."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import tifffile
+from PIL import Image
+
+from bnsae import config
+from bnsae.data.cornell import load_dataset, rects_from_params
+from bnsae.data.synth import format_rectangles
+from bnsae.experiments import calibration as cal
+
+N_IMAGES = 6
+SIGMA = 0.001                                   # table noise (m)
+OBJ = (slice(200, 260), slice(300, 360))        # 60 x 60 px object, 5 cm above the table
+HOLE = (slice(30, 50), slice(30, 50))           # 20 x 20 px without depth (inside Lenz's 100 px frame)
+FLAT_ROWS = slice(10, 20)                       # noise-free rows: exactly linear depth
+
+
+def _depth(rng) -> np.ndarray:
+    d = 1.0 + SIGMA * rng.standard_normal((480, 640))
+    d[OBJ] -= 0.05
+    d[FLAT_ROWS] = 1.0
+    d[HOLE] = 0.0
+    return d.astype(np.float32)
+
+
+def _write_root(root: Path) -> Path:
+    """Each image: 2 positives (40 x 20 px, at 0 and 90 degrees), 1 negative (20 x 40 px at 30 degrees)."""
+    rng = np.random.default_rng(0)
+    (root / "01").mkdir(parents=True)
+    for k in range(N_IMAGES):
+        stem = root / "01" / f"pcd{100 + k:04d}"
+        rgb = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+        Image.fromarray(rgb).save(f"{stem}r.png")
+        tifffile.imwrite(f"{stem}d.tiff", _depth(rng))
+        pos = rects_from_params([330, 330], [230, 230], [0.0, np.pi / 2], [40, 40], [20, 20])
+        neg = rects_from_params([330], [230], [np.pi / 6], [20], [40])
+        Path(f"{stem}cpos.txt").write_text(format_rectangles(pos))
+        Path(f"{stem}cneg.txt").write_text(format_rectangles(neg))
+    return root
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    return _write_root(tmp_path_factory.mktemp("calib") / "cornell")
+
+
+def test_rectangle_statistics_of_the_constructed_root(root):
+    rs = cal.rectangle_statistics(load_dataset(root))
+    assert len(rs) == 3 * N_IMAGES and rs.label.sum() == 2 * N_IMAGES
+    pos, neg = rs[rs.label == 1], rs[rs.label == 0]
+    np.testing.assert_allclose(pos.width, 40, atol=1e-3)
+    np.testing.assert_allclose(pos.aspect, 2.0, atol=1e-4)
+    np.testing.assert_allclose(neg.aspect, 0.5, atol=1e-4)
+    np.testing.assert_allclose(neg.angle_deg, 30, atol=1e-3)
+    assert sorted(np.round(pos.angle_deg.unique())) == [0, 90]
+    assert cal.angle_concentration(pos.angle_deg) == pytest.approx(0.0, abs=1e-9)   # 0 and 90 cancel
+    assert cal.angle_concentration(neg.angle_deg) == pytest.approx(1.0)
+    assert cal.angle_concentration([10, 190]) == pytest.approx(1.0)                 # axial: modulo 180
+    assert cal.distribution_overlap(pos.aspect, neg.aspect) == 0.0
+    assert cal.distribution_overlap(pos.aspect, pos.aspect) == pytest.approx(1.0)
+
+
+def test_depth_statistics_of_a_known_image():
+    d = _depth(np.random.default_rng(1))
+    s = cal.depth_image_statistics(d)
+    assert s["object_px"] == 60 * 60
+    assert s["table_rms_mm"] == pytest.approx(1000 * SIGMA, rel=0.05)
+    assert s["pixel_noise_mm"] == pytest.approx(1000 * SIGMA, rel=0.05)
+    assert s["hole_fraction"] == pytest.approx(20 * 20 / (480 * 640))
+    jumps = 2 * 60 + 2 * 20                      # the object's and the hole's left and right edges
+    assert s["jump_fraction"] == pytest.approx(jumps / (480 * 639))
+    linear = 10 * 638 + 20 * 18                  # the flat rows and the hole's inner run (second differences)
+    assert s["linear_fraction"] == pytest.approx(linear / (480 * 638), abs=2e-3)   # + rare noise coincidences
+
+
+def test_feature_statistics_by_channel_and_class():
+    x = np.zeros((4, 7 * 4), np.float32)
+    m = np.ones_like(x)
+    x[:2, 0:4] = [1, 2, 3, 4]                     # channel D of the two positives
+    m[:2, 3] = 0                                  # ... the last entry masked out
+    y = np.array([1, 1, 0, 0])
+    f = cal.feature_statistics(x, m, y).set_index(["channel", "label"])
+    assert f.loc[("D", 1), "mean"] == pytest.approx(2.0) and f.loc[("D", 1), "n"] == 6
+    assert f.loc[("D", 1), "std"] == pytest.approx(np.std([1, 2, 3, 1, 2, 3]))
+    assert f.loc[("D", 0), "mean"] == 0 and f.loc[("Nz", 0), "n"] == 8
+
+
+def test_statistics_and_recognition_rows(root):
+    prof = config.profile("ci")
+    st = cal.statistics(root, prof, recognition=True, networks=()).set_index("statistic").value
+    assert st["positives per image"] == 2 and st["negatives per image"] == 1
+    assert st["positive width (opening, px) median"] == pytest.approx(40, abs=1e-3)
+    assert st["negative aspect w/h median"] == pytest.approx(0.5, abs=1e-4)
+    assert st["aspect overlap of positives and negatives"] == 0
+    assert st["object size (px) median"] == 3600
+    assert st["hole (no depth) fraction"] == pytest.approx(400 / (480 * 640))
+    assert st["accuracy shape (%)"] == 100.0         # positives and negatives differ in shape only
+    assert 0 <= st["accuracy chance (%)"] <= 100 and 0 <= st["accuracy logreg (%)"] <= 100
+    assert {f"feature {c} positive std" for c in config.CHANNELS} <= set(st.index)
+
+
+def _stats(rows) -> pd.DataFrame:
+    return pd.DataFrame([{"group": g, "statistic": s, "value": v, **kw} for g, s, v, kw in rows])
+
+
+def test_compare_gaps_tolerances_and_missing_rows():
+    a = _stats([("rectangles", "positive aspect w/h median", 1.2, {}),
+                ("recognition", "accuracy shape (%)", 84.0, {"spread": 1.0}),
+                ("features", "feature D positive mean", 0.3, {"scale": 2.0}),
+                ("depth", "table residual rms (mm)", 5.0, {})])
+    b = _stats([("rectangles", "positive aspect w/h median", 1.4, {}),
+                ("recognition", "accuracy shape (%)", 86.5, {"spread": 2.0}),
+                ("features", "feature D positive mean", 0.1, {"scale": 0.2}),
+                ("depth", "object size (px) median", 2500.0, {})])
+    t = cal.compare(a, b).set_index("statistic")
+    r = t.loc["positive aspect w/h median"]
+    assert r.gap == pytest.approx(-0.2) and r.tolerance == "±15%" and bool(r["pass"])       # 14.3% off
+    r = t.loc["accuracy shape (%)"]
+    assert r.gap == pytest.approx(-2.5) and bool(r["pass"]) and r["real spread"] == 2.0
+    r = t.loc["feature D positive mean gap (std)"]
+    assert r.gap == pytest.approx(1.0) and not r["pass"]                                    # 1 std apart
+    assert not t.loc["object size (px) median", "pass"]                                     # missing on the twin
+    assert not t.loc["table residual rms (mm)", "pass"]                                     # missing on the real side
+    assert cal.Tolerance("absolute", 3).passes(89.0, 86.0) and not cal.Tolerance("absolute", 3).passes(90.1, 86.0)
+    assert not cal.Tolerance("relative", 0.15).passes(1.2, 1.45)
