@@ -129,3 +129,26 @@ def test_compare_gaps_tolerances_and_missing_rows():
     assert not t.loc["table residual rms (mm)", "pass"]                                     # missing on the real side
     assert cal.Tolerance("absolute", 3).passes(89.0, 86.0) and not cal.Tolerance("absolute", 3).passes(90.1, 86.0)
     assert not cal.Tolerance("relative", 0.15).passes(1.2, 1.45)
+
+
+@pytest.fixture(scope="module")
+def ci_twin(tmp_path_factory) -> Path:
+    from bnsae.data.synth import write_synthetic_dataset
+    s = config.profile("ci").synth
+    return write_synthetic_dataset(tmp_path_factory.mktemp("twin") / "cornell", images=s.images, seed=s.seed,
+                                   pointclouds=0, backgrounds=s.backgrounds, progress=False)
+
+
+def test_ci_twin_is_hard_in_the_way_cornell_is(ci_twin):
+    """The qualitative facts of the real sample (docs/twin.md), on the CI profile's twin: shape alone
+    is well above chance but below the image features, and the classes' aspects overlap without
+    being the same distribution."""
+    prof = config.profile("ci")
+    study = cal.study_of(ci_twin, prof)
+    rec = cal.recognition_statistics(study, networks=(), k=5).set_index("method")["accuracy_%"]
+    assert rec["shape"] > 65 and rec["shape"] > rec["chance"] + 10
+    assert rec["logreg"] > rec["shape"] + 3
+    rs = cal.rectangle_statistics(study.ds)
+    pos, neg = rs[rs.label == 1].aspect, rs[rs.label == 0].aspect
+    assert 0.1 < cal.distribution_overlap(pos, neg) < 0.7
+    assert pos.median() > 1.0 > neg.median()

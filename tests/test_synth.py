@@ -73,7 +73,7 @@ def test_point_cloud_matches_tiff(ds):
         cloud = read_pcd(pc)
         xyz, valid = pcd_to_images(cloud)
         d = tifffile.imread(pc.with_name(pc.stem + "d.tiff"))
-        assert 0.97 < valid.mean() < 0.9999                              # holes exist and are omitted
+        assert 0.75 < valid.mean() < 0.9999                              # holes exist and are omitted (~15%, docs/twin.md)
         np.testing.assert_allclose(range_image(xyz)[valid], d[valid], atol=2e-6)
         assert (xyz[valid][:, 2] > 0).all()                              # camera frame: z forward
         # camera frame: x grows to the right, y downward, as the pixel index says
@@ -103,8 +103,8 @@ def test_rectangles_inside_image_and_shaped_like_cornell(ds):
     w = lambda r: np.linalg.norm(r[:, 1] - r[:, 0], axis=1)
     h = lambda r: np.linalg.norm(r[:, 2] - r[:, 1], axis=1)
     assert 3.5 < len(pos) / N < 8 and 1.5 < len(neg) / N < 5
-    assert np.median(w(pos)) > np.median(h(pos))                         # |p1p2| is the opening (Cornell)
-    # shape alone must not separate the classes: the width ranges overlap widely
+    # Cornell's proportions (positives w/h > 1 > negatives) are checked on the CI twin's 60 images in
+    # tests/test_calibration.py (3 objects here are too few); shape alone must not separate the classes:
     assert np.percentile(w(neg), 75) > np.percentile(w(pos), 25)
 
 

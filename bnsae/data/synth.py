@@ -69,7 +69,7 @@ from .cornell import PAPER_OBJECTS  # Table II/IV object -> the names standing f
 from .pointcloud import format_pcd
 
 H, W = 480, 640
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2                # 2: rectangles and depth noise calibrated on the real sample (docs/twin.md)
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -725,15 +725,26 @@ def _normals(seed: int, rng, shape) -> np.ndarray:
     return bank[off:off + n].reshape(shape)
 
 
-def _kinect_depth(t_true: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    """Noisy, disparity-quantised camera depth in integer millimetres (float64).
+# Depth-noise settings fitted to the real sample's training folds (docs/twin.md): the share of
+# sigma(z) that is white per pixel and the share that is spatially smooth (the real d.tiff files
+# have 0.4 mm pixel-to-pixel noise but 1 mm rms about a fitted table), the disparity sub-pixel
+# steps, and the share of pixels in hole blotches (inpainted in the tiff, as the mirrors ship).
+DEPTH_FIT = dict(white=0.09, smooth=0.24, subpixel=64.0, blob_holes=0.14)
 
-    ``noise``: standard normals of the image's shape.
+
+def _kinect_depth(t_true: np.ndarray, noise: np.ndarray, smooth: np.ndarray | None = None) -> np.ndarray:
+    """Noisy, disparity-quantised camera depth in millimetres (float64).
+
+    ``noise``: standard normals of the image's shape; ``smooth``: a spatially smooth
+    field of unit standard deviation (None: none). sigma(z) is Nguyen et al.'s model.
     """
     sigma = 0.0012 + 0.0019 * (t_true - 0.4) ** 2
-    z = t_true + sigma * noise
-    disp = np.round(FB / z * 8.0) / 8.0
-    return np.round(FB / disp * 1000.0)
+    z = t_true + sigma * DEPTH_FIT["white"] * noise
+    if smooth is not None:
+        z = z + sigma * DEPTH_FIT["smooth"] * smooth
+    q = DEPTH_FIT["subpixel"]
+    disp = np.round(FB / z * q) / q
+    return np.round(FB / disp * 1000.0, 2)
 
 
 def render_image(seed: int, plan: ImagePlan):
@@ -787,7 +798,8 @@ def render_image(seed: int, plan: ImagePlan):
     tb = t_true[sl].reshape(-1)
     tb[idx] = ren["t"]
     t_true[sl] = tb.reshape(shape)
-    zmm = _kinect_depth(t_true, _normals(seed, rng, (H, W)))
+    field = _smooth_noise(rng, (24, 32))
+    zmm = _kinect_depth(t_true, _normals(seed, rng, (H, W)), field / max(float(field.std()), 1e-6))
     holes = scene["holes"].copy()
     vs, us = sl
     region = (slice(max(vs.start - 2, 0), min(vs.stop + 2, H)), slice(max(us.start - 40, 0), min(us.stop + 2, W)))
@@ -795,6 +807,8 @@ def render_image(seed: int, plan: ImagePlan):
     edges = scene["edges"].copy()
     edges[region] |= _discontinuities(t_true[region])
     holes |= edges & (_normals(seed, rng, (H, W)) < -0.1257)        # P = 0.45
+    blot = _smooth_noise(rng, (16, 20)) + 0.35 * _smooth_noise(rng, (60, 80))
+    holes |= blot > np.quantile(blot, 1 - DEPTH_FIT["blob_holes"])  # IR dropouts: oblique, shiny, far surfaces
     if ren["dark"].any():                                           # dark surfaces return no IR: blotchy holes
         darkm = np.zeros(shape[0] * shape[1], dtype=bool)
         darkm[idx] = ren["dark"]
@@ -909,6 +923,13 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
     return seg
 
 
+# Rectangle settings fitted to the real sample's training folds (docs/twin.md): binomial rates of
+# the positives and negatives per image, the positives' opening margin over the part (px) and plate
+# length median (px), the negatives' opening and plate medians (px) and the shares of the four kinds.
+RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(6.0, 24.0), pos_plate=27.0, neg_opening=21.0, neg_plate=25.0,
+                neg_kinds=(0.5, 0.2, 0.12, 0.18))
+
+
 def _plate_length(rng, median):
     return float(np.clip(median * math.exp(0.3 * rng.standard_normal()), 10, 60))
 
@@ -916,8 +937,8 @@ def _plate_length(rng, median):
 def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     """Positive and negative rectangles ((P,4,2), (Q,4,2)) labelled from the scene geometry."""
     cam = scene["cam"]
-    n_pos = 3 + int(rng.binomial(6, 0.45))
-    n_neg = 1 + int(rng.binomial(5, 0.47))
+    n_pos = 2 + int(rng.binomial(6, RECT_FIT["pos_p"]))
+    n_neg = 1 + int(rng.binomial(5, RECT_FIT["neg_p"]))
     psites = [s for s in obj.sites if s.positive]
     pw = np.array([1.0 if s.kind != "wall" else 0.5 for s in psites])
     pw = pw / pw.sum()
@@ -927,8 +948,8 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         tries += 1
         site = psites[int(rng.choice(len(psites), p=pw))]
         cc, th, part_px = _site_image(cam, pose, site, rng)
-        w = part_px + rng.uniform(7, 30)
-        h = _plate_length(rng, 24)
+        w = part_px + rng.uniform(*RECT_FIT["pos_margin"])
+        h = _plate_length(rng, RECT_FIT["pos_plate"])
         if site.kind == "segment":                                  # short parts (bulb base, neck): short plates
             h = min(h, max(10.0, _site_length_px(cam, pose, site) * rng.uniform(0.6, 1.0)))
         th += math.radians(rng.normal(0, 6))
@@ -945,24 +966,26 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     neg: list[np.ndarray] = []
     tries = 0
     kinds = ["rotated", "narrow", "off", "edge"]
-    kp = np.array([0.25, 0.4, 0.17, 0.18])
+    kp = np.asarray(RECT_FIT["neg_kinds"])
     while len(neg) < n_neg and tries < 80:
         tries += 1
         kind = kinds[int(rng.choice(4, p=kp))]
         site = obj.sites[int(rng.integers(len(obj.sites)))]
         cc, th, part_px = _site_image(cam, pose, site, rng, s=rng.uniform(0.05, 0.95))
-        w = part_px + rng.uniform(7, 30)
-        h = _plate_length(rng, 26)
+        # Cornell's annotators drew negatives with a short opening and long plates (real sample:
+        # w/h median 0.67 against 1.4 for positives): a positive-sized rectangle turned across the part
+        w = _plate_length(rng, RECT_FIT["neg_opening"])
+        h = max(part_px + rng.uniform(*RECT_FIT["pos_margin"]), _plate_length(rng, RECT_FIT["neg_plate"]))
         flip = rng.random() < 0.45
-        if kind == "rotated":
-            th += math.radians(rng.uniform(40, 90)) * (1 if rng.random() < 0.5 else -1)
+        if kind == "rotated":                                        # closing along the part: plates on it
+            th += math.radians(90 + rng.normal(0, 12))
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
             ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
         elif kind == "narrow":
             if part_px < 20:
                 continue
             w = part_px * rng.uniform(0.4, 0.8)
-            h = _plate_length(rng, 32)
+            h = max(h, _plate_length(rng, RECT_FIT["neg_plate"]))
             th += math.radians(rng.normal(0, 8))
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
             ok = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.5
@@ -971,7 +994,6 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             rad_px = FOCAL * obj.radius / float(np.linalg.norm(np.array([pose[0], pose[1], 0]) - cam.origin))
             a = rng.uniform(0, 2 * math.pi)
             dist = rad_px * rng.uniform(0.6, 1.3) + rng.uniform(5, 35)
-            w = rng.uniform(12, 60)
             r = rect_from_params(ocx + dist * math.cos(a), ocy + dist * math.sin(a), rng.uniform(0, math.pi), w, h, flip)
             ok = _zone_fraction(mask, r, 0.0, 1.0, 9) < 0.03
         else:                                                        # edge: one plate on the part
