@@ -925,9 +925,10 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 
 # Rectangle settings fitted to the real sample's training folds (docs/twin.md): binomial rates of
 # the positives and negatives per image, the positives' opening margin over the part (px) and plate
-# length median (px), the negatives' opening and plate medians (px) and the shares of the four kinds.
-RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(6.0, 24.0), pos_plate=27.0, neg_opening=21.0, neg_plate=25.0,
-                neg_kinds=(0.5, 0.2, 0.12, 0.18))
+# length median (px), their angle (deg) and centre (px) spread, the negatives' opening and plate
+# medians (px) and the shares of the five kinds (rotated, narrow, off, edge, askew).
+RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(6.0, 24.0), pos_plate=27.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
+                neg_opening=21.0, neg_plate=22.0, neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
 
 
 def _plate_length(rng, median):
@@ -952,8 +953,8 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         h = _plate_length(rng, RECT_FIT["pos_plate"])
         if site.kind == "segment":                                  # short parts (bulb base, neck): short plates
             h = min(h, max(10.0, _site_length_px(cam, pose, site) * rng.uniform(0.6, 1.0)))
-        th += math.radians(rng.normal(0, 6))
-        cc = cc + rng.normal(0, 1.5, 2)
+        th += math.radians(rng.normal(0, RECT_FIT["pos_angle_sd"]))      # annotators' spread
+        cc = cc + rng.normal(0, RECT_FIT["pos_centre_sd"], 2)
         r = rect_from_params(cc[0], cc[1], th, w, h, rng.random() < 0.45)
         if not _inside(r):
             continue
@@ -965,11 +966,11 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             pos.append(r)
     neg: list[np.ndarray] = []
     tries = 0
-    kinds = ["rotated", "narrow", "off", "edge"]
+    kinds = ["rotated", "narrow", "off", "edge", "askew"]
     kp = np.asarray(RECT_FIT["neg_kinds"])
     while len(neg) < n_neg and tries < 80:
         tries += 1
-        kind = kinds[int(rng.choice(4, p=kp))]
+        kind = kinds[int(rng.choice(len(kinds), p=kp))]
         site = obj.sites[int(rng.integers(len(obj.sites)))]
         cc, th, part_px = _site_image(cam, pose, site, rng, s=rng.uniform(0.05, 0.95))
         # Cornell's annotators drew negatives with a short opening and long plates (real sample:
@@ -979,6 +980,10 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         flip = rng.random() < 0.45
         if kind == "rotated":                                        # closing along the part: plates on it
             th += math.radians(90 + rng.normal(0, 12))
+            r = rect_from_params(cc[0], cc[1], th, w, h, flip)
+            ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
+        elif kind == "askew":                                        # across the part at a wrong angle
+            th += math.radians(rng.uniform(15, 40)) * (1 if rng.random() < 0.5 else -1)
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
             ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
         elif kind == "narrow":
