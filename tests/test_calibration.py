@@ -141,13 +141,18 @@ def ci_twin(tmp_path_factory) -> Path:
 
 def test_ci_twin_is_hard_in_the_way_cornell_is(ci_twin):
     """The qualitative facts of the real sample (docs/twin.md), on the CI profile's twin: shape alone
-    is well above chance but below the image features, and the classes' aspects overlap without
-    being the same distribution."""
+    is well above chance but does not separate the classes, the image features alone are well above
+    chance too, and the classes' aspects overlap without being the same distribution.
+
+    (On 60 images logistic regression on the 4032 features is not above shape alone, 85.7% against
+    87.4% when measured; the real sample's 61 images give 86.5% against 86.6%. On 150 twin images it is
+    90.4% against 85.8%, docs/twin.md.)"""
     prof = config.profile("ci")
     study = cal.study_of(ci_twin, prof)
     rec = cal.recognition_statistics(study, networks=(), k=5).set_index("method")["accuracy_%"]
     assert rec["shape"] > 65 and rec["shape"] > rec["chance"] + 10
-    assert rec["logreg"] > rec["shape"] + 3
+    assert rec["shape"] < 95                                     # shape is a cue, not the answer
+    assert rec["logreg"] > 75 and rec["logreg"] > rec["chance"] + 10
     rs = cal.rectangle_statistics(study.ds)
     pos, neg = rs[rs.label == 1].aspect, rs[rs.label == 0].aspect
     assert 0.1 < cal.distribution_overlap(pos, neg) < 0.7
