@@ -117,3 +117,27 @@ def test_default_data_resolution(tmp_path, monkeypatch, real_root):
     found = default.real_sample_root()
     assert found is None or found.resolve() == real_root.resolve()
     assert "synthetic twin" in default.describe_source(fake)
+
+
+def test_default_twin_from_an_older_generator_is_regenerated(tmp_path, monkeypatch):
+    """The default synthetic root is regenerated when its marker names another generator
+    version (or config), and used as it is when it matches."""
+    import json
+    from bnsae import config
+    from bnsae.data import default, synth
+    monkeypatch.delenv("BNSAE_DATA", raising=False)
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+    prof = config.profile("ci")
+    root = config.synthetic_root(prof)
+    root.mkdir(parents=True)
+    s = prof.synth
+    marker = {"config": dict(images=s.images, seed=s.seed, pointclouds=s.pointclouds, backgrounds=s.backgrounds),
+              "generator": "bnsae.data.synth", "generator_version": synth.GENERATOR_VERSION - 1}
+    (root / synth.MARKER).write_text(json.dumps(marker))
+    calls = []
+    monkeypatch.setattr(synth, "ensure_synthetic", lambda r, c: calls.append((r, c)))
+    assert default.default_root(prof) == root and calls == [(root, s)]
+    marker["generator_version"] = synth.GENERATOR_VERSION
+    (root / synth.MARKER).write_text(json.dumps(marker))
+    calls.clear()
+    assert default.default_root(prof) == root and calls == []

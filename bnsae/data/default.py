@@ -20,11 +20,11 @@ def default_root(prof: config.Profile | None = None, generate: bool = True) -> P
         return real
     prof = prof or config.profile()
     root = config.synthetic_root(prof)
-    if generate and not (root / "SYNTH_COMPLETE.json").exists():
+    from . import synth
+    if generate and not synth.is_complete(root, prof.synth):   # absent, or from another config or generator
         from ..cache import file_lock
-        from .synth import ensure_synthetic
         with file_lock(root):              # parallel notebooks generate it once
-            ensure_synthetic(root, prof.synth)
+            synth.ensure_synthetic(root, prof.synth)
     return root
 
 
