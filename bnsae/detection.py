@@ -341,17 +341,17 @@ class Evaluator:
         (:data:`bnsae.features.PATCH_SYMMETRIES`: mirrored left-right, top-bottom, half-turned),
         computed from one feature extraction -> ``(K,)`` float64. The search-trained evaluator
         is taught all four as the same grasp; the search reranks its best windows on this."""
-        from .features import (PATCH_SYMMETRIES, casewise_depth_whiten, network_input, raw_rectangle_features,
+        import torch
+        from .features import (PATCH_SYMMETRIES, casewise_depth_whiten, image_raw_features, network_input,
                                transform_patch)
 
         def margins_of(r, fcfg, dev):
-            x, m = raw_rectangle_features(rgb, depth, r, np.zeros(len(r), np.int64), fcfg, points=points,
-                                          device=dev).flat()
+            x, m = image_raw_features(rgb, depth, r, fcfg, dev, points=points).flat()
             x = casewise_depth_whiten(x, m, fcfg)
-            total = 0.0
-            for xs, ms in [(x, m)] + [transform_patch(x, m, kind, fcfg) for kind in PATCH_SYMMETRIES]:
-                total = total + self.model.decision_function(network_input(self.whitener.transform(xs, ms), ms, fcfg))
-            return total / (len(PATCH_SYMMETRIES) + 1)
+            views = [(x, m)] + [transform_patch(x, m, kind, fcfg) for kind in PATCH_SYMMETRIES]
+            xs, ms = torch.cat([v[0] for v in views]), torch.cat([v[1] for v in views])    # one pass for all four
+            z = self.model.decision_function(network_input(self.whitener.transform(xs, ms), ms, fcfg))
+            return z.reshape(len(views), -1).mean(0)
         return self._per_batch(rects, margins_of)
 
     def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:

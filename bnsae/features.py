@@ -1312,6 +1312,31 @@ def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: 
     return out
 
 
+def image_raw_features(rgb, depth, rects, cfg: FeatureConfig | None = None, device=None, points=None,
+                       chunk: int = 1024) -> RawFeatures:
+    """:func:`raw_rectangle_features` (Lenz steps 1-6) for many rectangles of *one* image,
+    sharing the per-image work (YUV, table surface, mip levels) with
+    :func:`image_rectangle_features`' one-image cache: the search's rerank extracts its
+    windows' raw features from the image it has just scored without redoing that work."""
+    cfg = _default_cfg(cfg)
+    device = _dev(device)
+    rects = torch.as_tensor(np.asarray(rects, dtype=np.float32).reshape(-1, 4, 2), device=device)
+    N, S = rects.shape[0], cfg.size
+    x = torch.empty((N, 7, S, S), device=device)
+    mask = torch.empty_like(x)
+    if N == 0:
+        return RawFeatures(x, mask)
+
+    def consume(i0, i1, xc, md, mc):
+        _write_mask(mask[i0:i1], md, mc)
+
+    with torch.no_grad(), _feature_threads() as workers:
+        atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
+        _run_chunks(atlas, has_o3d, rects, torch.zeros(N, dtype=torch.long, device=device), cfg, chunk, consume,
+                    x, workers)
+    return RawFeatures(x, mask)
+
+
 # --------------------------------------------------------------------------- other vertex orders
 # Vertex orders of one physical rectangle and what each does to the patch in the crop
 # frame of _rect_frames (a proper rotation, columns along p2->p1): swapping p1<->p2 (and

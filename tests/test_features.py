@@ -498,3 +498,21 @@ def test_transform_patch_mirrors_and_half_turn():
     np.testing.assert_array_equal(flip_features(x, m, "cols")[0], half[0])
     with pytest.raises(ValueError, match="kind"):
         transform_patch(x, m, "quarter-turn")
+
+
+def test_image_raw_features_equal_raw_rectangle_features():
+    """The one-image path (its per-image work cached for the search) gives the batch path's raw
+    features, before and after the cache holds the image, and for a changed image."""
+    rgb, depth = _scene()
+    rects = _random_rects(20, *depth.shape)
+    ref = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(20, int), CFG, device="cpu")
+    for _ in range(2):
+        got = fx.image_raw_features(rgb, depth, rects, CFG, device="cpu", chunk=7)
+        np.testing.assert_allclose(got.x.numpy(), ref.x.numpy(), atol=1e-5)
+        np.testing.assert_array_equal(got.mask.numpy(), ref.mask.numpy())
+    depth2 = depth.copy()
+    depth2[40:60, 50:70] += 0.05
+    ref2 = fx.raw_rectangle_features(rgb[None], depth2[None], rects, np.zeros(20, int), CFG, device="cpu")
+    np.testing.assert_allclose(fx.image_raw_features(rgb, depth2, rects, CFG, device="cpu").x.numpy(),
+                               ref2.x.numpy(), atol=1e-5)
+    assert fx.image_raw_features(rgb, depth, rects[:0], CFG, device="cpu").x.shape == (0, 7, 24, 24)
