@@ -57,11 +57,17 @@ def entry_path(kind: str, key: Any, ext: str) -> Path:
 
 
 @contextlib.contextmanager
-def atomic_path(path: Path):
-    """Yield a temporary path beside ``path``; on success move it into place."""
+def atomic_path(path: Path, clean_stale: bool = False):
+    """Yield a temporary path beside ``path``; on success move it into place.
+
+    ``clean_stale``: first delete this target's temporary files left by a writer that was
+    killed mid-write (only where no other writer of ``path`` can be running)."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        if clean_stale:
+            for stale in path.parent.glob(f".{path.name}.*.tmp"):
+                stale.unlink(missing_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as e:
         raise write_error(e, path.parent) from None

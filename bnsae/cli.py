@@ -103,9 +103,7 @@ def cmd_features(a) -> int:
                   object_ids=fs.object_ids, rect_index=fs.rect_index)
     if a.raw:
         arrays.update(masks=np.asarray(mask, dtype=np.float32), rects=fs.rects.astype(np.float32))
-    for stale in out.parent.glob(f".{out.name}.*.tmp"):
-        stale.unlink(missing_ok=True)        # left by a run of this command killed mid-write
-    with atomic_path(out) as tmp, open(tmp, "wb") as fh:
+    with atomic_path(out, clean_stale=True) as tmp, open(tmp, "wb") as fh:    # a killed run's temp files go
         np.savez(fh, **arrays)
     print(json.dumps({"out": str(out), "rectangles": int(len(fs.y)), "features": int(x.shape[1]),
                       "raw": bool(a.raw), "preset": prof.features.preset,

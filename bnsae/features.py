@@ -839,20 +839,26 @@ def raw_rectangle_features(rgb, depth, rects, image_index, cfg: FeatureConfig | 
         raise ValueError(f"image_index has {image_index.numel()} entries for {rects.shape[0]} rectangles")
     if torch.isnan(rects).any():
         raise ValueError("rectangles with NaN vertices must be dropped before feature extraction (Lenz step 2)")
-    S = cfg.size
-    N = rects.shape[0]
-    x = torch.empty((N, 7, S, S), device=device)
-    mask = torch.empty_like(x)
     with torch.no_grad(), _feature_threads() as workers:
         atlas, has_o3d = _image_channels(rgb, depth, cfg, points, device)
         if image_index.numel() and (image_index.min() < 0 or image_index.max() >= atlas.B):
             raise ValueError("image_index out of range")
-
-        def consume(i0, i1, xc, md, mc):
-            _write_mask(mask[i0:i1], md, mc)
-
-        _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x, workers)
+        out = _raw_from_atlas(atlas, has_o3d, rects, image_index, cfg, chunk, workers)
         _give_buffer(atlas.blocks)
+    return out
+
+
+def _raw_from_atlas(atlas, has_o3d, rects: torch.Tensor, image_index: torch.Tensor, cfg: FeatureConfig,
+                    chunk: int, workers: int) -> RawFeatures:
+    """Steps 2-6 of ``rects`` (on ``image_index`` of the prepared ``atlas``) -> :class:`RawFeatures`."""
+    S = cfg.size
+    x = torch.empty((rects.shape[0], 7, S, S), device=rects.device)
+    mask = torch.empty_like(x)
+
+    def consume(i0, i1, xc, md, mc):
+        _write_mask(mask[i0:i1], md, mc)
+
+    _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x, workers)
     return RawFeatures(x, mask)
 
 
@@ -1321,20 +1327,14 @@ def image_raw_features(rgb, depth, rects, cfg: FeatureConfig | None = None, devi
     cfg = _default_cfg(cfg)
     device = _dev(device)
     rects = torch.as_tensor(np.asarray(rects, dtype=np.float32).reshape(-1, 4, 2), device=device)
-    N, S = rects.shape[0], cfg.size
-    x = torch.empty((N, 7, S, S), device=device)
-    mask = torch.empty_like(x)
+    N = rects.shape[0]
     if N == 0:
-        return RawFeatures(x, mask)
-
-    def consume(i0, i1, xc, md, mc):
-        _write_mask(mask[i0:i1], md, mc)
-
+        x = torch.empty((0, 7, cfg.size, cfg.size), device=device)
+        return RawFeatures(x, torch.empty_like(x))
     with torch.no_grad(), _feature_threads() as workers:
         atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
-        _run_chunks(atlas, has_o3d, rects, torch.zeros(N, dtype=torch.long, device=device), cfg, chunk, consume,
-                    x, workers)
-    return RawFeatures(x, mask)
+        return _raw_from_atlas(atlas, has_o3d, rects, torch.zeros(N, dtype=torch.long, device=device), cfg, chunk,
+                               workers)
 
 
 # --------------------------------------------------------------------------- other vertex orders
@@ -1350,24 +1350,19 @@ HALF_TURN = {"cols": True, "rows": False, "both": True}
 def flip_features(x, mask, flip: str, cfg: FeatureConfig | None = None):
     """Features ``(N, 4032)`` of the same rectangles listed in vertex order
     :data:`VERTEX_ORDERS` ``[flip]``, computed from the features themselves: for
-    ``"cols"`` and ``"both"`` the half turn (24x24 blocks rotated by 180 degrees, Nx and
-    Ny negated), for ``"rows"`` the features unchanged (:data:`HALF_TURN`). Exact for the
-    ``default`` preset's crop frame on true rectangles (``tests/test_features.py`` checks
-    it against re-extraction); the ``lenz`` preset rounds pixel positions, so there it
-    holds up to a pixel. Commutes with case-wise depth whitening. ``mask`` is turned
-    alike. Used to augment positives for the search-trained evaluator (``bnsae.mining``)."""
+    ``"cols"`` and ``"both"`` the half turn (:func:`transform_patch` ``"half-turn"``), for
+    ``"rows"`` the features unchanged (:data:`HALF_TURN`). Exact for the ``default``
+    preset's crop frame on true rectangles (``tests/test_features.py`` checks it against
+    re-extraction); the ``lenz`` preset rounds pixel positions, so there it holds up to a
+    pixel. ``mask`` is turned alike."""
     if flip not in VERTEX_ORDERS:
         raise ValueError(f"flip must be one of {sorted(VERTEX_ORDERS)}, not {flip!r}")
-    S = _default_cfg(cfg).size
-    x = np.asarray(x, dtype=np.float32).reshape(-1, len(CHANNELS), S, S)
-    mask = np.asarray(mask, dtype=np.float32).reshape(x.shape)
-    n = x.shape[0]
+    n = len(x)
+    x = np.asarray(x, dtype=np.float32).reshape(n, -1)
+    mask = np.asarray(mask, dtype=np.float32).reshape(n, -1)
     if not HALF_TURN[flip]:
-        return x.reshape(n, -1).copy(), mask.reshape(n, -1).copy()
-    fx, fm = np.flip(x, (-2, -1)).copy(), np.flip(mask, (-2, -1)).copy()
-    fx[:, CHANNELS.index("Nx")] *= -1
-    fx[:, CHANNELS.index("Ny")] *= -1
-    return fx.reshape(n, -1), fm.reshape(n, -1)
+        return x.copy(), mask.copy()
+    return transform_patch(x, mask, "half-turn", cfg)
 
 
 PATCH_SYMMETRIES = ("mirror-cols", "mirror-rows", "half-turn")
@@ -1377,7 +1372,7 @@ def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
     """Features ``(N, 4032)`` of the rectangles' patches mirrored or turned, computed from
     the features: ``"mirror-cols"`` mirrors the 24x24 blocks left-right and negates Nx,
     ``"mirror-rows"`` mirrors them top-bottom and negates Ny, ``"half-turn"`` does both (the
-    same rectangle listed from the opposite corner: :func:`flip_features` ``"cols"``). A mirror
+    same rectangle listed from the opposite corner, :data:`VERTEX_ORDERS` ``"cols"``). A mirror
     is the patch of the mirror-image scene: no vertex order of the rectangle gives it (the crop
     is a rotation), but the grasp is as good there. Numpy or torch in, the same kind out;
     commutes with case-wise depth whitening. ``mask`` is transformed alike. Used to augment

@@ -147,6 +147,27 @@ class RectangleMatch(NamedTuple):
     best_iou: np.ndarray | float    # max IoU over all positives (Tables II / IV)
 
 
+def _passes(iou, dang, angle_tol_deg: float, iou_thresh: float):
+    """The rectangle metric's test on IoUs and angle differences (radians) of pairs."""
+    return (dang <= np.deg2rad(angle_tol_deg) + 1e-9) & (iou > iou_thresh)
+
+
+def paired_rectangle_metric(pred, ref, ref_index, angle_tol_deg: float = ANGLE_TOL_DEG,
+                            iou_thresh: float = IOU_THRESH) -> np.ndarray:
+    """The rectangle metric of each ``pred[i]`` (``(N, 4, 2)``) against its own reference
+    ``ref[ref_index[i]]`` only (``ref`` ``(K, 4, 2)``) -> ``(N,)`` bool, e.g. whether a
+    perturbed positive still passes against the positive it came from."""
+    p = np.asarray(pred, dtype=np.float64).reshape(-1, 4, 2)
+    r = np.asarray(ref, dtype=np.float64).reshape(-1, 4, 2)
+    k = np.asarray(ref_index, dtype=np.int64).reshape(-1)
+    if len(k) != len(p):
+        raise ValueError(f"{len(p)} rectangles but {len(k)} reference indices")
+    if len(p) == 0:
+        return np.zeros(0, bool)
+    iou = rect_iou(p, r)[np.arange(len(p)), k]                              # (N, K) -> each one's own
+    return _passes(iou, angle_difference(rect_angle(p), rect_angle(r)[k]), angle_tol_deg, iou_thresh)
+
+
 def rectangle_metric(pred, gt_pos, angle_tol_deg: float = ANGLE_TOL_DEG, iou_thresh: float = IOU_THRESH) -> RectangleMatch:
     """The rectangle metric of METHOD.md s.8 for one or many predicted rectangles.
 
@@ -165,7 +186,7 @@ def rectangle_metric(pred, gt_pos, angle_tol_deg: float = ANGLE_TOL_DEG, iou_thr
     else:
         iou = rect_iou(p, g)                                                   # (N, K)
         dang = angle_difference(rect_angle(p)[:, None], rect_angle(g)[None, :])  # (N, K)
-        ok = (dang <= np.deg2rad(angle_tol_deg) + 1e-9) & (iou > iou_thresh)
+        ok = _passes(iou, dang, angle_tol_deg, iou_thresh)
         correct, best = ok.any(1), iou.max(1)
     if single:
         return RectangleMatch(bool(correct[0]), float(best[0]))

@@ -45,7 +45,7 @@ from .data.cornell import rect_params, rects_from_params, root_fingerprint
 from .detection import Evaluator, object_mask, search_windows
 from .features import (FEATURE_VERSION, PATCH_SYMMETRIES, FeatureSet, FeatureWhitener, dataset_features,
                        prepare_inputs, rectangles_features, transform_patch)
-from .metrics import ANGLE_TOL_DEG, IOU_THRESH, angle_difference, rect_angle, rect_iou, rectangle_metric
+from .metrics import paired_rectangle_metric, rectangle_metric
 from .models import model_from_payload, model_payload
 from .training import TRAIN_VERSION, train_cached
 
@@ -105,11 +105,7 @@ def jitter_positives(pos: np.ndarray, copies: int, mcfg, rng: np.random.Generato
     out = rects_from_params(cx + u(mcfg.jitter_px), cy + u(mcfg.jitter_px), th + np.deg2rad(u(mcfg.jitter_deg)),
                             w * (1 + u(mcfg.jitter_scale)), h * (1 + u(mcfg.jitter_scale)))
     src = np.repeat(np.arange(len(pos)), copies)
-    # the rectangle metric of each copy against its own source positive, all pairs at once
-    iou = rect_iou(out, pos)[np.arange(n), src]
-    dang = angle_difference(rect_angle(out), rect_angle(pos)[src])
-    keep = (iou > IOU_THRESH) & (dang <= np.deg2rad(ANGLE_TOL_DEG) + 1e-9)
-    return out[keep]
+    return out[paired_rectangle_metric(out, pos, src)]   # each copy against the positive it came from
 
 
 def hard_negatives(ev, ds, labels: SearchLabels, k: int, taken: np.ndarray | None = None, prof=None) -> np.ndarray:

@@ -104,3 +104,19 @@ def test_rectangle_metric_any_positive_and_batch():
     assert m.best_iou[2] == 0.0
     ok, iou = rectangle_metric(preds[0], np.zeros((0, 4, 2)))
     assert ok is False and np.isnan(iou)
+
+
+def test_paired_rectangle_metric_judges_each_against_its_own_reference():
+    from bnsae.metrics import paired_rectangle_metric, rectangle_metric
+    a = rects_from_params(np.array([100.0]), np.array([100.0]), np.array([0.0]), np.array([40.0]), np.array([20.0]))
+    b = rects_from_params(np.array([300.0]), np.array([300.0]), np.array([0.0]), np.array([40.0]), np.array([20.0]))
+    ref = np.concatenate([a, b])
+    pred = np.concatenate([a, a, b])              # a vs a passes, a vs b fails (no overlap), b vs b passes
+    out = paired_rectangle_metric(pred, ref, [0, 1, 1])
+    np.testing.assert_array_equal(out, [True, False, True])
+    assert rectangle_metric(pred, ref).correct.all()          # against every reference all three pass
+    turned = rects_from_params(np.array([100.0]), np.array([100.0]), np.array([np.pi / 4]), np.array([40.0]),
+                               np.array([20.0]))
+    assert not paired_rectangle_metric(turned, a, [0])[0]     # 45 degrees off
+    with pytest.raises(ValueError, match="reference indices"):
+        paired_rectangle_metric(pred, ref, [0])
