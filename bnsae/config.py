@@ -392,6 +392,24 @@ def as_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# What recognition (Tables I and III, the claims' predictions) never reads: the detection
+# search, the mining of its evaluator and the detection experiment's own settings.
+_NOT_RECOGNITION = ("search", "mining")
+_NOT_RECOGNITION_EXPERIMENT = ("detection_images_per_fold", "detection_methods", "detector")
+
+
+def recognition_key(prof: "Profile") -> dict:
+    """The part of ``prof`` a recognition prediction depends on, as a cache key: the whole
+    profile less :class:`SearchConfig`, :class:`MiningConfig` and the detection fields of
+    :class:`ExperimentConfig`, so that tuning detection keeps Table I's cached predictions."""
+    d = as_dict(prof)
+    for k in _NOT_RECOGNITION:
+        d.pop(k)
+    for k in _NOT_RECOGNITION_EXPERIMENT:
+        d["experiment"].pop(k)
+    return d
+
+
 # --------------------------------------------------------------------------- paths
 def home() -> Path:
     """Where ``data/`` (synthetic set, caches) lives.

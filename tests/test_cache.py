@@ -168,3 +168,21 @@ def test_read_only_home_gives_one_line(tmp_path, monkeypatch, capsys, synth_root
     assert err.startswith(f"error: {tmp_path / 'home' / 'data' / 'cache' / 'features'}: cannot write "
                           "(Read-only file system)")
     assert not (tmp_path / "f.npz").exists()
+
+
+def test_recognition_key_ignores_detection_settings_only():
+    import dataclasses
+    from bnsae import config
+    p = config.profile("ci")
+    k = config.recognition_key(p)
+    tuned = dataclasses.replace(
+        p, search=dataclasses.replace(p.search, rerank_top=7),
+        mining=dataclasses.replace(p.mining, rounds=3),
+        experiment=dataclasses.replace(p.experiment, detection_images_per_fold=99, detector="paper"))
+    assert config.recognition_key(tuned) == k
+    assert cache.key_hash(config.recognition_key(tuned)) == cache.key_hash(k)
+    trained = dataclasses.replace(p, train=dataclasses.replace(p.train, adam_epochs=p.train.adam_epochs + 1))
+    assert config.recognition_key(trained) != k
+    seeds = dataclasses.replace(p, experiment=dataclasses.replace(p.experiment, seeds=(0, 1)))
+    assert config.recognition_key(seeds) != k
+    assert "search" in config.as_dict(p) and "search" not in k

@@ -293,7 +293,7 @@ def _predictions_one(study: Study, method: str, seed: int, progress: bool, test:
     split_name = "paper-rect-80-20" if test is None else f"train-all-test:{test.root}"
     key = {"method": method, "seed": seed, "split": split_name, "train_root": str(study.root),
            "train_data": study.fingerprint, "test_data": test.fingerprint if test else None,
-           "profile": config.as_dict(study.prof)}
+           "profile": config.recognition_key(study.prof)}
 
     def build():
         if test is None:
@@ -578,7 +578,7 @@ def cross_validation_predictions(study: Study, methods, k: int | None = None, sp
     for f, (tr, te) in enumerate(folds):
         for m in base:
             key = {"method": m, "fold": f, "k": k, "split": split, "seed": seed, "train_root": str(study.root),
-                   "train_data": study.fingerprint, "profile": config.as_dict(study.prof)}
+                   "train_data": study.fingerprint, "profile": config.recognition_key(study.prof)}
 
             def build(m=m, tr=tr, te=te, f=f):
                 out = score_method(study, m, tr, te, seed, progress,
