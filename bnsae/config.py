@@ -320,6 +320,10 @@ class ExperimentConfig:
     # dataset of at most this many images (the 61-image real sample), also by k-fold
     # image-wise cross-validation (k = folds); larger sets skip it to keep the time budget.
     claims_folds_max_images: int = 100
+    # Notebook 02's comparison of the feature presets (k-fold, every preset's features, the
+    # lenz preset ~12x slower to extract) runs on datasets of at most this many images: the
+    # real sample, where the presets differ (docs/features.md); larger sets skip it and say so.
+    presets_max_images: int = 100
 
 
 @dataclass(frozen=True)
@@ -330,6 +334,12 @@ class CalibrationConfig:
     depth_images: int | None = 60       # images whose depth statistics are measured (a seeded sample; None = all)
     logreg_C: float = 0.01              # logistic regression on the 4032 features (as benchmarks/features.py)
     networks: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")   # network rows of the recognition table
+    # The twin's recognition rows are measured on seeded samples of as many images as the
+    # reference root has (the real sample: 61), ``size_samples`` of them, averaged: accuracy
+    # grows with training images, so the full 885-image twin (about 700 training images a
+    # fold against 49) would look easier than its images are. False: the twin's own images.
+    match_size: bool = True
+    size_samples: int = 3
 
 
 @dataclass(frozen=True)
@@ -367,7 +377,7 @@ PROFILES = {
 
 # Kept beside PROFILES, not inside Profile: every prediction cache key holds the whole profile,
 # and a new Profile field would invalidate them all.
-CALIBRATION = {"paper": CalibrationConfig(), "ci": CalibrationConfig(depth_images=12, networks=())}
+CALIBRATION = {"paper": CalibrationConfig(), "ci": CalibrationConfig(depth_images=12, networks=(), size_samples=1)}
 
 
 def calibration(prof: "Profile | None" = None) -> CalibrationConfig:
@@ -395,7 +405,7 @@ def as_dict(cfg) -> dict:
 # What recognition (Tables I and III, the claims' predictions) never reads: the detection
 # search, the mining of its evaluator and the detection experiment's own settings.
 _NOT_RECOGNITION = ("search", "mining")
-_NOT_RECOGNITION_EXPERIMENT = ("detection_images_per_fold", "detection_methods", "detector")
+_NOT_RECOGNITION_EXPERIMENT = ("detection_images_per_fold", "detection_methods", "detector", "presets_max_images")
 
 
 def recognition_key(prof: "Profile") -> dict:

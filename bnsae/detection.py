@@ -341,17 +341,11 @@ class Evaluator:
         (:data:`bnsae.features.PATCH_SYMMETRIES`: mirrored left-right, top-bottom, half-turned),
         computed from one feature extraction -> ``(K,)`` float64. The search-trained evaluator
         is taught all four as the same grasp; the search reranks its best windows on this."""
-        import torch
-        from .features import (PATCH_SYMMETRIES, casewise_depth_whiten, image_raw_features, network_input,
-                               transform_patch)
+        from .features import image_symmetric_inputs
 
         def margins_of(r, fcfg, dev):
-            x, m = image_raw_features(rgb, depth, r, fcfg, dev, points=points).flat()
-            x = casewise_depth_whiten(x, m, fcfg)
-            views = [(x, m)] + [transform_patch(x, m, kind, fcfg) for kind in PATCH_SYMMETRIES]
-            xs, ms = torch.cat([v[0] for v in views]), torch.cat([v[1] for v in views])    # one pass for all four
-            z = self.model.decision_function(network_input(self.whitener.transform(xs, ms), ms, fcfg))
-            return z.reshape(len(views), -1).mean(0)
+            x = image_symmetric_inputs(rgb, depth, r, self.whitener, fcfg, dev, points=points)   # (4B, 4032)
+            return self.model.decision_function(x).reshape(4, -1).mean(0)               # one pass for all four
         return self._per_batch(rects, margins_of)
 
     def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:

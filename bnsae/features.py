@@ -1260,6 +1260,49 @@ def prepare_inputs(train: FeatureSet, test: FeatureSet | None, cfg: FeatureConfi
     return xtr, mtr, xte, mte, w
 
 
+class _FusedInput:
+    """Steps 7 and 9 for one chunk of raw features, fused into a few in-place ops: the
+    case-wise depth whitening, the training-set whitening of ``whitener`` and the mask
+    rescaling, numerically ``network_input(whitener.transform(casewise_depth_whiten(x, m),
+    m), m)``. ``__call__(xc, md, mc, o)`` writes the network input of ``xc`` (n,7,S,S) with
+    depth mask ``md`` and colour mask ``mc`` (n,S,S) into ``o`` (n,4032)."""
+
+    def __init__(self, whitener: "FeatureWhitener", cfg: FeatureConfig, device):
+        whitener._check()
+        PP = cfg.size * cfg.size
+        self.PP = PP
+        self.wmean = torch.as_tensor(whitener.mean_, dtype=torch.float32, device=device).view(len(CHANNELS), PP)
+        self.wscale = torch.as_tensor(whitener.scale_, dtype=torch.float32, device=device)
+        self.thr, self.wthr = float(cfg.mask_threshold), float(whitener.mask_threshold)
+        self.floor, self.min_vis = float(cfg.depth_std_floor_m), float(cfg.min_visible)
+
+    def __call__(self, xc, md, mc, out):
+        n, PP, thr, wthr, wmean = xc.shape[0], self.PP, self.thr, self.wthr, self.wmean
+        xf = xc.view(n, 7, PP)
+        o = out.view(n, 7, PP)
+        bD = (md.reshape(n, PP) > thr).to(torch.float32)          # binarised masks (step 7)
+        bC = (mc.reshape(n, PP) > thr).to(torch.float32)
+        cD, cC = bD.sum(1), bC.sum(1)
+        # case-wise depth whitening: minus masked mean, / max(masked std, floor)
+        d, od = xf[:, 0], o[:, 0]
+        nD = cD.clamp_min(1.0)
+        torch.sub(d, (torch.linalg.vecdot(d, bD) / nD)[:, None], out=od)
+        std = (torch.linalg.vecdot(od * bD, od) / nD).sqrt_().clamp_min_(self.floor)
+        od.div_(std[:, None])
+        # training-set whitening and mask rescaling (step 9): (x - mean) / scale * mask / frac
+        od.sub_(wmean[0])
+        torch.sub(xf[:, 1:], wmean[1:], out=o[:, 1:])
+        gD = bD if wthr == thr else bD * (md.reshape(n, PP) > wthr)
+        gC = bC if wthr == thr else bC * (mc.reshape(n, PP) > wthr)
+        fD = (cD / PP).clamp_min_(self.min_vis)
+        fC = (cC / PP).clamp_min_(self.min_vis)
+        frac = torch.stack([fD, fC, fC, fC, fD, fD, fD], 1)
+        coef = 1.0 / (frac * self.wscale)                              # (n,7)
+        od.mul_(gD).mul_(coef[:, 0:1])
+        o[:, 1:4].mul_(gC[:, None]).mul_(coef[:, 1:4, None])
+        o[:, 4:7].mul_(gD[:, None]).mul_(coef[:, 4:7, None])
+
+
 def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: FeatureConfig | None = None,
                              device=None, points=None, chunk: int = 1024) -> torch.Tensor:
     """Network input (N,4032) float32 torch tensor on ``device`` for many rectangles of one
@@ -1270,51 +1313,54 @@ def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: 
     ``chunk`` at a time, in parallel over ``torch.get_num_threads()`` worker threads
     (see :func:`_run_chunks`). Numerically the composition
     ``network_input(whitener.transform(casewise_depth_whiten(x, m), m), m)`` of the
-    raw features, fused into a few in-place ops per chunk."""
+    raw features, fused into a few in-place ops per chunk (:class:`_FusedInput`)."""
     cfg = _default_cfg(cfg)
     device = _dev(device)
     rects = torch.as_tensor(np.asarray(rects, dtype=np.float32).reshape(-1, 4, 2), device=device)
     N, S = rects.shape[0], cfg.size
-    PP = S * S
-    out = torch.empty((N, len(CHANNELS) * PP), device=device)
+    out = torch.empty((N, len(CHANNELS) * S * S), device=device)
     if N == 0:
         return out
-    whitener._check()
-    wmean = torch.as_tensor(whitener.mean_, dtype=torch.float32, device=device).view(len(CHANNELS), PP)
-    wscale = torch.as_tensor(whitener.scale_, dtype=torch.float32, device=device)
-    thr, wthr = float(cfg.mask_threshold), float(whitener.mask_threshold)
-    floor, min_vis = float(cfg.depth_std_floor_m), float(cfg.min_visible)
+    fused = _FusedInput(whitener, cfg, device)
     index = torch.zeros(N, dtype=torch.long, device=device)
 
     def consume(i0, i1, xc, md, mc):
-        n = i1 - i0
-        xf = xc.view(n, 7, PP)
-        o = out[i0:i1].view(n, 7, PP)
-        bD = (md.reshape(n, PP) > thr).to(torch.float32)          # binarised masks (step 7)
-        bC = (mc.reshape(n, PP) > thr).to(torch.float32)
-        cD, cC = bD.sum(1), bC.sum(1)
-        # case-wise depth whitening: minus masked mean, / max(masked std, floor)
-        d, od = xf[:, 0], o[:, 0]
-        nD = cD.clamp_min(1.0)
-        torch.sub(d, (torch.linalg.vecdot(d, bD) / nD)[:, None], out=od)
-        std = (torch.linalg.vecdot(od * bD, od) / nD).sqrt_().clamp_min_(floor)
-        od.div_(std[:, None])
-        # training-set whitening and mask rescaling (step 9): (x - mean) / scale * mask / frac
-        od.sub_(wmean[0])
-        torch.sub(xf[:, 1:], wmean[1:], out=o[:, 1:])
-        gD = bD if wthr == thr else bD * (md.reshape(n, PP) > wthr)
-        gC = bC if wthr == thr else bC * (mc.reshape(n, PP) > wthr)
-        fD = (cD / PP).clamp_min_(min_vis)
-        fC = (cC / PP).clamp_min_(min_vis)
-        frac = torch.stack([fD, fC, fC, fC, fD, fD, fD], 1)
-        coef = 1.0 / (frac * wscale)                                   # (n,7)
-        od.mul_(gD).mul_(coef[:, 0:1])
-        o[:, 1:4].mul_(gC[:, None]).mul_(coef[:, 1:4, None])
-        o[:, 4:7].mul_(gD[:, None]).mul_(coef[:, 4:7, None])
+        fused(xc, md, mc, out[i0:i1])
 
     with _feature_threads() as workers:
         atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
         _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers)
+    return out
+
+
+def image_symmetric_inputs(rgb, depth, rects, whitener: FeatureWhitener, cfg: FeatureConfig | None = None,
+                           device=None, points=None) -> torch.Tensor:
+    """Network inputs (4N,4032) of many rectangles of one image and of their patches'
+    three symmetries, stacked as [patch; ``"mirror-cols"``; ``"mirror-rows"``;
+    ``"half-turn"``] (:data:`PATCH_SYMMETRIES`) from one extraction of steps 1-6 (sharing
+    :func:`image_rectangle_features`' one-image cache). Numerically
+    ``network_input(whitener.transform(v, m_v), m_v)`` of each view ``v`` of
+    :func:`transform_patch` applied to the case-wise whitened features (case-wise
+    whitening commutes with the flips); used by the search's rerank."""
+    cfg = _default_cfg(cfg)
+    device = _dev(device)
+    raw = image_raw_features(rgb, depth, rects, cfg, device, points=points)
+    x, m = raw.x, raw.mask
+    N, S = x.shape[0], cfg.size
+    views = torch.empty((4 * N, len(CHANNELS), S, S), device=device)
+    md = torch.empty((4 * N, S, S), device=device)
+    mc = torch.empty((4 * N, S, S), device=device)
+    views[:N], md[:N], mc[:N] = x, m[:, 0], m[:, 1]
+    for k, kind in enumerate(PATCH_SYMMETRIES, start=1):
+        axes, sl = _SYMMETRY_AXES[kind], slice(k * N, (k + 1) * N)
+        views[sl] = torch.flip(x, axes)
+        md[sl], mc[sl] = torch.flip(m[:, 0], axes), torch.flip(m[:, 1], axes)
+        for c in _SYMMETRY_NEGATES[kind]:
+            views[sl, CHANNELS.index(c)].neg_()
+    out = torch.empty((4 * N, len(CHANNELS) * S * S), device=device)
+    if N:
+        with torch.no_grad():
+            _FusedInput(whitener, cfg, device)(views, md, mc, out)
     return out
 
 
@@ -1366,6 +1412,8 @@ def flip_features(x, mask, flip: str, cfg: FeatureConfig | None = None):
 
 
 PATCH_SYMMETRIES = ("mirror-cols", "mirror-rows", "half-turn")
+_SYMMETRY_AXES = {"mirror-cols": (-1,), "mirror-rows": (-2,), "half-turn": (-2, -1)}     # flipped patch axes
+_SYMMETRY_NEGATES = {"mirror-cols": ("Nx",), "mirror-rows": ("Ny",), "half-turn": ("Nx", "Ny")}
 
 
 def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
@@ -1381,8 +1429,7 @@ def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
     if kind not in PATCH_SYMMETRIES:
         raise ValueError(f"kind must be one of {PATCH_SYMMETRIES}, not {kind!r}")
     S = _default_cfg(cfg).size
-    axes = {"mirror-cols": (-1,), "mirror-rows": (-2,), "half-turn": (-2, -1)}[kind]
-    neg = {"mirror-cols": ("Nx",), "mirror-rows": ("Ny",), "half-turn": ("Nx", "Ny")}[kind]
+    axes, neg = _SYMMETRY_AXES[kind], _SYMMETRY_NEGATES[kind]
     sign = np.ones((len(CHANNELS), 1, 1), np.float32)
     for c in neg:
         sign[CHANNELS.index(c)] = -1.0

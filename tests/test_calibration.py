@@ -157,3 +157,29 @@ def test_ci_twin_is_hard_in_the_way_cornell_is(ci_twin):
     pos, neg = rs[rs.label == 1].aspect, rs[rs.label == 0].aspect
     assert 0.1 < cal.distribution_overlap(pos, neg) < 0.7
     assert pos.median() > 1.0 > neg.median()
+
+
+def test_size_matched_recognition_averages_seeded_samples(synth_root):
+    """The twin's recognition rows at the reference's size: one sample equals the recognition
+    statistics of that seeded sample; two samples average them and report their spread."""
+    prof = config.profile("ci")
+    one = cal.size_matched_recognition(synth_root, prof, 8, networks=(), samples=1).set_index("statistic")
+    ref = cal.recognition_statistics(cal.study_of(synth_root, prof, 8, seed=0), (), 5, 0, 0.01).set_index("method")
+    for m in ("chance", "shape", "logreg"):
+        assert one.loc[f"accuracy {m} (%)", "value"] == pytest.approx(ref.loc[m, "accuracy_%"])
+        assert one.loc[f"accuracy {m} (%)", "sample_spread"] == 0
+    two = cal.size_matched_recognition(synth_root, prof, 8, networks=(), samples=2).set_index("statistic")
+    other = cal.recognition_statistics(cal.study_of(synth_root, prof, 8, seed=1), (), 5, 1, 0.01).set_index("method")
+    for m in ("shape", "logreg"):
+        a, b = ref.loc[m, "accuracy_%"], other.loc[m, "accuracy_%"]
+        assert two.loc[f"accuracy {m} (%)", "value"] == pytest.approx((a + b) / 2)
+        assert two.loc[f"accuracy {m} (%)", "sample_spread"] == pytest.approx(abs(a - b) / 2)
+
+
+def test_calibration_table_measures_a_larger_twin_at_the_reference_size(synth_root, root):
+    """A 16-image twin against the 6-image constructed root: recognition rows from samples of 6."""
+    prof = config.profile("ci")
+    t = cal.calibration_table(synth_root, root, prof, networks=()).set_index("statistic")
+    assert "twin sample spread" in t.columns
+    assert t.attrs["twin"]["recognition"].endswith("samples of 6 images, averaged")
+    assert t.attrs["twin"]["images"] == 16          # the other rows: all the twin's images

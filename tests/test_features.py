@@ -445,6 +445,28 @@ def test_image_rectangle_features_equals_composition_of_public_steps():
     assert fx.image_rectangle_features(rgb, depth, rects[:0], w, CFG, device="cpu").shape == (0, 4032)
 
 
+def test_image_symmetric_inputs_equal_the_composition_over_each_view():
+    """The rerank's fused inputs: [patch; mirror-cols; mirror-rows; half-turn], each the public
+    composition (case-wise whitening, transform_patch, training-set whitening, mask scaling)."""
+    rgb, depth = _scene()
+    rects = _random_rects(40, *depth.shape)
+    _, w = _composed_input(rgb, depth, rects, CFG)
+    raw = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(len(rects), int), CFG, device="cpu")
+    x, m = raw.flat()
+    xw = fx.casewise_depth_whiten(x, m, CFG)
+    views = [(xw, m)] + [fx.transform_patch(xw, m, k, CFG) for k in fx.PATCH_SYMMETRIES]
+    ref = torch.cat([fx.network_input(w.transform(v, vm), vm, CFG) for v, vm in views])
+    got = fx.image_symmetric_inputs(rgb, depth, rects, w, CFG, device="cpu")
+    assert got.shape == (4 * len(rects), 4032)
+    np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
+    # the first block is the search's own input; the half turn differs from the patch
+    np.testing.assert_allclose(got[:len(rects)].numpy(),
+                               fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu").numpy(),
+                               atol=1e-5)
+    assert not np.allclose(got[3 * len(rects):].numpy(), got[:len(rects)].numpy(), atol=1e-3)
+    assert fx.image_symmetric_inputs(rgb, depth, rects[:0], w, CFG, device="cpu").shape == (0, 4032)
+
+
 @pytest.mark.parametrize("flip", ["cols", "rows", "both"])
 def test_flip_features_equal_reextraction_in_the_other_vertex_order(flip):
     """Feature-space flips (used to augment positives) == features of the same rectangle

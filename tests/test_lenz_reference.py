@@ -42,3 +42,14 @@ def test_default_preset_is_further_from_lenz_code(real_ds):
     t = reference_correlations(real_ds, path, feature_preset("default", remove_table_plane=False))
     lenz = reference_correlations(real_ds, path)
     assert t["median_r"]["U"] < lenz["median_r"]["U"] - 0.01
+
+
+def test_preset_comparison_runs_on_small_sets_and_names_why_it_skips_large_ones(synth_root):
+    import dataclasses
+    from bnsae import config
+    from bnsae.experiments.presets import presets_skip_reason
+    prof = config.profile("ci")
+    assert presets_skip_reason(synth_root, prof) is None                       # 16 images <= 100
+    small_cap = dataclasses.replace(prof, experiment=dataclasses.replace(prof.experiment, presets_max_images=10))
+    why = presets_skip_reason(synth_root, small_cap)
+    assert why is not None and "16 images" in why and "presets_max_images = 10" in why

@@ -26,7 +26,10 @@ docs/twin.md records the design, the tolerances and the measured table):
   logistic regression on the 4032 whitened features (as
   ``benchmarks/features.py`` measures the table-plane option), and the network
   variants the profile's :class:`~bnsae.config.CalibrationConfig` names
-  (:func:`bnsae.config.calibration`).
+  (:func:`bnsae.config.calibration`). Accuracy grows with the training images,
+  so the twin's rows are measured at the reference's size
+  (:func:`size_matched_recognition`: seeded samples of as many images as the
+  real sample has, averaged), not on all 885 images.
 
 Features follow the profile's :class:`~bnsae.config.FeatureConfig`, whatever
 its preset: calibration never fixes its own.
@@ -313,16 +316,54 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.Data
         if group == "recognition":
             row[f"{na} spread"] = float(A["spread"].get(s, np.nan)) if "spread" in A else np.nan
             row[f"{nb} spread"] = float(B["spread"].get(s, np.nan)) if "spread" in B else np.nan
+            if "sample_spread" in A:
+                row[f"{na} sample spread"] = float(A["sample_spread"].get(s, np.nan))
         rows.append(row)
     out = pd.DataFrame(rows)
     out.attrs.update({na: a.attrs, nb: b.attrs})
     return out
 
 
+def size_matched_recognition(root, prof: config.Profile, images: int, networks=None, samples: int | None = None,
+                             progress: bool = False) -> pd.DataFrame:
+    """Recognition rows of ``root`` measured on ``samples`` seeded samples of ``images`` of its
+    images (seeds ``cal.seed``, ``cal.seed + 1``, ...; each with its own image-wise folds),
+    averaged: rows ``group, statistic, value, spread`` (spread: the mean over samples of the
+    std over folds) plus ``sample_spread`` (the std of the samples' means, ddof 0)."""
+    cal = config.calibration(prof)
+    networks = cal.networks if networks is None else tuple(networks)
+    samples = cal.size_samples if samples is None else int(samples)
+    per = []
+    for k in range(samples):
+        seed = cal.seed + k
+        study = study_of(root, prof, images, seed, progress)
+        per.append(recognition_statistics(study, networks, cal.folds, seed, cal.logreg_C, progress)
+                   .assign(sample=k))
+    rec = pd.concat(per, ignore_index=True)
+    agg = rec.groupby("method", sort=False).agg(value=("accuracy_%", "mean"), spread=("std_%", "mean"),
+                                                sample_spread=("accuracy_%", lambda v: float(np.std(v))))
+    return pd.DataFrame([{"group": "recognition", "statistic": f"accuracy {m} (%)", "value": float(r.value),
+                          "spread": float(r.spread), "sample_spread": float(r.sample_spread)}
+                         for m, r in agg.iterrows()])
+
+
 def calibration_table(twin_root, real_root, prof: config.Profile | None = None, recognition: bool = True,
                       networks=None, images: int | None = None, progress: bool = False) -> pd.DataFrame:
-    """:func:`compare` of the twin at ``twin_root`` against the real sample at ``real_root``."""
+    """:func:`compare` of the twin at ``twin_root`` against the real sample at ``real_root``.
+
+    With ``CalibrationConfig.match_size`` (and ``images`` None) the twin's recognition rows
+    come from :func:`size_matched_recognition` on samples of the real sample's size, its
+    other rows from all its images; ``images`` samples the twin for every row instead."""
     prof = prof or config.profile()
-    a = statistics(twin_root, prof, recognition, networks, images, progress)
+    cal = config.calibration(prof)
     b = statistics(real_root, prof, recognition, networks, None, progress)
+    n_real = int(b.attrs["images"])
+    if recognition and cal.match_size and images is None and len(load_dataset(twin_root)) > n_real:
+        a = statistics(twin_root, prof, False, networks, None, progress)
+        rec = size_matched_recognition(twin_root, prof, n_real, networks, None, progress)
+        attrs = dict(a.attrs, recognition=f"{cal.size_samples} seeded samples of {n_real} images, averaged")
+        a = pd.concat([a, rec], ignore_index=True)
+        a.attrs.update(attrs)
+    else:
+        a = statistics(twin_root, prof, recognition, networks, images, progress)
     return compare(a, b, ("twin", "real"))

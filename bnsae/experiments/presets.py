@@ -21,7 +21,7 @@ REFERENCE_FILES = {"matlab-surfnorm": "lenz_features_matlab_surfnorm.npz",
                    "octave-surfnorm": "lenz_features_octave_surfnorm.npz"}
 
 __all__ = ["REFERENCE_FILES", "reference_path", "load_reference", "reference_correlations", "PRESET_VARIANTS",
-           "reference_table", "compare_presets"]
+           "reference_table", "compare_presets", "presets_skip_reason"]
 
 # the settings compared by docs/features.md: name -> (preset, overrides)
 PRESET_VARIANTS = {"lenz": ("lenz", {}), "lenz+table": ("lenz", {"remove_table_plane": True}),
@@ -111,6 +111,19 @@ def reference_table(ds, root=None) -> "pd.DataFrame | None":
         rows.append({"preset": name, "reference": variant, **t["median_r"],
                      "depth mask agree": t["depth_mask_agree"], "colour mask agree": t["colour_mask_agree"]})
     return pd.DataFrame(rows)
+
+
+def presets_skip_reason(root, prof) -> str | None:
+    """Why :func:`compare_presets` is skipped for ``root`` under ``prof`` (None: it runs): a
+    dataset of more than ``ExperimentConfig.presets_max_images`` images (the 885-image twin
+    would extract every preset's features and train 2 x folds networks per preset)."""
+    from ..data.cornell import load_dataset
+    n = len(load_dataset(root))
+    cap = prof.experiment.presets_max_images
+    if n > cap:
+        return (f"{n} images > ExperimentConfig.presets_max_images = {cap}: the preset comparison runs on "
+                f"small sets such as the 61-image real sample (its figures: docs/features.md)")
+    return None
 
 
 def compare_presets(root, prof, methods=("sae-reg", "sae+bnsae"), folds: int = 5, split: str = "image",
