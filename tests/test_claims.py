@@ -85,3 +85,23 @@ def test_one_run_has_no_interval_and_rivals_need_coverage():
     unscored = p[p.method == "sae-reg"].assign(method="jiang", score=np.nan)          # no input rows at all
     got = C.table1_claims(pd.concat([p, rival, unscored]), ["literal"], n_boot=50)["literal"]
     assert got["table1_order"]["b"] == "sae-reg" and got["table1_gain"]["estimate"] == 100.0
+
+
+def test_learning_curves_are_aligned_stage_by_stage():
+    """Softmax stops after 3 (reference) and 5 (variant) L-BFGS iterations; fine-tuning has 2
+    epochs each. Aligned by stage the reference holds 0.7 for softmax iterations 4-5, and the
+    variant is above it at 5 of 7 aligned iterations (by overall step it would be 1 of 5)."""
+    from bnsae.experiments.claims import aligned_curves, learning_curve_claims
+    rows = []
+    for v, soft, fine in (("sae-reg", [0.4, 0.6, 0.7], [0.8, 0.9]),
+                          ("sae+bnsae", [0.45, 0.55, 0.65, 0.75, 0.8], [0.85, 0.95])):
+        h = [("softmax", a) for a in soft] + [("finetune", a) for a in fine]
+        rows += [{"variant": v, "stage": s, "test_acc": a, "step": k + 1} for k, (s, a) in enumerate(h)]
+    curves = pd.DataFrame(rows)
+    piv = aligned_curves(curves)
+    assert list(piv.index) == [("softmax", k) for k in range(1, 6)] + [("finetune", 1), ("finetune", 2)]
+    np.testing.assert_allclose(piv["sae-reg"], [0.4, 0.6, 0.7, 0.7, 0.7, 0.8, 0.9])
+    c = learning_curve_claims(curves, {"sae+bnsae": "literal"}, few=2)["literal"]
+    assert c["fig8_always_higher"]["estimate"] == pytest.approx(5 / 7)
+    assert c["fig8_always_higher"]["verdict"] == "does not reproduce"
+    assert c["fig8_above_half"]["estimate"] == 2 and c["fig8_above_half"]["verdict"] == "reproduces"

@@ -228,6 +228,46 @@ def small_output_claims(outputs: dict, small: float = 0.1, n_boot: int = N_BOOT)
                                                    unit="share")} for r, o in outputs.items()}
 
 
+def aligned_curves(curves: pd.DataFrame, value: str = "test_acc") -> pd.DataFrame:
+    """Fig. 8's curves (:func:`bnsae.experiments.recognition.learning_curves`) side by side,
+    aligned stage by stage: rows ``(stage, iteration within the stage)`` in the order the
+    stages ran (softmax, then fine-tuning), one column per variant. The softmax stage runs
+    L-BFGS to a tolerance, so variants stop after different numbers of iterations; one that
+    stopped earlier keeps its last value to the end of that stage (it has converged). Aligning
+    by the overall step instead would set one variant's fine-tuning against another's softmax."""
+    c = curves.copy()
+    c["stage_step"] = c.groupby(["variant", "stage"], sort=False).cumcount() + 1
+    order = list(dict.fromkeys(c["stage"]))
+    piv = c.pivot_table(index=["stage", "stage_step"], columns="variant", values=value, sort=False)
+    piv = piv.reindex(pd.MultiIndex.from_tuples(
+        sorted(piv.index, key=lambda t: (order.index(t[0]), t[1])), names=piv.index.names))
+    piv = piv.groupby(level="stage", sort=False).ffill()
+    return piv[list(dict.fromkeys(c["variant"]))]
+
+
+def learning_curve_claims(curves: pd.DataFrame, names: dict, reference: str = "sae-reg", few: int = 5) -> dict:
+    """Fig. 8's two claims per reading from one training run each (no interval):
+    ``fig8_always_higher``, the share of aligned iterations (:func:`aligned_curves`) at which
+    the variant's test accuracy is above ``reference``'s (the paper: always), and
+    ``fig8_above_half``, the first supervised iteration with test accuracy above 50% (the
+    paper: within a few; ``few``). ``names`` maps variant -> reading."""
+    piv = aligned_curves(curves)
+    out = {}
+    for m, r in names.items():
+        above = float((piv[m] > piv[reference]).mean())
+        passed = np.flatnonzero(piv[m].to_numpy() > 0.5)
+        first = int(passed[0]) + 1 if len(passed) else None
+        out[r] = {"fig8_always_higher": {"estimate": above, "unit": "share of iterations",
+                                         "verdict": "reproduces" if above == 1.0 else "does not reproduce",
+                                         "note_interval": "one training run (seed 0): no interval"},
+                  "fig8_above_half": {"estimate": first if first is not None else float("nan"), "unit": "iteration",
+                                      "verdict": "reproduces" if first is not None and first <= few
+                                      else "does not reproduce",
+                                      "note_interval": f"first supervised iteration with test accuracy > 50%; "
+                                                      f"'a few' = {few}"}}
+    return out
+
+
 def protocols(study) -> list[str]:
     """The protocols the claims are scored on for ``study``: the paper's split, and k-fold image-wise
     cross-validation where the set has at most ``ExperimentConfig.claims_folds_max_images`` images."""
