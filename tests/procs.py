@@ -11,12 +11,20 @@ from pathlib import Path
 import pytest
 
 
+def _as_from_a_terminal():
+    # A shell starts background jobs with SIGINT ignored, and a child inherits that (then Python
+    # installs no KeyboardInterrupt handler): give the run the default disposition it has when
+    # started from a terminal, however the test suite itself was launched.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(args, home: Path, log: Path, **env):
     e = dict(os.environ, BNSAE_HOME=str(home), BNSAE_PROFILE="ci", **env)
     e.pop("BNSAE_DATA", None)
     fh = open(log, "w")
     p = subprocess.Popen([sys.executable, "-m", "bnsae", *args], stdout=fh, stderr=subprocess.STDOUT, env=e,
-                         start_new_session=True)      # its own group: a kill reaches it, not pytest
+                         start_new_session=True,      # its own group: a kill reaches it, not pytest
+                         preexec_fn=_as_from_a_terminal)
     p.log = fh
     return p
 

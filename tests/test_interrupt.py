@@ -61,9 +61,7 @@ def test_features_killed_and_rerun_gives_the_same_bytes(tmp_path, synth_root, re
 
 def test_ctrl_c_is_one_line_and_status_130(tmp_path, synth_root):
     home, log = tmp_path / "home", tmp_path / "log"
-    # the lenz preset extracts ~12x slower than the default: the run is still computing when the
-    # signal arrives (with the default preset the 16 images could finish first, exit 0)
-    p = _start(_features(synth_root, tmp_path / "f.npz") + ["--preset", "lenz"], home, log)
+    p = _start(_features(synth_root, tmp_path / "f.npz"), home, log)
     _wait_for(p, lambda: "features:" in log.read_text(errors="replace"))
     os.kill(p.pid, signal.SIGINT)
     assert _finish(p, 120) == 130
