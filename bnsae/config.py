@@ -375,8 +375,8 @@ PROFILES = {
     ),
 }
 
-# Kept beside PROFILES, not inside Profile: every prediction cache key holds the whole profile,
-# and a new Profile field would invalidate them all.
+# Kept beside PROFILES, not inside Profile: every prediction cache key holds the profile (less
+# detection, recognition_key), and a new Profile field would invalidate them all.
 CALIBRATION = {"paper": CalibrationConfig(), "ci": CalibrationConfig(depth_images=12, networks=(), size_samples=1)}
 
 

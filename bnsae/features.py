@@ -1345,22 +1345,16 @@ def image_symmetric_inputs(rgb, depth, rects, whitener: FeatureWhitener, cfg: Fe
     cfg = _default_cfg(cfg)
     device = _dev(device)
     raw = image_raw_features(rgb, depth, rects, cfg, device, points=points)
-    x, m = raw.x, raw.mask
-    N, S = x.shape[0], cfg.size
-    views = torch.empty((4 * N, len(CHANNELS), S, S), device=device)
-    md = torch.empty((4 * N, S, S), device=device)
-    mc = torch.empty((4 * N, S, S), device=device)
-    views[:N], md[:N], mc[:N] = x, m[:, 0], m[:, 1]
-    for k, kind in enumerate(PATCH_SYMMETRIES, start=1):
-        axes, sl = _SYMMETRY_AXES[kind], slice(k * N, (k + 1) * N)
-        views[sl] = torch.flip(x, axes)
-        md[sl], mc[sl] = torch.flip(m[:, 0], axes), torch.flip(m[:, 1], axes)
-        for c in _SYMMETRY_NEGATES[kind]:
-            views[sl, CHANNELS.index(c)].neg_()
+    N, S = raw.x.shape[0], cfg.size
     out = torch.empty((4 * N, len(CHANNELS) * S * S), device=device)
-    if N:
-        with torch.no_grad():
-            _FusedInput(whitener, cfg, device)(views, md, mc, out)
+    if N == 0:
+        return out
+    x, m = raw.flat()
+    views = [(x, m)] + [transform_patch(x, m, kind, cfg) for kind in PATCH_SYMMETRIES]
+    xs = torch.cat([v[0] for v in views]).view(4 * N, len(CHANNELS), S, S)
+    ms = torch.cat([v[1] for v in views]).view(4 * N, len(CHANNELS), S, S)
+    with torch.no_grad():
+        _FusedInput(whitener, cfg, device)(xs, ms[:, 0], ms[:, 1], out)        # depth mask, colour mask
     return out
 
 

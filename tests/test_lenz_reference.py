@@ -47,9 +47,11 @@ def test_default_preset_is_further_from_lenz_code(real_ds):
 def test_preset_comparison_runs_on_small_sets_and_names_why_it_skips_large_ones(synth_root):
     import dataclasses
     from bnsae import config
+    from bnsae.data.cornell import load_dataset
     from bnsae.experiments.presets import presets_skip_reason
     prof = config.profile("ci")
-    assert presets_skip_reason(synth_root, prof) is None                       # 16 images <= 100
+    ds = load_dataset(synth_root)
+    assert presets_skip_reason(ds, prof) is None                       # 16 images <= 100
     small_cap = dataclasses.replace(prof, experiment=dataclasses.replace(prof.experiment, presets_max_images=10))
-    why = presets_skip_reason(synth_root, small_cap)
+    why = presets_skip_reason(ds, small_cap)
     assert why is not None and "16 images" in why and "presets_max_images = 10" in why

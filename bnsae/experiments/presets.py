@@ -113,13 +113,11 @@ def reference_table(ds, root=None) -> "pd.DataFrame | None":
     return pd.DataFrame(rows)
 
 
-def presets_skip_reason(root, prof) -> str | None:
-    """Why :func:`compare_presets` is skipped for ``root`` under ``prof`` (None: it runs): a
-    dataset of more than ``ExperimentConfig.presets_max_images`` images (the 885-image twin
-    would extract every preset's features and train 2 x folds networks per preset)."""
-    from ..data.cornell import load_dataset
-    n = len(load_dataset(root))
-    cap = prof.experiment.presets_max_images
+def presets_skip_reason(ds, prof) -> str | None:
+    """Why :func:`compare_presets` is skipped for the dataset ``ds`` under ``prof`` (None: it
+    runs): more than ``ExperimentConfig.presets_max_images`` images (the 885-image twin would
+    extract every preset's features and train 2 x folds networks per preset)."""
+    n, cap = len(ds), prof.experiment.presets_max_images
     if n > cap:
         return (f"{n} images > ExperimentConfig.presets_max_images = {cap}: the preset comparison runs on "
                 f"small sets such as the 61-image real sample (its figures: docs/features.md)")
