@@ -23,7 +23,11 @@ seconds of each part are printed: search labels, feature extraction and
 Algorithm 1 per round. Speed ratios measured in the same run: the network's
 GFLOP/s while scoring candidates against the measured float32 matmul peak.
 
-    python benchmarks/detect.py [--images 5] [--root ../shared/cornell] [--threads N] [--no-mining]
+    python benchmarks/detect.py [--images 5] [--repeats 3] [--root ../shared/cornell] [--threads N] [--no-mining]
+
+Each image is searched ``--repeats`` times and its fastest run is kept (the ``timeit``
+convention: on a shared machine the minimum is the run least disturbed by other load);
+the median over images is reported.
 
 The last line is one JSON object: candidates, seconds_per_image,
 candidates_per_s, cascade_seconds_per_image, matmul_peak_gflops,
@@ -49,6 +53,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", default=str(REPO.parent / "shared" / "cornell"))
     ap.add_argument("--images", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=3, help="searches per image; the fastest is kept")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--no-mining", action="store_true", help="skip timing the search-trained evaluator")
     args = ap.parse_args(argv)
@@ -91,12 +96,18 @@ def main(argv=None) -> dict:
     one, cas, ncand, stages = [], [], [], []
     for rec in recs:
         rgb, depth, bg = ds.load_rgb(rec), ds.load_depth(rec), ds.load_background(rec)
-        t = time.perf_counter()
-        det = detect(rgb, depth, ev_full, cfg, background=bg)
-        one.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        det_c = detect_cascade(rgb, depth, ev_small, ev_full, cfg, background=bg)
-        cas.append(time.perf_counter() - t)
+        best, best_c = float("inf"), float("inf")
+        for _ in range(max(args.repeats, 1)):
+            t = time.perf_counter()
+            d = detect(rgb, depth, ev_full, cfg, background=bg)
+            if time.perf_counter() - t < best:
+                best, det = time.perf_counter() - t, d
+            t = time.perf_counter()
+            d = detect_cascade(rgb, depth, ev_small, ev_full, cfg, background=bg)
+            if time.perf_counter() - t < best_c:
+                best_c, det_c = time.perf_counter() - t, d
+        one.append(best)
+        cas.append(best_c)
         ncand.append(det.n_candidates)
         stages.append(det.seconds)
         print(f"pcd{rec.image_id:04d} {rec.object_name:>18}: {det.n_candidates:6d} candidates, one-pass "

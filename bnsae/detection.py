@@ -328,10 +328,15 @@ class Evaluator:
         return out
 
     def margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
-        from .features import image_rectangle_features
+        import torch
+        from .features import CHANNELS, image_rectangle_features
+        buf = []                              # one input buffer for every batch (no fresh pages per batch)
 
         def margins_of(r, fcfg, dev):
-            x = image_rectangle_features(rgb, depth, r, self.whitener, fcfg, dev, points=points)   # (B, 4032)
+            if not buf:
+                buf.append(torch.empty((len(r), len(CHANNELS) * fcfg.size ** 2), device=dev))
+            x = image_rectangle_features(rgb, depth, r, self.whitener, fcfg, dev, points=points,
+                                         out=buf[0][:len(r)])                                    # (B, 4032)
             return self.model.decision_function(x)
         return self._per_batch(rects, margins_of)
 

@@ -755,9 +755,11 @@ def _extract(atlas: _Atlas, has_o3d, rects, image_index, cfg: FeatureConfig, x_o
     cnt = m2.sum(1).clamp_min_(1.0)
     d2.sub_((d2.sum(1) / cnt)[:, None]).mul_(m2)
     sigma = float(cfg.outlier_sigma)
+    keep = None
     for _ in range(int(cfg.outlier_passes)):
         thr = torch.linalg.vector_norm(d2, dim=1).div_(cnt.sqrt()).mul_(sigma)
-        keep = (d2.abs() <= thr[:, None]).to(torch.float32)
+        keep = torch.abs(d2, out=keep)                   # comparisons straight into float32 (no bool
+        torch.le(keep, thr[:, None], out=keep)           # tensor and cast: ~3x cheaper on CPU)
         m2.mul_(keep)
         d2.mul_(keep)
         cnt = m2.sum(1).clamp_min_(1.0)
@@ -1280,8 +1282,8 @@ class _FusedInput:
         n, PP, thr, wthr, wmean = xc.shape[0], self.PP, self.thr, self.wthr, self.wmean
         xf = xc.view(n, 7, PP)
         o = out.view(n, 7, PP)
-        bD = (md.reshape(n, PP) > thr).to(torch.float32)          # binarised masks (step 7)
-        bC = (mc.reshape(n, PP) > thr).to(torch.float32)
+        bD = torch.gt(md.reshape(n, PP), thr, out=md.new_empty((n, PP)))   # binarised masks (step 7),
+        bC = torch.gt(mc.reshape(n, PP), thr, out=mc.new_empty((n, PP)))   # compared straight into float32
         cD, cC = bD.sum(1), bC.sum(1)
         # case-wise depth whitening: minus masked mean, / max(masked std, floor)
         d, od = xf[:, 0], o[:, 0]
@@ -1304,7 +1306,7 @@ class _FusedInput:
 
 
 def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: FeatureConfig | None = None,
-                             device=None, points=None, chunk: int = 1024) -> torch.Tensor:
+                             device=None, points=None, chunk: int = 1024, out: torch.Tensor | None = None) -> torch.Tensor:
     """Network input (N,4032) float32 torch tensor on ``device`` for many rectangles of one
     image (steps 1-9, training statistics from ``whitener``), e.g. detection candidates.
 
@@ -1313,12 +1315,20 @@ def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: 
     ``chunk`` at a time, in parallel over ``torch.get_num_threads()`` worker threads
     (see :func:`_run_chunks`). Numerically the composition
     ``network_input(whitener.transform(casewise_depth_whiten(x, m), m), m)`` of the
-    raw features, fused into a few in-place ops per chunk (:class:`_FusedInput`)."""
+    raw features, fused into a few in-place ops per chunk (:class:`_FusedInput`). ``out``:
+    write into this (N,4032) tensor instead of a new one (the search reuses one buffer for
+    all its batches: fresh pages cost more than the whitening that fills them)."""
     cfg = _default_cfg(cfg)
     device = _dev(device)
     rects = torch.as_tensor(np.asarray(rects, dtype=np.float32).reshape(-1, 4, 2), device=device)
     N, S = rects.shape[0], cfg.size
-    out = torch.empty((N, len(CHANNELS) * S * S), device=device)
+    shape = (N, len(CHANNELS) * S * S)
+    if out is None:
+        out = torch.empty(shape, device=device)
+    elif tuple(out.shape) != shape or out.dtype != torch.float32 or out.device != torch.device(device) \
+            or not out.is_contiguous():
+        raise ValueError(f"out must be a contiguous float32 tensor of shape {shape} on {device}, "
+                         f"not {out.dtype} {tuple(out.shape)} on {out.device}")
     if N == 0:
         return out
     fused = _FusedInput(whitener, cfg, device)

@@ -445,6 +445,22 @@ def test_image_rectangle_features_equals_composition_of_public_steps():
     assert fx.image_rectangle_features(rgb, depth, rects[:0], w, CFG, device="cpu").shape == (0, 4032)
 
 
+def test_image_rectangle_features_into_a_given_buffer():
+    """``out=``: the search's reused buffer gets the same values (stale contents overwritten,
+    rows past the batch untouched); a buffer of the wrong shape or dtype is refused by name."""
+    rgb, depth = _scene()
+    rects = _random_rects(30, *depth.shape)
+    ref, w = _composed_input(rgb, depth, rects, CFG)
+    buf = torch.full((40, 4032), 7.0)
+    got = fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu", chunk=11, out=buf[:30])
+    assert got.data_ptr() == buf.data_ptr()
+    np.testing.assert_allclose(buf[:30].numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
+    assert torch.all(buf[30:] == 7.0)
+    for bad in (torch.empty(29, 4032), torch.empty(30, 4032, dtype=torch.float64), torch.empty(4032, 30).T):
+        with pytest.raises(ValueError, match="out must be"):
+            fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu", out=bad)
+
+
 def test_image_symmetric_inputs_equal_the_composition_over_each_view():
     """The rerank's fused inputs: [patch; mirror-cols; mirror-rows; half-turn], each the public
     composition (case-wise whitening, transform_patch, training-set whitening, mask scaling)."""
