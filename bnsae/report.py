@@ -41,7 +41,9 @@ def _figs(out: Path, prefix: str) -> str:
     return "\n\n".join(f"![{f.stem}](figures/{f.name})" for f in figs)
 
 
-def _verdict_table1(t: pd.DataFrame | None) -> str:
+def table1_verdict(t: pd.DataFrame | None) -> str:
+    """Table I verdict: SAE+BN-SAE against the two-layer SAE (the paper's gain), shape alone, our
+    accuracies against the paper's, and the methods this data could not run."""
     if t is None:
         return "Table I was not computed."
     t = t.set_index("method")
@@ -77,7 +79,9 @@ def _verdict_table1(t: pd.DataFrame | None) -> str:
     return " ".join(lines)
 
 
-def _verdict_table3(t: pd.DataFrame | None) -> str:
+def table3_verdict(t: pd.DataFrame | None) -> str:
+    """Table III verdict: the accuracy drop of two BN-SAE layers and the training-time ratio, each
+    beside the paper's."""
     if t is None:
         return "Table III was not computed."
     t = t.set_index("method")
@@ -94,7 +98,8 @@ def _verdict_table3(t: pd.DataFrame | None) -> str:
             f"and {PAPER_TABLE3['bnsae+bnsae'][1]:.0f} s (other hardware).")
 
 
-def _verdict_fig7(f: dict | None) -> str:
+def fig7_verdict(f: dict | None) -> str:
+    """Fig. 7 verdict from the sparsity facts: is the BN-SAE layer sparser than the plain SAE?"""
     if not f:
         return "Fig. 7 was not computed."
     word = "reproduces" if f["bnsae_sparser"] else "does **not** reproduce"
@@ -102,7 +107,8 @@ def _verdict_fig7(f: dict | None) -> str:
             f"plain SAE {100 * f['share_below_sae']:.1f}%. The paper's 'BN-SAE is sparser' {word}.")
 
 
-def _verdict_fig8(f: dict | None) -> str:
+def fig8_verdict(f: dict | None) -> str:
+    """Fig. 8 verdict: the share of supervised iterations at which SAE+BN-SAE is above the SAE."""
     if not f:
         return "Fig. 8 was not computed."
     s = f["share_iterations_bnsae_above"]
@@ -111,14 +117,24 @@ def _verdict_fig8(f: dict | None) -> str:
             f"iterations (paper: at all of them): the claim {word}.")
 
 
-def _verdict_iou(t: pd.DataFrame | None, ours: str, other: str, table: str) -> str:
+def iou_verdict(t: pd.DataFrame | None, ours: str, other: str, table: str) -> str:
+    """Table II / IV verdict: on how many objects ``ours`` has the higher top-1 IoU than
+    ``other`` and exceeds the rectangle metric's 25%; for Table IV also on how many ``other``
+    (two BN-SAE layers) is at or below it, "unacceptable" in the paper's word."""
     if t is None or ours not in t or other not in t:
         return f"{table} was not computed."
     t = t.dropna(subset=[ours, other])
+    n = len(t)
     wins = int((t[ours] > t[other]).sum())
     good = int((t[ours] > 25).sum())
-    return (f"{ours} has the higher top-1 IoU on {wins} of {len(t)} objects; its IoU exceeds 25% on {good} of "
-            f"{len(t)} (paper: on all, above 33%). Mean IoU {t[ours].mean():.1f}% vs {t[other].mean():.1f}%.")
+    text = f"{ours} has the higher top-1 IoU on {wins} of {n} objects; its IoU exceeds 25% on {good} of {n}"
+    if table == "Table IV":
+        bad = int((t[other] <= 25).sum())
+        text += (f", and {other}'s is at or below 25% on {bad} of {n} (paper: SAE+BN-SAE higher on all three "
+                 f"objects shown, two BN-SAE layers' grasps unacceptable on all three)")
+    else:
+        text += " (paper: higher on all, above 33%)"
+    return text + f". Mean IoU {t[ours].mean():.1f}% vs {t[other].mean():.1f}%."
 
 
 def _detection_text(det: dict | None) -> str:
@@ -324,7 +340,7 @@ reproduce": the estimate is on the other side.
 
 {_md(out, 'table1_recognition')}
 
-{_verdict_table1(t1)}
+{table1_verdict(t1)}
 
 ## Table II and Figs. 5, 6: detection
 
@@ -332,7 +348,7 @@ reproduce": the estimate is on the other side.
 
 {_md(out, 'table2_iou')}
 
-{_verdict_iou(t2, 'sae+bnsae', 'sae-reg', 'Table II')}
+{iou_verdict(t2, 'sae+bnsae', 'sae-reg', 'Table II')}
 
 {_figs(out, 'fig5')}
 
@@ -342,13 +358,13 @@ reproduce": the estimate is on the other side.
 
 {_md(out, 'table3_ablation')}
 
-{_verdict_table3(t3)}
+{table3_verdict(t3)}
 
 ## Table IV and Fig. 9: detection with two BN-SAE layers
 
 {_md(out, 'table4_iou')}
 
-{_verdict_iou(t4, 'sae+bnsae', 'bnsae+bnsae', 'Table IV')}
+{iou_verdict(t4, 'sae+bnsae', 'bnsae+bnsae', 'Table IV')}
 
 {_figs(out, 'fig9')}
 
@@ -368,7 +384,7 @@ Mask threshold sweep (entries of M below tau set to 0):
 
 {_md(out, 'fig7_sparsity_summary')}
 
-{_verdict_fig7(_facts(out, 'fig7'))}
+{fig7_verdict(_facts(out, 'fig7'))}
 
 ## Fig. 8: learning curves
 
@@ -376,7 +392,7 @@ Mask threshold sweep (entries of M below tau set to 0):
 
 {_md(out, 'fig8_final_accuracy')}
 
-{_verdict_fig8(_facts(out, 'fig8'))}
+{fig8_verdict(_facts(out, 'fig8'))}
 
 ## The data
 

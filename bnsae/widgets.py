@@ -36,10 +36,12 @@ def mask_threshold_explorer(model, x_test, y_test, cases=(0, 1, 2, 3), taus=None
         readout["reading"] = reading
         if show_plots:
             panels = mask_panels(m, x_test, [case], tau=tau)
-            fig = mask_panels_figure(panels, 0, title=f"{reading} reading: test case {case}, tau = {tau:.2f}")
+            fig = mask_panels_figure(panels, 0, title=f"Fig. 3 ({reading} reading): test case {case}, "
+                                                      f"mask entries below tau = {tau:.2f} set to 0")
             display(fig)
             plt.close(fig)
-            fig = threshold_curve_figure(curves[reading], tau)
+            fig = threshold_curve_figure(curves[reading], tau, title=f"{reading} reading: test accuracy and "
+                                                                     f"BN-mask sparsity against tau")
             display(fig)
             plt.close(fig)
         print(f"{reading}, tau = {tau:.2f}: active mask entries {100 * readout['active_share']:.1f}%, "

@@ -119,6 +119,19 @@ def test_report_verdicts(tmp_path):
     assert "Table III was not computed" in text
 
 
+def test_iou_verdicts_count_objects_for_tables_ii_and_iv():
+    from bnsae.report import iou_verdict
+    t = pd.DataFrame({"object": ["a", "b", "c"], "sae+bnsae": [40.0, 20.0, 30.0],
+                      "bnsae+bnsae": [10.0, 25.0, 35.0], "sae-reg": [30.0, 10.0, np.nan]})
+    t2 = iou_verdict(t, "sae+bnsae", "sae-reg", "Table II")     # the NaN object is left out
+    assert "higher top-1 IoU on 2 of 2 objects" in t2 and "exceeds 25% on 1 of 2" in t2
+    assert "above 33%" in t2 and "Mean IoU 30.0% vs 20.0%" in t2
+    t4 = iou_verdict(t, "sae+bnsae", "bnsae+bnsae", "Table IV")
+    assert "higher top-1 IoU on 1 of 3 objects" in t4 and "exceeds 25% on 2 of 3" in t4
+    assert "bnsae+bnsae's is at or below 25% on 2 of 3" in t4 and "unacceptable on all three" in t4
+    assert iou_verdict(None, "sae+bnsae", "sae-reg", "Table II") == "Table II was not computed."
+
+
 def test_report_claims_table_per_reading(tmp_path):
     from bnsae import artifacts
     from bnsae.experiments import claims as C

@@ -115,3 +115,9 @@ def test_detection_facts_and_report_text_from_a_summary():
     assert list(t["top-1 %"].round(1)) == [82.0, 87.0, 65.0, 70.0]
     low = summary.assign(accuracy_mean=summary.accuracy_mean - 0.3)
     assert "below Lenz" in detection_verdict(low)
+    v = detection_verdict(summary.assign(train_images_per_fold=49.0))
+    assert "17.0 points above the paper-protocol one" in v and "about 14 times the training images a fold" in v
+    worse = summary.assign(accuracy_mean=np.where(summary.detector == "mined", 0.6, 0.7))
+    assert "10.0 points below the paper-protocol one" in detection_verdict(worse)   # no "adds -10.0"
+    assert "had more training images a fold" in detection_verdict(summary)        # unknown count: no ratio
+

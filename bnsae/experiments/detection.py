@@ -55,6 +55,7 @@ PAPER_TABLES = {"II": PAPER_TABLE_II, "IV": PAPER_TABLE_IV}
 # Lenz et al.'s detection accuracy on real Cornell, 5-fold (recalled, METHOD.md s.1)
 LENZ_DETECTION_RECALLED = {"image": 0.739, "object": 0.756}
 LENZ_TRAIN_IMAGES_PER_FOLD = "about 700"   # 4/5 of Cornell's 885 images (what Lenz's figures were trained on)
+_LENZ_TRAIN_IMAGES = 0.8 * 885
 
 DETECTION_VERSION = 3   # 2: margin ranking, band candidate rule, top-5/oracle columns, detectors; 3: vertex-order rerank
 
@@ -387,14 +388,18 @@ def detection_verdict(summary: pd.DataFrame, t2: pd.DataFrame | None = None) -> 
                      f"Cornell, {LENZ_TRAIN_IMAGES_PER_FOLD} training images a fold; recalled).")
         by_det = row.set_index("detector")["accuracy_mean"]
         if {"mined", "paper"} <= set(by_det.index):
+            gain = 100 * (by_det["mined"] - by_det["paper"])
+            n = best.get("train_images_per_fold", np.nan)
+            more = (f"about {_LENZ_TRAIN_IMAGES / float(n):.0f} times the training images a fold"
+                    if pd.notna(n) and n > 0 else "more training images a fold")
             lines.append(
-                "Why: the search ranks on the logit margin (a float32 probability saturates at 1.0 and "
-                "then candidate order decides), keeps windows whose middle band lies on the object (the "
-                f"ceiling above), reranks its best windows over the four vertex orders, and the search-"
-                f"trained evaluator adds {100 * (by_det['mined'] - by_det['paper']):+.1f} points over the "
-                "paper-protocol one trained on labelled rectangles only. Lenz et al.'s figure had about 14 "
-                "times the training images but a network trained on labelled rectangles only and the "
-                "coverage candidate rule.")
+                "What differs from Lenz et al.'s search: it ranks on the logit margin (a float32 probability "
+                "saturates at 1.0 and then candidate order decides), keeps windows whose middle band lies on "
+                "the object (the ceiling above), and reranks its best windows by the mean margin over the "
+                "patch, its two mirrors and its half turn; the search-trained evaluator is "
+                f"{abs(gain):.1f} points {'above' if gain >= 0 else 'below'} the paper-protocol one trained "
+                f"on labelled rectangles only. Lenz et al.'s figure had {more}, "
+                "a network trained on labelled rectangles only and the coverage candidate rule.")
     if t2 is not None and {"sae+bnsae", "sae-reg"} <= set(t2.columns):
         ok = t2.dropna(subset=["sae-reg", "sae+bnsae"])
         wins = int((ok["sae+bnsae"] > ok["sae-reg"]).sum())
