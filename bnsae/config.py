@@ -1,6 +1,6 @@
 """Paper defaults and run profiles: the one place every hyperparameter lives.
 
-Sources of the numbers (see ``../shared/METHOD.md``):
+Sources of the numbers (docs/method.md gives each with its equation or step):
 
 * features: Lenz, Lee & Saxena, "Deep Learning for Detecting Robotic Grasps"
   (IJRR 2015) and their MATLAB release (24x24x7 = 4032 inputs, 4-sigma outlier
@@ -37,7 +37,7 @@ CHANNELS = ("D", "Y", "U", "V", "Nx", "Ny", "Nz")   # feature block order, as gr
 # --------------------------------------------------------------------------- features
 @dataclass(frozen=True)
 class FeatureConfig:
-    """Lenz's rectangle features (METHOD.md section 3); presets in docs/features.md.
+    """Lenz's rectangle features (docs/method.md s.3); presets in docs/features.md.
 
     Build a preset with :func:`feature_preset` (``"lenz"`` also switches off the table
     surface, which Lenz's code does not have)."""
@@ -52,11 +52,9 @@ class FeatureConfig:
     lenz_rotation_holes: bool = True
     size: int = 24                      # output patch side; 24*24*7 = 4032 inputs
     depth_source: str = "range"         # "range" (what d.tiff holds) or "z" (Lenz; needs a point cloud)
-    # Subtract a per-image fitted table surface from the range depth before cropping
-    # (METHOD.md s.2: range keeps the oblique table's slope, Lenz's z does not). On by
-    # default because it measured better on the real 61-image sample: logistic
-    # regression on the 4032 features, image-wise 5-fold, 82.4 +- 2.4% off vs
-    # 86.2 +- 3.9% on (depth + normals only: 79.8 vs 84.0%).
+    # Subtract a per-image fitted table surface from the range depth before cropping: range keeps
+    # the oblique table's slope, Lenz's z does not (docs/method.md s.2). On by default: it measured
+    # better (docs/decisions.md, "Table surface removed before cropping").
     remove_table_plane: bool = True
     outlier_sigma: float = 4.0          # |d - mean| > 4 std masked, twice (Lenz)
     outlier_passes: int = 2
@@ -109,7 +107,7 @@ class SynthConfig:
 # --------------------------------------------------------------------------- models
 @dataclass(frozen=True)
 class SAEConfig:
-    """Layer 1: sparse autoencoder with multimodal group regularisation (Lenz; METHOD.md s.4)."""
+    """Layer 1: sparse autoencoder with multimodal group regularisation (Lenz; docs/method.md s.4)."""
     hidden: int = 200
     sparsity_lambda: float = 3.0        # lambda * sum sqrt(h^2 + 1e-5)
     sparsity_eps: float = 1e-5
@@ -136,13 +134,10 @@ class BNSAEConfig:
 
 @dataclass(frozen=True)
 class PlainSAEConfig:
-    """Plain layer-2 SAE for the baselines: L1 activation sparsity (METHOD.md s.5).
+    """Plain layer-2 SAE for the baselines: L1 activation sparsity (docs/method.md s.5).
 
-    After pretraining, Lenz's rescale (pre-activation std 1.5, mean activation
-    0.15; ``trainGraspMultiSparse.m`` applies it to both layers) unless
-    ``rescale`` is False. Without it, lambda = 3 leaves layer 2 dead (lead's
-    measurement, CI set, L-BFGS: every h2 < 0.05, softmax at chance).
-    """
+    ``rescale``: Lenz's post-pretraining rescale, without which layer 2 is left dead
+    (docs/decisions.md, "Plain layer 2 rescaled after pretraining")."""
     hidden: int = 200
     sparsity_lambda: float = 3.0
     sparsity_eps: float = 1e-5
@@ -154,54 +149,14 @@ class PlainSAEConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Algorithm 1: layer-wise pretraining, softmax, optional joint fine-tuning.
+    """Algorithm 1: layer-wise pretraining, softmax, optional joint fine-tuning (docs/method.md s.6).
 
-    ``optimizer``: "adam" (mini-batch; ``adam_*`` epochs per stage) or "lbfgs"
-    (full batch, as Lenz; ``pretrain_iters``, ``softmax_epochs x iters_per_epoch``,
-    ``finetune_epochs x iters_per_epoch`` iterations). Default "adam", measured
-    with ``.venv/bin/python benchmarks/train.py --compare-optimizers``
-    (sae+bnsae, 200-200, Cornell-sized synthetic data 6326/1582/1582 x 4032,
-    this 2-core CPU while other jobs shared it): L-BFGS 469 s (210+213+55+113
-    function evaluations), validation accuracy 0.876; Adam 16.9 s, validation
-    accuracy 0.923. Adam needs ~7x fewer full-data passes and reached the
-    better accuracy. (Those numbers predate the changes below.)
-
-    Softmax stage: whatever ``optimizer``, full-batch float64 L-BFGS until the
-    largest gradient entry / N is below ``softmax_tol`` (or ``softmax_max_iters``):
-    the problem is convex on fixed features. Before, Adam's 10 (CI) epochs of
-    2 mini-batches left it at chance (lead, CI set: loss 234.1 -> 233.9,
-    accuracy 0.51); now the CI set's softmax test accuracy is 0.88-0.94.
-
-    ``adam_min_batches``: a training set smaller than Cornell's is cut into
-    more, smaller batches (e.g. 433 CI vectors -> 25 batches of <= 18), so a
-    stage makes as many Adam updates per epoch as on Cornell.
-
-    ``adam_finetune_lr = 3e-4`` and ``adam_finetune_epochs = 10`` (Lenz's 10)
-    were chosen by *validation* accuracy, never test: paper profile, synthetic
-    885-image set, seed-0 split, its 6395 training rows split again 80/20
-    (``rectangle_split(y[train], 0.2, 100)``: 5116 fit / 1279 validation),
-    ``BNSAE_HOME=/tmp/me .venv/bin/python benchmarks/train.py --finetune-sweep
-    3e-5,1e-4,3e-4,1e-3`` (measured with the same code as a script, before Adam
-    became ``fused``; 2-core CPU, load 2-4), mean validation accuracy over
-    the four variants after 5 / 10 / 15 fine-tuning epochs:
-
-    ======  ======  ======  ======  ==========================================
-    lr      5       10      15      worst epoch (any variant)
-    ======  ======  ======  ======  ==========================================
-    3e-5    0.970   0.972   0.971   0.950
-    1e-4    0.973   0.973   0.974   0.947
-    3e-4    0.976   0.974   0.975   0.948
-    1e-3    0.958   0.969   0.972   0.804 (sae-l1/sae-reg collapse, recover)
-    ======  ======  ======  ======  ==========================================
-
-    softmax-only validation accuracy: sae-l1 0.941, sae-reg 0.952, sae+bnsae
-    0.949, bnsae+bnsae 0.951 - fine-tuning at 3e-4 adds 1-4 points to every
-    variant. 5 vs 10 vs 15 epochs differ by < 0.2 points (validation standard
-    error ~0.4 points), so Lenz's 10 is kept.
-    """
+    ``optimizer``: "adam" (mini-batch; ``adam_*`` epochs per stage) or "lbfgs" (full batch, as Lenz);
+    the softmax stage is full-batch L-BFGS either way. The measurements behind the defaults are in
+    docs/decisions.md, "Training settings"."""
     optimizer: str = "adam"             # "adam" (mini-batch) or "lbfgs" (full batch, as Lenz)
     pretrain_iters: int = 200           # L-BFGS iterations per autoencoder layer (Lenz)
-    softmax_epochs: int = 5             # Lenz: 5 epochs of softmax only (unused: solved to convergence) ...
+    softmax_epochs: int = 5             # Lenz: 5 softmax-only epochs (unused: solved to convergence; in cache keys) ...
     finetune_epochs: int = 10           # ... then 10 epochs of joint fine-tuning
     iters_per_epoch: int = 10           # 10 L-BFGS iterations each
     finetune: bool = True
@@ -218,16 +173,16 @@ class TrainConfig:
     adam_batch: int = 256
     adam_min_batches: int = 25          # smaller batch where N / adam_batch < 25 (Cornell: 6326/256 = 25)
     adam_epochs: int = 30               # epochs per autoencoder layer with Adam
-    adam_softmax_epochs: int = 30       # unused since the softmax stage is solved by L-BFGS (kept for old configs)
+    adam_softmax_epochs: int = 30       # unused since the softmax stage is solved by L-BFGS (kept: in cache keys)
     adam_finetune_epochs: int = 10      # epochs of joint fine-tuning with Adam
-    adam_finetune_lr: float = 3e-4      # Adam learning rate of fine-tuning (chosen by validation, class doc)
+    adam_finetune_lr: float = 3e-4      # Adam learning rate of fine-tuning (chosen by validation, docs/decisions.md)
     seed: int = 0
 
 
 # --------------------------------------------------------------------------- detection
 @dataclass(frozen=True)
 class SearchConfig:
-    """Lenz's one-pass search and two-pass cascade (METHOD.md section 8)."""
+    """Lenz's one-pass search and two-pass cascade (docs/method.md s.8)."""
     angles_deg: tuple = tuple(range(0, 180, 15))     # 0:15:165
     heights: tuple = tuple(range(10, 100, 10))       # 10:10:90 px
     widths: tuple = tuple(range(10, 100, 10))        # 10:10:90 px, width >= height
@@ -282,7 +237,7 @@ class MiningConfig:
 # --------------------------------------------------------------------------- baselines
 @dataclass(frozen=True)
 class BaselineConfig:
-    """Table I baselines (METHOD.md s.7): shape-only, Jiang-style hand-crafted, +FPFH, linear SVM.
+    """Table I baselines (docs/method.md s.7): shape-only, Jiang-style hand-crafted, +FPFH, linear SVM.
 
     The Jiang et al. 2011 numbers here are recalled approximations, not theirs.
     """
