@@ -3,7 +3,9 @@
 Reads what the notebooks saved through :mod:`bnsae.artifacts` (``tables/*.csv``,
 ``figures/*.png``, ``facts/*.json``) and writes one Markdown page. Every number
 in it comes from those files; the paper's figures appear only in their own
-columns. A section whose inputs are missing says so instead of guessing.
+columns. A section whose inputs are missing says so instead of guessing. The paper's
+figures and the verdict sentences come from :mod:`bnsae.paper` (``report.table1_verdict``
+and the other verdicts are its functions, imported here).
 """
 from __future__ import annotations
 
@@ -15,8 +17,9 @@ import pandas as pd
 
 from .cache import atomic_write_text
 from .experiments.claims import DOES_NOT, NOT_SIGNIFICANT, REPRODUCES, format_cell
-from .experiments.detection import LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD
-from .experiments.recognition import PAPER_ABLATION_DROP_PP, PAPER_GAIN_PP, PAPER_TABLE3, PAPER_TIME_RATIO
+from .paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_ABLATION_DROP_PP,
+                    PAPER_GAIN_PP, PAPER_TIME_RATIO, fig7_verdict, fig8_verdict, iou_counts, iou_verdict,
+                    table1_verdict, table3_verdict)
 
 
 def _table(out: Path, name: str) -> pd.DataFrame | None:
@@ -39,102 +42,6 @@ def _figs(out: Path, prefix: str) -> str:
     if not figs:
         return f"*(no figure `{prefix}*` in this run)*"
     return "\n\n".join(f"![{f.stem}](figures/{f.name})" for f in figs)
-
-
-def table1_verdict(t: pd.DataFrame | None) -> str:
-    """Table I verdict: SAE+BN-SAE against the two-layer SAE (the paper's gain), shape alone, our
-    accuracies against the paper's, and the methods this data could not run."""
-    if t is None:
-        return "Table I was not computed."
-    t = t.set_index("method")
-    lines = []
-    if {"sae+bnsae", "sae-reg"} <= set(t.index):
-        a, b = t.loc["sae+bnsae"], t.loc["sae-reg"]
-        d = a["accuracy_%"] - b["accuracy_%"]
-        spread = max(a["std_%"], b["std_%"])
-        if d > spread and d > 0:
-            lines.append(f"SAE+BN-SAE beats the two-layer SAE by {d:.2f} points (paper: {PAPER_GAIN_PP:+.2f}): the claim "
-                         f"reproduces in direction on this data.")
-        elif d > 0:
-            lines.append(f"SAE+BN-SAE is ahead of the two-layer SAE by {d:.2f} points, within the seed spread "
-                         f"({spread:.2f}): the paper's {PAPER_GAIN_PP:+.2f} points do **not** clearly reproduce.")
-        else:
-            lines.append(f"SAE+BN-SAE is {-d:.2f} points **behind** the two-layer SAE: the paper's claim does "
-                         f"not reproduce on this data.")
-        if "shape_hard_accuracy_%" in t:
-            lines.append(f"On the shape-hard rectangles: SAE+BN-SAE {a['shape_hard_accuracy_%']:.2f}%, "
-                         f"two-layer SAE {b['shape_hard_accuracy_%']:.2f}%.")
-    if "shape" in t.index:
-        lines.append(f"Rectangle shape alone scores {t.loc['shape', 'accuracy_%']:.2f}%: any method's margin "
-                     "over it is what image content adds.")
-    diffs = t["difference_pp"].dropna()
-    if len(diffs):
-        lines.append(f"Our accuracies differ from the paper's by {diffs.min():+.2f} to {diffs.max():+.2f} points "
-                     "(paper numbers are on the full real Cornell set).")
-    if "note" in t:
-        missing = t["note"].fillna("").astype(str)
-        missing = missing[missing.str.startswith("not available")]
-        if len(missing):
-            lines.append("Not checked on this data: " + "; ".join(f"{m} ({n})" for m, n in missing.items()) + ".")
-    return " ".join(lines)
-
-
-def table3_verdict(t: pd.DataFrame | None) -> str:
-    """Table III verdict: the accuracy drop of two BN-SAE layers and the training-time ratio, each
-    beside the paper's."""
-    if t is None:
-        return "Table III was not computed."
-    t = t.set_index("method")
-    drop = t.loc["sae+bnsae", "accuracy_%"] - t.loc["bnsae+bnsae", "accuracy_%"]
-    ratio = t.loc["sae+bnsae", "train_seconds"] / t.loc["bnsae+bnsae", "train_seconds"]
-    acc = ("reproduces (two BN-SAE layers lose accuracy)" if drop > 0 else
-           "does **not** reproduce (two BN-SAE layers do not lose accuracy)")
-    speed = ("trains faster, as in the paper" if ratio > 1 else "does **not** train faster here")
-    return (f"Accuracy: {drop:+.2f} points for SAE+BN-SAE over two BN-SAE (paper {PAPER_ABLATION_DROP_PP:.2f}): "
-            f"the drop {acc}. Time: SAE+BN-SAE / two BN-SAE = {ratio:.2f} (paper {PAPER_TIME_RATIO:.2f}); "
-            f"the two-BN-SAE model {speed}. "
-            f"Absolute times: ours {t.loc['sae+bnsae', 'train_seconds']:.1f} s and "
-            f"{t.loc['bnsae+bnsae', 'train_seconds']:.1f} s against the paper's {PAPER_TABLE3['sae+bnsae'][1]:.0f} s "
-            f"and {PAPER_TABLE3['bnsae+bnsae'][1]:.0f} s (other hardware).")
-
-
-def fig7_verdict(f: dict | None) -> str:
-    """Fig. 7 verdict from the sparsity facts: is the BN-SAE layer sparser than the plain SAE?"""
-    if not f:
-        return "Fig. 7 was not computed."
-    word = "reproduces" if f["bnsae_sparser"] else "does **not** reproduce"
-    return (f"Share of layer-2 activations below {f['threshold']}: BN-SAE {100 * f['share_below_bnsae']:.1f}%, "
-            f"plain SAE {100 * f['share_below_sae']:.1f}%. The paper's 'BN-SAE is sparser' {word}.")
-
-
-def fig8_verdict(f: dict | None) -> str:
-    """Fig. 8 verdict: the share of supervised iterations at which SAE+BN-SAE is above the SAE."""
-    if not f:
-        return "Fig. 8 was not computed."
-    s = f["share_iterations_bnsae_above"]
-    word = "reproduces" if s >= 0.9 else ("partly reproduces" if s >= 0.5 else "does **not** reproduce")
-    return (f"SAE+BN-SAE's test accuracy is above the two-layer SAE's at {100 * s:.0f}% of supervised "
-            f"iterations (paper: at all of them): the claim {word}.")
-
-
-def iou_verdict(t: pd.DataFrame | None, ours: str, other: str, table: str) -> str:
-    """Table II / IV verdict: on how many objects ``ours`` has the higher top-1 IoU than
-    ``other`` and exceeds the rectangle metric's 25%; for Table IV also on how many ``other``
-    (two BN-SAE layers) is at or below it, "unacceptable" in the paper's word."""
-    if t is None or ours not in t or other not in t:
-        return f"{table} was not computed."
-    t = t.dropna(subset=[ours, other])
-    n = len(t)
-    wins = int((t[ours] > t[other]).sum())
-    good = int((t[ours] > 25).sum())
-    text = f"{ours} has the higher top-1 IoU on {wins} of {n} objects; its IoU exceeds 25% on {good} of {n}"
-    if table == "Table IV":
-        bad = int((t[other] <= 25).sum())
-        text += (f", and {other}'s is at or below 25% on {bad} of {n} (paper: SAE+BN-SAE higher on all three "
-                 f"objects shown, two BN-SAE layers' grasps unacceptable on all three)")
-    else:
-        text += " (paper: higher on all, above 33%)"
-    return text + f". Mean IoU {t[ours].mean():.1f}% vs {t[other].mean():.1f}%."
 
 
 def _detection_text(det: dict | None) -> str:
@@ -181,13 +88,13 @@ def _lock_line(lock: dict | None) -> str:
 # --------------------------------------------------------------------------- the claims table
 CLAIM_ROWS = [   # (key, the paper's claim) in the order of the claims table
     ("table1_order", "Table I order: SAE+BN-SAE on top (margin over the best other method, points)"),
-    ("table1_gain", "Table I gain over the two-layer SAE (paper +1.81 points)"),
+    ("table1_gain", f"Table I gain over the two-layer SAE (paper {PAPER_GAIN_PP:+.2f} points)"),
     ("fig3_mostly_small", 'Fig. 3: filtered features "mostly small" (share of outputs < 0.1, > 0.5)'),
     ("fig7_sparser", "Fig. 7: BN-SAE layer sparser (share < 0.05, BN-SAE minus SAE)"),
     ("fig8_always_higher", 'Fig. 8: test accuracy "always higher" than the two-layer SAE (share of iterations)'),
     ("fig8_above_half", 'Fig. 8: "above 50% in a few iterations" (first iteration)'),
-    ("table3_gap", "Table III gap over two BN-SAE layers (paper +8.41 points)"),
-    ("table3_time_ratio", "Table III training-time ratio (paper 2.52; > 1 claimed)"),
+    ("table3_gap", f"Table III gap over two BN-SAE layers (paper {PAPER_ABLATION_DROP_PP:+.2f} points)"),
+    ("table3_time_ratio", f"Table III training-time ratio (paper {PAPER_TIME_RATIO:.2f}; > 1 claimed)"),
     ("table2_iou", "Table II: top-1 IoU above the two-layer SAE's (objects won)"),
     ("table4_iou", "Table IV: top-1 IoU above two BN-SAE layers' (objects won)"),
 ]
@@ -222,8 +129,7 @@ def detection_claims(out: Path) -> dict:
         if t is None or "sae+bnsae" not in t or other not in t:
             res[key] = {"note": "not computed in this run"}
             continue
-        t = t.dropna(subset=["sae+bnsae", other])
-        wins = int((t["sae+bnsae"] > t[other]).sum())
+        t, wins, _ = iou_counts(t, "sae+bnsae", other)
         res[key] = {"note": f"{wins} of {len(t)} objects (no interval: one top-1 per object): "
                             f"{REPRODUCES if len(t) and wins == len(t) else DOES_NOT}"}
     return res

@@ -1,4 +1,5 @@
-"""Experiment layer: accuracy tables by hand, the BN-mask readouts and explorer, the report."""
+"""Experiment layer: accuracy tables by hand, the BN-mask readouts and explorer, the report, the
+lessons' set-up. The verdict sentences themselves: tests/test_paper.py."""
 
 import numpy as np
 import pandas as pd
@@ -119,19 +120,6 @@ def test_report_verdicts(tmp_path):
     assert "Table III was not computed" in text
 
 
-def test_iou_verdicts_count_objects_for_tables_ii_and_iv():
-    from bnsae.report import iou_verdict
-    t = pd.DataFrame({"object": ["a", "b", "c"], "sae+bnsae": [40.0, 20.0, 30.0],
-                      "bnsae+bnsae": [10.0, 25.0, 35.0], "sae-reg": [30.0, 10.0, np.nan]})
-    t2 = iou_verdict(t, "sae+bnsae", "sae-reg", "Table II")     # the NaN object is left out
-    assert "higher top-1 IoU on 2 of 2 objects" in t2 and "exceeds 25% on 1 of 2" in t2
-    assert "above 33%" in t2 and "Mean IoU 30.0% vs 20.0%" in t2
-    t4 = iou_verdict(t, "sae+bnsae", "bnsae+bnsae", "Table IV")
-    assert "higher top-1 IoU on 1 of 3 objects" in t4 and "exceeds 25% on 2 of 3" in t4
-    assert "bnsae+bnsae's is at or below 25% on 2 of 3" in t4 and "unacceptable on all three" in t4
-    assert iou_verdict(None, "sae+bnsae", "sae-reg", "Table II") == "Table II was not computed."
-
-
 def test_report_claims_table_per_reading(tmp_path):
     from bnsae import artifacts
     from bnsae.experiments import claims as C
@@ -168,3 +156,21 @@ def test_baseline_without_any_input_is_unavailable(monkeypatch):
     monkeypatch.setattr(R, "_baseline_matrix", lambda s, name, progress: (np.zeros((10, 3)), np.zeros(10, bool)))
     with pytest.raises(R.MethodUnavailable, match="training rectangles have jiang\\+fpfh inputs"):
         R.score_method(study, "jiang+fpfh", np.arange(6), np.arange(6, 10), seed=0, progress=False)
+
+
+def test_lesson_setup_loads_the_study_and_says_what_it_is(monkeypatch, capsys, tmp_path):
+    from types import SimpleNamespace
+    from bnsae import config, lesson
+    seen = {}
+
+    def fake_load_study(root, prof, progress=True):
+        seen.update(root=root, prof=prof, progress=progress)
+        return SimpleNamespace(root=tmp_path, prof=prof, y=np.array([1, 0, 1]), features=SimpleNamespace(skipped=2))
+
+    monkeypatch.setattr(lesson, "load_study", fake_load_study)
+    study = lesson.setup("ci", tmp_path)
+    assert seen == {"root": tmp_path, "prof": config.profile("ci"), "progress": True} and study.prof.name == "ci"
+    assert capsys.readouterr().out.splitlines() == [
+        f"profile ci; data: Cornell-format data at {tmp_path}",
+        "3 rectangles with features (2 positive), 2 images without depth skipped"]
+    assert lesson.setup(config.profile("ci"), None).prof is config.profile("ci")     # a Profile passes as is

@@ -39,18 +39,7 @@ _ID_RE = re.compile(r"^pcd(\d{4})(r\.png|d\.tiff|cpos\.txt|cneg\.txt|\.txt)$")
 _BG_RE = re.compile(r"^pcdb_?(\d{4})r?(\.png)?$")
 
 
-# The objects named in the paper's Tables II and IV -> the z.txt names averaged for each.
-# "Shovel" and "Bottle" are not real Cornell names: Spatula / Large_Spoon and
-# Paint_Bottle / Spices_Bottle are this project's reading; the synthetic twin names
-# its families Shovel, Bottle, Light_Bulb, ... so both kinds of data match.
-PAPER_OBJECTS = {
-    "Banana": ("Banana",),
-    "Shovel": ("Shovel", "Spatula", "Large_Spoon"),
-    "Shoe": ("Shoe",),
-    "Brush": ("Brush", "Hair_Brush"),
-    "Bottle": ("Bottle", "Paint_Bottle", "Spices_Bottle"),
-    "Bulb": ("Light_Bulb",),
-}
+from ..paper import PAPER_OBJECTS  # noqa: E402,F401  Table II/IV objects -> z.txt names (re-exported)
 
 
 class CornellFormatError(ValueError):

@@ -36,26 +36,8 @@ from ..metrics import rectangle_metric
 from ..mining import MINING_VERSION, search_evaluator_cached
 from ..training import TRAIN_VERSION, train_cached
 
-# Shao et al., Table II (%): two-layer SAE / SAE + BN-SAE
-PAPER_TABLE_II = {
-    "Banana": {"sae-reg": 31.24, "sae+bnsae": 49.07},
-    "Shovel": {"sae-reg": 26.88, "sae+bnsae": 58.46},
-    "Shoe": {"sae-reg": 12.89, "sae+bnsae": 50.52},
-    "Brush": {"sae-reg": 25.42, "sae+bnsae": 33.81},
-    "Bottle": {"sae-reg": 48.32, "sae+bnsae": 63.72},
-    "Bulb": {"sae-reg": 51.78, "sae+bnsae": 53.65},
-}
-# Shao et al., Table IV (%): two BN-SAE layers / SAE + BN-SAE
-PAPER_TABLE_IV = {
-    "Banana": {"bnsae+bnsae": 19.43, "sae+bnsae": 49.07},
-    "Shovel": {"bnsae+bnsae": 0.0, "sae+bnsae": 58.46},
-    "Shoe": {"bnsae+bnsae": 18.89, "sae+bnsae": 50.52},
-}
-PAPER_TABLES = {"II": PAPER_TABLE_II, "IV": PAPER_TABLE_IV}
-# Lenz et al.'s detection accuracy on real Cornell, 5-fold (recalled, METHOD.md s.1)
-LENZ_DETECTION_RECALLED = {"image": 0.739, "object": 0.756}
-LENZ_TRAIN_IMAGES_PER_FOLD = "about 700"   # 4/5 of Cornell's 885 images (what Lenz's figures were trained on)
-_LENZ_TRAIN_IMAGES = 0.8 * 885
+from ..paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_TABLE_II,  # noqa: F401
+                     PAPER_TABLE_IV, PAPER_TABLES, detection_verdict)
 
 DETECTION_VERSION = 3   # 2: margin ranking, band candidate rule, top-5/oracle columns, detectors; 3: vertex-order rerank
 
@@ -363,50 +345,6 @@ def iou_table(per_image: pd.DataFrame, methods, table: str, detectors=DETECTORS)
         if first:
             paper = t[[c for c in t.columns if c.startswith("paper ")]]
     return pd.concat(parts + ([paper] if paper is not None else []), axis=1)
-
-
-def detection_verdict(summary: pd.DataFrame, t2: pd.DataFrame | None = None) -> str:
-    """Where detection stands, in words computed from the results: top-1 per detector against
-    Lenz et al.'s figure, and Table II's per-object comparison."""
-    split = summary["split"].iloc[0]
-    lenz = 100 * LENZ_DETECTION_RECALLED[split]
-    lines = []
-    for d, g in summary.groupby("detector", sort=False):
-        accs = ", ".join(f"{m} {100 * a:.1f} ± {100 * s:.1f}% (top-5 {100 * t5:.1f}%, ceiling {100 * o:.1f}%)"
-                         for m, a, s, t5, o in zip(g["method"], g["accuracy_mean"], g["accuracy_std"],
-                                                   g["top5_mean"], g["oracle_mean"]))
-        lines.append(f"{d} detector, {split}-wise {int(g['folds'].iloc[0])}-fold, {int(g['images'].iloc[0])} "
-                     f"images searched: {accs}.")
-    row = summary[(summary["method"] == "sae+bnsae")]
-    if len(row):
-        best = row.loc[row["accuracy_mean"].idxmax()]
-        side = "above" if 100 * best.accuracy_mean > lenz else "below"
-        n_train = best.get("train_images_per_fold", np.nan)
-        n_train = f"{n_train:.0f}" if pd.notna(n_train) else "?"
-        lines.append(f"Best SAE+BN-SAE top-1: {100 * best.accuracy_mean:.1f}% ({best.detector} detector, "
-                     f"{n_train} training images a fold), {side} Lenz et al.'s {lenz:.1f}% ({split}-wise, real "
-                     f"Cornell, {LENZ_TRAIN_IMAGES_PER_FOLD} training images a fold; recalled).")
-        by_det = row.set_index("detector")["accuracy_mean"]
-        if {"mined", "paper"} <= set(by_det.index):
-            gain = 100 * (by_det["mined"] - by_det["paper"])
-            n = best.get("train_images_per_fold", np.nan)
-            more = (f"about {_LENZ_TRAIN_IMAGES / float(n):.0f} times the training images a fold"
-                    if pd.notna(n) and n > 0 else "more training images a fold")
-            lines.append(
-                "What differs from Lenz et al.'s search: it ranks on the logit margin (a float32 probability "
-                "saturates at 1.0 and then candidate order decides), keeps windows whose middle band lies on "
-                "the object (the ceiling above), and reranks its best windows by the mean margin over the "
-                "patch, its two mirrors and its half turn; the search-trained evaluator is "
-                f"{abs(gain):.1f} points {'above' if gain >= 0 else 'below'} the paper-protocol one trained "
-                f"on labelled rectangles only. Lenz et al.'s figure had {more}, "
-                "a network trained on labelled rectangles only and the coverage candidate rule.")
-    if t2 is not None and {"sae+bnsae", "sae-reg"} <= set(t2.columns):
-        ok = t2.dropna(subset=["sae-reg", "sae+bnsae"])
-        wins = int((ok["sae+bnsae"] > ok["sae-reg"]).sum())
-        good = int((ok["sae+bnsae"] > 25).sum())
-        lines.append(f"Table II: SAE+BN-SAE's top-1 IoU is higher than the two-layer SAE's on {wins} of {len(ok)} "
-                     f"objects and above 25% on {good} of {len(ok)} (paper: higher on all, above 33%).")
-    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- cached runs, CLI

@@ -42,16 +42,9 @@ from ..models import DEFAULT_READING, READINGS, VARIANTS, canonical_method, is_v
 from ..features import FEATURE_VERSION
 from ..training import TRAIN_VERSION, data_fingerprint, train_cached
 
-PAPER_TABLE1 = {            # Shao et al., Table I (%)
-    "chance": 50.0, "jiang": 84.7, "jiang+fpfh": 89.6,
-    "sae-l1": 93.7, "sae-reg": 93.7, "sae+bnsae": 95.51,
-}
-PAPER_TABLE3 = {            # Shao et al., Table III: accuracy (%), training time (s)
-    "bnsae+bnsae": (87.10, 215.0), "sae+bnsae": (95.51, 542.0),
-}
-PAPER_GAIN_PP = PAPER_TABLE1["sae+bnsae"] - PAPER_TABLE1["sae-reg"]               # +1.81 points
-PAPER_ABLATION_DROP_PP = PAPER_TABLE3["sae+bnsae"][0] - PAPER_TABLE3["bnsae+bnsae"][0]   # 8.41 points
-PAPER_TIME_RATIO = PAPER_TABLE3["sae+bnsae"][1] / PAPER_TABLE3["bnsae+bnsae"][1]       # 2.52
+from ..paper import (PAPER_ABLATION_DROP_PP, PAPER_GAIN_PP, PAPER_TABLE1, PAPER_TABLE3,  # noqa: F401
+                     PAPER_TIME_RATIO)
+
 TABLE1_METHODS = ("chance", "shape", "jiang", "jiang+fpfh", "sae-l1", "sae-reg", "sae+bnsae") + tuple(
     f"sae+bnsae:{r}" for r in READINGS if r != DEFAULT_READING)
 TABLE3_METHODS = tuple(f"{b}{'' if r == DEFAULT_READING else ':' + r}" for r in READINGS
