@@ -1,4 +1,4 @@
-"""Grasp detection: Lenz's one-pass search and two-pass cascade (METHOD.md s.8).
+"""Grasp detection: Lenz's one-pass search and two-pass cascade (docs/method.md s.8).
 
 Shao et al. detect a grasp as the candidate rectangle the trained network finds
 most graspable, eq. (3): ``G* = argmax_G P(y = 1 | X(G))``, with candidates
@@ -23,7 +23,7 @@ from Lenz et al.'s exhaustive search:
 Rectangles follow ``docs/architecture.md``: a candidate at angle ``theta``
 has ``p1->p2`` along ``theta`` (the gripper's closing direction, length =
 window width = opening) and ``p2->p3`` along the plates (window height), as
-:func:`bnsae.data.cornell.rects_from_params` writes them. In the rotated frame
+:func:`bnsae.rectangles.rects_from_params` writes them. In the rotated frame
 the window's columns run along ``p1->p2`` and its rows along ``p2->p3``, which
 is exactly the oriented crop of the feature code.
 """
@@ -39,7 +39,7 @@ from scipy import ndimage
 from scipy.special import expit
 
 from .config import SearchConfig, profile
-from .data.cornell import rects_from_params
+from .rectangles import rects_from_params
 
 
 # --------------------------------------------------------------------------- object region
@@ -72,6 +72,11 @@ def table_surface(depth: np.ndarray, border: int = 0, degree: int = 4, iters: in
     Fitted by least squares on a subsampled grid inside ``border``, iterated
     keeping points within 2.5 robust sigmas, so that the object and whatever
     is not table (the backboard, the floor) drop out.
+
+    Not :func:`bnsae.features.fit_table_surface` (a quadratic seeded on the image
+    centre, for the features' ``remove_table_plane``): in its place the object mask
+    from depth (images without a background) changes on 58 of the real sample's 61
+    images and their candidates on 57 (paper profile), so the search keeps this fit.
     """
     H, W = depth.shape
     yy, xx = np.mgrid[border:H - border:step, border:W - border:step]
@@ -97,7 +102,7 @@ def table_surface(depth: np.ndarray, border: int = 0, degree: int = 4, iters: in
 
 def object_mask(rgb: np.ndarray, background: np.ndarray | None = None, depth: np.ndarray | None = None,
                 cfg: SearchConfig | None = None):
-    """Lenz's object region (METHOD.md s.8, step 1): ``(mask (H, W) bool, region (x0, y0, x1, y1))``.
+    """Lenz's object region (docs/method.md s.8, step 1): ``(mask (H, W) bool, region (x0, y0, x1, y1))``.
 
     With ``background``: ``sum_c |rgb - background| > cfg.background_threshold``.
     Else with ``depth`` (metres, 0 = none): pixels at least
@@ -126,13 +131,20 @@ def object_mask(rgb: np.ndarray, background: np.ndarray | None = None, depth: np
     # depth only: what is cut by the border (backboard, floor) is passed over while another blob exists
     frame = (b, b, W - b, H - b) if background is None and depth is not None else None
     mask = _largest_blob(raw & inner, frame)
+    return mask, search_region(mask, cfg.pad, default=(b, b, W - b, H - b))
+
+
+def search_region(mask: np.ndarray, pad: int, default=None) -> tuple:
+    """The search region of an object mask (docs/method.md s.8, step 1): its bounding box
+    padded by ``pad`` px and clipped to the image, ``(x0, y0, x1, y1)`` with ``x1, y1``
+    exclusive; ``default`` (the whole image if None) when the mask is empty."""
+    H, W = mask.shape
     if not mask.any():
-        return mask, (b, b, W - b, H - b)
+        return (0, 0, W, H) if default is None else tuple(default)
     ys, xs = np.nonzero(mask)
-    p = int(cfg.pad)
-    region = (max(int(xs.min()) - p, 0), max(int(ys.min()) - p, 0),
-              min(int(xs.max()) + p + 1, W), min(int(ys.max()) + p + 1, H))
-    return mask, region
+    p = int(pad)
+    return (max(int(xs.min()) - p, 0), max(int(ys.min()) - p, 0),
+            min(int(xs.max()) + p + 1, W), min(int(ys.max()) + p + 1, H))
 
 
 # --------------------------------------------------------------------------- candidates
@@ -168,7 +180,7 @@ def _box_mean(integ: np.ndarray, i0: np.ndarray, j0: np.ndarray, h: int, w: int)
 
 def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: SearchConfig | None = None,
                    region=None) -> Candidates:
-    """Lenz's candidate windows with their search parameters (METHOD.md s.8, step 2).
+    """Lenz's candidate windows with their search parameters (docs/method.md s.8, step 2).
 
     For each angle ``a`` in ``cfg.angles_deg`` the mask is resampled into the
     frame rotated by ``a`` about the region centre (``cv2.warpAffine``,
@@ -188,20 +200,14 @@ def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: S
     * ``"coverage"``: Lenz's rule, at least ``cfg.min_object_fraction`` of the
       whole window on the object.
 
-    ``region`` defaults to the mask's bounding box padded by
-    ``cfg.pad``.
+    ``region`` defaults to :func:`search_region` (the mask's bounding box padded by
+    ``cfg.pad``; the whole image for an empty mask).
     """
     cfg = cfg or profile().search
     obj_mask = np.asarray(obj_mask, dtype=bool)
     H, W = obj_mask.shape
     if region is None:
-        if obj_mask.any():
-            ys, xs = np.nonzero(obj_mask)
-            p = int(cfg.pad)
-            region = (max(int(xs.min()) - p, 0), max(int(ys.min()) - p, 0),
-                      min(int(xs.max()) + p + 1, W), min(int(ys.max()) + p + 1, H))
-        else:
-            region = (0, 0, W, H)
+        region = search_region(obj_mask, cfg.pad)
     x0, y0, x1, y1 = (int(v) for v in region)
     cx, cy = _rotation_frame((x0, y0, x1, y1))
     sizes = [(w, h) for h in cfg.heights for w in cfg.widths if w >= h]

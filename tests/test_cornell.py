@@ -41,29 +41,17 @@ def test_real_sample_pixels(real_ds):
 
 @pytest.mark.real_data
 def test_real_positive_shape(real_ds):
-    """p1->p2 is the longer side of positives (the opening), METHOD.md s.2."""
+    """p1->p2 is the longer side of positives (the opening), docs/method.md s.2."""
     pos = np.concatenate([r.pos for r in real_ds.records])
     _, _, _, w, h = rect_params(pos)
     assert 30 < np.median(w) < 45 and 18 < np.median(h) < 30
 
 
 # ---------------------------------------------------------------- geometry
-def test_rect_params_hand_values():
-    r = np.array([[[10, 20], [40, 20], [40, 30], [10, 30]]], float)   # 30 wide along +x, 10 high
-    cx, cy, th, w, h = rect_params(r)
-    assert (cx[0], cy[0], th[0], w[0], h[0]) == (25, 25, 0, 30, 10)
-    np.testing.assert_allclose(rects_from_params(cx, cy, th, w, h), r)
-    r90 = rects_from_params(0, 0, np.pi / 2, 4, 2)
-    np.testing.assert_allclose(r90[0], [[1, -2], [1, 2], [-1, 2], [-1, -2]], atol=1e-12)
-
-
-def test_rect_round_trip_random():
-    rng = np.random.default_rng(0)
-    p = [rng.uniform(50, 600, 20), rng.uniform(50, 400, 20), rng.uniform(-np.pi, np.pi, 20),
-         rng.uniform(5, 90, 20), rng.uniform(5, 90, 20)]
-    back = rect_params(rects_from_params(*p))
-    for a, b in zip(p, back):
-        np.testing.assert_allclose(a, b, atol=1e-9)
+def test_rectangle_geometry_is_bnsae_rectangles():
+    """The reader's rectangle geometry is :mod:`bnsae.rectangles` (tests/test_rectangles.py)."""
+    from bnsae import rectangles
+    assert rect_params is rectangles.rect_params and rects_from_params is rectangles.rects_from_params
 
 
 # ---------------------------------------------------------------- rectangle files

@@ -1,13 +1,13 @@
-"""Lenz's search (METHOD.md s.8): object region, candidate windows, eq. (3) argmax, cascade."""
+"""Lenz's search (docs/method.md s.8): object region, candidate windows, eq. (3) argmax, cascade."""
 
 import cv2
 import numpy as np
 import pytest
 
 from bnsae.config import SearchConfig, profile
-from bnsae.data.cornell import rect_params, rects_from_params
+from bnsae.rectangles import rect_params, rects_from_params
 from bnsae.detection import (Evaluator, band_width, detect, detect_cascade, generate_candidates, object_mask,
-                             score_heatmap, search_windows)
+                             score_heatmap, search_region, search_windows)
 from bnsae.metrics import rectangle_metric
 
 H, W = 480, 640
@@ -64,6 +64,23 @@ def test_object_mask_from_depth_above_table():
     mask, region = object_mask(np.zeros((H, W, 3), np.uint8), depth=depth, cfg=PAPER)
     assert (mask == box).all()
     assert region == (280, 200, 400, 290)
+
+
+def test_search_region_is_the_padded_clipped_box_of_the_mask():
+    mask = np.zeros((H, W), bool)
+    mask[200:260, 300:400] = True
+    assert search_region(mask, 20) == (280, 180, 420, 280)
+    mask[:] = False
+    mask[5:30, 620:640] = True                                    # clipped at the image's edge
+    assert search_region(mask, 20) == (600, 0, 640, 50)
+    assert search_region(np.zeros((H, W), bool), 20) == (0, 0, W, H)
+    assert search_region(np.zeros((H, W), bool), 20, default=(100, 100, 540, 380)) == (100, 100, 540, 380)
+    # the region object_mask returns is this one, and search_windows defaults to it
+    rgb, bg, bar = _scene(np.random.default_rng(1))
+    m, region = object_mask(rgb, background=bg, cfg=PAPER)
+    assert region == search_region(m, PAPER.pad)
+    a, b = search_windows(m, None, LENZ_RULE, region), search_windows(m, None, LENZ_RULE)
+    assert a.region == b.region and np.array_equal(a.rects, b.rects)
 
 
 # --------------------------------------------------------------------------- candidates

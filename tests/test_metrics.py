@@ -1,69 +1,14 @@
-"""Rectangle IoU, angle difference and the rectangle metric (METHOD.md s.8)."""
+"""Angle difference and the rectangle metric (docs/method.md s.8); the IoU itself is
+tests/test_rectangles.py."""
 import numpy as np
 import pytest
-from shapely.geometry import Polygon
 
-from bnsae.data.cornell import rects_from_params
-from bnsae.metrics import angle_difference, rect_angle, rect_iou, rectangle_metric
+from bnsae.metrics import angle_difference, rectangle_metric
+from bnsae.rectangles import rect_angle, rect_iou, rects_from_params
 
 
 def R(cx, cy, deg, w, h):
     return rects_from_params(cx, cy, np.deg2rad(deg), w, h)[0]
-
-
-def test_identical_is_one_in_either_vertex_order():
-    a = R(50, 40, 17, 40, 20)
-    assert rect_iou(a, a)[0, 0] == pytest.approx(1.0, abs=1e-12)
-    assert rect_iou(a, a[::-1])[0, 0] == pytest.approx(1.0, abs=1e-12)
-    assert rect_iou(a, np.roll(a, 1, 0))[0, 0] == pytest.approx(1.0, abs=1e-12)
-
-
-@pytest.mark.parametrize("w,h,deg", [(40, 20, 0), (60, 15, 33), (30, 30, 71)])
-def test_rotated_90_about_centre(w, h, deg):
-    # the overlap of a w x h rectangle (w >= h) with itself turned 90 degrees is an h x h square
-    a, b = R(100, 80, deg, w, h), R(100, 80, deg + 90, w, h)
-    assert rect_iou(a, b)[0, 0] == pytest.approx(h * h / (2 * w * h - h * h), abs=1e-12)
-
-
-def test_shift_by_half_is_one_third_and_disjoint_is_zero():
-    a = R(0, 0, 25, 40, 20)
-    e = np.array([np.cos(np.deg2rad(25)), np.sin(np.deg2rad(25))])
-    assert rect_iou(a, a + 20 * e)[0, 0] == pytest.approx(1 / 3, abs=1e-12)
-    assert rect_iou(a, a + 100 * e)[0, 0] == 0.0
-    assert rect_iou(a, a + 40 * e)[0, 0] == pytest.approx(0.0, abs=1e-12)   # sharing an edge only
-
-
-def test_contained_is_area_ratio():
-    assert rect_iou(R(0, 0, 10, 40, 20), R(2, 1, 10, 20, 10))[0, 0] == pytest.approx(0.25, abs=1e-12)
-
-
-def _random_rects(rng, n):
-    r = rects_from_params(rng.uniform(0, 80, n), rng.uniform(0, 80, n), rng.uniform(-np.pi, np.pi, n),
-                          rng.uniform(3, 60, n), rng.uniform(3, 60, n))
-    flip = rng.random(n) < 0.5
-    r[flip] = r[flip, ::-1]                 # both handednesses, as in the real files
-    return r
-
-
-def test_matches_shapely_on_random_pairs():
-    rng = np.random.default_rng(0)
-    a, b = _random_rects(rng, 500), _random_rects(rng, 500)
-    b[:50] = a[:50]                         # coincident
-    b[50:100] = a[50:100] + rng.uniform(-3, 3, (50, 1, 2))   # nearly so
-    ref = np.array([Polygon(p).intersection(Polygon(q)).area / Polygon(p).union(Polygon(q)).area
-                    for p, q in zip(a, b)])
-    assert (ref > 0).sum() > 150            # enough overlapping pairs to mean something
-    full = rect_iou(a, b)                   # (500, 500), all pairs
-    assert full.shape == (500, 500)
-    assert np.abs(np.diag(full) - ref).max() < 1e-6
-    # an off-diagonal block against shapely too
-    sub = np.array([[Polygon(p).intersection(Polygon(q)).area / Polygon(p).union(Polygon(q)).area
-                     for q in b[:20]] for p in a[:20]])
-    assert np.abs(full[:20, :20] - sub).max() < 1e-6
-
-
-def test_empty_inputs():
-    assert rect_iou(np.zeros((0, 4, 2)), R(0, 0, 0, 10, 10)).shape == (0, 1)
 
 
 def test_angle_difference_modulo_pi():
@@ -75,7 +20,6 @@ def test_angle_difference_modulo_pi():
     x = np.random.default_rng(1).uniform(-10, 10, (2, 1000))
     v = angle_difference(x[0], x[1])
     assert v.min() >= 0 and v.max() <= np.pi / 2 + 1e-12
-    assert rect_angle(R(0, 0, 37, 30, 10))[0] == pytest.approx(d(37))
 
 
 def test_rectangle_metric_angle_and_iou_conditions():
@@ -120,3 +64,20 @@ def test_paired_rectangle_metric_judges_each_against_its_own_reference():
     assert not paired_rectangle_metric(turned, a, [0])[0]     # 45 degrees off
     with pytest.raises(ValueError, match="reference indices"):
         paired_rectangle_metric(pred, ref, [0])
+
+
+def test_paired_rectangle_metric_is_the_full_tables_own_pairs():
+    from bnsae.metrics import ANGLE_TOL_DEG, IOU_THRESH, angle_difference, paired_rectangle_metric
+    rng = np.random.default_rng(7)
+    ref = rects_from_params(rng.uniform(80, 120, 30), rng.uniform(80, 120, 30), rng.uniform(-3, 3, 30),
+                            rng.uniform(20, 60, 30), rng.uniform(10, 40, 30))
+    k = rng.integers(0, 30, 400)
+    pred = ref[k] + rng.normal(0, 6, (400, 1, 2))                     # shifted copies
+    pred[::3] = pred[::3, [1, 2, 3, 0]]                               # some turned by 90 degrees
+    i = np.arange(400)
+    iou = rect_iou(pred, ref)[i, k]
+    want = ((angle_difference(rect_angle(pred), rect_angle(ref)[k]) <= np.deg2rad(ANGLE_TOL_DEG) + 1e-9)
+            & (iou > IOU_THRESH))
+    got = paired_rectangle_metric(pred, ref, k)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < got.sum() < len(got)

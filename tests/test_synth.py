@@ -108,6 +108,19 @@ def test_rectangles_inside_image_and_shaped_like_cornell(ds):
     assert np.percentile(w(neg), 75) > np.percentile(w(pos), 25)
 
 
+def test_rect_from_params_is_one_rectangle_of_bnsae_rectangles():
+    """The twin draws its rectangles with the one implementation, in both windings."""
+    from bnsae.rectangles import rect_params, rects_from_params
+    for flip in (False, True):
+        r = synth.rect_from_params(300.5, 200.25, 0.7, 41.0, 23.0, flip)
+        assert r.shape == (4, 2)
+        np.testing.assert_array_equal(r, rects_from_params(300.5, 200.25, 0.7, 41.0, 23.0, flip)[0])
+        np.testing.assert_allclose([v[0] for v in rect_params(r)], [300.5, 200.25, 0.7, 41.0, 23.0], atol=1e-9)
+    a, b = synth.rect_from_params(0, 0, 0, 4, 2), synth.rect_from_params(0, 0, 0, 4, 2, True)
+    np.testing.assert_array_equal(a, [[-2, -1], [2, -1], [2, 1], [-2, 1]])
+    np.testing.assert_array_equal(b, [[-2, 1], [2, 1], [2, -1], [-2, -1]])
+
+
 def test_labels_follow_the_scene(ds):
     """Positive centres lie on the object; many negatives do not; the opening exceeds the part."""
     plan = synth.make_plan(N, SEED, PCS, BGS)

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import IMAGE_HEIGHT, IMAGE_WIDTH
+from ..rectangles import polygon_area, rect_params, rects_from_params  # noqa: F401  (rect_params, rects_from_params: re-exported)
 
 _ID_RE = re.compile(r"^pcd(\d{4})(r\.png|d\.tiff|cpos\.txt|cneg\.txt|\.txt)$")
 _BG_RE = re.compile(r"^pcdb_?(\d{4})r?(\.png)?$")
@@ -70,43 +71,6 @@ def root_fingerprint(root) -> str:
 
 
 # --------------------------------------------------------------------------- rectangles
-def rect_params(rects: np.ndarray):
-    """Centre, angle and side lengths of rectangles ``(K, 4, 2)``.
-
-    Returns ``(cx, cy, theta, width, height)``: ``theta = atan2(y2 - y1, x2 - x1)``
-    is the direction of the edge p1->p2 (the gripper's closing direction,
-    measured on the real sample), ``width = |p1 p2|`` the opening and
-    ``height = |p2 p3|`` the plate length.
-    """
-    r = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
-    c = r.mean(axis=1)
-    e12 = r[:, 1] - r[:, 0]
-    e23 = r[:, 2] - r[:, 1]
-    theta = np.arctan2(e12[:, 1], e12[:, 0])
-    return c[:, 0], c[:, 1], theta, np.hypot(*e12.T), np.hypot(*e23.T)
-
-
-def rects_from_params(cx, cy, theta, width, height) -> np.ndarray:
-    """Inverse of :func:`rect_params`: vertices ``(K, 4, 2)`` in file order.
-
-    p1->p2 runs along ``theta`` for ``width``; p2->p3 along ``theta + 90 deg``
-    (image coordinates, y down) for ``height``. The real files mix both
-    handednesses (214 vs 256 rectangles of the shared sample); this function
-    always writes this one, and crops follow the vertex order they are given.
-    """
-    cx, cy, theta, width, height = (np.asarray(v, dtype=np.float64).reshape(-1)
-                                    for v in np.broadcast_arrays(cx, cy, theta, width, height))
-    u = np.stack([np.cos(theta), np.sin(theta)], -1) * (width / 2)[:, None]
-    v = np.stack([-np.sin(theta), np.cos(theta)], -1) * (height / 2)[:, None]
-    c = np.stack([cx, cy], -1)
-    return np.stack([c - u - v, c + u - v, c + u + v, c - u + v], axis=1)
-
-
-def _polygon_area(r: np.ndarray) -> np.ndarray:
-    x, y = r[..., 0], r[..., 1]
-    return 0.5 * np.abs((x * np.roll(y, -1, -1) - np.roll(x, -1, -1) * y).sum(-1))
-
-
 def read_rectangles(path: Path) -> tuple[np.ndarray, int]:
     """Parse a ``cpos``/``cneg`` file: ``(rects (K,4,2) float64, n_nan_dropped)``.
 
@@ -424,7 +388,7 @@ def _check_rects(rects: np.ndarray, path: Path, report: LoadReport) -> np.ndarra
     """Drop zero-area and wholly-outside rectangles (counted); count partial ones."""
     if len(rects) == 0:
         return rects
-    area = _polygon_area(rects)
+    area = polygon_area(rects)
     degenerate = area < 1e-6
     x, y = rects[..., 0], rects[..., 1]
     outside = (x.max(1) < 0) | (y.max(1) < 0) | (x.min(1) > IMAGE_WIDTH - 1) | (y.min(1) > IMAGE_HEIGHT - 1)

@@ -1,6 +1,6 @@
 """The synthetic Cornell twin: a Cornell-format dataset rendered from simple 3-D scenes.
 
-What it imitates (``../shared/cornell/README.md``, METHOD.md section 2, and the
+What it imitates (``../shared/cornell/README.md``, docs/method.md s.2, and the
 real sample in ``../shared/cornell``):
 
 * **Layout and formats.** Folders ``01``..``10`` (image ids 0100-0949, then
@@ -30,7 +30,7 @@ real sample in ``../shared/cornell``):
   values there, and ``sqrt(x^2 + y^2 + z^2) / 1000`` of every point equals its
   tiff pixel. The real sample's spurious ~0.03 m depth in column 0, rows
   432-470 is reproduced (in the tiff and the cloud).
-* **Grasp labels from geometry** (METHOD.md section 2 conventions: ``p1->p2``
+* **Grasp labels from geometry** (docs/method.md s.2 conventions: ``p1->p2``
   is the gripper's closing direction and ``|p1 p2|`` its opening; the winding
   ``p2->p3`` is left or right at random, as in the real files). Positives: the
   plates straddle a graspable part (its width within the opening, closing
@@ -65,6 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..rectangles import rects_from_params
 from .cornell import PAPER_OBJECTS  # Table II/IV object -> the names standing for it
 from .pointcloud import format_pcd
 
@@ -853,18 +854,10 @@ def _inpaint_rows(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 # =========================================================================== grasp rectangles
 def rect_from_params(cx, cy, theta, w, h, flip=False) -> np.ndarray:
-    """(4, 2) vertices p1..p4: p1->p2 along theta (length w, the opening), p2->p3 across (h).
-
-    ``flip`` chooses the winding of p2->p3 (the real files use both).
-    """
-    e_w = np.array([math.cos(theta), math.sin(theta)])
-    e_h = np.array([-math.sin(theta), math.cos(theta)]) * (-1 if flip else 1)
-    c = np.array([cx, cy])
-    p1 = c - e_w * w / 2 - e_h * h / 2
-    p2 = p1 + e_w * w
-    p3 = p2 + e_h * h
-    p4 = p1 + e_h * h
-    return np.stack([p1, p2, p3, p4])
+    """(4, 2) vertices p1..p4 of one rectangle: p1->p2 along theta (length w, the opening),
+    p2->p3 across (h); ``flip`` chooses the winding of p2->p3 (the real files use both).
+    One rectangle of :func:`bnsae.rectangles.rects_from_params`."""
+    return rects_from_params(cx, cy, theta, w, h, flip)[0]
 
 
 def _zone_fraction(mask: np.ndarray, rect: np.ndarray, u0: float, u1: float, n: int = 7) -> float:
