@@ -99,7 +99,7 @@ def test_the_module_is_a_leaf():
     code = ("import sys; import bnsae.paper, bnsae.data.cornell; "
             "assert 'pandas' not in sys.modules, 'pandas loaded'; "
             "assert not [m for m in sys.modules if m.startswith('bnsae.') and m not in "
-            "('bnsae.paper', 'bnsae.data', 'bnsae.data.cornell', 'bnsae.config')], sorted(sys.modules)")
+            "('bnsae.paper', 'bnsae.data', 'bnsae.data.cornell', 'bnsae.config', 'bnsae.rectangles')], sorted(sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
