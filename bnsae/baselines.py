@@ -3,7 +3,7 @@
 **These are approximations.** The Jiang et al. 2011 features ("Efficient
 grasping from RGBD images: learning using a new rectangle representation",
 ICRA 2011) are rebuilt here from the description recalled in the literature
-(METHOD.md s.7), not from their code, which we do not have. Numbers they
+(docs/method.md s.7), not from their code, which we do not have. Numbers they
 produce are this project's, not Jiang's 84.7% / 89.6%.
 
 Baselines (names used everywhere, :data:`BASELINES`), each an sklearn-style
@@ -13,7 +13,7 @@ estimator with ``fit(X, y)``, ``predict_proba(X)``, ``predict(X)``, ``score``:
 * ``shape``: width, height and aspect ratio of the rectangle
   (:func:`shape_features`), standardised, logistic regression. Cornell's
   negatives were drawn with other proportions than its positives, so this
-  shortcut alone scores ~88% on the real sample (METHOD.md s.2); every table
+  shortcut alone scores ~88% on the real sample (docs/method.md s.2); every table
   carries it. X may be the rectangles ``(N, 4, 2)`` or their ``(N, 3)`` features.
 * ``jiang``: X from :func:`jiang_features`. Per image, once:
   the image in YCbCr and 17 filter responses -- the 9 Laws masks (outer

@@ -1,4 +1,4 @@
-"""Regularisers of the layer-wise sparse autoencoders (METHOD.md section 4).
+"""Regularisers of the layer-wise sparse autoencoders (docs/method.md s.4).
 
 Lenz, Lee & Saxena (IJRR 2015), eq. for the layer-1 cost:
 

@@ -86,7 +86,7 @@ def test_evaluate_folds_on_real_sample(real_root, tmp_path):
     d = json.loads(r.stdout)["shape"]
     assert len(d["accuracies"]) == 5 and d["protocol"] == "5-fold image-wise"
     assert d["accuracy_mean"] == pytest.approx(np.mean(d["accuracies"]))
-    assert d["accuracy_mean"] > 0.7          # shape alone is a strong cue on real Cornell (METHOD.md s.2)
+    assert d["accuracy_mean"] > 0.7          # shape alone is a strong cue on real Cornell (docs/method.md s.2)
     r = run("evaluate", "--train", str(real_root), "--test", str(real_root), "--methods", "shape", "--folds", "2")
     assert r.returncode == 2 and "exclude each other" in r.stderr
 

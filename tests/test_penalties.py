@@ -1,4 +1,4 @@
-"""Penalties of METHOD.md s.4 against hand computation and finite differences."""
+"""Penalties of docs/method.md s.4 against hand computation and finite differences."""
 import math
 
 import pytest

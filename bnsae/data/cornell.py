@@ -1,6 +1,6 @@
 """Reader for Cornell Grasping Dataset roots (the real files, or the synthetic twin).
 
-Layout (Cornell Robot Learning Lab release; see ``shared/cornell/README.md``):
+Layout (Cornell Robot Learning Lab release; see docs/method.md s.2):
 folders ``01``..``10`` holding per image ``pcdNNNNr.png`` (RGB), ``pcdNNNNd.tiff``
 (depth, metres) and/or ``pcdNNNN.txt`` (ASCII PCD point cloud, mm, ``index`` =
 pixel), ``pcdNNNNcpos.txt`` / ``pcdNNNNcneg.txt`` (grasp rectangles, four

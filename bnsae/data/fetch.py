@@ -1,6 +1,6 @@
 """Fetch the real Cornell Grasping Dataset: download, unpack, verify, report.
 
-The dataset's known homes (``shared/cornell/README.md``): the original Cornell
+The dataset's known homes (docs/method.md s.2): the original Cornell
 site (``data01.tar.gz`` ... ``data10.tar.gz`` and ``backgrounds.zip``; offline
 since about 2021), web-archive copies of those archives, and a Kaggle mirror
 ("cornell-grasp", which needs a Kaggle login: download it by hand and pass the

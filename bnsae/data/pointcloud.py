@@ -1,6 +1,6 @@
 """Cornell's ASCII point clouds (``pcdNNNN.txt``): reader, writer, image views.
 
-Format (``../shared/cornell/README.md``; METHOD.md section 2): a PCD v0.7
+Format (docs/method.md s.2): a PCD v0.7
 header *without* a ``VERSION`` line::
 
     # .PCD v.7 - Point Cloud Data file format
@@ -285,7 +285,7 @@ def pcd_to_images(cloud: dict, height: int = IMAGE_HEIGHT, width: int = IMAGE_WI
 def range_image(xyz) -> np.ndarray:
     """Distance from the camera origin, sqrt(x^2 + y^2 + z^2), per pixel (metres; 0 where no point).
 
-    This is what the mirrors' ``d.tiff`` files hold (METHOD.md section 2).
+    This is what the mirrors' ``d.tiff`` files hold (docs/method.md s.2).
     """
     xyz = np.asarray(xyz, dtype=np.float32)
     return np.sqrt((xyz.astype(np.float64) ** 2).sum(axis=-1)).astype(np.float32)

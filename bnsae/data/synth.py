@@ -1,6 +1,6 @@
 """The synthetic Cornell twin: a Cornell-format dataset rendered from simple 3-D scenes.
 
-What it imitates (``../shared/cornell/README.md``, docs/method.md s.2, and the
+What it imitates (docs/method.md s.2, and the
 real sample in ``../shared/cornell``):
 
 * **Layout and formats.** Folders ``01``..``10`` (image ids 0100-0949, then

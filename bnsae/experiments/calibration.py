@@ -4,7 +4,7 @@ The same statistics are measured on both roots and set side by side, one row
 per statistic, with the gap, a tolerance and a pass/fail (issue 12;
 docs/twin.md records the design, the tolerances and the measured table):
 
-* **rectangles** (METHOD.md s.2 conventions, :func:`bnsae.data.cornell.rect_params`):
+* **rectangles** (docs/method.md s.2 conventions, :func:`bnsae.data.cornell.rect_params`):
   positives and negatives per image; medians of the opening ``w = |p1 p2|``,
   the plate length ``h = |p2 p3|`` and the aspect ``w / h`` of positives and
   negatives; the concentration of their angles (mean resultant length of
@@ -18,7 +18,7 @@ docs/twin.md records the design, the tolerances and the measured table):
   exactly linear along the row (the signature of inpainted holes in tiff-only
   mirrors), the share of depth jumps above 2 cm (edge artefacts) and the
   share of pixels without depth (holes left open);
-* **features**: per channel of Lenz's 7 (METHOD.md s.3, after the case-wise
+* **features**: per channel of Lenz's 7 (docs/method.md s.3, after the case-wise
   depth whitening, inside the binarised mask) and per class, the mean (as a gap
   in units of the reference's standard deviation) and the standard deviation;
 * **recognition** by the image-wise k-fold protocol

@@ -1,6 +1,6 @@
 """Detection experiments: cross-validated detection accuracy, Tables II and IV.
 
-Protocol (Lenz et al.; METHOD.md s.1, s.8): k-fold cross-validation over
+Protocol (Lenz et al.; docs/method.md s.1, s.8): k-fold cross-validation over
 *images*, image-wise (each image in one fold) or object-wise (all images of an
 object in one fold). Per fold, the network variant is trained (Algorithm 1)
 on the rectangles of the training images, whitened with their statistics
@@ -87,7 +87,7 @@ def judge(det, pos, top_k: int = 5) -> dict:
 def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, split: str = "image",
                        prof=None, seed: int = 0, progress: bool = False, device=None,
                        images_per_fold: int | None | str = "profile", detector: str | None = None):
-    """Cross-validated detection (METHOD.md s.8) of network variant ``method``.
+    """Cross-validated detection (docs/method.md s.8) of network variant ``method``.
 
     Returns ``(per_image, summary)``: ``per_image`` a DataFrame with one row per
     held-out image (``image_id, object_id, object_name, fold, correct,
