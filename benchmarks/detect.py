@@ -100,12 +100,14 @@ def main(argv=None) -> dict:
         for _ in range(max(args.repeats, 1)):
             t = time.perf_counter()
             d = detect(rgb, depth, ev_full, cfg, background=bg)
-            if time.perf_counter() - t < best:
-                best, det = time.perf_counter() - t, d
+            s = time.perf_counter() - t
+            if s < best:
+                best, det = s, d
             t = time.perf_counter()
             d = detect_cascade(rgb, depth, ev_small, ev_full, cfg, background=bg)
-            if time.perf_counter() - t < best_c:
-                best_c, det_c = time.perf_counter() - t, d
+            s = time.perf_counter() - t
+            if s < best_c:
+                best_c, det_c = s, d
         one.append(best)
         cas.append(best_c)
         ncand.append(det.n_candidates)

@@ -126,6 +126,7 @@ import torch.nn.functional as F
 from . import config
 from .config import CHANNELS, FeatureConfig
 from .data.cornell import root_fingerprint
+from .rectangles import rect_frames
 
 FEATURE_VERSION = 4          # bump when the feature computation changes (cache key); 2: fast batched path; 3: table fit by normal equations (rounding-level); 4: crop frame a proper rotation (no mirrored crops), presets
 YUV_MATRIX = np.array([[0.30, 0.5881, 0.1118],
@@ -158,22 +159,8 @@ def channel_slice(name_or_index) -> slice:
 
 # =========================================================================== step 2: crop
 def _rect_frames(rects: torch.Tensor):
-    """The crop frame of each rectangle, a proper rotation of the image whatever the file's
-    vertex winding (Lenz's ``orientedRGBDRectangle``): ``ex`` the unit vector p2->p1
-    (Lenz rotates by ``atan2(y1 - y2, x1 - x2)``), ``ey = (-ex_y, ex_x)`` (his
-    ``imPoints * rotMat2D(angle)``: the image's own handedness), width ``w = |p1p2|``,
-    height ``h = |p2p3|``, and the origin: the corner on the p2 side with the smaller
-    ``ey`` coordinate (p2, or p2 - h ey when p3 lies on the -ey side). Returns
-    ``(origin, ex, ey, w, h)``."""
-    p1, p2, p3 = rects[:, 0], rects[:, 1], rects[:, 2]
-    u, v = p1 - p2, p3 - p2
-    w = torch.linalg.vector_norm(u, dim=1).clamp_min(1e-6)
-    h = torch.linalg.vector_norm(v, dim=1).clamp_min(1e-6)
-    ex = u / w[:, None]
-    ey = torch.stack([-ex[:, 1], ex[:, 0]], 1)
-    below = (v * ey).sum(1) < 0
-    origin = p2 - torch.where(below, h, torch.zeros_like(h))[:, None] * ey
-    return origin, ex, ey, w, h
+    """The crop frame of each rectangle (Lenz step 2): :func:`bnsae.rectangles.rect_frames`."""
+    return rect_frames(rects)
 
 
 def _sample_grid(rects: torch.Tensor, size: int, keep_aspect: bool):
