@@ -1,31 +1,42 @@
-"""Benchmark of the batched Lenz feature extractor (bnsae.features, METHOD.md s.3 steps 1-6).
+"""Benchmark of the batched Lenz feature extractor (bnsae.features, docs/method.md s.3 steps 1-9).
 
 Measures, in one run and on the same inputs:
 
 * rectangles per second of :func:`bnsae.features.raw_rectangle_features`
   (full steps 1-6 on real Cornell images, ~5000 random Cornell-sized
   rectangles per batch of 4 images, warm-up excluded);
+* rectangles per second of the detection path, steps 1-9 on one image:
+  :func:`bnsae.features.image_rectangle_features` (the search's batches) and
+  :func:`bnsae.features.image_symmetric_inputs` (its rerank, 4 views per rectangle);
 * rectangles per second of a straightforward per-rectangle reference
   (``cv2.warpAffine`` crop at native resolution, the same outlier removal,
   nearest hole filling, ``np.gradient`` normals and YUV in numpy, then
   ``cv2.resize`` INTER_AREA/INTER_CUBIC keeping the aspect ratio), and how
   closely the two agree (correlation per channel);
 * (a) writing the synthetic paper-profile set (885 images) with
-  ``bnsae.data.synth.write_synthetic_dataset`` and (b) the cached load time of
-  :func:`bnsae.features.dataset_features` on it (second call).
+  ``bnsae.data.synth.write_synthetic_dataset`` (or reusing one: ``--synth-root``) and
+  (b) :func:`bnsae.features.dataset_features` on it: the first call (computed) and the
+  cached load time (second call).
 
 ``--table-plane`` also measures the effect of ``remove_table_plane`` on the real
 sample: logistic regression on the whitened features, 5-fold image-wise CV.
 
-Last line: one JSON object (keys rects_per_s, reference_rects_per_s, speedup,
-synth_seconds, cached_load_seconds; null where a part could not run; load_avg_start and
-load_avg_end, the 1-minute load average around the run: with other jobs on the
-cores the rates drop, the batched extractor's more than the single-threaded reference's).
+Last line: one JSON object (keys rects_per_s, detection_rects_per_s, symmetric_rects_per_s,
+reference_rects_per_s, speedup, synth_seconds, features_seconds, cached_load_seconds; null where
+a part could not run; load_avg_start and load_avg_end, the 1-minute load average around the run:
+with other jobs on the cores the rates drop, the batched extractor's more than the
+single-threaded reference's).
+
+``--compare-with ROOT`` times another checkout's extractor (e.g. ``git worktree add /tmp/before
+HEAD~1``) in the same process, call by call alternately with this one, and adds
+``ratio_other_over_this`` (median seconds per call, other / this: above 1, this checkout is faster):
+on a shared machine the load drifts between separate runs, so that is the ratio to trust.
 
 Threads: ``--threads N`` sets ``torch.set_num_threads(N)``; the extractor uses that
-many chunk worker threads, each single-threaded (see ``bnsae.features._run_chunks``).
+many chunk worker threads, each single-threaded (see ``bnsae.features.extract._run_chunks``).
 
-    .venv/bin/python benchmarks/features.py [--cornell PATH] [--no-synth] [--table-plane] [--preset lenz]
+    .venv/bin/python benchmarks/features.py [--cornell PATH] [--no-synth] [--synth-root PATH] [--table-plane]
+                                            [--preset lenz] [--compare-with ROOT]
 """
 from __future__ import annotations
 
@@ -155,29 +166,125 @@ def bench_extractor(ds, cfg, per_batch=5000, batches=3, images_per_batch=4, ref_
     return rate, ref_rate
 
 
-def bench_synth(cfg):
+def bench_detection(ds, cfg, n_rects=5000, n_symmetric=1000, repeats=3):
+    """Steps 1-9 on one image, as the search runs them: best of ``repeats`` calls (rects/s)."""
+    rng = np.random.default_rng(1)
+    rec = ds.records[0]
+    rgb, dep = ds.load_rgb(rec), ds.load_depth(rec)
+    rects = random_rects(n_rects, rng)
+    raw = fx.raw_rectangle_features(rgb, dep, rects[:1000], np.zeros(1000, int), cfg, device="cpu")
+    x, m = raw.flat()
+    w = fx.FeatureWhitener(mask_threshold=cfg.mask_threshold).fit(fx.casewise_depth_whiten(x, m, cfg), m)
+    buf = torch.empty((n_rects, x.shape[1]))
+    fx.image_rectangle_features(rgb, dep, rects, w, cfg, device="cpu", out=buf)       # warm-up (and image cache)
+    rates = {}
+    for name, n, call in (("image_rectangle_features", n_rects,
+                           lambda: fx.image_rectangle_features(rgb, dep, rects, w, cfg, device="cpu", out=buf)),
+                          ("image_symmetric_inputs", n_symmetric,
+                           lambda: fx.image_symmetric_inputs(rgb, dep, rects[:n_symmetric], w, cfg, device="cpu"))):
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            call()
+            times.append(time.perf_counter() - t)
+        rates[name] = n / min(times)
+        print(f"detection path {name}: {n} rects of one image, " + ", ".join(f"{t:.2f}" for t in times)
+              + f" s -> best {rates[name]:,.0f} rects/s")
+    return rates["image_rectangle_features"], rates["image_symmetric_inputs"]
+
+
+def load_other_version(root: Path):
+    """``bnsae.features`` and ``bnsae.config`` of another checkout ``root`` (e.g. the code before a
+    change), imported under their own module objects beside this checkout's."""
+    def ours():
+        return {k: v for k, v in sys.modules.items() if k == "bnsae" or k.startswith("bnsae.")}
+    saved = ours()
+    for k in saved:
+        del sys.modules[k]
+    sys.path.insert(0, str(root))
+    try:
+        import bnsae.config as other_config
+        import bnsae.features as other
+    finally:
+        sys.path.remove(str(root))
+        for k in ours():
+            del sys.modules[k]
+        sys.modules.update(saved)
+    return other, other_config
+
+
+def compare_versions(ds, cfg, root: Path, repeats=15, n_rects=3000, n_symmetric=600):
+    """This checkout's extractor against the one at ``root``, in one process, call by call
+    alternately (the order swapped every round, so drifting load hits both alike): the ratio
+    other / this of the median seconds per call (> 1: this checkout is faster)."""
+    other, other_config = load_other_version(root)
+    print(f"comparing with {other.__file__}")
+    ocfg = other_config.FeatureConfig(**dataclasses.asdict(cfg))
+    rng = np.random.default_rng(2)
+    recs = ds.records[:4]
+    rgbs = np.stack([ds.load_rgb(r) for r in recs])
+    deps = np.stack([ds.load_depth(r) for r in recs])
+    rects, idx = random_rects(n_rects, rng), rng.integers(0, len(recs), n_rects)
+    raw = fx.raw_rectangle_features(rgbs[0], deps[0], rects[:1000], np.zeros(1000, int), cfg, device="cpu")
+    x, m = raw.flat()
+    xw = fx.casewise_depth_whiten(x, m, cfg)
+    state = fx.FeatureWhitener(mask_threshold=cfg.mask_threshold).fit(xw, m).state_dict()
+    clock = time.process_time if torch.get_num_threads() == 1 else time.perf_counter
+
+    def calls(lib, c):
+        w, buf = lib.FeatureWhitener.from_state_dict(state), torch.empty((n_rects, x.shape[1]))
+        rgb, dep = rgbs[0], deps[0]
+        return {"raw_rectangle_features": lambda: lib.raw_rectangle_features(rgbs, deps, rects, idx, c, device="cpu"),
+                "image_rectangle_features": lambda: lib.image_rectangle_features(rgb, dep, rects, w, c, device="cpu",
+                                                                                  out=buf),
+                "image_symmetric_inputs": lambda: lib.image_symmetric_inputs(rgb, dep, rects[:n_symmetric], w, c,
+                                                                              device="cpu")}
+    mine, theirs = calls(fx, cfg), calls(other, ocfg)
+    ratios = {}
+    for name in mine:
+        t_mine, t_other = [], []
+        mine[name](), theirs[name]()                                    # warm-up
+        for i in range(repeats):
+            pair = [(mine[name], t_mine), (theirs[name], t_other)]
+            for call, ts in (pair if i % 2 == 0 else pair[::-1]):
+                t = clock()
+                call()
+                ts.append(clock() - t)
+        ratios[name] = float(np.median(t_other) / np.median(t_mine))
+        kind = "CPU" if clock is time.process_time else "wall"
+        print(f"{name}: median {np.median(t_other):.4f} s (other) vs {np.median(t_mine):.4f} s (this), "
+              f"ratio {ratios[name]:.3f} ({kind} time, {repeats} calls each)")
+    return ratios
+
+
+def bench_synth(cfg, synth_root: Path | None = None):
     try:
         from bnsae.data.synth import write_synthetic_dataset
         from bnsae.data.cornell import load_dataset
     except ImportError as e:
         print(f"synthetic part skipped: bnsae.data.synth not importable ({e})")
-        return None, None
+        return None, None, None
     with tempfile.TemporaryDirectory(prefix="bnsae-bench-") as tmp:
         os.environ["BNSAE_HOME"] = str(Path(tmp) / "home")
-        t = time.perf_counter()
-        root = write_synthetic_dataset(Path(tmp) / "synth", images=885, seed=0, progress=False)
-        synth_s = time.perf_counter() - t
-        print(f"synthetic 885-image set written in {synth_s:.1f} s")
+        synth_s = None
+        if synth_root is None:
+            t = time.perf_counter()
+            root = write_synthetic_dataset(Path(tmp) / "synth", images=885, seed=0, progress=False)
+            synth_s = time.perf_counter() - t
+            print(f"synthetic 885-image set written in {synth_s:.1f} s")
+        else:
+            root = synth_root
+            print(f"synthetic set reused: {root}")
         ds = load_dataset(root)
         t = time.perf_counter()
         fs = fx.dataset_features(ds, cfg, device="cpu", progress=False)
-        print(f"dataset_features first call: {len(fs)} rects, skipped {fs.skipped} images, "
-              f"{time.perf_counter() - t:.1f} s")
+        features_s = time.perf_counter() - t
+        print(f"dataset_features first call: {len(fs)} rects, skipped {fs.skipped} images, {features_s:.1f} s")
         t = time.perf_counter()
         fs2 = fx.dataset_features(load_dataset(root), cfg, device="cpu", progress=False)
         cached_s = time.perf_counter() - t
         print(f"dataset_features cached call (incl. load_dataset): {cached_s:.2f} s, {len(fs2)} rects")
-    return synth_s, cached_s
+    return synth_s, features_s, cached_s
 
 
 def table_plane_effect(ds, cfg):
@@ -204,8 +311,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cornell", type=Path, default=DEFAULT_CORNELL)
     ap.add_argument("--no-synth", action="store_true")
+    ap.add_argument("--synth-root", type=Path, default=None,
+                    help="an existing synthetic set to time dataset_features on (instead of writing one)")
     ap.add_argument("--table-plane", action="store_true")
     ap.add_argument("--per-batch", type=int, default=5000)
+    ap.add_argument("--compare-with", type=Path, default=None, metavar="ROOT",
+                    help="also time another checkout's extractor (e.g. the code before a change) in this process, "
+                         "call by call alternately with this one, and print the ratios")
+    ap.add_argument("--compare-repeats", type=int, default=15, help="calls of each version per function (--compare-with)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     ap.add_argument("--preset", choices=FEATURE_PRESETS, default="default",
                     help="feature preset measured (the reference is the same per-rectangle OpenCV path)")
@@ -216,13 +329,19 @@ def main(argv=None):
           "(timings are best-of blocks; other load on the machine lowers them)")
     cfg = feature_preset(args.preset) if args.preset != "default" else FeatureConfig()
     print(f"feature preset: {cfg.preset} (remove_table_plane={cfg.remove_table_plane})")
-    out = dict(preset=cfg.preset, rects_per_s=None, reference_rects_per_s=None, speedup=None, synth_seconds=None,
+    out = dict(preset=cfg.preset, rects_per_s=None, detection_rects_per_s=None, symmetric_rects_per_s=None,
+               reference_rects_per_s=None, speedup=None, synth_seconds=None, features_seconds=None,
                cached_load_seconds=None, load_avg_start=round(os.getloadavg()[0], 2))
     if (args.cornell / "01").is_dir():
         from bnsae.data.cornell import load_dataset
         ds = load_dataset(args.cornell)
         rate, ref = bench_extractor(ds, cfg, per_batch=args.per_batch)
-        out.update(rects_per_s=round(rate, 1), reference_rects_per_s=round(ref, 1), speedup=round(rate / ref, 2))
+        det, sym = bench_detection(ds, cfg)
+        out.update(rects_per_s=round(rate, 1), detection_rects_per_s=round(det, 1), symmetric_rects_per_s=round(sym, 1),
+                   reference_rects_per_s=round(ref, 1), speedup=round(rate / ref, 2))
+        if args.compare_with is not None:
+            ratios = compare_versions(ds, cfg, args.compare_with, repeats=args.compare_repeats)
+            out["ratio_other_over_this"] = {k: round(v, 3) for k, v in ratios.items()}
         if args.table_plane:
             table_plane_effect(ds, cfg)
     else:
@@ -230,8 +349,9 @@ def main(argv=None):
     if args.no_synth:
         print("synthetic part skipped: --no-synth")
     else:
-        s, c = bench_synth(cfg)
+        s, f, c = bench_synth(cfg, args.synth_root)
         out.update(synth_seconds=None if s is None else round(s, 2),
+                   features_seconds=None if f is None else round(f, 2),
                    cached_load_seconds=None if c is None else round(c, 3))
     out["load_avg_end"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))

@@ -1,8 +1,11 @@
-"""Tests of bnsae.features: Lenz's rectangle features (METHOD.md s.3 steps 1-9)."""
+"""Tests of bnsae.features: Lenz's rectangle features (docs/method.md s.3 steps 1-9).
+
+The batched steps are compared with the per-rectangle oracles of ``tests/feature_oracles.py``."""
 from __future__ import annotations
 
 import dataclasses
 
+import feature_oracles as oracle
 import numpy as np
 import pytest
 import torch
@@ -17,6 +20,18 @@ def _coord_image(H=60, W=80):
     """Channel 0 = x (column), channel 1 = y (row): bilinear crops of it are exact."""
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     return torch.as_tensor(np.stack([xx, yy])[None])
+
+
+def test_names_the_project_imports_stay_importable():
+    """Every name bnsae, the notebooks, tests and benchmarks import from ``bnsae.features``."""
+    names = ["CHANNELS", "FEATURE_VERSION", "FeatureSet", "FeatureWhitener", "PATCH_SYMMETRIES", "RawFeatures",
+             "VERTEX_ORDERS", "YUV_MATRIX", "YUV_SCALE", "casewise_depth_whiten", "channel_slice", "crop_rectangles",
+             "dataset_features", "fill_holes", "fit_table_surface", "flip_features", "image_raw_features",
+             "image_rectangle_features", "image_symmetric_inputs", "network_input", "patch_normals", "prepare_inputs",
+             "raw_rectangle_features", "rectangles_features", "remove_depth_outliers", "scaled_mask", "transform_patch",
+             "binarize", "open3d_normal_image", "rgb_to_yuv", "HALF_TURN"]
+    assert [n for n in names if not hasattr(fx, n)] == []
+    assert set(fx.__all__) <= set(dir(fx))
 
 
 # --------------------------------------------------------------------------- step 2: crop
@@ -92,6 +107,26 @@ def test_crop_outside_image_is_masked():
     assert cols[:9].min() == 1 and cols[11:].max() == 0
 
 
+@pytest.mark.parametrize("keep_aspect", [True, False])
+def test_crop_grid_samples_where_the_oracle_does(keep_aspect):
+    """The batched crop grid (frame, keep-aspect scale, mip level, clamping, off-image flag) gives
+    the samples of the one-rectangle oracle, for rectangles of all sizes, some off the image."""
+    rng = np.random.default_rng(4)
+    H, W = 60, 80
+    yy, xx = np.mgrid[0:H, 0:W]
+    img = np.stack([np.sin(xx / 5.0) + np.cos(yy / 7.0), 0.01 * xx * yy, rng.random((H, W))], -1).astype(np.float32)
+    rects = _random_rects(40, H, W, seed=2, lo=2.0, hi=70.0, margin=-8.0)
+    atlas = fx.Atlas(torch.as_tensor(img)[None], levels=3, channels_last=True)
+    grid, inside, sx, sy = fx.crop_grid(atlas, torch.as_tensor(rects), torch.zeros(40, dtype=torch.long), 24,
+                                        keep_aspect)
+    crops = fx.geometry.sample(atlas, grid).transpose(0, 1).numpy()
+    for r in range(len(rects)):
+        want, want_in, wsx, wsy = oracle.crop(img, rects[r], 24, levels=3, keep_aspect=keep_aspect)
+        np.testing.assert_array_equal(inside[r].numpy(), want_in)
+        np.testing.assert_allclose([float(sx[r]), float(sy[r])], [wsx, wsy], rtol=1e-5)
+        np.testing.assert_allclose(crops[r], want, atol=2e-4)
+
+
 # --------------------------------------------------------------------------- steps 3-6
 def _scene(H=96, W=128, seed=0):
     rng = np.random.default_rng(seed)
@@ -103,11 +138,12 @@ def _scene(H=96, W=128, seed=0):
     return rgb, depth
 
 
-def _random_rects(n, H, W, seed=1):
+def _random_rects(n, H, W, seed=1, lo=8.0, hi=40.0, margin=30.0):
     from bnsae.data.cornell import rects_from_params
     rng = np.random.default_rng(seed)
-    return rects_from_params(rng.uniform(30, W - 30, n), rng.uniform(30, H - 30, n), rng.uniform(0, np.pi, n),
-                             rng.uniform(12, 40, n), rng.uniform(8, 30, n)).astype(np.float32)
+    return rects_from_params(rng.uniform(margin, W - margin, n), rng.uniform(margin, H - margin, n),
+                             rng.uniform(0, np.pi, n), rng.uniform(1.5 * lo, hi, n),
+                             rng.uniform(lo, 0.75 * hi, n)).astype(np.float32)
 
 
 def test_features_invariant_to_rotating_image_and_rectangle_by_90_degrees():
@@ -142,16 +178,28 @@ def test_yuv_matches_hand_computed_values():
     assert float(raw.mask[0, 1][:3].max()) == 0.0             # padding rows masked
 
 
+def test_rgb_to_yuv_is_what_the_atlas_holds():
+    """Step 5 is rgb_to_yuv, run once per image into the atlas the crops sample."""
+    rgb, depth = _scene()
+    np.testing.assert_allclose(fx.rgb_to_yuv(rgb).numpy(), oracle.rgb_to_yuv(rgb), atol=1e-6)
+    atlas, _ = fx.image_channels(rgb, depth, CFG, None, torch.device("cpu"))
+    np.testing.assert_array_equal(atlas.level0[0, ..., 2:5].numpy(), fx.rgb_to_yuv(rgb).numpy())
+
+
 def test_outlier_removal_masks_a_spike_and_removes_the_mean():
     rng = np.random.default_rng(0)
     d = 1.0 + 0.001 * rng.standard_normal((2, 1, 24, 24))
     d[0, 0, 5, 7] = 1.5                                      # spike
     m = np.ones_like(d)
-    dc, mc = fx.remove_depth_outliers(torch.tensor(d), torch.tensor(m), sigma=4.0, passes=2)
+    dc, mc = fx.remove_depth_outliers(torch.tensor(d), torch.tensor(m), sigma=4.0, passes=2)   # in place
     assert mc[0, 0, 5, 7] == 0 and mc[0].sum() >= 24 * 24 - 3
     assert mc[1].sum() >= 24 * 24 - 2                         # noise alone is (almost) all kept
     kept = dc[0, 0][mc[0, 0] > 0]
     assert abs(float(kept.mean())) < 1e-9 and float(kept.abs().max()) < 0.01
+    for r in range(2):
+        want, want_m = oracle.remove_depth_outliers(d[r, 0], m[r, 0] > 0)
+        np.testing.assert_array_equal(mc[r, 0].numpy() > 0, want_m)
+        np.testing.assert_allclose(dc[r, 0].numpy(), want, atol=1e-12)
 
 
 def test_spike_in_depth_image_is_masked_in_features():
@@ -172,7 +220,7 @@ def test_fill_holes_interpolates_a_ramp():
     d = torch.tensor(0.01 * xx + 0.02 * yy)[None, None]
     m = torch.ones_like(d)
     m[..., 8:14, 9:15] = 0
-    f = fx.fill_holes(d * m, m)
+    f = fx.fill_holes(torch.cat([d * m, m], 1))[:, None]
     err = (f - d)[..., 8:14, 9:15].abs().max()
     assert err < 0.03                                          # ramp spans 0.7 m
     assert torch.equal(f[m > 0], d[m > 0])
@@ -204,6 +252,10 @@ def test_patch_normals_sign_and_units():
     z = torch.arange(24, dtype=torch.float64).repeat(24, 1)[None, None] * 0.002   # 2 mm per crop px
     n = fx.patch_normals(z, torch.tensor([2.0]), torch.tensor([2.0]))            # 2 image px per crop px
     np.testing.assert_allclose(n[0, :, 5, 5].numpy(), np.array([-1, 0, 1]) / np.sqrt(2), atol=1e-9)
+    bump = torch.tensor(np.random.default_rng(1).normal(0, 0.003, (3, 24, 24)))
+    got = fx.patch_normals(bump, torch.tensor([1.5, 2.0, 3.0]), torch.tensor([0.5, 2.0, 1.0]))
+    for r, (sx, sy) in enumerate([(1.5, 0.5), (2.0, 2.0), (3.0, 1.0)]):
+        np.testing.assert_allclose(got[r].numpy(), oracle.patch_normals(bump[r].numpy(), sx, sy), atol=1e-12)
 
 
 def test_table_surface_fit_ignores_the_object():
@@ -242,7 +294,10 @@ def test_casewise_depth_whitening_and_std_floor():
     assert 0.05 < w[1, :576].std() < 0.15                     # 1 mm / 10 mm
     np.testing.assert_array_equal(w[:, 576:], x[:, 576:])
     wt = fx.casewise_depth_whiten(torch.tensor(x), torch.tensor(mask), CFG)
-    np.testing.assert_allclose(wt.numpy(), w, atol=1e-4)
+    np.testing.assert_array_equal(wt.numpy(), w)               # numpy and torch: one computation
+    inplace = torch.tensor(x)
+    assert fx.casewise_depth_whiten(inplace, torch.tensor(mask), CFG, out=inplace) is inplace
+    np.testing.assert_array_equal(inplace.numpy(), w)
 
 
 def _fake_set(n, seed, shift=0.0):
@@ -362,51 +417,77 @@ def test_images_without_depth_are_counted_not_dropped_silently(real_ds, tmp_path
     assert len(fs) == sum(len(r.pos) + len(r.neg) for r in sub.records) - len(rec.pos) - len(rec.neg)
 
 
-# --------------------------------------------------------------------------- fast batched path
-def test_fast_push_pull_matches_fill_holes():
+# --------------------------------------------------------------------------- the batched path vs the oracles
+def test_fill_holes_linear_maps_equal_the_pooled_pyramid_and_the_oracle():
     rng = np.random.default_rng(3)
     d = torch.tensor(rng.standard_normal((6, 1, 24, 24)), dtype=torch.float32)
     m = torch.tensor(rng.random((6, 1, 24, 24)) > 0.4, dtype=torch.float32)
     m[1] = 0                                                  # all empty -> 0
     m[2, :, :12] = 0                                          # a large hole (half the patch)
-    ref = fx.fill_holes(d * m, m)
-    up = fx._fill_push_pull(torch.cat([d * m, m], 1))
-    fast = torch.where(m[:, 0] > 0, d[:, 0] * m[:, 0], up)
-    np.testing.assert_allclose(fast.numpy(), ref[:, 0].numpy(), atol=1e-5)
+    dm = torch.cat([d * m, m], 1)
+    fast = fx.fill_holes(dm, linear_maps=True)                # the default preset's evaluation
+    pooled = fx.fill_holes(dm, linear_maps=False)             # the lenz preset's (any patch size)
+    np.testing.assert_allclose(fast.numpy(), pooled.numpy(), atol=1e-5)
     assert float(fast[1].abs().max()) == 0.0
+    for r in range(6):
+        want = oracle.fill_holes(d[r, 0].numpy(), m[r, 0].numpy() > 0)
+        np.testing.assert_allclose(fast[r].numpy(), want, atol=1e-5)
+    odd = torch.cat([d[:, :, :19, :13] * m[:, :, :19, :13], m[:, :, :19, :13]], 1)    # non-square, odd sides
+    np.testing.assert_allclose(fx.fill_holes(odd)[0].numpy(),
+                               oracle.fill_holes(odd[0, 0].numpy(), odd[0, 1].numpy() > 0), atol=1e-5)
 
 
-def test_batched_path_matches_stepwise_functions():
-    """The fused chunk code equals remove_depth_outliers + fill_holes + patch_normals on
-    the sampled crop (same sampling), and the result does not depend on chunking/threads."""
+def test_batched_path_matches_the_oracle_steps():
+    """Steps 3-5 of the batched extractor equal the oracles' outlier removal, hole filling,
+    normals and colour on the same crops (the production crop of step 2), and the result does
+    not depend on chunking/threads."""
     rgb, depth = _scene()
-    rects = _random_rects(60, *depth.shape)
-    a = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(60, int), CFG, device="cpu")
-    # stepwise on the same crops
-    atlas, _ = fx._image_channels(rgb[None], depth[None], CFG, None, torch.device("cpu"))
-    crops, inside, sx, sy = fx._sample(atlas, torch.as_tensor(rects), torch.zeros(60, dtype=torch.long), 24)
-    d = crops[:, 0:1] / crops[:, 1:2].clamp_min(1e-6)
-    m = (crops[:, 1:2] > 0.5).float() * inside
-    d, m = fx.remove_depth_outliers(d, m, CFG.outlier_sigma, CFG.outlier_passes)
-    df = fx.fill_holes(d, m)
-    nrm = fx.patch_normals(df, sx, sy)
-    np.testing.assert_array_equal(a.mask[:, 0].numpy(), m[:, 0].numpy())
-    np.testing.assert_allclose(a.x[:, 0].numpy(), (df * inside)[:, 0].numpy(), atol=1e-6)
-    np.testing.assert_allclose(a.x[:, 1:4].numpy(), (crops[:, 2:5] * inside).numpy(), atol=1e-5)
-    np.testing.assert_allclose(a.x[:, 4:].numpy(), (nrm * inside).numpy(), atol=2e-3)
-    assert float((a.x[:, 4:] - nrm * inside).abs().mean()) < 1e-5
+    n = 60
+    rects = _random_rects(n, *depth.shape)
+    a = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(n, int), CFG, device="cpu")
+    # the production crops (step 2), then each rectangle through the oracles
+    atlas, _ = fx.image_channels(rgb[None], depth[None], CFG, None, torch.device("cpu"))
+    grid, inside, sx, sy = fx.crop_grid(atlas, torch.as_tensor(rects), torch.zeros(n, dtype=torch.long), 24)
+    crops = fx.geometry.sample(atlas, grid).transpose(0, 1).double().numpy()
+    inside = inside.numpy() > 0.5
+    d_err, n_err = [], []
+    for r in range(n):
+        d, m = oracle.masked_depth(crops[r, 0], crops[r, 1], inside[r])
+        d, m = oracle.remove_depth_outliers(d, m, CFG.outlier_sigma, CFG.outlier_passes)
+        z = oracle.fill_holes(d, m)
+        nrm = oracle.patch_normals(z, float(sx[r]), float(sy[r]))
+        np.testing.assert_array_equal(a.mask[r, 0].numpy() > 0, m)
+        np.testing.assert_allclose(a.x[r, 0].numpy(), z * inside[r], atol=1e-6)
+        np.testing.assert_allclose(a.x[r, 1:4].numpy(), crops[r, 2:5] * inside[r], atol=1e-5)
+        n_err.append(np.abs(a.x[r, 4:].numpy() - nrm * inside[r]))
+    n_err = np.stack(n_err)
+    assert n_err.max() < 2e-3 and n_err.mean() < 1e-5
     # chunking and worker threads change nothing
     prev = torch.get_num_threads()
-    b = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(60, int), CFG, device="cpu", chunk=7)
+    b = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(n, int), CFG, device="cpu", chunk=7)
     torch.set_num_threads(1)
     try:
-        c = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(60, int), CFG, device="cpu", chunk=60)
+        c = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(n, int), CFG, device="cpu", chunk=n)
     finally:
         torch.set_num_threads(prev)
     assert torch.get_num_threads() == prev                    # the caller's thread setting is kept
     for o in (b, c):
         np.testing.assert_array_equal(o.x.numpy(), a.x.numpy())
         np.testing.assert_array_equal(o.mask.numpy(), a.mask.numpy())
+
+
+def test_oversampled_features_are_the_area_average_of_the_fine_grid():
+    """Step 6 with ``oversample = 2``: the 48x48 steps area-averaged down to 24x24."""
+    rgb, depth = _scene()
+    rects = _random_rects(20, *depth.shape)
+    cfg = dataclasses.replace(CFG, oversample=2)
+    a = fx.raw_rectangle_features(rgb, depth, rects, np.zeros(20, int), cfg, device="cpu")
+    fine = fx.raw_rectangle_features(rgb, depth, rects, np.zeros(20, int), dataclasses.replace(CFG, size=48),
+                                     device="cpu")
+    assert a.x.shape == (20, 7, 24, 24)
+    m = fine.mask[:, [0, 1]].numpy().reshape(20, 2, 24, 2, 24, 2).mean((3, 5))
+    np.testing.assert_allclose(a.mask[:, [0, 1]].numpy(), m, atol=1e-6)
+    np.testing.assert_allclose(a.x.numpy(), fine.x.numpy().reshape(20, 7, 24, 2, 24, 2).mean((3, 5)), atol=1e-6)
 
 
 def _composed_input(rgb, depth, rects, cfg, w=None):
@@ -417,6 +498,26 @@ def _composed_input(rgb, depth, rects, cfg, w=None):
     xw = fx.casewise_depth_whiten(x, m, cfg)
     w = w or fx.FeatureWhitener().fit(xw.numpy(), m.numpy())
     return fx.network_input(w.transform(xw, m), m, cfg), w
+
+
+def test_steps_7_to_9_equal_the_oracle_and_are_one_function():
+    """to_network_input (training and detection) = the public steps 7-9 composed, exactly, and
+    the per-rectangle oracle of the definitions; a (depth mask, colour mask) pair gives the
+    same numbers as the full 7-channel mask."""
+    rgb, depth = _scene()
+    rects = _random_rects(30, *depth.shape)
+    raw = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(30, int), CFG, device="cpu")
+    x, m = raw.flat()
+    xw = fx.casewise_depth_whiten(x, m, CFG)
+    w = fx.FeatureWhitener().fit(xw.numpy(), m.numpy())
+    got = fx.to_network_input(xw, m, w, CFG)
+    np.testing.assert_array_equal(got.numpy(), fx.network_input(w.transform(xw, m), m, CFG).numpy())
+    pair = fx.to_network_input(xw, (raw.mask[:, 0], raw.mask[:, 1]), w, CFG)
+    np.testing.assert_array_equal(pair.numpy(), got.numpy())
+    np.testing.assert_array_equal(fx.to_network_input(xw.numpy(), m.numpy(), w, CFG), got.numpy())   # numpy in
+    for r in range(30):
+        want = oracle.network_input(x[r].numpy(), m[r].numpy(), w.mean_, w.scale_)
+        np.testing.assert_allclose(got[r].numpy(), want, atol=1e-4, rtol=1e-4)
 
 
 def test_image_rectangle_features_of_the_lenz_preset_equal_its_raw_features():
@@ -436,12 +537,12 @@ def test_image_rectangle_features_equals_composition_of_public_steps():
     ref, w = _composed_input(rgb, depth, rects, CFG)
     for chunk in (13, 1024):
         got = fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu", chunk=chunk)
-        np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
+        np.testing.assert_array_equal(got.numpy(), ref.numpy())      # the training path's steps 7-9
     depth2 = depth.copy()
     depth2[40:60, 50:70] += 0.05                              # same shape, new content: no stale cache
     ref2, _ = _composed_input(rgb, depth2, rects, CFG, w)
     got2 = fx.image_rectangle_features(rgb, depth2, rects, w, CFG, device="cpu")
-    np.testing.assert_allclose(got2.numpy(), ref2.numpy(), atol=1e-4, rtol=1e-5)
+    np.testing.assert_array_equal(got2.numpy(), ref2.numpy())
     assert fx.image_rectangle_features(rgb, depth, rects[:0], w, CFG, device="cpu").shape == (0, 4032)
 
 
@@ -454,7 +555,7 @@ def test_image_rectangle_features_into_a_given_buffer():
     buf = torch.full((40, 4032), 7.0)
     got = fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu", chunk=11, out=buf[:30])
     assert got.data_ptr() == buf.data_ptr()
-    np.testing.assert_allclose(buf[:30].numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
+    np.testing.assert_array_equal(buf[:30].numpy(), ref.numpy())
     assert torch.all(buf[30:] == 7.0)
     for bad in (torch.empty(29, 4032), torch.empty(30, 4032, dtype=torch.float64), torch.empty(4032, 30).T):
         with pytest.raises(ValueError, match="out must be"):
@@ -474,11 +575,10 @@ def test_image_symmetric_inputs_equal_the_composition_over_each_view():
     ref = torch.cat([fx.network_input(w.transform(v, vm), vm, CFG) for v, vm in views])
     got = fx.image_symmetric_inputs(rgb, depth, rects, w, CFG, device="cpu")
     assert got.shape == (4 * len(rects), 4032)
-    np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-4, rtol=1e-5)
+    np.testing.assert_array_equal(got.numpy(), ref.numpy())
     # the first block is the search's own input; the half turn differs from the patch
-    np.testing.assert_allclose(got[:len(rects)].numpy(),
-                               fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu").numpy(),
-                               atol=1e-5)
+    np.testing.assert_array_equal(got[:len(rects)].numpy(),
+                                  fx.image_rectangle_features(rgb, depth, rects, w, CFG, device="cpu").numpy())
     assert not np.allclose(got[3 * len(rects):].numpy(), got[:len(rects)].numpy(), atol=1e-3)
     assert fx.image_symmetric_inputs(rgb, depth, rects[:0], w, CFG, device="cpu").shape == (0, 4032)
 

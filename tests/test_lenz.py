@@ -1,10 +1,10 @@
-"""Unit tests of the ``lenz`` feature preset's steps (bnsae.lenz): hand-computed values."""
+"""Unit tests of the ``lenz`` feature preset's steps (bnsae.features.lenz): hand-computed values."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from bnsae import lenz
+from bnsae.features import lenz
 from bnsae import features as fx
 from bnsae.config import feature_preset
 
@@ -30,7 +30,7 @@ def test_rotated_crop_leaves_holes_and_the_option_fills_them():
     rgb = np.random.default_rng(0).integers(0, 255, (96, 128, 3)).astype(np.uint8)
     depth = np.full((96, 128), 1.0, np.float32)
     rect = np.array([[[70.3, 20.2], [40.3, 50.2], [60.3, 70.2], [90.3, 40.2]]], np.float32)   # 45 degrees
-    level0, _ = fx._image_channels(rgb, depth, feature_preset("lenz"), None, "cpu")
+    level0, _ = fx.image_channels(rgb, depth, feature_preset("lenz"), None, "cpu")
     _, assigned, Hc, Wc = lenz._forward_rotate(level0.level0, torch.zeros(1, dtype=torch.long), torch.as_tensor(rect))
     inside = assigned[0, :int(Hc), :int(Wc)]
     frac = 1 - float(inside.float().mean())
@@ -87,3 +87,8 @@ def test_rectangles_without_pixels_are_fully_masked():
     assert float(r.mask[:2].abs().max()) == 0 and float(r.x[:2].abs().max()) == 0
     # x 100..130, only columns 100..128 exist (W = 128, 1-based): 29 x 21 pixels -> 24 x ceil(21 * 24 / 29) = 18
     assert float(r.mask[2, 1].sum()) == 24 * 18
+
+
+def test_bnsae_lenz_is_the_preset_module():
+    import bnsae.lenz
+    assert bnsae.lenz is lenz and bnsae.lenz.extract_lenz is lenz.extract_lenz

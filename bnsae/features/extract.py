@@ -1,0 +1,304 @@
+"""The batched extractor: Lenz steps 1-6 for many rectangles, and steps 1-9 for detection.
+
+Entry points: :func:`raw_rectangle_features` (a batch of images, steps 1-6),
+:func:`image_raw_features` (one image, steps 1-6), :func:`image_rectangle_features` and
+:func:`image_symmetric_inputs` (one image, steps 1-9: the search's network inputs). All of them
+build the per-image :func:`~bnsae.features.steps.image_channels` once (the one-image entry
+points keep the last image's, keyed by a SHA-1 of its bytes, so the search's batches share it)
+and run :func:`~bnsae.features.steps.extract_chunk` (or, for the ``lenz`` preset,
+:func:`~bnsae.features.lenz.extract_lenz`) on chunks of rectangles.
+
+Threads: the feature code runs with one intra-op thread per thread, and chunks are spread over
+``torch.get_num_threads()`` worker threads of the caller (``BNSAE_FEATURE_WORKERS`` overrides;
+docs/decisions.md, "Features: one path", says why).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .. import config
+from ..config import CHANNELS, FeatureConfig
+from ._common import default_cfg, device_of
+from .geometry import give_buffer
+from .lenz import extract_lenz
+from .steps import extract_chunk, image_channels
+from .symmetries import PATCH_SYMMETRIES, transform_patch
+from .whiten import casewise_depth_whiten, FeatureWhitener, to_network_input
+
+__all__ = ["RawFeatures", "raw_rectangle_features", "image_raw_features", "image_rectangle_features",
+           "image_symmetric_inputs"]
+
+
+@dataclass
+class RawFeatures:
+    """Per-rectangle features before whitening: ``x`` (N,7,S,S) float32 in channel order
+    D (metres, outliers removed, mean removed), Y, U, V, Nx, Ny, Nz (crop frame);
+    ``mask`` (N,7,S,S) float32 soft in [0, 1] (depth mask for D and normals,
+    inside-rectangle mask for colour)."""
+    x: torch.Tensor
+    mask: torch.Tensor
+
+    def flat(self):
+        """(N, 7*S*S) views in the documented order (channel blocks, row-major; Lenz step 8)."""
+        n = self.x.shape[0]
+        return self.x.reshape(n, -1), self.mask.reshape(n, -1)
+
+
+def _write_mask(mask: torch.Tensor, md: torch.Tensor, mc: torch.Tensor) -> None:
+    """The 7-channel mask: depth mask for D, Nx, Ny, Nz, colour mask for Y, U, V."""
+    mask[:, 0] = md
+    mask[:, 1:4] = mc[:, None]
+    mask[:, 4:7] = md[:, None]
+
+
+def _rects_tensor(rects, device) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(rects, dtype=np.float32).reshape(-1, 4, 2), device=device)
+
+
+# --------------------------------------------------------------------------- threads and chunks
+@contextmanager
+def _feature_threads():
+    """Run the feature code with one intra-op thread in the calling thread; yields the
+    caller's ``torch.get_num_threads()``, used as the number of chunk workers
+    (:func:`_run_chunks`). The caller's setting is restored afterwards."""
+    prev = torch.get_num_threads()
+    if prev > 1:
+        torch.set_num_threads(1)
+    try:
+        yield prev
+    finally:
+        if prev > 1 or torch.get_num_threads() != prev:
+            torch.set_num_threads(prev)
+
+
+_POOL = None
+_POOL_LOCK = threading.Lock()
+_LOCAL = threading.local()
+
+
+def _init_worker() -> None:
+    # each worker runs its chunks with one intra-op thread (OpenMP and MKL settings are
+    # per thread); torch.set_num_threads also sets the process default, which
+    # _feature_threads restores in the calling thread afterwards
+    torch.get_num_threads()
+    torch.set_num_threads(1)
+
+
+def _worker_pool(workers: int) -> ThreadPoolExecutor:
+    """The module's worker threads (recreated after a fork: threads do not survive it)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[0] != os.getpid() or _POOL[1]._max_workers < workers:
+            _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=workers, thread_name_prefix="bnsae-features",
+                                                     initializer=_init_worker))
+        return _POOL[1]
+
+
+def _workers(n_chunks: int, workers: int) -> int:
+    """Worker threads for ``n_chunks`` chunks: ``workers`` (the caller's
+    ``torch.get_num_threads()``; ``BNSAE_FEATURE_WORKERS`` overrides), at most one per chunk."""
+    env = os.environ.get("BNSAE_FEATURE_WORKERS")
+    w = int(env) if env else int(workers)
+    return max(1, min(w, n_chunks))
+
+
+def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=None, workers: int = 1):
+    """Steps 2-6 for ``rects`` ``chunk`` at a time: each chunk's features go to
+    ``x_out[i0:i1]`` (or a per-thread scratch buffer when ``x_out`` is None), then
+    ``consume(i0, i1, x_chunk, md, mc)`` is called (it writes disjoint rows).
+
+    With ``workers > 1`` and several chunks, chunks run in parallel on a pool of that many
+    worker threads, each with one intra-op thread (chunk-level parallelism: most ops here are
+    small, and ``grid_sample`` parallelises only over its batch of 1; torch's own 2-thread
+    intra-op parallelism was 2-10x slower on a loaded 2-core machine, docs/decisions.md)."""
+    N = rects.shape[0]
+    chunk = max(int(chunk), 1)
+    S = cfg.size
+    dev = atlas.tensor.device
+    spans = [(i0, min(N, i0 + chunk)) for i0 in range(0, N, chunk)]
+
+    def run(span):
+        i0, i1 = span
+        if x_out is not None:
+            xc = x_out[i0:i1]
+        else:
+            buf = getattr(_LOCAL, "scratch", None)
+            if buf is None or buf.shape[0] < i1 - i0 or buf.device != dev or buf.shape[-1] != S:
+                buf = _LOCAL.scratch = torch.empty((i1 - i0, 7, S, S), device=dev)
+            xc = buf[:i1 - i0]
+        with torch.no_grad():
+            if cfg.preset == "lenz":                                  # Lenz's own steps 2-6
+                md, mc = extract_lenz(atlas.level0, rects[i0:i1], image_index[i0:i1], cfg, xc)
+            else:
+                md, mc = extract_chunk(atlas, has_o3d, rects[i0:i1], image_index[i0:i1], cfg, xc)
+            consume(i0, i1, xc, md, mc)
+
+    nw = _workers(len(spans), workers) if dev.type == "cpu" else 1
+    if nw <= 1:
+        for sp in spans:
+            run(sp)
+    else:
+        list(_worker_pool(nw).map(run, spans))
+
+
+def _raw_from_atlas(atlas, has_o3d, rects: torch.Tensor, image_index: torch.Tensor, cfg: FeatureConfig,
+                    chunk: int, workers: int) -> RawFeatures:
+    """Steps 2-6 of ``rects`` (on ``image_index`` of the prepared ``atlas``) -> :class:`RawFeatures`."""
+    S = cfg.size
+    x = torch.empty((rects.shape[0], 7, S, S), device=rects.device)
+    mask = torch.empty_like(x)
+
+    def consume(i0, i1, xc, md, mc):
+        _write_mask(mask[i0:i1], md, mc)
+
+    _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x, workers)
+    return RawFeatures(x, mask)
+
+
+# --------------------------------------------------------------------------- entry points
+def raw_rectangle_features(rgb, depth, rects, image_index, cfg: FeatureConfig | None = None,
+                           points=None, device=None, chunk: int = 1024) -> RawFeatures:
+    """Lenz steps 1-6 for all rectangles of a batch of images.
+
+    ``rgb`` (B,H,W,3) uint8, ``depth`` (B,H,W) metres (0 = no data), tensors or
+    arrays (a single image without the batch axis is accepted); ``rects`` (N,4,2);
+    ``image_index`` (N,); ``points`` None, or per image (H,W,3) metres / None,
+    used when ``cfg.normals == "open3d"``. Per-image work (YUV, table surface,
+    Open3D normals) is done once; rectangles are processed ``chunk`` at a time,
+    each chunk in one batched pass. Returns :class:`RawFeatures` on ``device``.
+    """
+    cfg = default_cfg(cfg)
+    device = device_of(device)
+    rects = torch.as_tensor(np.asarray(rects, dtype=np.float32) if not torch.is_tensor(rects) else rects)
+    rects = rects.to(device=device, dtype=torch.float32).reshape(-1, 4, 2)
+    image_index = torch.as_tensor(image_index).to(device=device, dtype=torch.long).reshape(-1)
+    if image_index.numel() != rects.shape[0]:
+        raise ValueError(f"image_index has {image_index.numel()} entries for {rects.shape[0]} rectangles")
+    if torch.isnan(rects).any():
+        raise ValueError("rectangles with NaN vertices must be dropped before feature extraction (Lenz step 2)")
+    with torch.no_grad(), _feature_threads() as workers:
+        atlas, has_o3d = image_channels(rgb, depth, cfg, points, device)
+        if image_index.numel() and (image_index.min() < 0 or image_index.max() >= atlas.B):
+            raise ValueError("image_index out of range")
+        out = _raw_from_atlas(atlas, has_o3d, rects, image_index, cfg, chunk, workers)
+        give_buffer(atlas.blocks)
+    return out
+
+
+_ATLAS_CACHE: dict = {}
+_ATLAS_LOCK = threading.Lock()
+
+
+def _digest(a) -> str:
+    if torch.is_tensor(a):
+        a = a.detach().cpu().numpy()
+    a = np.ascontiguousarray(a)
+    return f"{a.shape}{a.dtype}" + hashlib.sha1(memoryview(a).cast("B")).hexdigest()
+
+
+def _image_atlas_cached(rgb, depth, cfg: FeatureConfig, points, device):
+    """:func:`~bnsae.features.steps.image_channels` of one image, reusing the last result when
+    the image content (SHA-1 of the rgb and depth bytes), ``cfg`` and device are the same
+    (one entry; not used with point clouds)."""
+    if points is not None:
+        return image_channels(rgb, depth, cfg, [points], device)
+    key = (_digest(rgb), _digest(depth), json.dumps(config.as_dict(cfg), sort_keys=True, default=str), str(device))
+    with _ATLAS_LOCK:
+        hit = _ATLAS_CACHE.get("last")
+        if hit is not None and hit[0] == key:
+            return hit[1]
+    res = image_channels(rgb, depth, cfg, None, device)
+    with _ATLAS_LOCK:
+        _ATLAS_CACHE["last"] = (key, res)
+    return res
+
+
+def image_raw_features(rgb, depth, rects, cfg: FeatureConfig | None = None, device=None, points=None,
+                       chunk: int = 1024) -> RawFeatures:
+    """:func:`raw_rectangle_features` (Lenz steps 1-6) for many rectangles of *one* image,
+    sharing the per-image work (YUV, table surface, mip levels) with
+    :func:`image_rectangle_features`' one-image cache: the search's rerank extracts its
+    windows' raw features from the image it has just scored without redoing that work."""
+    cfg = default_cfg(cfg)
+    device = device_of(device)
+    rects = _rects_tensor(rects, device)
+    N = rects.shape[0]
+    if N == 0:
+        x = torch.empty((0, 7, cfg.size, cfg.size), device=device)
+        return RawFeatures(x, torch.empty_like(x))
+    with torch.no_grad(), _feature_threads() as workers:
+        atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
+        return _raw_from_atlas(atlas, has_o3d, rects, torch.zeros(N, dtype=torch.long, device=device), cfg, chunk,
+                               workers)
+
+
+def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: FeatureConfig | None = None,
+                             device=None, points=None, chunk: int = 1024,
+                             out: torch.Tensor | None = None) -> torch.Tensor:
+    """Network input (N,4032) float32 torch tensor on ``device`` for many rectangles of one
+    image (steps 1-9, training statistics from ``whitener``), e.g. detection candidates.
+
+    Per chunk of raw features (:func:`~bnsae.features.steps.extract_chunk`, in parallel over
+    ``torch.get_num_threads()`` worker threads): :func:`~bnsae.features.whiten.casewise_depth_whiten`
+    in place, then :func:`~bnsae.features.whiten.to_network_input`, the training path's steps 7-9:
+    the result equals ``to_network_input(casewise_depth_whiten(x, m), m, whitener)`` of
+    :func:`raw_rectangle_features` exactly. The per-image work is kept for the next call with the
+    same image content. ``out``: write into this (N,4032) tensor instead of a new one (the search
+    reuses one buffer for all its batches: fresh pages cost more than the whitening that fills them)."""
+    cfg = default_cfg(cfg)
+    device = device_of(device)
+    rects = _rects_tensor(rects, device)
+    N, S = rects.shape[0], cfg.size
+    shape = (N, len(CHANNELS) * S * S)
+    if out is None:
+        out = torch.empty(shape, device=device)
+    elif tuple(out.shape) != shape or out.dtype != torch.float32 or out.device != torch.device(device) \
+            or not out.is_contiguous():
+        raise ValueError(f"out must be a contiguous float32 tensor of shape {shape} on {device}, "
+                         f"not {out.dtype} {tuple(out.shape)} on {out.device}")
+    if N == 0:
+        return out
+    whitener._check()
+    index = torch.zeros(N, dtype=torch.long, device=device)
+
+    def consume(i0, i1, xc, md, mc):
+        casewise_depth_whiten(xc, (md, mc), cfg, out=xc)            # step 7, per rectangle, in the scratch chunk
+        to_network_input(xc, (md, mc), whitener, cfg, out=out[i0:i1])
+
+    with _feature_threads() as workers:
+        atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
+        _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers)
+    return out
+
+
+def image_symmetric_inputs(rgb, depth, rects, whitener: FeatureWhitener, cfg: FeatureConfig | None = None,
+                           device=None, points=None) -> torch.Tensor:
+    """Network inputs (4N,4032) of many rectangles of one image and of their patches'
+    three symmetries, stacked as [patch; ``"mirror-cols"``; ``"mirror-rows"``;
+    ``"half-turn"``] (:data:`~bnsae.features.symmetries.PATCH_SYMMETRIES`) from one extraction of
+    steps 1-6 (sharing :func:`image_rectangle_features`' one-image cache): the case-wise
+    whitened features, each view of :func:`~bnsae.features.symmetries.transform_patch`, and
+    :func:`~bnsae.features.whiten.to_network_input`; used by the search's rerank."""
+    cfg = default_cfg(cfg)
+    device = device_of(device)
+    raw = image_raw_features(rgb, depth, rects, cfg, device, points=points)
+    N, S = raw.x.shape[0], cfg.size
+    out = torch.empty((4 * N, len(CHANNELS) * S * S), device=device)
+    if N == 0:
+        return out
+    x, m = raw.flat()
+    with torch.no_grad():
+        xw = casewise_depth_whiten(x, m, cfg, out=x)            # in place; commutes with the flips
+        views = [(xw, m)] + [transform_patch(xw, m, kind, cfg) for kind in PATCH_SYMMETRIES]
+        xs = torch.cat([v[0] for v in views])
+        ms = torch.cat([v[1] for v in views]).view(4 * N, len(CHANNELS), S * S)
+        return to_network_input(xs, (ms[:, 0], ms[:, 1]), whitener, cfg, out=out)   # depth mask, colour mask
