@@ -93,11 +93,10 @@ def test_rect_frames_bit_for_bit_and_a_proper_rotation(dtype):
     np.testing.assert_allclose(h.double().numpy(), height, rtol=1e-5)
 
 
-def test_rect_frames_match_the_features_crop_frame():
-    from bnsae.features import _rect_frames
-    r = torch.as_tensor(_random_rects(np.random.default_rng(6), 300), dtype=torch.float32)
-    for a, b in zip(rect_frames(r), _rect_frames(r)):
-        assert torch.equal(a, b)
+def test_the_features_crop_frame_is_this_one():
+    """One copy of the crop frame: the feature extractor's crop grid and steps import it from here."""
+    from bnsae.features import geometry, steps
+    assert geometry.rect_frames is rect_frames and steps.rect_frames is rect_frames
 
 
 # --------------------------------------------------------------------------- exact IoU
