@@ -17,6 +17,7 @@ over this machine's float32 ``torch.mm`` peak (4096 x 4096, measured in the
 same run).
 
     .venv/bin/python benchmarks/train.py                      # timing, last line JSON
+    .venv/bin/python benchmarks/train.py --quick              # a quarter of the rows (1,582 / 396 / 396), same schedule
     .venv/bin/python benchmarks/train.py --compare-optimizers # + L-BFGS vs Adam (validation accuracy, seconds)
     BNSAE_HOME=/tmp/me .venv/bin/python benchmarks/train.py --finetune-sweep 3e-5,1e-4,3e-4,1e-3
         # fine-tuning lr by VALIDATION accuracy (TrainConfig doc): paper-profile synthetic 885-image set,
@@ -34,8 +35,12 @@ import torch
 from bnsae import config, training
 
 
+QUICK_ROWS = dict(n_train=1582, n_test=396, n_val=396)     # --quick: a quarter of Cornell's rows
+
+
 def cornell_sized_problem(n_train=6326, n_test=1582, n_val=1582, d=4032, latent=32, seed=0):
-    """Synthetic stand-in for Lenz's features (see module doc); returns dict of tensors."""
+    """Synthetic stand-in for Lenz's features (see module doc); returns dict of tensors
+    (the keyword arguments of :func:`bnsae.training.train_model`)."""
     g = torch.Generator().manual_seed(seed)
     n = n_train + n_test + n_val
     A = torch.randn(latent, d, generator=g) / latent ** 0.5            # (k, D)
@@ -89,7 +94,9 @@ def training_flops(variant, res: training.TrainResult, n, d, h1, h2, n_test) -> 
 
 
 def run(variant, data, train_cfg, prof):
-    res = training.train_model(variant, **data, prof=prof, train=train_cfg, seed=0, progress=False)
+    td = training.TrainData(data["x_train"], data["mask_train"], data["y_train"], data["x_test"], data["y_test"],
+                            data["x_val"], data["y_val"])
+    res = training.algorithm1(variant, td, replace(prof, train=train_cfg), seed=0, progress=False)
     n, d = data["x_train"].shape
     fl = training_flops(variant, res, n, d, prof.sae.hidden, prof.bnsae.hidden, len(data["y_test"]))
     h = res.history
@@ -111,8 +118,8 @@ def finetune_sweep(lrs, variants=("sae-l1", "sae-reg", "sae+bnsae", "bnsae+bnsae
     for v in variants:
         for lr in lrs:
             tc = replace(s.prof.train, adam_finetune_lr=lr, adam_finetune_epochs=epochs)
-            res = training.train_model(v, xtr, mtr, s.y[fit], x_val=xva, y_val=s.y[val], prof=s.prof, train=tc,
-                                       seed=0, progress=False)
+            res = training.algorithm1(v, training.TrainData(xtr, mtr, s.y[fit], x_val=xva, y_val=s.y[val]),
+                                      replace(s.prof, train=tc), seed=0, progress=False)
             h = res.history
             out[f"{v} {lr:g}"] = {"softmax": float(h[h.stage == "softmax"].val_acc.iloc[-1]),
                                   "finetune": h[h.stage == "finetune"].val_acc.round(4).tolist()}
@@ -122,6 +129,7 @@ def finetune_sweep(lrs, variants=("sae-l1", "sae-reg", "sae+bnsae", "bnsae+bnsae
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a quarter of the rows (QUICK_ROWS), same networks and schedule")
     ap.add_argument("--compare-optimizers", action="store_true")
     ap.add_argument("--finetune-sweep", metavar="LRS", help="comma-separated Adam fine-tuning lrs")
     args = ap.parse_args()
@@ -130,7 +138,7 @@ def main():
         return
     torch.manual_seed(0)
     prof = config.profile("paper")
-    data = cornell_sized_problem()
+    data = cornell_sized_problem(**(QUICK_ROWS if args.quick else {}))
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"optimizer {prof.train.optimizer}, data {tuple(data['x_train'].shape)} train "
           f"/ {tuple(data['x_test'].shape)} test (synthetic)")

@@ -300,6 +300,9 @@ class Evaluator:
     training set's statistics) in batches of ``batch`` rectangles, without
     gradients. A fine-tuned network gives hundreds of windows a float32
     probability of exactly 1.0; their margins still differ.
+
+    :meth:`from_estimator` builds one from a fitted
+    :class:`bnsae.estimators.NetworkEstimator` (its whitener, network and feature settings).
     """
 
     def __init__(self, whitener, model, feature_cfg=None, device=None, batch: int | None = None):
@@ -308,6 +311,13 @@ class Evaluator:
         self.feature_cfg = feature_cfg
         self.device = device
         self.batch = batch
+
+    @classmethod
+    def from_estimator(cls, estimator, device=None, batch: int | None = None) -> "Evaluator":
+        """The evaluator of a fitted :class:`bnsae.estimators.NetworkEstimator` (``whitener_``,
+        ``model_``, ``feature_cfg_``); ``device`` defaults to the estimator's."""
+        return cls(estimator.whitener_, estimator.model_, estimator.feature_cfg_,
+                   device=estimator.device if device is None else device, batch=batch)
 
     def _per_batch(self, rects: np.ndarray, margins_of) -> np.ndarray:
         """``margins_of(rects_batch, feature_cfg, device) -> (B,)`` tensor over ``rects`` in

@@ -43,11 +43,12 @@ import torch
 from . import cache, config
 from .data.cornell import rect_params, rects_from_params, root_fingerprint
 from .detection import Evaluator, object_mask, search_windows
+from .estimators import NetworkEstimator
 from .features import (FEATURE_VERSION, PATCH_SYMMETRIES, FeatureSet, FeatureWhitener, dataset_features,
-                       prepare_inputs, rectangles_features, transform_patch)
+                       rectangles_features, transform_patch)
 from .metrics import paired_rectangle_metric, rectangle_metric
 from .models import model_from_payload, model_payload
-from .training import TRAIN_VERSION, train_cached
+from .training import TRAIN_VERSION
 
 MINING_VERSION = 2      # bump when the mining changes results (detector cache key); 2: patch symmetries
 
@@ -162,10 +163,9 @@ def _add_windows(pool: _Pool, ds, picks: dict, y: int, src: str, fcfg, device):
 
 
 def _train(method, pool: _Pool, prof, seed, device, key):
-    fs = pool.featureset()
-    x_tr, m_tr, _, _, whitener = prepare_inputs(fs, None, prof.features)
-    res = train_cached(method, x_tr, m_tr, fs.y, prof=prof, seed=seed, device=device, progress=False, key=key)
-    return Evaluator(whitener, res.model, prof.features, device=device, batch=prof.search.batch), res.seconds
+    """Algorithm 1 on the pool (whitener refitted on it): ``(evaluator, training seconds)``."""
+    net = NetworkEstimator(method, prof, seed, device=device, key=key).fit(pool.featureset())
+    return Evaluator.from_estimator(net, batch=prof.search.batch), net.train_seconds_
 
 
 def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, seed: int = 0, device=None,

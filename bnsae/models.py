@@ -1,6 +1,6 @@
 """The evaluation network: SAE layer, BN-SAE layer, plain SAE layer, softmax.
 
-References (METHOD.md sections 4-6):
+References (docs/method.md s.4-s.6):
 
 * :class:`SAELayer` - layer 1 of Lenz et al. (IJRR 2015): ``h = sigm(W x)``
   without input bias, tied *linear* decoder ``r = W^T h``, masked squared

@@ -1,25 +1,32 @@
 """Algorithm 1 of Shao et al. (with Lenz's schedule): greedy layer-wise training.
 
-1. ``pretrain1``: layer 1 as an autoencoder of the masked input (Algorithm 1
-   step 1; SAE: Lenz's cost with L_W, then :meth:`SAELayer.rescale_`).
-2. ``pretrain2``: layer 2 as an autoencoder of ``h1`` (steps 2-5; BN-SAE with
-   gamma, beta, or the plain SAE of the baselines).
-   A plain layer 2 (baselines) is then rescaled like layer 1
-   (:meth:`PlainSAELayer.rescale_`, Lenz's ``scaleAndBiasWeights`` on both layers).
-3. ``softmax``: the classifier on the fixed ``h2`` (step 6), cross-entropy +
-   L2 1e-6 N: a strictly convex problem, solved to convergence by full-batch
-   L-BFGS whatever ``TrainConfig.optimizer`` is (Lenz uses L-BFGS here), in
-   float64 on column-standardised ``h2`` (a change of variables, not of the
-   problem: the penalty is on the original weights), until the largest
-   gradient entry per sample is below ``softmax_tol`` or ``softmax_max_iters``.
-4. ``finetune`` (optional): all layers jointly, cross-entropy + small L2/L1
-   and L_W (s = 300, beta = 5e4), ``finetune_epochs x iters_per_epoch``
-   iterations (L-BFGS) or ``adam_finetune_epochs`` at ``adam_finetune_lr``.
+:func:`algorithm1` runs the four stages in order on a :class:`TrainData`, each
+stage one function that returns its history rows (:class:`StageLog`):
+
+1. :func:`pretrain_layer1` (``pretrain1``): layer 1 as an autoencoder of the
+   masked input (Algorithm 1 step 1; SAE: Lenz's cost with L_W, then
+   :meth:`SAELayer.rescale_`; docs/method.md s.4).
+2. :func:`pretrain_layer2` (``pretrain2``): layer 2 as an autoencoder of ``h1``
+   (steps 2-5; BN-SAE with gamma, beta, eqs. (5)-(10), or the plain SAE of the
+   baselines; docs/method.md s.5). A plain layer 2 (baselines) is then
+   rescaled like layer 1 (:meth:`PlainSAELayer.rescale_`, Lenz's
+   ``scaleAndBiasWeights`` on both layers).
+3. :func:`fit_softmax` (``softmax``): the classifier on the fixed ``h2`` (step
+   6, eq. (12)), cross-entropy + L2 1e-6 N: a strictly convex problem, solved
+   to convergence by full-batch L-BFGS whatever ``TrainConfig.optimizer`` is
+   (Lenz uses L-BFGS here), in float64 on column-standardised ``h2`` (a change
+   of variables, not of the problem: the penalty is on the original weights),
+   until the largest gradient entry per sample is below ``softmax_tol`` or
+   ``softmax_max_iters``.
+4. :func:`finetune` (``finetune``, optional): all layers jointly,
+   cross-entropy + small L2/L1 and L_W (s = 300, beta = 5e4),
+   ``finetune_epochs x iters_per_epoch`` iterations (L-BFGS) or
+   ``adam_finetune_epochs`` at ``adam_finetune_lr`` (docs/method.md s.6).
 
 Layer 1 is the same for every variant sharing its kind (e.g. ``sae-reg``,
 ``sae+bnsae`` and each ``sae+bnsae:<reading>``: the initialisation of
 layer 1 is drawn first from the seeded generator, and its stage sees only
-``x`` and ``mask``), so :func:`train_cached` trains it once and caches it
+``x`` and ``mask``), so :func:`algorithm1_cached` trains it once and caches it
 (``kind="layer1"``, keyed on the layer-1 kind, L_W, seed, configs, sizes and
 a sha256 of ``x`` and ``mask``) with the generator state after the stage and
 the stage's history and seconds: a later variant resumes from there as if
@@ -41,15 +48,22 @@ The history has one row per iteration (L-BFGS) or epoch (Adam): ``stage``,
 the paper's Fig. 8. Batch-norm running statistics are set to the full
 training set's statistics at the end of each stage, so the model in eval mode
 reproduces the training-mode output on the training set.
+
+:func:`train_model` and :func:`train_cached` are the keyword forms (arrays and
+configs as separate arguments) of :func:`algorithm1` and
+:func:`algorithm1_cached`.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -60,13 +74,40 @@ from tqdm.auto import tqdm
 
 from . import cache as _cache
 from . import config as _config
-from .config import BNSAEConfig, PlainSAEConfig, SAEConfig, TrainConfig
+from .config import BNSAEConfig, PlainSAEConfig, Profile, SAEConfig, TrainConfig
 from .models import (VARIANT_SPEC, EvaluationModel, PlainSAELayer, SAELayer, build_model,
                      canonical_method, layer_readings, model_from_payload, model_payload, parse_method)
 from .penalties import weight_l1, weight_penalty
 
 HISTORY_COLUMNS = ["stage", "iteration", "loss", "train_acc", "test_acc", "val_acc"]
 TRAIN_VERSION = 3     # bump when training code changes results (model cache key); 3: L-BFGS softmax, layer-2 rescale, fused Adam
+NAN = float("nan")
+
+
+# --------------------------------------------------------------------------- data and results
+@dataclass(frozen=True)
+class TrainData:
+    """What Algorithm 1 trains on: network inputs ``x (N, D)`` (Lenz step 9 output),
+    their scaled masks ``mask (N, D)`` and labels ``y (N,)`` (1 = graspable); optional
+    held-out sets whose accuracy the history records at every supervised iteration
+    (``x_test``/``y_test``, ``x_val``/``y_val``; never used to fit). numpy or torch."""
+    x: Any
+    mask: Any
+    y: Any
+    x_test: Any = None
+    y_test: Any = None
+    x_val: Any = None
+    y_val: Any = None
+
+    def fingerprint(self) -> str:
+        """sha256 over every array (the model cache key's ``data``)."""
+        return data_fingerprint(self.x, self.mask, self.y, self.x_test, self.y_test, self.x_val, self.y_val)
+
+    def to(self, device) -> "TrainData":
+        """Inputs and masks as float32, labels as int64 tensors on ``device``."""
+        f32, i64 = torch.float32, torch.long
+        return TrainData(*(_as_tensor(getattr(self, f.name), i64 if f.name.startswith("y") else f32, device)
+                           for f in dataclasses.fields(self)))
 
 
 @dataclass
@@ -79,9 +120,27 @@ class TrainResult:
     from_cache: bool = False
 
 
+@dataclass
+class StageLog:
+    """One stage's history rows ``(stage, iteration within the stage, loss, train_acc,
+    test_acc, val_acc)`` and statistics (``evals``, ``seconds``, ``iters``; empty when
+    the stage ran no iteration)."""
+    rows: list = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+
 # --------------------------------------------------------------------------- optimiser drivers
 def _bn_modules(model: nn.Module) -> list[nn.BatchNorm1d]:
     return [m for m in model.modules() if isinstance(m, nn.BatchNorm1d)]
+
+
+class _Point(NamedTuple):
+    """One evaluation of the full-batch objective."""
+    flat: torch.Tensor                 # the parameters, flattened
+    loss: float
+    grads: list                        # gradient of each parameter
+    buffers: list                      # BN buffers after the evaluation
+    correct: int | None                # correct training predictions (None: unsupervised)
 
 
 class _FullBatchLBFGS:
@@ -101,7 +160,7 @@ class _FullBatchLBFGS:
         self.opt = torch.optim.LBFGS(self.params, lr=1.0, max_iter=1, max_eval=26,
                                      history_size=history_size, line_search_fn="strong_wolfe",
                                      tolerance_grad=1e-9, tolerance_change=1e-12)
-        self.cache: list[tuple] = []
+        self.cache: list[_Point] = []
         self.cache_size = cache_size
         self.evals = 0
 
@@ -109,44 +168,50 @@ class _FullBatchLBFGS:
         return torch.cat([p.detach().reshape(-1) for p in self.params])
 
     def _lookup(self, flat):
-        for entry in reversed(self.cache):
-            if torch.equal(entry[0], flat):
-                return entry
+        for point in reversed(self.cache):
+            if torch.equal(point.flat, flat):
+                return point
         return None
 
-    def _restore(self, entry):
-        for p, g in zip(self.params, entry[2]):
+    def _restore(self, point: _Point):
+        for p, g in zip(self.params, point.grads):
             if p.grad is None:
                 p.grad = g.clone()
             else:
                 p.grad.copy_(g)
-        for b, v in zip(self.buffers, entry[3]):
+        for b, v in zip(self.buffers, point.buffers):
             b.copy_(v)
 
-    def _evaluate(self):
+    def evaluate(self) -> _Point:
+        """The objective at the current parameters (from the cache where already evaluated,
+        restoring that evaluation's gradients and BN buffers)."""
         flat = self._flat()
-        entry = self._lookup(flat)
-        if entry is not None:
-            self._restore(entry)
-            return entry
+        point = self._lookup(flat)
+        if point is not None:
+            self._restore(point)
+            return point
         for p in self.params:
             p.grad = None
         loss, correct = self.loss_fn(None)
         loss.backward()
         self.evals += 1
-        entry = (flat, float(loss.detach()), [p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p)
-                                     for p in self.params],
-                 [b.detach().clone() for b in self.buffers],
-                 int(correct) if correct is not None else None)
-        self.cache.append(entry)
+        point = _Point(flat, float(loss.detach()),
+                       [p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p) for p in self.params],
+                       [b.detach().clone() for b in self.buffers],
+                       int(correct) if correct is not None else None)
+        self.cache.append(point)
         del self.cache[:-self.cache_size]
-        return entry
+        return point
+
+    def max_abs_gradient(self) -> float:
+        """Largest gradient entry at the current (accepted) point: a cache hit."""
+        return max(float(g.abs().max()) for g in self.evaluate().grads)
 
     def iteration(self) -> tuple[float, int | None]:
         """One L-BFGS iteration; returns (loss, correct training predictions) at the new point."""
-        self.opt.step(lambda: self._evaluate()[1])
-        entry = self._evaluate()          # the accepted point: a cache hit, restores its BN buffers
-        return entry[1], entry[4]
+        self.opt.step(lambda: self.evaluate().loss)
+        point = self.evaluate()           # the accepted point: a cache hit, restores its BN buffers
+        return point.loss, point.correct
 
 
 class _MiniBatchAdam:
@@ -186,13 +251,48 @@ def adam_batch_size(tc: TrainConfig, n: int) -> int:
     return max(1, math.ceil(n / max(1, tc.adam_min_batches)))
 
 
-def _make_driver(tc: TrainConfig, params, loss_fn, model, n, generator, device, lr=None):
+def _make_driver(tc: TrainConfig, params, loss_fn, module, n, generator, device, lr=None):
+    """The stage's optimiser per ``tc.optimizer``: full-batch L-BFGS or mini-batch Adam."""
     if tc.optimizer == "lbfgs":
-        return _FullBatchLBFGS(params, loss_fn, model, tc.lbfgs_history)
+        return _FullBatchLBFGS(params, loss_fn, module, tc.lbfgs_history)
     if tc.optimizer == "adam":
         return _MiniBatchAdam(params, loss_fn, n, adam_batch_size(tc, n), tc.adam_lr if lr is None else lr,
                               generator, device)
     raise ValueError(f"unknown optimizer {tc.optimizer!r} (use 'lbfgs' or 'adam')")
+
+
+def _run_stage(stage: str, driver, module: nn.Module, n_iter: int, n_train: int, evaluate=None,
+               converged=None, bar=None) -> StageLog:
+    """Up to ``n_iter`` iterations of ``driver`` -> the stage's :class:`StageLog`.
+
+    Full-batch drivers train with BN momentum 1 on ``module`` (running statistics =
+    the full batch's). Where the loss counts correct predictions, a row carries the
+    training accuracy and ``evaluate() -> (test_acc, val_acc)``;
+    ``converged(driver, loss, previous_loss)`` may end the stage early.
+    """
+    log = StageLog()
+    if n_iter <= 0:
+        return log
+    old = _set_bn_momentum(module, 1.0 if isinstance(driver, _FullBatchLBFGS) else None)
+    ts = time.perf_counter()
+    previous = math.inf
+    for i in range(1, n_iter + 1):
+        loss, correct = driver.iteration()
+        tr = te = va = NAN
+        if correct is not None:
+            tr = correct / n_train
+            te, va = evaluate() if evaluate is not None else (NAN, NAN)
+        log.rows.append((stage, i, loss, tr, te, va))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(stage=stage, loss=f"{loss:.4g}")
+        if converged is not None and converged(driver, loss, previous):
+            break
+        previous = loss
+    for bn, m in zip(_bn_modules(module), old):
+        bn.momentum = m
+    log.stats = {"evals": driver.evals, "seconds": time.perf_counter() - ts, "iters": len(log.rows)}
+    return log
 
 
 class _SoftmaxProblem(nn.Module):
@@ -264,6 +364,12 @@ def _accuracy(logits: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return ((logits[:, 1] > logits[:, 0]).long() == y).sum()
 
 
+@torch.no_grad()
+def _held_out_accuracies(logits_of: Callable, held_out) -> tuple[float, float]:
+    """``(test_acc, val_acc)`` of ``logits_of`` on ``held_out = [(x_test, y_test), (x_val, y_val)]`` (NaN where absent)."""
+    return tuple(float(_accuracy(logits_of(x), y)) / len(y) if x is not None else NAN for x, y in held_out)
+
+
 def _weights(model: EvaluationModel) -> list[torch.Tensor]:
     return [model.layer1.weight, model.layer2.weight, model.classifier.weight]
 
@@ -280,11 +386,6 @@ def data_fingerprint(*arrays) -> str:
         h.update(f"{a.dtype}{a.shape}".encode())
         h.update(memoryview(a).cast("B"))
     return h.hexdigest()
-
-
-def _resolve_configs(prof, sae, bnsae, plain_sae, train):
-    prof = prof or _config.profile()
-    return (sae or prof.sae, bnsae or prof.bnsae, plain_sae or prof.plain_sae, train or prof.train)
 
 
 def _stage_iters(tc: TrainConfig) -> dict:
@@ -341,27 +442,152 @@ def _train_threads(tc: TrainConfig, n: int, d: int, h: int, device) -> int | Non
     return 1 if min(batch, n) * d * h < SMALL_BATCH_MACS else None
 
 
-# --------------------------------------------------------------------------- Algorithm 1
-def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=None, x_val=None, y_val=None,
-                prof=None, sae: SAEConfig | None = None, bnsae: BNSAEConfig | None = None,
-                plain_sae: PlainSAEConfig | None = None, train: TrainConfig | None = None,
-                seed: int | None = None, device=None, progress: bool = True,
-                layer1_cache: bool = False) -> TrainResult:
-    """Train ``variant`` by Algorithm 1 on ``x_train (N, D)``, ``mask_train (N, D)``, ``y_train (N,)``.
+class _Build:
+    """A cache entry's build function that remembers whether it ran (a cache hit leaves ``ran`` False)."""
 
-    Explicit configs override the profile's. ``seed`` (default
-    ``train.seed``) fixes initialisation and mini-batch order.
-    ``layer1_cache``: take layer 1 from (or put it into) the layer-1 cache
-    (module doc).
+    def __init__(self, fn: Callable[[], Any]):
+        self.fn, self.ran = fn, False
+
+    def __call__(self):
+        self.ran = True
+        return self.fn()
+
+
+# --------------------------------------------------------------------------- the stages of Algorithm 1
+def _layer1_loss(layer, x, mask, workspace, idx):
+    return layer.pretrain_loss(_take(x, idx), _take(mask, idx), workspace), None
+
+
+def pretrain_layer1(layer: nn.Module, x: torch.Tensor, mask: torch.Tensor, tc: TrainConfig, generator,
+                    bar=None) -> StageLog:
+    """Algorithm 1 step 1: layer 1 as an autoencoder of the masked input ``x (N, D)``.
+
+    An SAE layer (Lenz) trains its weights only (no bias in pretraining), then is
+    rescaled (:meth:`SAELayer.rescale_`); a BN-SAE layer 1 (the two-BN-SAE ablation)
+    trains all its parameters and gets full-batch BN statistics. Leaves ``layer`` in
+    eval mode.
     """
-    sae, bnsae, plain_sae, tc = _resolve_configs(prof, sae, bnsae, plain_sae, train)
-    device = torch.device(device) if device is not None else _config.device()
-    n, d = np.shape(x_train)[0], np.shape(x_train)[1]
-    with _Threads(_train_threads(tc, n, d, sae.hidden, device)):
-        return _train_model(canonical_method(variant), x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
-                            sae, bnsae, plain_sae, tc, seed, device, progress, layer1_cache)
+    layer.train()
+    params = [layer.weight] if isinstance(layer, SAELayer) else list(layer.parameters())
+    loss = partial(_layer1_loss, layer, x, mask, {})            # {}: the masked decoder's (N, D) workspaces
+    driver = _make_driver(tc, params, loss, layer, x.shape[0], generator, x.device)
+    log = _run_stage("pretrain1", driver, layer, _stage_iters(tc)["pretrain1"], x.shape[0], bar=bar)
+    with torch.no_grad():
+        if isinstance(layer, SAELayer):
+            layer.rescale_(x)
+        else:
+            _calibrate_bn(layer, x)
+    layer.eval()
+    return log
 
 
+def _layer2_loss(layer, h1, idx):
+    return layer.pretrain_loss(_take(h1, idx)), None
+
+
+def pretrain_layer2(layer: nn.Module, h1: torch.Tensor, tc: TrainConfig, generator, bar=None) -> StageLog:
+    """Algorithm 1 steps 2-5: layer 2 as an autoencoder of the fixed ``h1 (N, H1)``.
+
+    BN-SAE (eqs. 5-10) or the baselines' plain SAE; then full-batch BN statistics,
+    and a plain layer is rescaled (Lenz's ``scaleAndBiasWeights`` on layer 2 too).
+    Leaves ``layer`` in eval mode.
+    """
+    layer.train()
+    driver = _make_driver(tc, list(layer.parameters()), partial(_layer2_loss, layer, h1), layer, h1.shape[0],
+                          generator, h1.device)
+    log = _run_stage("pretrain2", driver, layer, _stage_iters(tc)["pretrain2"], h1.shape[0], bar=bar)
+    _calibrate_bn(layer, h1)
+    if isinstance(layer, PlainSAELayer) and layer.cfg.rescale:
+        layer.rescale_(h1)
+    layer.eval()
+    return log
+
+
+def _softmax_held_out(problem: _SoftmaxProblem, held_out):
+    problem.write_back()
+    return _held_out_accuracies(problem.clf, held_out)
+
+
+def _softmax_converged(tol: float, n: int, driver: _FullBatchLBFGS, loss: float, previous: float) -> bool:
+    """Largest gradient entry per sample below ``tol``, or no progress since the last iteration."""
+    stalled = abs(previous - loss) <= 1e-12 * max(1.0, abs(loss))
+    return driver.max_abs_gradient() / n <= tol or stalled
+
+
+def fit_softmax(classifier: nn.Module, h2: torch.Tensor, y: torch.Tensor, tc: TrainConfig,
+                test=(None, None), val=(None, None), bar=None) -> StageLog:
+    """Algorithm 1 step 6: the softmax classifier (eq. 12) on the fixed ``h2 (N, H2)``.
+
+    The convex problem cross-entropy + ``N softmax_l2 |W|^2`` solved by float64
+    full-batch L-BFGS in standardised coordinates (:class:`_SoftmaxProblem`) until the
+    largest gradient entry per sample is below ``softmax_tol`` (or
+    ``softmax_max_iters``), whatever ``tc.optimizer``. ``test``/``val``: ``(h2, y)``
+    held-out pairs whose accuracy each row records. The stage's stats add
+    ``max_grad_per_sample`` at the end.
+    """
+    n = y.shape[0]
+    problem = _SoftmaxProblem(classifier, h2, y, tc.softmax_l2)
+    driver = _FullBatchLBFGS(list(problem.parameters()), problem.loss, problem, tc.lbfgs_history)
+    log = _run_stage("softmax", driver, problem, _stage_iters(tc)["softmax"], n,
+                     evaluate=partial(_softmax_held_out, problem, [test, val]),
+                     converged=partial(_softmax_converged, tc.softmax_tol, n), bar=bar)
+    problem.write_back()
+    if log.stats:
+        log.stats["max_grad_per_sample"] = driver.max_abs_gradient() / n
+    return log
+
+
+def _finetune_loss(model: EvaluationModel, x, y, tc: TrainConfig, group_reg: bool, groups, idx):
+    """Cross-entropy + N l2 sum |W|^2 + N l1 |W1|, |W2| + N g L_W(W1) on the rows ``idx``."""
+    xx, yy = _take(x, idx), _take(y, idx)
+    n = yy.shape[0]
+    logits = model(xx)                                         # (n, 2)
+    loss = F.cross_entropy(logits, yy, reduction="sum")
+    for W in _weights(model):
+        loss = loss + n * tc.finetune_l2 * W.square().sum()
+    group = n * tc.finetune_group_weight if group_reg else 0.0
+    if tc.finetune_weight_l1 or group:
+        loss = loss + weight_penalty(model.layer1.weight, n * tc.finetune_weight_l1, group, groups,
+                                     tc.finetune_group_s, tc.finetune_group_beta)
+    if tc.finetune_weight_l1:
+        loss = loss + weight_l1(model.layer2.weight, n * tc.finetune_weight_l1)
+    return loss, _accuracy(logits.detach(), yy)
+
+
+def _finetune_held_out(model: EvaluationModel, held_out):
+    model.eval()
+    acc = _held_out_accuracies(model, held_out)
+    model.train()
+    return acc
+
+
+def finetune(model: EvaluationModel, data: TrainData, tc: TrainConfig, generator, group_reg: bool,
+             bar=None) -> StageLog:
+    """Fine-tuning (Lenz; Algorithm 1's last step): all layers jointly on ``data`` (tensors),
+    cross-entropy + small L2 / L1 and, with ``group_reg``, L_W (s = 300, beta = 5e4) on W1.
+
+    Nothing happens (empty log) where ``tc`` has no fine-tuning iterations; else the BN
+    statistics are recomputed on the full training set at the end.
+    """
+    n_iter = _stage_iters(tc)["finetune"]
+    if n_iter <= 0:
+        return StageLog()
+    x, y = data.x, data.y
+    model.train()
+    loss = partial(_finetune_loss, model, x, y, tc, group_reg, getattr(model.layer1, "groups", 7))
+    driver = _make_driver(tc, list(model.parameters()), loss, model, x.shape[0], generator, x.device,
+                          tc.adam_finetune_lr)
+    log = _run_stage("finetune", driver, model, n_iter, x.shape[0],
+                     evaluate=partial(_finetune_held_out, model, [(data.x_test, data.y_test),
+                                                                  (data.x_val, data.y_val)]), bar=bar)
+    with torch.no_grad():
+        _calibrate_bn(model.layer1, x)
+        model.layer1.eval()
+        _calibrate_bn(model.layer2, model.layer1(x))
+    return log
+
+
+# --------------------------------------------------------------------------- layer-1 cache
 def _layer1_key(variant, model: EvaluationModel, seed, sae, bnsae, tc, x, mask) -> dict:
     """What layer 1's training depends on: its kind (and reading), L_W, seed, configs, sizes, x and mask."""
     kind1, reg1, _ = VARIANT_SPEC[parse_method(variant)[0]]
@@ -382,182 +608,97 @@ def _load_layer1(path) -> dict:
         return torch.load(io.BytesIO(fh.read()), map_location="cpu", weights_only=True)
 
 
-def _train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
-                 sae, bnsae, plain_sae, tc, seed, device, progress, layer1_cache=False) -> TrainResult:
+def _layer1_entry(layer, x, mask, tc, generator, bar) -> dict:
+    """Train layer 1 here (:func:`pretrain_layer1`) and describe it for the layer-1 cache."""
+    ts = time.perf_counter()
+    log = pretrain_layer1(layer, x, mask, tc, generator, bar)
+    return {"state_dict": {k: v.detach().cpu().clone() for k, v in layer.state_dict().items()},
+            "generator": generator.get_state(), "rows": json.dumps(log.rows),
+            "stats": json.dumps(log.stats), "seconds": time.perf_counter() - ts}
+
+
+def _pretrain_layer1_cached(variant, model: EvaluationModel, data: TrainData, prof: Profile, seed, generator,
+                            bar) -> tuple[StageLog, float]:
+    """:func:`pretrain_layer1` through the layer-1 cache: ``(log, seconds)``, where ``seconds`` is
+    the cached stage's wall time on a hit (0 when trained here: the caller's clock has it).
+    On a hit layer 1 and ``generator`` resume as if the stage had run here."""
+    build = _Build(partial(_layer1_entry, model.layer1, data.x, data.mask, prof.train, generator, bar))
+    got = _cache.cached("layer1", _layer1_key(variant, model, seed, prof.sae, prof.bnsae, prof.train,
+                                              data.x, data.mask),
+                        "pt", build, _save_layer1, _load_layer1)
+    log = StageLog([tuple(r) for r in json.loads(got["rows"])], json.loads(got["stats"]))
+    if build.ran:
+        return log, 0.0
+    model.layer1.load_state_dict(got["state_dict"])
+    model.layer1.eval()
+    generator.set_state(got["generator"])
+    if bar is not None:
+        bar.update(len(log.rows))
+    log.stats["from_cache"] = True
+    return log, float(got["seconds"])
+
+
+# --------------------------------------------------------------------------- Algorithm 1
+def _history(logs: list[StageLog]) -> pd.DataFrame:
+    """The stages' rows in order, ``iteration`` numbered across stages from 1."""
+    rows, done = [], 0
+    for log in logs:
+        rows += [(r[0], done + r[1], *r[2:]) for r in log.rows]
+        done += len(log.rows)
+    return pd.DataFrame(rows, columns=HISTORY_COLUMNS)
+
+
+def algorithm1(variant: str, data: TrainData, prof: Profile | None = None, seed: int | None = None, device=None,
+               progress: bool = True, layer1_cache: bool = False) -> TrainResult:
+    """Train ``variant`` (a name of :data:`bnsae.models.VARIANTS`, optionally ``:reading``) by
+    Algorithm 1 on ``data`` with the configs of ``prof`` (default: the active profile;
+    override one with ``dataclasses.replace(prof, train=...)``).
+
+    ``seed`` (default ``prof.train.seed``) fixes initialisation and mini-batch order.
+    ``layer1_cache``: take layer 1 from (or put it into) the layer-1 cache (module doc).
+    """
+    prof = prof or _config.profile()
+    tc = prof.train
+    variant = canonical_method(variant)
     seed = tc.seed if seed is None else seed
-    t0 = time.perf_counter()
+    device = torch.device(device) if device is not None else _config.device()
+    n, d = np.shape(data.x)[0], np.shape(data.x)[1]
+    with _Threads(_train_threads(tc, n, d, prof.sae.hidden, device)):
+        t0 = time.perf_counter()
+        data = data.to(device)
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        model = build_model(variant, d, sae=prof.sae, bnsae=prof.bnsae, plain_sae=prof.plain_sae,
+                            generator=gen).to(device)
+        bar = tqdm(total=sum(_stage_iters(tc).values()), desc=variant, disable=not progress, leave=False)
 
-    f32 = torch.float32
-    x = _as_tensor(x_train, f32, device)                 # (N, D)
-    mask = _as_tensor(mask_train, f32, device)           # (N, D)
-    y = _as_tensor(y_train, torch.long, device)          # (N,)
-    xt, yt = _as_tensor(x_test, f32, device), _as_tensor(y_test, torch.long, device)
-    xv, yv = _as_tensor(x_val, f32, device), _as_tensor(y_val, torch.long, device)
-    N, D = x.shape
-
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    model = build_model(variant, D, sae=sae, bnsae=bnsae, plain_sae=plain_sae, generator=gen).to(device)
-    kind1, reg1, kind2 = VARIANT_SPEC[parse_method(variant)[0]]
-    iters = _stage_iters(tc)
-    rows: list[tuple] = []
-    stats: dict = {}
-    bar = tqdm(total=sum(iters.values()), desc=variant, disable=not progress, leave=False)
-    counter = [0]
-    nan = float("nan")
-
-    def run_stage(stage, params, loss_fn, n_iter, eval_fn=None, driver=None, converged=None, lr=None):
-        if n_iter <= 0:
-            return
-        full_batch = tc.optimizer == "lbfgs" or driver is not None
-        old_mom = _set_bn_momentum(model, 1.0 if full_batch else None)
-        if driver is None:
-            driver = _make_driver(tc, params, loss_fn, model, N, gen, device, lr)
-        ts = time.perf_counter()
-        done = 0
-        for _ in range(n_iter):
-            loss, correct = driver.iteration()
-            done += 1
-            counter[0] += 1
-            tr = te = va = nan
-            if correct is not None:
-                tr = correct / N
-                te, va = eval_fn() if eval_fn is not None else (nan, nan)
-            rows.append((stage, counter[0], loss, tr, te, va))
-            bar.update(1)
-            bar.set_postfix(stage=stage, loss=f"{loss:.4g}")
-            if converged is not None and converged(driver, loss):
-                break
-        for bn, m in zip(_bn_modules(model), old_mom):
-            bn.momentum = m
-        stats[stage] = {"evals": driver.evals, "seconds": time.perf_counter() - ts, "iters": done}
-
-    ws: dict = {}                                          # (N, D) workspaces of the masked decoder
-
-    # ---- step 1: layer 1 -------------------------------------------------------------------
-    l1 = model.layer1
-    l1_seconds = 0.0                                   # layer-1 time when it came from the layer-1 cache
-
-    def step1():
-        n_rows = len(rows)
-        l1.train()
-        p1 = [l1.weight] if isinstance(l1, SAELayer) else list(l1.parameters())   # Lenz: no bias in pretraining
-
-        def loss1(idx):
-            return l1.pretrain_loss(_take(x, idx), _take(mask, idx), ws), None
-
-        ts = time.perf_counter()
-        run_stage("pretrain1", p1, loss1, iters["pretrain1"])
+        # step 1: layer 1 on the masked input
+        if layer1_cache:
+            log1, l1_seconds = _pretrain_layer1_cached(variant, model, data, prof, seed, gen, bar)
+        else:
+            log1, l1_seconds = pretrain_layer1(model.layer1, data.x, data.mask, tc, gen, bar), 0.0
+        # steps 2-5: layer 2 on h1
         with torch.no_grad():
-            if isinstance(l1, SAELayer):
-                l1.rescale_(x)
-            else:
-                _calibrate_bn(l1, x)
-        return {"state_dict": {k: v.detach().cpu().clone() for k, v in l1.state_dict().items()},
-                "generator": gen.get_state(), "rows": json.dumps(rows[n_rows:]),
-                "stats": json.dumps(stats.get("pretrain1", {})), "seconds": time.perf_counter() - ts}
-
-    if layer1_cache:
-        built = []
-        got = _cache.cached("layer1", _layer1_key(variant, model, seed, sae, bnsae, tc, x, mask), "pt",
-                            lambda: built.append(True) or step1(), _save_layer1, _load_layer1)
-        if not built:                                  # resume as if layer 1 had been trained here
-            l1.load_state_dict(got["state_dict"])
-            gen.set_state(got["generator"])
-            for r in json.loads(got["rows"]):
-                rows.append(tuple(r))
-            counter[0] += len(json.loads(got["rows"]))
-            bar.update(len(json.loads(got["rows"])))
-            stats["pretrain1"] = dict(json.loads(got["stats"]), from_cache=True)
-            l1_seconds = float(got["seconds"])
-    else:
-        step1()
-    l1.eval()
-
-    # ---- steps 2-5: layer 2 on h1 ------------------------------------------------------------
-    with torch.no_grad():
-        h1 = l1(x)                                         # (N, H1)
-    l2 = model.layer2
-    l2.train()
-
-    def loss2(idx):
-        return l2.pretrain_loss(_take(h1, idx)), None
-
-    run_stage("pretrain2", list(l2.parameters()), loss2, iters["pretrain2"])
-    _calibrate_bn(l2, h1)
-    if isinstance(l2, PlainSAELayer) and l2.cfg.rescale:
-        l2.rescale_(h1)                                    # Lenz: scaleAndBiasWeights on layer 2 too
-    l2.eval()
-
-    # ---- step 6: softmax on the fixed h2 -------------------------------------------------------
-    with torch.no_grad():
-        h2 = l2(h1)                                        # (N, H2)
-        h2t = model.layer2(model._h1(xt, None)) if xt is not None else None
-        h2v = model.layer2(model._h1(xv, None)) if xv is not None else None
-    clf = model.classifier
-    problem = _SoftmaxProblem(clf, h2, y, tc.softmax_l2)
-    last = [float("inf")]
-
-    @torch.no_grad()
-    def eval3():
-        problem.write_back()
-        te = float(_accuracy(clf(h2t), yt)) / len(yt) if h2t is not None else nan
-        va = float(_accuracy(clf(h2v), yv)) / len(yv) if h2v is not None else nan
-        return te, va
-
-    def converged3(driver, loss):
-        g = driver._evaluate()[2]                          # gradient at the accepted point (cache hit)
-        gmax = max(float(t.abs().max()) for t in g) / N
-        stalled = abs(last[0] - loss) <= 1e-12 * max(1.0, abs(loss))
-        last[0] = loss
-        return gmax <= tc.softmax_tol or stalled
-
-    driver3 = _FullBatchLBFGS(list(problem.parameters()), problem.loss, problem, tc.lbfgs_history)
-    run_stage("softmax", None, None, iters["softmax"], eval3, driver=driver3, converged=converged3)
-    problem.write_back()
-    stats["softmax"]["max_grad_per_sample"] = max(float(t.abs().max()) for t in driver3._evaluate()[2]) / N
-
-    # ---- fine-tuning: all layers jointly --------------------------------------------------------
-    if iters["finetune"] > 0:
-        model.train()
-        groups = getattr(model.layer1, "groups", 7)
-
-        def loss4(idx):
-            xx, yy = _take(x, idx), _take(y, idx)
-            n = yy.shape[0]
-            logits = model(xx)                             # (n, 2)
-            loss = F.cross_entropy(logits, yy, reduction="sum")
-            for W in _weights(model):
-                loss = loss + n * tc.finetune_l2 * W.square().sum()
-            group = n * tc.finetune_group_weight if reg1 else 0.0
-            if tc.finetune_weight_l1 or group:
-                loss = loss + weight_penalty(model.layer1.weight, n * tc.finetune_weight_l1, group, groups,
-                                             tc.finetune_group_s, tc.finetune_group_beta)
-            if tc.finetune_weight_l1:
-                loss = loss + weight_l1(model.layer2.weight, n * tc.finetune_weight_l1)
-            return loss, _accuracy(logits.detach(), yy)
-
-        @torch.no_grad()
-        def eval4():
-            model.eval()
-            te = float(_accuracy(model(xt), yt)) / len(yt) if xt is not None else nan
-            va = float(_accuracy(model(xv), yv)) / len(yv) if xv is not None else nan
-            model.train()
-            return te, va
-
-        run_stage("finetune", list(model.parameters()), loss4, iters["finetune"], eval4, lr=tc.adam_finetune_lr)
+            h1 = model.layer1(data.x)                                          # (N, H1)
+        log2 = pretrain_layer2(model.layer2, h1, tc, gen, bar)
+        # step 6: softmax on the fixed h2
         with torch.no_grad():
-            _calibrate_bn(model.layer1, x)
-            model.layer1.eval()
-            _calibrate_bn(model.layer2, model._h1(x, None))
-    bar.close()
-    ws.clear()
-    model.eval().cpu()
-    history = pd.DataFrame(rows, columns=HISTORY_COLUMNS)
-    seconds = time.perf_counter() - t0 + l1_seconds
-    cfg = {"variant": variant, "seed": seed, "n_train": N, "in_features": D,
-           "sae": asdict(sae), "bnsae": asdict(bnsae), "plain_sae": asdict(plain_sae), "train": asdict(tc)}
-    return TrainResult(model, history, seconds, cfg, stats)
+            h2 = model.layer2(h1)                                              # (N, H2)
+            held_out = [(model.layer2(model.layer1(x)) if x is not None else None, y)
+                        for x, y in ((data.x_test, data.y_test), (data.x_val, data.y_val))]
+        log3 = fit_softmax(model.classifier, h2, data.y, tc, *held_out, bar=bar)
+        # fine-tuning: all layers jointly
+        log4 = finetune(model, data, tc, gen, VARIANT_SPEC[parse_method(variant)[0]][1], bar)
+        bar.close()
+
+        model.eval().cpu()
+        logs = {"pretrain1": log1, "pretrain2": log2, "softmax": log3, "finetune": log4}
+        stats = {stage: log.stats for stage, log in logs.items() if log.stats}
+        seconds = time.perf_counter() - t0 + l1_seconds
+    cfg = {"variant": variant, "seed": seed, "n_train": n, "in_features": d,
+           "sae": asdict(prof.sae), "bnsae": asdict(prof.bnsae), "plain_sae": asdict(prof.plain_sae),
+           "train": asdict(tc)}
+    return TrainResult(model, _history(list(logs.values())), seconds, cfg, stats)
 
 
 # --------------------------------------------------------------------------- cache
@@ -580,33 +721,51 @@ def _load_result(path) -> TrainResult:
     return TrainResult(model, history, meta["seconds"], meta["config"], meta["stats"], from_cache=True)
 
 
-def train_cached(variant: str, x_train, mask_train, y_train, x_test=None, y_test=None, x_val=None, y_val=None,
-                 prof=None, sae: SAEConfig | None = None, bnsae: BNSAEConfig | None = None,
-                 plain_sae: PlainSAEConfig | None = None, train: TrainConfig | None = None,
-                 seed: int | None = None, device=None, progress: bool = True, key=None,
-                 refresh: bool = False) -> TrainResult:
-    """:func:`train_model` through ``bnsae.cache.cached(kind="models")``.
+def algorithm1_cached(variant: str, data: TrainData, prof: Profile | None = None, seed: int | None = None,
+                      device=None, progress: bool = True, key=None, refresh: bool = False) -> TrainResult:
+    """:func:`algorithm1` (with the layer-1 cache) through ``bnsae.cache.cached(kind="models")``.
 
     The cache key holds the variant, seed, every config and a sha256 of the
     training (and test/validation) arrays, plus the caller's ``key`` (any
     JSON-able extra, e.g. a split name). A hit returns ``from_cache=True``.
     """
-    sae, bnsae, plain_sae, tc = _resolve_configs(prof, sae, bnsae, plain_sae, train)
-    seed = tc.seed if seed is None else seed
+    prof = prof or _config.profile()
+    seed = prof.train.seed if seed is None else seed
     variant = canonical_method(variant)
-    full_key = {"variant": variant, "seed": seed, "sae": asdict(sae), "bnsae": asdict(bnsae),
-                "plain_sae": asdict(plain_sae), "train": asdict(tc),
-                "data": data_fingerprint(x_train, mask_train, y_train, x_test, y_test, x_val, y_val),
-                "extra": key, "code": TRAIN_VERSION}
-
-    built = []
-
-    def build():
-        built.append(True)
-        return train_model(variant, x_train, mask_train, y_train, x_test, y_test, x_val, y_val,
-                           sae=sae, bnsae=bnsae, plain_sae=plain_sae, train=tc, seed=seed,
-                           device=device, progress=progress, layer1_cache=True)
-
+    full_key = {"variant": variant, "seed": seed, "sae": asdict(prof.sae), "bnsae": asdict(prof.bnsae),
+                "plain_sae": asdict(prof.plain_sae), "train": asdict(prof.train),
+                "data": data.fingerprint(), "extra": key, "code": TRAIN_VERSION}
+    build = _Build(partial(algorithm1, variant, data, prof, seed, device, progress, layer1_cache=True))
     res = _cache.cached("models", full_key, "pt", build, _save_result, _load_result, refresh=refresh)
-    res.from_cache = not built
+    res.from_cache = not build.ran
     return res
+
+
+# --------------------------------------------------------------------------- keyword forms
+def with_configs(prof: Profile | None = None, sae: SAEConfig | None = None, bnsae: BNSAEConfig | None = None,
+                 plain_sae: PlainSAEConfig | None = None, train: TrainConfig | None = None) -> Profile:
+    """``prof`` (default: the active profile) with the given network configs in place of its own."""
+    prof = prof or _config.profile()
+    over = {k: v for k, v in dict(sae=sae, bnsae=bnsae, plain_sae=plain_sae, train=train).items() if v is not None}
+    return dataclasses.replace(prof, **over) if over else prof
+
+
+def train_model(variant: str, x_train, mask_train, y_train, x_test=None, y_test=None, x_val=None, y_val=None,
+                prof=None, sae: SAEConfig | None = None, bnsae: BNSAEConfig | None = None,
+                plain_sae: PlainSAEConfig | None = None, train: TrainConfig | None = None,
+                seed: int | None = None, device=None, progress: bool = True,
+                layer1_cache: bool = False) -> TrainResult:
+    """:func:`algorithm1` with the arrays and configs as separate arguments (explicit configs
+    override the profile's)."""
+    return algorithm1(variant, TrainData(x_train, mask_train, y_train, x_test, y_test, x_val, y_val),
+                      with_configs(prof, sae, bnsae, plain_sae, train), seed, device, progress, layer1_cache)
+
+
+def train_cached(variant: str, x_train, mask_train, y_train, x_test=None, y_test=None, x_val=None, y_val=None,
+                 prof=None, sae: SAEConfig | None = None, bnsae: BNSAEConfig | None = None,
+                 plain_sae: PlainSAEConfig | None = None, train: TrainConfig | None = None,
+                 seed: int | None = None, device=None, progress: bool = True, key=None,
+                 refresh: bool = False) -> TrainResult:
+    """:func:`algorithm1_cached` with the arrays and configs as separate arguments."""
+    return algorithm1_cached(variant, TrainData(x_train, mask_train, y_train, x_test, y_test, x_val, y_val),
+                             with_configs(prof, sae, bnsae, plain_sae, train), seed, device, progress, key, refresh)

@@ -10,7 +10,7 @@ from bnsae import training as T
 from bnsae.config import BNSAEConfig, PlainSAEConfig, SAEConfig, TrainConfig
 
 SMALL = dict(sae=SAEConfig(hidden=16), bnsae=BNSAEConfig(hidden=12), plain_sae=PlainSAEConfig(hidden=12),
-             train=TrainConfig(optimizer="lbfgs", pretrain_iters=8, softmax_epochs=2, finetune_epochs=1, iters_per_epoch=5))
+             train=TrainConfig(optimizer="lbfgs", pretrain_iters=8, finetune_epochs=1, iters_per_epoch=5))
 
 
 def planted(n=400, d=4032, seed=0, strength=1.0):
@@ -26,7 +26,7 @@ def planted(n=400, d=4032, seed=0, strength=1.0):
 pytestmark = pytest.mark.usefixtures("one_torch_thread")   # tiny tensors: see conftest
 
 
-QUICK = dict(SMALL, train=TrainConfig(optimizer="lbfgs", pretrain_iters=3, softmax_epochs=1, iters_per_epoch=3, finetune=False))
+QUICK = dict(SMALL, train=TrainConfig(optimizer="lbfgs", pretrain_iters=3, iters_per_epoch=3, finetune=False))
 
 
 @pytest.fixture(scope="module")
@@ -95,8 +95,8 @@ def test_same_seed_same_result_other_seed_differs(trained, data):
 
 
 def test_adam_path_learns(data):
-    cfg = dict(SMALL, train=TrainConfig(optimizer="adam", adam_epochs=3, adam_softmax_epochs=5,
-                                        adam_finetune_epochs=2, adam_batch=100, adam_lr=3e-3))
+    cfg = dict(SMALL, train=TrainConfig(optimizer="adam", adam_epochs=3, adam_finetune_epochs=2, adam_batch=100,
+                                        adam_lr=3e-3))
     res = T.train_model("sae+bnsae", **data, **cfg, seed=0, device="cpu", progress=False)
     counts = res.history.stage.value_counts().to_dict()
     assert {k: counts[k] for k in ("pretrain1", "pretrain2", "finetune")} == {"pretrain1": 3, "pretrain2": 3,
@@ -119,13 +119,13 @@ def test_no_finetune_and_validation_column(data):
 def test_train_cached_loads_instead_of_retraining(data, tmp_path, monkeypatch):
     monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
     calls = []
-    real = T.train_model
+    real = T.algorithm1
 
     def counting(*a, **k):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(T, "train_model", counting)
+    monkeypatch.setattr(T, "algorithm1", counting)
     cfg = QUICK
     data = {k: v[:100] for k, v in data.items()}
     first = T.train_cached("sae+bnsae", **data, **cfg, seed=0, device="cpu", progress=False)
@@ -181,8 +181,7 @@ def test_softmax_stage_reaches_the_convex_optimum(data, optimizer):
     """Weak, hard-to-separate signal: the softmax optimum must be reached whatever the optimiser of the other
     stages (with Adam's epoch schedule the old stage stayed at chance on the CI set)."""
     x, mask, y = planted(300, d=700, seed=3, strength=0.05)
-    tc = TrainConfig(optimizer=optimizer, pretrain_iters=3, adam_epochs=2, adam_softmax_epochs=2, finetune=False,
-                     softmax_l2=1e-3)
+    tc = TrainConfig(optimizer=optimizer, pretrain_iters=3, adam_epochs=2, finetune=False, softmax_l2=1e-3)
     small = dict(sae=SAEConfig(hidden=10), bnsae=BNSAEConfig(hidden=8), plain_sae=PlainSAEConfig(hidden=8))
     res = T.train_model("sae+bnsae", x, mask, y, **small, train=tc, seed=0, device="cpu", progress=False)
     model = res.model
@@ -253,3 +252,128 @@ def test_adam_batches_never_have_one_row(n):
                          batch=1, lr=0.1, generator=torch.Generator().manual_seed(0), device="cpu")
     opt.iteration()
     assert sum(seen) == n and min(seen) >= 2
+
+
+# --------------------------------------------------------------------------- Algorithm 1 as named stages
+TINY = dict(sae=SAEConfig(hidden=8), bnsae=BNSAEConfig(hidden=6), plain_sae=PlainSAEConfig(hidden=6))
+
+
+def _tiny_train(optimizer):
+    return TrainConfig(optimizer=optimizer, pretrain_iters=4, finetune_epochs=1, iters_per_epoch=3, adam_epochs=2,
+                       adam_finetune_epochs=2, adam_batch=20)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    x, m, y = planted(120, d=140, seed=7, strength=0.3)
+    return T.TrainData(x[:80], m[:80], y[:80], x[80:], y[80:])
+
+
+# Recorded from the code before training was split into stages (one 155-line function with
+# closures): sae+bnsae on ``tiny``, seed 0, CPU, one thread. Loss per history row (9 digits)
+# and the sum of every floating state entry of the trained model.
+RECORDED = {
+    "lbfgs": ([3635.13721, 3588.48486, 3557.14893, 3495.69019, 22.1650314, 9.11981106, 8.9392395, 8.68413734,
+               41.8360946, 32.7767542, 28.4752143, 25.6041644, 25.1237351, 24.7010901, 24.6872631, 24.6866787,
+               24.6854349, 24.6853118, 24.6852555, 24.6852528, 24.6852525, 21.5798264, 16.4985065, 8.69349003],
+              {"layer1.weight": 0.121960246, "layer1.bias": -18.3231918, "layer2.weight": -16.5778479,
+               "layer2.bias": 0.88069246, "layer2.decoder_bias": -6.41595089, "layer2.bn.weight": 5.86540538,
+               "layer2.bn.bias": -0.00871064747, "layer2.bn.running_mean": -1.62759687,
+               "layer2.bn.running_var": 0.209570681, "classifier.weight": 0.00597381592,
+               "classifier.bias": 0.00273990631}),
+    "adam": ([3668.80424, 3631.77708, 52.8688495, 49.0266728, 48.4944865, 46.4695693, 45.3914328, 44.2561826,
+              43.0634514, 42.8153946, 42.5631149, 42.5330143, 42.5256997, 42.5244917, 42.5243908, 42.5243835,
+              42.5243821, 42.5243821, 42.5243821, 40.9541045, 39.6864703],
+             {"layer1.weight": 3.03864081, "layer1.bias": -18.3201711, "layer2.weight": -1.39258622,
+              "layer2.bias": 0.0111008137, "layer2.decoder_bias": -0.303987708, "layer2.bn.weight": 5.90631121,
+              "layer2.bn.bias": -0.039473095, "layer2.bn.running_mean": -0.192231219,
+              "layer2.bn.running_var": 0.15045609, "classifier.weight": -0.00568151474,
+              "classifier.bias": 0.00826358795}),
+}
+
+
+@pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
+def test_same_numbers_as_before_the_split_into_stages(tiny, optimizer):
+    prof = T.with_configs(None, **TINY, train=_tiny_train(optimizer))
+    res = T.algorithm1("sae+bnsae", tiny, prof, seed=0, device="cpu", progress=False)
+    loss, sums = RECORDED[optimizer]
+    assert res.history.loss.tolist() == pytest.approx(loss, rel=1e-7)
+    got = {k: v.double().sum().item() for k, v in res.model.state_dict().items() if v.is_floating_point()}
+    assert got == pytest.approx(sums, rel=1e-7, abs=1e-11)
+
+
+@pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
+def test_stages_run_by_hand_are_algorithm1(tiny, optimizer):
+    """Algorithm 1's steps called one after another give algorithm1's history and weights exactly."""
+    tc = _tiny_train(optimizer)
+    ref = T.algorithm1("sae-reg", tiny, T.with_configs(None, **TINY, train=tc), seed=3, device="cpu",
+                       progress=False)
+    d = tiny.to("cpu")
+    torch.manual_seed(3)
+    gen = torch.Generator().manual_seed(3)
+    model = M.build_model("sae-reg", d.x.shape[1], **TINY, generator=gen)
+    logs = [T.pretrain_layer1(model.layer1, d.x, d.mask, tc, gen)]
+    with torch.no_grad():
+        h1 = model.layer1(d.x)
+    logs.append(T.pretrain_layer2(model.layer2, h1, tc, gen))
+    with torch.no_grad():
+        h2, h2_test = model.layer2(h1), model.layer2(model.layer1(d.x_test))
+    logs.append(T.fit_softmax(model.classifier, h2, d.y, tc, test=(h2_test, d.y_test)))
+    logs.append(T.finetune(model, d, tc, gen, group_reg=True))
+    model.eval()
+    for k, v in ref.model.state_dict().items():
+        assert torch.equal(v, model.state_dict()[k]), k
+    rows = [r for log in logs for r in log.rows]
+    assert [r[0] for r in rows] == ref.history.stage.tolist()
+    np.testing.assert_array_equal(np.array([r[2:] for r in rows], dtype=float),
+                                  ref.history[["loss", "train_acc", "test_acc", "val_acc"]].to_numpy())
+    assert [log.rows[-1][1] for log in logs] == [log.stats["iters"] for log in logs]   # iteration within the stage
+    assert ref.history.iteration.tolist() == list(range(1, len(rows) + 1))            # ... global in the history
+
+
+def test_layer1_cache_resumes_exactly(tiny, tmp_path, monkeypatch):
+    """Trained here, taken from the layer-1 cache, or not cached at all: the same history and weights."""
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+    prof = T.with_configs(None, **TINY, train=_tiny_train("adam"))
+    plain = T.algorithm1("sae+bnsae", tiny, prof, seed=0, device="cpu", progress=False)
+    built = T.algorithm1("sae+bnsae", tiny, prof, seed=0, device="cpu", progress=False, layer1_cache=True)
+    hit = T.algorithm1("sae+bnsae:gate", tiny, prof, seed=0, device="cpu", progress=False, layer1_cache=True)
+    alone = T.algorithm1("sae+bnsae:gate", tiny, prof, seed=0, device="cpu", progress=False)
+    assert len(list((tmp_path / "data" / "cache" / "layer1").glob("*.pt"))) == 1
+    assert "from_cache" not in built.stats["pretrain1"] and hit.stats["pretrain1"]["from_cache"]
+    for a, b in ((plain, built), (alone, hit)):
+        assert a.history.equals(b.history)
+        for k, v in a.model.state_dict().items():
+            assert torch.equal(v, b.model.state_dict()[k]), k
+
+
+def test_keyword_form_is_algorithm1(tiny):
+    tc = _tiny_train("lbfgs")
+    a = T.train_model("sae-l1", tiny.x, tiny.mask, tiny.y, tiny.x_test, tiny.y_test, **TINY, train=tc, seed=1,
+                      device="cpu", progress=False)
+    b = T.algorithm1("sae-l1", tiny, T.with_configs(None, **TINY, train=tc), seed=1, device="cpu", progress=False)
+    assert a.history.equals(b.history) and a.config == b.config
+    assert all(torch.equal(v, b.model.state_dict()[k]) for k, v in a.model.state_dict().items())
+
+
+def test_cache_keys_unchanged(tmp_path, monkeypatch):
+    """The model and layer-1 cache entries keep the names the code before the stages gave them
+    (else every cached model would be retrained)."""
+    monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
+    g = torch.Generator().manual_seed(11)
+    x = torch.randn(40, 70, generator=g)
+    m = (torch.rand(40, 70, generator=g) > 0.2).float()
+    y = torch.arange(40) % 2
+    small = dict(sae=SAEConfig(hidden=4), bnsae=BNSAEConfig(hidden=3), plain_sae=PlainSAEConfig(hidden=3),
+                 train=TrainConfig(optimizer="lbfgs", pretrain_iters=2, finetune=False, softmax_max_iters=5))
+    T.train_cached("sae+bnsae:gate", x * m, m, y, x[:10], y[:10], **small, seed=2, device="cpu", progress=False,
+                   key={"split": "k"})
+    cache = tmp_path / "data" / "cache"
+    assert [p.name for p in (cache / "models").glob("*.pt")] == ["ab6707f184737b6f.pt"]
+    assert [p.name for p in (cache / "layer1").glob("*.pt")] == ["48a3e7ef5d74e191.pt"]
+
+
+def test_train_data_fingerprint_is_the_model_key_data(tiny):
+    assert tiny.fingerprint() == T.data_fingerprint(tiny.x, tiny.mask, tiny.y, tiny.x_test, tiny.y_test, None, None)
+    t = tiny.to("cpu")
+    assert t.x.dtype == torch.float32 and t.y.dtype == torch.long and t.x_val is None

@@ -1,11 +1,11 @@
 """Recognition experiments: Table I, Table III and the Fig. 8 learning curves.
 
-Protocol (Shao et al. Sec. IV; METHOD.md s.1, s.9): the paper's random split
+Protocol (Shao et al. Sec. IV; docs/method.md s.1, s.9): the paper's random split
 at rectangle level, 20% test, stratified by label (7908 -> 6326 / 1582 on the
 full Cornell set), repeated for each seed of the profile (the seed draws both
 the split and the initialisation); every accuracy is reported as mean and
 standard deviation over seeds, the paper's figure beside it. Because
-rectangle shape alone is a strong shortcut on Cornell (METHOD.md s.2), every
+rectangle shape alone is a strong shortcut on Cornell (docs/method.md s.2), every
 table also gives the accuracy on the *shape-hard* test rectangles: those the
 ``shape`` baseline misclassifies in the same split.
 
@@ -33,14 +33,15 @@ import pandas as pd
 import torch
 
 from .. import cache, config
-from ..baselines import BASELINES, baseline_inputs, linear_svm, make_baseline
+from ..baselines import BASELINES, baseline_inputs, make_baseline
 from ..data.cornell import CornellDataset, load_dataset
 from ..data.default import default_root
 from ..data.splits import rectangle_split
-from ..features import FeatureSet, dataset_features, prepare_inputs
+from ..estimators import HiddenLayerSVM, NetworkEstimator
+from ..features import FeatureSet, dataset_features
 from ..models import DEFAULT_READING, READINGS, VARIANTS, canonical_method, is_variant, parse_method
 from ..features import FEATURE_VERSION
-from ..training import TRAIN_VERSION, data_fingerprint, train_cached
+from ..training import TRAIN_VERSION, data_fingerprint
 
 PAPER_TABLE1 = {            # Shao et al., Table I (%)
     "chance": 50.0, "jiang": 84.7, "jiang+fpfh": 89.6,
@@ -184,61 +185,80 @@ def _baseline_matrix(study: Study, name: str, progress: bool):
     return out
 
 
-def _to_tensor(a) -> torch.Tensor:
-    return a if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a), dtype=torch.float32)
+def _rows(X, idx):
+    """Rows ``idx`` of a method's input: a FeatureSet (networks) or an array (baselines)."""
+    return X.subset(idx) if isinstance(X, FeatureSet) else X[idx]
 
 
-def _top_hidden(model, x) -> np.ndarray:
-    with torch.no_grad():
-        return model.hidden(_to_tensor(x))[-1].cpu().numpy()
+def method_estimators(study: Study, method: str, seed: int, test_idx=None, progress: bool = True,
+                      split_key=None) -> dict:
+    """The unfitted estimators that score ``method``, by score name, in fitting order.
 
-
-def train_network(study: Study, variant: str, train_idx, test_idx, seed: int,
-                  progress: bool = True, split_key=None):
-    """Whiten on the training rows, train ``variant`` (cached); returns (result, inputs)."""
-    fs = study.features
-    xtr, mtr, xte, mte, whitener = prepare_inputs(fs.subset(train_idx), fs.subset(test_idx), study.prof.features)
-    ytr, yte = study.y[train_idx], study.y[test_idx]
-    res = train_cached(variant, xtr, mtr, ytr, xte, yte, prof=study.prof, seed=seed,
-                       progress=progress, key=split_key)
-    return res, dict(x_train=xtr, mask_train=mtr, x_test=xte, mask_test=mte, y_train=ytr, y_test=yte,
-                     whitener=whitener)
-
-
-def score_method(study: Study, method: str, train_idx, test_idx, seed: int, progress: bool = True,
-                 split_key=None) -> dict:
-    """Train ``method`` on ``train_idx`` rows and score ``test_idx`` rows.
-
-    Returns ``{"scores": {name: (n_test,) P(graspable) or NaN}, "train_seconds": s}``;
-    network variants give two names, ``variant`` (softmax) and ``variant/svm``.
+    A baseline gives one (:func:`bnsae.baselines.make_baseline`); a network variant two,
+    ``variant`` (its softmax, :class:`bnsae.estimators.NetworkEstimator`, whose learning
+    curve records the accuracy on the ``test_idx`` rows) and ``variant/svm``
+    (:class:`bnsae.estimators.HiddenLayerSVM` on its top hidden layer, the paper's Table I
+    protocol). An unknown name raises ``ValueError`` naming the choices.
     """
-    t0 = time.perf_counter()
-    y = study.y
     if method in BASELINES:
-        X, has = _baseline_matrix(study, method, progress)
-        tr = train_idx[has[train_idx]]
-        if len(np.unique(y[tr])) < 2:
-            raise MethodUnavailable(f"{len(tr)} training rectangles have {method} inputs, "
-                                    "not both classes")
-        est = make_baseline(method, seed, cfg=study.prof.baselines).fit(X[tr], y[tr])
-        s = np.full(len(test_idx), np.nan)
-        ok = has[test_idx]
-        if ok.any():
-            s[ok] = est.predict_proba(X[test_idx[ok]])[:, 1]
-        return {"scores": {method: s}, "train_seconds": time.perf_counter() - t0}
+        return {method: make_baseline(method, seed, cfg=study.prof.baselines)}
     if not is_variant(method):
         if ":" in method:
             parse_method(method)                        # raises, naming the bad variant or reading
         raise ValueError(f"unknown method {method!r}; choose from {BASELINES + VARIANTS} "
                          f"(BN-SAE variants also as NAME:reading, reading one of {READINGS})")
     method = canonical_method(method)
-    res, inp = train_network(study, method, train_idx, test_idx, seed, progress, split_key)
-    with torch.no_grad():
-        soft = res.model.predict_proba(_to_tensor(inp["x_test"])).cpu().numpy()
-    svm = linear_svm(seed, cfg=study.prof.baselines).fit(_top_hidden(res.model, inp["x_train"]), inp["y_train"])
-    sv = svm.predict_proba(_top_hidden(res.model, inp["x_test"]))[:, 1]
-    return {"scores": {method: soft, f"{method}/svm": sv}, "train_seconds": res.seconds,
-            "result": res}
+    test = None if test_idx is None else study.features.subset(test_idx)
+    net = NetworkEstimator(method, study.prof, seed, progress=progress, key=split_key, test=test)
+    return {method: net, f"{method}/svm": HiddenLayerSVM(net, seed, study.prof.baselines)}
+
+
+def method_inputs(study: Study, method: str, progress: bool = True):
+    """``(X, has_row)``: what ``method``'s estimators take, aligned with the study's rows:
+    the baseline's input matrix (rows lacking input flagged), or the study's features."""
+    if method in BASELINES:
+        return _baseline_matrix(study, method, progress)
+    return study.features, np.ones(len(study.y), bool)
+
+
+def train_network(study: Study, variant: str, train_idx, test_idx, seed: int,
+                  progress: bool = True, split_key=None):
+    """Whiten on the training rows, train ``variant`` (cached); returns ``(result, inputs)``
+    (``inputs``: the network inputs, labels and whitener, :attr:`NetworkEstimator.inputs_`)."""
+    fs = study.features
+    net = NetworkEstimator(variant, study.prof, seed, progress=progress, key=split_key,
+                           test=fs.subset(test_idx)).fit(fs.subset(train_idx), study.y[train_idx])
+    return net.result_, dict(net.inputs_, whitener=net.whitener_)
+
+
+def score_method(study: Study, method: str, train_idx, test_idx, seed: int, progress: bool = True,
+                 split_key=None) -> dict:
+    """Fit ``method``'s estimators (:func:`method_estimators`) on the ``train_idx`` rows
+    that have its inputs and score the ``test_idx`` rows.
+
+    Returns ``{"scores": {name: (n_test,) P(graspable) or NaN}, "train_seconds": s,
+    "estimators": {name: fitted estimator}}``; ``train_seconds`` is the network's
+    training time (from the cache where it came from there), else the wall time.
+    """
+    t0 = time.perf_counter()
+    estimators = method_estimators(study, method, seed, test_idx, progress, split_key)
+    X, has = method_inputs(study, method, progress)
+    y = study.y
+    tr = train_idx[has[train_idx]]
+    if len(np.unique(y[tr])) < 2:
+        raise MethodUnavailable(f"{len(tr)} training rectangles have {method} inputs, "
+                                "not both classes")
+    ok = has[test_idx]
+    scores = {}
+    for name, est in estimators.items():
+        est.fit(_rows(X, tr), y[tr])
+        s = np.full(len(test_idx), np.nan)
+        if ok.any():
+            s[ok] = est.predict_proba(_rows(X, test_idx[ok]))[:, 1]
+        scores[name] = s
+    first = next(iter(estimators.values()))
+    return {"scores": scores, "train_seconds": getattr(first, "train_seconds_", time.perf_counter() - t0),
+            "estimators": estimators}
 
 
 def _base_method(name: str) -> str:
