@@ -31,10 +31,11 @@ from .. import config
 from ..data.cornell import PAPER_OBJECTS, root_fingerprint
 from ..data.splits import kfold_indices
 from ..detection import Evaluator, detect
-from ..features import FEATURE_VERSION, dataset_features, prepare_inputs
+from ..estimators import NetworkEstimator
+from ..features import FEATURE_VERSION, dataset_features
 from ..metrics import rectangle_metric
 from ..mining import MINING_VERSION, search_evaluator_cached
-from ..training import TRAIN_VERSION, train_cached
+from ..training import TRAIN_VERSION, with_configs
 
 from ..paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_TABLE_II,  # noqa: F401
                      PAPER_TABLE_IV, PAPER_TABLES, detection_verdict)
@@ -200,15 +201,13 @@ def _fold_search_evaluator(ds, train_ids, f, method, split, folds, prof, seed, d
 
 def _fold_evaluator(fs, row_fold, f, method, split, folds, prof, seed, device=None, sae=None, bnsae=None,
                     plain_sae=None, tag=None):
-    """Whitener + model trained (cached) on the rectangles of every fold but ``f``."""
+    """The fitted evaluator (whitener + network, cached) of the rectangles of every fold but ``f``."""
     train = fs.subset(np.flatnonzero((row_fold != f) & (row_fold >= 0)))
-    x_tr, m_tr, _, _, whitener = prepare_inputs(train, None, prof.features)
     key = {"experiment": "detection", "split": split, "folds": folds, "fold": f}
     if tag:
         key["tag"] = tag
-    res = train_cached(method, x_tr, m_tr, train.y, prof=prof, sae=sae, bnsae=bnsae, plain_sae=plain_sae,
-                       seed=seed, device=device, progress=False, key=key)
-    return Evaluator(whitener, res.model, prof.features, device=device, batch=prof.search.batch)
+    net = NetworkEstimator(method, with_configs(prof, sae, bnsae, plain_sae), seed, device=device, key=key)
+    return Evaluator.from_estimator(net.fit(train), batch=prof.search.batch)
 
 
 def fold_setup(ds, folds: int | None = None, split: str = "image", prof=None, seed: int = 0,
@@ -401,10 +400,9 @@ def detect_on(train_ds, test_ds, method: str = "sae+bnsae", prof=None, seed: int
         ev, _ = search_evaluator_cached(train_ds, sorted({int(i) for i in fs.image_ids}), method, prof, seed,
                                         progress=progress, key={"experiment": "detection", "split": "train-all"})
     else:
-        x_tr, m_tr, _, _, whitener = prepare_inputs(fs, None, prof.features)
-        res = train_cached(method, x_tr, m_tr, fs.y, prof=prof, seed=seed, progress=progress,
-                           key={"experiment": "detection", "split": "train-all", "root": str(train_ds.root)})
-        ev = Evaluator(whitener, res.model, prof.features, batch=prof.search.batch)
+        net = NetworkEstimator(method, prof, seed, progress=progress,
+                               key={"experiment": "detection", "split": "train-all", "root": str(train_ds.root)})
+        ev = Evaluator.from_estimator(net.fit(fs), batch=prof.search.batch)
     rows = []
     recs = [r for r in test_ds.records if r.has_depth and len(r.pos)]
     if progress:
