@@ -24,10 +24,17 @@ Algorithm 1 per round. Speed ratios measured in the same run: the network's
 GFLOP/s while scoring candidates against the measured float32 matmul peak.
 
     python benchmarks/detect.py [--images 5] [--repeats 3] [--root ../shared/cornell] [--threads N] [--no-mining]
+                                [--compare-with ROOT]
 
 Each image is searched ``--repeats`` times and its fastest run is kept (the ``timeit``
 convention: on a shared machine the minimum is the run least disturbed by other load);
 the median over images is reported.
+
+``--compare-with ROOT`` also searches each image with the checkout at ``ROOT`` (e.g. the code before
+a change; benchmarks/versions.py), the same network and whitener handed over through their state,
+alternately with this one, ``--repeats`` times each, and reports the ratio of the medians over images
+of each image's fastest one-pass search (other / this: above 1, this checkout is faster) and whether
+both picked the same rectangle on every image.
 
 The last line is one JSON object: candidates, seconds_per_image,
 candidates_per_s, cascade_seconds_per_image, matmul_peak_gflops,
@@ -49,6 +56,44 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
+def compare_versions(root, ds, recs, whitener, model, prof, dev, repeats: int) -> dict:
+    """The one-pass search of this checkout against the one at ``root`` (module doc)."""
+    import dataclasses
+
+    from bnsae.detection import Evaluator, detect
+    from bnsae.models import model_payload
+    from versions import alternate, load_other
+
+    o = load_other(root, "config", "detection", "features", "models")
+    print(f"comparing with {o.root}")
+    ocfg = o.config.SearchConfig(**dataclasses.asdict(prof.search))
+    ofeat = o.config.FeatureConfig(**dataclasses.asdict(prof.features))
+    omodel = o.models.model_from_payload(model_payload(model)).to(dev).eval()
+    ev_this = Evaluator(whitener, model, prof.features, device=dev, batch=prof.search.batch)
+    ev_other = o.detection.Evaluator(o.features.FeatureWhitener.from_state_dict(whitener.state_dict()), omodel, ofeat,
+                                     device=dev, batch=prof.search.batch)
+    this_s, other_s, same = [], [], True
+    for rec in recs:
+        rgb, depth, bg = ds.load_rgb(rec), ds.load_depth(rec), ds.load_background(rec)
+        got = {}
+
+        def run(lib, ev, cfg, tag):
+            def call():
+                got[tag] = lib.detect(rgb, depth, ev, cfg, background=bg)
+            return call
+        r = alternate(run(sys.modules["bnsae.detection"], ev_this, prof.search, "this"),
+                      run(o.detection, ev_other, ocfg, "other"), repeats, warmup=False)
+        this_s.append(min(r["this_seconds"]))
+        other_s.append(min(r["other_seconds"]))
+        same &= bool(np.allclose(got["this"].top, got["other"].top, atol=1e-6))
+        print(f"pcd{rec.image_id:04d}: one-pass {other_s[-1]:.3f} s (other) vs {this_s[-1]:.3f} s (this)")
+    ratio = float(np.median(other_s) / np.median(this_s))
+    print(f"median one-pass {np.median(other_s):.3f} s (other) vs {np.median(this_s):.3f} s (this): ratio "
+          f"{ratio:.3f} (fastest of {repeats} alternating runs per image); same best rectangle on every image: {same}")
+    return {"ratio_other_over_this": round(ratio, 3), "this_seconds_per_image": round(float(np.median(this_s)), 3),
+            "other_seconds_per_image": round(float(np.median(other_s)), 3), "same_best": same}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", default=str(REPO.parent / "shared" / "cornell"))
@@ -56,6 +101,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=3, help="searches per image; the fastest is kept")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--no-mining", action="store_true", help="skip timing the search-trained evaluator")
+    ap.add_argument("--compare-with", metavar="ROOT", help="another checkout, timed alternately with this one")
     args = ap.parse_args(argv)
 
     import torch
@@ -140,6 +186,9 @@ def main(argv=None) -> dict:
     out["scoring_gflops"] = round(float(np.median(scoring)) * flops_per_cand / 1e9, 2)
     print(f"matmul peak {peak:.1f} GFLOP/s; network while scoring {out['scoring_gflops']:.2f} GFLOP/s "
           f"({out['scoring_gflops'] / peak:.1%} of peak: the features, not the network, dominate)")
+
+    if args.compare_with:
+        out["compare"] = compare_versions(args.compare_with, ds, recs, whitener, full, prof, dev, args.repeats)
 
     if not args.no_mining:
         import tempfile

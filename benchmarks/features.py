@@ -58,6 +58,7 @@ import torch  # noqa: E402
 
 from bnsae import features as fx  # noqa: E402
 from bnsae.config import FEATURE_PRESETS, FeatureConfig, feature_preset  # noqa: E402
+from versions import alternate, load_other  # noqa: E402  (benchmarks/versions.py)
 
 DEFAULT_CORNELL = Path(__file__).resolve().parents[2] / "shared" / "cornell"
 
@@ -193,33 +194,14 @@ def bench_detection(ds, cfg, n_rects=5000, n_symmetric=1000, repeats=3):
     return rates["image_rectangle_features"], rates["image_symmetric_inputs"]
 
 
-def load_other_version(root: Path):
-    """``bnsae.features`` and ``bnsae.config`` of another checkout ``root`` (e.g. the code before a
-    change), imported under their own module objects beside this checkout's."""
-    def ours():
-        return {k: v for k, v in sys.modules.items() if k == "bnsae" or k.startswith("bnsae.")}
-    saved = ours()
-    for k in saved:
-        del sys.modules[k]
-    sys.path.insert(0, str(root))
-    try:
-        import bnsae.config as other_config
-        import bnsae.features as other
-    finally:
-        sys.path.remove(str(root))
-        for k in ours():
-            del sys.modules[k]
-        sys.modules.update(saved)
-    return other, other_config
-
-
 def compare_versions(ds, cfg, root: Path, repeats=15, n_rects=3000, n_symmetric=600):
     """This checkout's extractor against the one at ``root``, in one process, call by call
     alternately (the order swapped every round, so drifting load hits both alike): the ratio
     other / this of the median seconds per call (> 1: this checkout is faster)."""
-    other, other_config = load_other_version(root)
-    print(f"comparing with {other.__file__}")
-    ocfg = other_config.FeatureConfig(**dataclasses.asdict(cfg))
+    o = load_other(root, "features", "config")
+    other = o.features
+    print(f"comparing with {o.root}")
+    ocfg = o.config.FeatureConfig(**dataclasses.asdict(cfg))
     rng = np.random.default_rng(2)
     recs = ds.records[:4]
     rgbs = np.stack([ds.load_rgb(r) for r in recs])
@@ -241,19 +223,12 @@ def compare_versions(ds, cfg, root: Path, repeats=15, n_rects=3000, n_symmetric=
                                                                               device="cpu")}
     mine, theirs = calls(fx, cfg), calls(other, ocfg)
     ratios = {}
+    kind = "CPU" if clock is time.process_time else "wall"
     for name in mine:
-        t_mine, t_other = [], []
-        mine[name](), theirs[name]()                                    # warm-up
-        for i in range(repeats):
-            pair = [(mine[name], t_mine), (theirs[name], t_other)]
-            for call, ts in (pair if i % 2 == 0 else pair[::-1]):
-                t = clock()
-                call()
-                ts.append(clock() - t)
-        ratios[name] = float(np.median(t_other) / np.median(t_mine))
-        kind = "CPU" if clock is time.process_time else "wall"
-        print(f"{name}: median {np.median(t_other):.4f} s (other) vs {np.median(t_mine):.4f} s (this), "
-              f"ratio {ratios[name]:.3f} ({kind} time, {repeats} calls each)")
+        r = alternate(mine[name], theirs[name], repeats, clock)
+        ratios[name] = r["ratio"]
+        print(f"{name}: median {r['other_median']:.4f} s (other) vs {r['this_median']:.4f} s (this), "
+              f"ratio {r['ratio']:.3f} ({kind} time, {repeats} calls each)")
     return ratios
 
 

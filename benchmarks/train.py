@@ -19,9 +19,16 @@ same run).
     .venv/bin/python benchmarks/train.py                      # timing, last line JSON
     .venv/bin/python benchmarks/train.py --quick              # a quarter of the rows (1,582 / 396 / 396), same schedule
     .venv/bin/python benchmarks/train.py --compare-optimizers # + L-BFGS vs Adam (validation accuracy, seconds)
+    .venv/bin/python benchmarks/train.py --compare-with ROOT  # + another checkout, alternately in this process
     BNSAE_HOME=/tmp/me .venv/bin/python benchmarks/train.py --finetune-sweep 3e-5,1e-4,3e-4,1e-3
         # fine-tuning lr by VALIDATION accuracy (TrainConfig doc): paper-profile synthetic 885-image set,
         # seed-0 split, its training rows split 80/20 again (seed 100); test rows never used
+
+``--compare-with ROOT`` trains sae+bnsae with this checkout's ``training.train_model`` and with the
+one at ``ROOT`` (e.g. the code before a change), alternately, ``--compare-repeats`` times each, on
+the same data and the paper profile of each checkout (benchmarks/versions.py), and prints the ratio
+of the median seconds (other / this: above 1, this checkout is faster) and whether the two
+histories agree.
 """
 from __future__ import annotations
 
@@ -33,6 +40,7 @@ from dataclasses import replace
 import torch
 
 from bnsae import config, training
+from versions import alternate, load_other  # benchmarks/versions.py
 
 
 QUICK_ROWS = dict(n_train=1582, n_test=396, n_val=396)     # --quick: a quarter of Cornell's rows
@@ -127,11 +135,34 @@ def finetune_sweep(lrs, variants=("sae-l1", "sae-reg", "sae+bnsae", "bnsae+bnsae
     return out
 
 
+def compare_versions(root, data, repeats: int, variant: str = "sae+bnsae") -> dict:
+    """Algorithm 1 of this checkout against the one at ``root``, alternately (module doc)."""
+    o = load_other(root, "training", "config")
+    print(f"comparing with {o.root}")
+    runs = {}
+
+    def fit(lib, prof, tag):
+        def call():
+            runs[tag] = lib.train_model(variant, **data, prof=prof, seed=0, device="cpu", progress=False)
+        return call
+    r = alternate(fit(training, config.profile("paper"), "this"), fit(o.training, o.config.profile("paper"), "other"),
+                  repeats)
+    a, b = runs["this"].history, runs["other"].history
+    same = a.shape == b.shape and bool(((a.select_dtypes("number") - b.select_dtypes("number")).abs()
+                                        .fillna(0).to_numpy() <= 1e-6).all())
+    print(f"{variant}: median {r['other_median']:.1f} s (other) vs {r['this_median']:.1f} s (this), "
+          f"ratio {r['ratio']:.3f} (wall time, {repeats} runs each, alternately); histories equal: {same}")
+    return {"ratio_other_over_this": round(r["ratio"], 3), "this_seconds": [round(v, 2) for v in r["this_seconds"]],
+            "other_seconds": [round(v, 2) for v in r["other_seconds"]], "histories_equal": same}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="a quarter of the rows (QUICK_ROWS), same networks and schedule")
     ap.add_argument("--compare-optimizers", action="store_true")
     ap.add_argument("--finetune-sweep", metavar="LRS", help="comma-separated Adam fine-tuning lrs")
+    ap.add_argument("--compare-with", metavar="ROOT", help="another checkout, timed alternately with this one")
+    ap.add_argument("--compare-repeats", type=int, default=3, help="runs of each checkout (--compare-with)")
     args = ap.parse_args()
     if args.finetune_sweep:
         print(json.dumps(finetune_sweep([float(v) for v in args.finetune_sweep.split(",")])))
@@ -146,6 +177,11 @@ def main():
     print(f"float32 torch.mm 4096^2 peak: {peak:.1f} GFLOP/s")
 
     out = {}
+    if args.compare_with:
+        out["compare"] = compare_versions(args.compare_with, data, args.compare_repeats)
+        out["matmul_peak_gflops"] = round(max(peak, matmul_peak_gflops()), 1)
+        print(json.dumps(out))
+        return
     if args.compare_optimizers:
         for opt in ("lbfgs", "adam"):
             tc = replace(prof.train, optimizer=opt)

@@ -12,6 +12,9 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
 from .cache import atomic_path, atomic_write_text
 
 OUT_ENV = "BNSAE_OUT"
@@ -60,13 +63,11 @@ def save_facts(name: str, facts: dict) -> Path | None:
 
 
 def _default_index(df) -> bool:
-    import pandas as pd
     return isinstance(df.index, pd.RangeIndex)
 
 
 def markdown_table(df, float_format: str = "{:.2f}") -> str:
     """A GitHub Markdown table (no tabulate dependency)."""
-    import numpy as np
     d = df if _default_index(df) else df.reset_index()
 
     def fmt(v):

@@ -72,9 +72,11 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
 from sklearn.svm import LinearSVC
+from tqdm.auto import tqdm
 
 from . import config
 from .data.cornell import rect_params
+from .features import crop_rectangles
 
 BASELINES = ("chance", "shape", "jiang", "jiang+fpfh")
 
@@ -204,7 +206,6 @@ def jiang_layout(with_fpfh: bool = False) -> dict:
 
 
 def _crop(*args, **kwargs):
-    from .features import crop_rectangles          # the project's one oriented-crop implementation
     return crop_rectangles(*args, **kwargs)
 
 
@@ -377,7 +378,6 @@ def jiang_features(ds, records_or_indices=None, with_fpfh: bool = False, progres
     it = batches
     if progress:
         try:
-            from tqdm.auto import tqdm
             it = tqdm(batches, desc="jiang+fpfh features" if with_fpfh else "jiang features",
                       unit="batch", file=sys.stderr)
         except ImportError:

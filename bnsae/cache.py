@@ -24,6 +24,21 @@ from . import config
 
 CACHE_VERSION = 1
 
+# The code version of each stage whose results are cached. Bump a stage's number when its code
+# changes what it computes; every key that names the stage then moves (:func:`make_key`).
+CODE_VERSIONS = {
+    # Lenz steps 1-7 (bnsae.features). 2: fast batched path; 3: table fit by normal equations
+    # (rounding-level); 4: crop frame a proper rotation (no mirrored crops), presets
+    "features": 4,
+    # Algorithm 1 (bnsae.training). 3: L-BFGS softmax, layer-2 rescale, fused Adam
+    "train": 3,
+    # the search-trained evaluator (bnsae.mining). 2: patch symmetries
+    "mining": 2,
+    # the detection experiment (bnsae.experiments.detection). 2: margin ranking, band candidate
+    # rule, top-5/oracle columns, detectors; 3: vertex-order rerank
+    "detection": 3,
+}
+
 
 class CacheError(RuntimeError):
     """A cache entry exists but cannot be read (truncated or foreign), or cannot be written."""
@@ -45,6 +60,21 @@ def key_hash(key: Any) -> str:
     """Stable 16-hex-digit hash of a JSON-able key (dicts sorted, tuples as lists)."""
     blob = json.dumps({"v": CACHE_VERSION, "key": key}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def make_key(stages, **parts) -> dict:
+    """The cache key of a result: ``parts`` (everything the result depends on besides code, JSON-able)
+    and, under ``"code"``, the :data:`CODE_VERSIONS` of each stage in ``stages`` whose code computed it.
+
+    Every cached kind builds its key here, so that bumping a stage's version moves exactly the
+    entries that depend on it."""
+    stages = (stages,) if isinstance(stages, str) else tuple(stages)
+    unknown = [s for s in stages if s not in CODE_VERSIONS]
+    if unknown:
+        raise KeyError(f"make_key: unknown stage(s) {unknown}; known: {sorted(CODE_VERSIONS)}")
+    if "code" in parts:
+        raise ValueError("make_key: 'code' is reserved for the stages' code versions")
+    return {**parts, "code": {s: CODE_VERSIONS[s] for s in stages}}
 
 
 def entry_path(kind: str, key: Any, ext: str) -> Path:

@@ -156,9 +156,8 @@ class TrainConfig:
     docs/decisions.md, "Training settings"."""
     optimizer: str = "adam"             # "adam" (mini-batch) or "lbfgs" (full batch, as Lenz)
     pretrain_iters: int = 200           # L-BFGS iterations per autoencoder layer (Lenz)
-    softmax_epochs: int = 5             # Lenz: 5 softmax-only epochs (unused: solved to convergence; in cache keys) ...
-    finetune_epochs: int = 10           # ... then 10 epochs of joint fine-tuning
-    iters_per_epoch: int = 10           # 10 L-BFGS iterations each
+    finetune_epochs: int = 10           # L-BFGS: 10 epochs of joint fine-tuning (Lenz) ...
+    iters_per_epoch: int = 10           # ... of 10 iterations each
     finetune: bool = True
     softmax_l2: float = 1e-6
     softmax_max_iters: int = 1000       # softmax stage: full-batch L-BFGS (any optimizer) until convergence ...
@@ -173,7 +172,6 @@ class TrainConfig:
     adam_batch: int = 256
     adam_min_batches: int = 25          # smaller batch where N / adam_batch < 25 (Cornell: 6326/256 = 25)
     adam_epochs: int = 30               # epochs per autoencoder layer with Adam
-    adam_softmax_epochs: int = 30       # unused since the softmax stage is solved by L-BFGS (kept: in cache keys)
     adam_finetune_epochs: int = 10      # epochs of joint fine-tuning with Adam
     adam_finetune_lr: float = 3e-4      # Adam learning rate of fine-tuning (chosen by validation, docs/decisions.md)
     seed: int = 0
@@ -321,8 +319,8 @@ PROFILES = {
         sae=SAEConfig(hidden=64),
         bnsae=BNSAEConfig(hidden=64),
         plain_sae=PlainSAEConfig(hidden=64),
-        train=TrainConfig(pretrain_iters=30, softmax_epochs=2, finetune_epochs=2, iters_per_epoch=10,
-                          adam_epochs=8, adam_softmax_epochs=10, adam_finetune_epochs=3),
+        train=TrainConfig(pretrain_iters=30, finetune_epochs=2, iters_per_epoch=10, adam_epochs=8,
+                          adam_finetune_epochs=3),
         search=SearchConfig(angles_deg=tuple(range(0, 180, 30)), heights=(20, 40, 60),
                             widths=(20, 40, 60, 80), stride=20, cascade_hidden=16, cascade_keep=50),
         mining=MiningConfig(random_negatives=10, hard_negatives=10, search_positives=2, jitter=1, max_images=6),

@@ -35,10 +35,13 @@ from typing import Callable, Protocol
 
 import cv2
 import numpy as np
+import torch
 from scipy import ndimage
 from scipy.special import expit
 
+from . import config
 from .config import SearchConfig, profile
+from .features import CHANNELS, image_rectangle_features, image_symmetric_inputs
 from .rectangles import rects_from_params
 
 
@@ -328,8 +331,6 @@ class Evaluator:
     def _per_batch(self, rects: np.ndarray, margins_of) -> np.ndarray:
         """``margins_of(rects_batch, feature_cfg, device) -> (B,)`` tensor over ``rects`` in
         batches of ``self.batch``, without gradients -> ``(K,)`` float64."""
-        import torch
-        from . import config
 
         rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
         fcfg = self.feature_cfg or profile().features
@@ -344,8 +345,6 @@ class Evaluator:
         return out
 
     def margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
-        import torch
-        from .features import CHANNELS, image_rectangle_features
         buf = []                              # one input buffer for every batch (no fresh pages per batch)
 
         def margins_of(r, fcfg, dev):
@@ -362,7 +361,6 @@ class Evaluator:
         (:data:`bnsae.features.PATCH_SYMMETRIES`: mirrored left-right, top-bottom, half-turned),
         computed from one feature extraction -> ``(K,)`` float64. The search-trained evaluator
         is taught all four as the same grasp; the search reranks its best windows on this."""
-        from .features import image_symmetric_inputs
 
         def margins_of(r, fcfg, dev):
             x = image_symmetric_inputs(rgb, depth, r, self.whitener, fcfg, dev, points=points)   # (4B, 4032)

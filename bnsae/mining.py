@@ -39,18 +39,16 @@ from collections import OrderedDict
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from . import cache, config
 from .data.cornell import rect_params, rects_from_params, root_fingerprint
 from .detection import Evaluator, object_mask, search_windows
 from .estimators import NetworkEstimator
-from .features import (FEATURE_VERSION, PATCH_SYMMETRIES, FeatureSet, FeatureWhitener, dataset_features,
-                       rectangles_features, transform_patch)
+from .features import (PATCH_SYMMETRIES, FeatureSet, FeatureWhitener, dataset_features, rectangles_features,
+                       transform_patch)
 from .metrics import paired_rectangle_metric, rectangle_metric
 from .models import model_from_payload, model_payload
-from .training import TRAIN_VERSION
-
-MINING_VERSION = 2      # bump when the mining changes results (detector cache key); 2: patch symmetries
 
 
 @dataclasses.dataclass
@@ -201,7 +199,6 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
     t0 = time.perf_counter()
     it = ids
     if progress:
-        from tqdm.auto import tqdm
         it = tqdm(ids, desc=f"mining: search labels ({method})", unit="img", leave=False)
     labels = {i: search_labels(ds, ds.record(i), prof) for i in it}
     jit, spos, rneg = {}, {}, {}
@@ -223,7 +220,7 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
     mkey = dataclasses.asdict(mcfg)
     if mcfg.max_images is not None and mcfg.max_images >= len(lab_ids):
         mkey["max_images"] = None
-    base_key = {"mining": mkey, "version": MINING_VERSION, "extra": key}
+    base_key = cache.make_key("mining", mining=mkey, extra=key)
     ev, train_s = _train(method, pool, prof, seed, device, {**base_key, "round": 0})
     train_s = [train_s]
     for r in range(1, mcfg.rounds + 1):
@@ -231,7 +228,6 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
         hard = {}
         it = ids
         if progress:
-            from tqdm.auto import tqdm
             it = tqdm(ids, desc=f"mining: round {r} ({method})", unit="img", leave=False)
         for i in it:
             pick = hard_negatives(ev, ds, labels[i], mcfg.hard_negatives, taken[i], prof)
@@ -280,10 +276,9 @@ def search_evaluator_cached(ds, train_ids, method: str = "sae+bnsae", prof=None,
         pd_["search"].pop(k, None)
     if pd_["mining"]["max_images"] is not None and pd_["mining"]["max_images"] >= len(train_ids):
         pd_["mining"]["max_images"] = None     # a cap above the image count changes nothing
-    full = {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root),
-            "train_ids": sorted(int(i) for i in train_ids), "method": method, "seed": seed,
-            "profile": pd_, "extra": key,
-            "code": [MINING_VERSION, TRAIN_VERSION, FEATURE_VERSION]}
+    full = cache.make_key(("mining", "train", "features"), root=str(ds.root), fingerprint=root_fingerprint(ds.root),
+                          train_ids=sorted(int(i) for i in train_ids), method=method, seed=seed,
+                          profile=pd_, extra=key)
     return cache.cached("detectors", full, "pt",
                         lambda: train_search_evaluator(ds, train_ids, method, prof, seed, device, progress, key),
                         _save, _loader(prof, device))

@@ -21,16 +21,31 @@ executed notebooks are written atomically.
 """
 from __future__ import annotations
 
+import asyncio
+import hashlib
 import json
 import os
 import platform
+import re
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
+import nbformat
+import numpy
 import pandas as pd
+import sklearn
+import torch
+from nbclient import NotebookClient
+from nbclient.exceptions import CellExecutionError
+from tqdm.auto import tqdm
 
 from . import __version__, cache, config
+from .data.cornell import load_dataset
+from .data.default import default_root, describe_source
+from .html import write_notebook_html, write_report_html
+from .report import write_report
 
 NOTEBOOKS_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 
@@ -65,7 +80,6 @@ class _Progress:
     and a cell that prints nothing for :data:`SILENCE_NOTE_S` seconds gets a "still running" line."""
 
     def __init__(self, name: str, n_code: int):
-        from tqdm.auto import tqdm
         self._tqdm = tqdm
         self.name, self.bar, self.buf = name, tqdm(total=n_code, desc=f"  {name}", unit="cell", leave=False), ""
         self.cell, self.cell_t0, self.last = 0, time.monotonic(), time.monotonic()
@@ -100,7 +114,6 @@ class _Progress:
 
 def _client(nb, timeout: int, path: Path, progress: bool):
     """An nbclient ``NotebookClient``; with ``progress``, one that forwards the kernel's stderr."""
-    from nbclient import NotebookClient
 
     class ForwardingClient(NotebookClient):
         def output(self, outs, msg, display_id, cell_index):
@@ -113,7 +126,6 @@ def _client(nb, timeout: int, path: Path, progress: bool):
     client.progress = None
     if not progress:
         return client
-    import asyncio
     client.progress = prog = _Progress(path.stem, sum(c.cell_type == "code" for c in nb.cells))
     orig = client.async_execute_cell
     state = {"setup": False}
@@ -143,7 +155,6 @@ def _client(nb, timeout: int, path: Path, progress: bool):
 
 
 def _execute(path: Path, out_path: Path, env: dict, timeout: int, progress: bool) -> float:
-    import nbformat
     nb = nbformat.read(path, as_version=4)
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
@@ -165,7 +176,6 @@ def _execute(path: Path, out_path: Path, env: dict, timeout: int, progress: bool
                 client.progress.close()
             with cache.atomic_path(out_path) as tmp:
                 nbformat.write(nb, tmp)
-            from .html import write_notebook_html
             write_notebook_html(nb, out_path.with_suffix(".html"))
     finally:
         for k, v in old.items():
@@ -181,8 +191,6 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
     """Run the suite and write the report; returns the output folder."""
     t_start = time.perf_counter()
     prof = config.profile(profile)
-    from .data.cornell import load_dataset
-    from .data.default import default_root, describe_source
     if data is not None:
         root = Path(data).expanduser().resolve()
         if not root.is_dir():
@@ -206,7 +214,6 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
         try:
             secs = _execute(p, out / "notebooks" / p.name, env, timeout, progress)
         except Exception as e:
-            from nbclient.exceptions import CellExecutionError
             if not isinstance(e, CellExecutionError):
                 raise
             raise NotebookFailed(f"{p.name} failed ({getattr(e, 'ename', '')}: {getattr(e, 'evalue', e)}); "
@@ -216,9 +223,7 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
             print(f"[{k}/{len(paths)}] {p.stem} done in {secs:.1f} s", flush=True)
     facts = run_facts(prof, root, ds, steps, time.perf_counter() - t_start)
     cache.atomic_write_text(out / "facts" / "run.json", json.dumps(facts, indent=1, default=str))
-    from .report import write_report
     write_report(out, facts)
-    from .html import write_report_html
     write_report_html(out)
     return out
 
@@ -228,9 +233,6 @@ LOCK_FILE = Path(__file__).resolve().parents[1] / "requirements.lock"
 
 def lock_facts(lock: Path = LOCK_FILE) -> dict:
     """The lock's sha256 and whether the running environment matches it, package by package."""
-    import hashlib
-    import re
-    from importlib import metadata
     if not lock.is_file():
         return {"file": lock.name, "sha256": None, "note": f"{lock}: not found (not a checkout?)"}
     text = lock.read_text()
@@ -248,15 +250,11 @@ def lock_facts(lock: Path = LOCK_FILE) -> dict:
 
 
 def run_facts(prof: config.Profile, root: Path, ds, steps: list, wall: float) -> dict:
-    import numpy
-    import sklearn
-    import torch
     try:
         import open3d
         o3d = open3d.__version__
     except Exception as e:          # reported, not fatal: only the FPFH/Open3D-normal paths need it
         o3d = f"unavailable ({e})"
-    from .data.default import describe_source
     dev = config.device()
     return {
         "bnsae": __version__, "profile": prof.name, "data": describe_source(root),

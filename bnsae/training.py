@@ -75,12 +75,11 @@ from tqdm.auto import tqdm
 from . import cache as _cache
 from . import config as _config
 from .config import BNSAEConfig, PlainSAEConfig, Profile, SAEConfig, TrainConfig
-from .models import (VARIANT_SPEC, EvaluationModel, PlainSAELayer, SAELayer, build_model,
-                     canonical_method, layer_readings, model_from_payload, model_payload, parse_method)
+from .models import (VARIANT_SPEC, EvaluationModel, PlainSAELayer, SAELayer, build_model, canonical_method,
+                     layer_readings, model_from_payload, model_payload, parse_method)
 from .penalties import weight_l1, weight_penalty
 
 HISTORY_COLUMNS = ["stage", "iteration", "loss", "train_acc", "test_acc", "val_acc"]
-TRAIN_VERSION = 3     # bump when training code changes results (model cache key); 3: L-BFGS softmax, layer-2 rescale, fused Adam
 NAN = float("nan")
 
 
@@ -428,14 +427,9 @@ class _Threads:
 
 
 def _train_threads(tc: TrainConfig, n: int, d: int, h: int, device) -> int | None:
-    """One thread for small CPU problems (CI profile, the 61-image sample).
-
-    Measured on this 2-core machine while other jobs loaded it (load 2-5), CI
-    profile (433 x 4032, 64-64, batches of 18): one thread 1.2-2.2 s per
-    variant; two threads 2.9-36 s (OpenMP regions of a few microseconds each
-    wait for a descheduled thread). Results do not depend on it beyond
-    float rounding.
-    """
+    """One intra-op thread for small CPU problems (CI profile, the 61-image sample), else torch's
+    default: many tiny OpenMP regions wait on a descheduled thread (docs/decisions.md, "Small
+    problems train on one thread")."""
     if torch.device(device).type != "cpu":
         return None
     batch = adam_batch_size(tc, n) if tc.optimizer == "adam" else n
@@ -592,10 +586,9 @@ def _layer1_key(variant, model: EvaluationModel, seed, sae, bnsae, tc, x, mask) 
     """What layer 1's training depends on: its kind (and reading), L_W, seed, configs, sizes, x and mask."""
     kind1, reg1, _ = VARIANT_SPEC[parse_method(variant)[0]]
     r1, _ = layer_readings(variant, model.meta["in_features"], model.meta["hidden"][0])
-    return {"kind": kind1, "group_reg": reg1, "reading": r1, "seed": seed, "sae": asdict(sae),
-            "bnsae": asdict(bnsae) if kind1 == "bnsae" else None, "train": asdict(tc),
-            "hidden": model.meta["hidden"],
-            "data": data_fingerprint(x, mask), "code": TRAIN_VERSION}
+    return _cache.make_key("train", kind=kind1, group_reg=reg1, reading=r1, seed=seed, sae=asdict(sae),
+                           bnsae=asdict(bnsae) if kind1 == "bnsae" else None, train=asdict(tc),
+                           hidden=model.meta["hidden"], data=data_fingerprint(x, mask))
 
 
 def _save_layer1(obj: dict, path) -> None:
@@ -732,9 +725,9 @@ def algorithm1_cached(variant: str, data: TrainData, prof: Profile | None = None
     prof = prof or _config.profile()
     seed = prof.train.seed if seed is None else seed
     variant = canonical_method(variant)
-    full_key = {"variant": variant, "seed": seed, "sae": asdict(prof.sae), "bnsae": asdict(prof.bnsae),
-                "plain_sae": asdict(prof.plain_sae), "train": asdict(prof.train),
-                "data": data.fingerprint(), "extra": key, "code": TRAIN_VERSION}
+    full_key = _cache.make_key("train", variant=variant, seed=seed, sae=asdict(prof.sae),
+                               bnsae=asdict(prof.bnsae), plain_sae=asdict(prof.plain_sae),
+                               train=asdict(prof.train), data=data.fingerprint(), extra=key)
     build = _Build(partial(algorithm1, variant, data, prof, seed, device, progress, layer1_cache=True))
     res = _cache.cached("models", full_key, "pt", build, _save_result, _load_result, refresh=refresh)
     res.from_cache = not build.ran

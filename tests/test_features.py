@@ -24,7 +24,7 @@ def _coord_image(H=60, W=80):
 
 def test_names_the_project_imports_stay_importable():
     """Every name bnsae, the notebooks, tests and benchmarks import from ``bnsae.features``."""
-    names = ["CHANNELS", "FEATURE_VERSION", "FeatureSet", "FeatureWhitener", "PATCH_SYMMETRIES", "RawFeatures",
+    names = ["CHANNELS", "FeatureSet", "FeatureWhitener", "PATCH_SYMMETRIES", "RawFeatures",
              "VERTEX_ORDERS", "YUV_MATRIX", "YUV_SCALE", "casewise_depth_whiten", "channel_slice", "crop_rectangles",
              "dataset_features", "fill_holes", "fit_table_surface", "flip_features", "image_raw_features",
              "image_rectangle_features", "image_symmetric_inputs", "network_input", "patch_normals", "prepare_inputs",

@@ -88,7 +88,7 @@ def test_cached_model_from_other_configuration_is_not_used(tmp_path, monkeypatch
     from bnsae import training as T
     monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
     prof = config.profile("ci")
-    quick = dict(train=dataclasses.replace(prof.train, pretrain_iters=3, softmax_epochs=1, finetune_epochs=0),
+    quick = dict(train=dataclasses.replace(prof.train, pretrain_iters=3, finetune_epochs=0),
                  sae=dataclasses.replace(prof.sae, hidden=8), bnsae=dataclasses.replace(prof.bnsae, hidden=6),
                  plain_sae=dataclasses.replace(prof.plain_sae, hidden=6))
     data = _toy()

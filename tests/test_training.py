@@ -1,5 +1,6 @@
 """Algorithm 1 (bnsae.training) on small constructed problems."""
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ import torch
 
 from bnsae import models as M
 from bnsae import training as T
+from bnsae.cache import CODE_VERSIONS
 from bnsae.config import BNSAEConfig, PlainSAEConfig, SAEConfig, TrainConfig
 
 SMALL = dict(sae=SAEConfig(hidden=16), bnsae=BNSAEConfig(hidden=12), plain_sae=PlainSAEConfig(hidden=12),
@@ -356,9 +358,10 @@ def test_keyword_form_is_algorithm1(tiny):
     assert all(torch.equal(v, b.model.state_dict()[k]) for k, v in a.model.state_dict().items())
 
 
-def test_cache_keys_unchanged(tmp_path, monkeypatch):
-    """The model and layer-1 cache entries keep the names the code before the stages gave them
-    (else every cached model would be retrained)."""
+def test_cache_keys_hold_what_training_depends_on(tmp_path, monkeypatch):
+    """The model and layer-1 keys (bnsae.cache.make_key, stage "train"): what each holds, and their
+    names pinned, so that an accidental change of a key (every cached model retrained) fails here.
+    Changed on purpose by issue 10 (one key helper; TrainConfig's two unused softmax fields gone)."""
     monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
     g = torch.Generator().manual_seed(11)
     x = torch.randn(40, 70, generator=g)
@@ -369,8 +372,16 @@ def test_cache_keys_unchanged(tmp_path, monkeypatch):
     T.train_cached("sae+bnsae:gate", x * m, m, y, x[:10], y[:10], **small, seed=2, device="cpu", progress=False,
                    key={"split": "k"})
     cache = tmp_path / "data" / "cache"
-    assert [p.name for p in (cache / "models").glob("*.pt")] == ["ab6707f184737b6f.pt"]
-    assert [p.name for p in (cache / "layer1").glob("*.pt")] == ["48a3e7ef5d74e191.pt"]
+    models, layer1 = sorted((cache / "models").glob("*.pt")), sorted((cache / "layer1").glob("*.pt"))
+    assert len(models) == 1 and len(layer1) == 1
+    mk = json.loads(models[0].with_suffix(".key.json").read_text())
+    assert set(mk) == {"variant", "seed", "sae", "bnsae", "plain_sae", "train", "data", "extra", "code"}
+    assert mk["code"] == {"train": CODE_VERSIONS["train"]} and mk["extra"] == {"split": "k"}
+    assert mk["variant"] == "sae+bnsae:gate" and mk["seed"] == 2 and mk["train"]["pretrain_iters"] == 2
+    assert not {"softmax_epochs", "adam_softmax_epochs"} & set(mk["train"])
+    lk = json.loads(layer1[0].with_suffix(".key.json").read_text())
+    assert lk["code"] == {"train": CODE_VERSIONS["train"]} and lk["kind"] == "sae" and lk["hidden"] == [4, 3]
+    assert [models[0].name, layer1[0].name] == ["b7baa52b1b771ded.pt", "07580ed930882515.pt"]
 
 
 def test_train_data_fingerprint_is_the_model_key_data(tiny):

@@ -25,7 +25,10 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from .cornell import CornellDataset, CornellFormatError, _split_error, load_dataset
+from tqdm.auto import tqdm
+
+from .cornell import CornellDataset, CornellFormatError, _split_error, check_depth_values, load_dataset
+from .pointcloud import PointCloudFormatError, read_pcd
 
 
 def _check_png(path: Path) -> None:
@@ -33,12 +36,10 @@ def _check_png(path: Path) -> None:
 
 
 def _check_tiff(path: Path) -> None:
-    from .cornell import check_depth_values
     check_depth_values(CornellDataset._read_tiff(path), path)
 
 
 def _check_pcd(path: Path) -> None:
-    from .pointcloud import read_pcd
     read_pcd(path)
 
 
@@ -47,7 +48,6 @@ _CHECKS = {"png": _check_png, "tiff": _check_tiff, "pcd": _check_pcd}
 
 def check_file(kind: str, path) -> str | None:
     """The problem with one file (``kind``: png, tiff or pcd), or None if it is fine."""
-    from .pointcloud import PointCloudFormatError
     try:
         _CHECKS[kind](Path(path))
     except (CornellFormatError, PointCloudFormatError) as e:
@@ -89,7 +89,6 @@ def check_root(root, quick: bool = False, workers: int | None = None, progress: 
     if not quick:
         tasks = _tasks(ds)
         workers = workers or min(4, os.cpu_count() or 1)
-        from tqdm.auto import tqdm
         with ThreadPoolExecutor(max_workers=workers) as pool:
             results = list(tqdm(pool.map(lambda t: check_file(t[1], t[2]), tasks), total=len(tasks),
                                 desc="data check", unit="file", disable=not progress))

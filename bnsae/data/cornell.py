@@ -27,6 +27,7 @@ of 4 or with non-numeric values, a malformed point cloud) raises
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config import IMAGE_HEIGHT, IMAGE_WIDTH
-from ..rectangles import polygon_area, rect_params, rects_from_params  # noqa: F401  (rect_params, rects_from_params: re-exported)
+from ..rectangles import (polygon_area, rect_params,  # noqa: F401  (rect_params, rects_from_params: re-exported)
+                          rects_from_params)
 
 _ID_RE = re.compile(r"^pcd(\d{4})(r\.png|d\.tiff|cpos\.txt|cneg\.txt|\.txt)$")
 _BG_RE = re.compile(r"^pcdb_?(\d{4})r?(\.png)?$")
@@ -49,7 +51,6 @@ class CornellFormatError(ValueError):
 
 def root_fingerprint(root) -> str:
     """Cheap fingerprint of a dataset root: names, sizes and mtimes of all its files (cache keys)."""
-    import hashlib
     root = Path(root)
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):

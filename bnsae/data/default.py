@@ -11,6 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from .. import config
+from ..cache import file_lock
+from . import synth
 
 
 def default_root(prof: config.Profile | None = None, generate: bool = True) -> Path:
@@ -20,9 +22,7 @@ def default_root(prof: config.Profile | None = None, generate: bool = True) -> P
         return real
     prof = prof or config.profile()
     root = config.synthetic_root(prof)
-    from . import synth
     if generate and not synth.is_complete(root, prof.synth):   # absent, or from another config or generator
-        from ..cache import file_lock
         with file_lock(root):              # parallel notebooks generate it once
             synth.ensure_synthetic(root, prof.synth)
     return root

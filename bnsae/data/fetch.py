@@ -22,6 +22,9 @@ import urllib.request
 import zipfile
 from pathlib import Path
 
+from tqdm.auto import tqdm
+
+from ..cache import atomic_write_text
 from .check import check_root
 from .cornell import CornellFormatError
 
@@ -50,7 +53,6 @@ def download(url: str, dest_dir: Path, timeout: float = 60.0, progress: bool = T
     try:
         with urllib.request.urlopen(url, timeout=timeout) as resp, open(part, "wb") as fh:
             total = int(resp.headers.get("Content-Length") or 0) or None
-            from tqdm.auto import tqdm
             with tqdm(total=total, unit="B", unit_scale=True, desc=name, disable=not progress) as bar:
                 while chunk := resp.read(1 << 20):
                     fh.write(chunk)
@@ -139,7 +141,6 @@ def archive_of(path: Path, root: Path) -> str:
 
 def _redownload_note(out: Path, bad: list[dict]) -> str:
     """Write ``out/BAD_FILES.txt`` (each bad file, its problem, its archive); the one-line error."""
-    from ..cache import atomic_write_text
     archives = sorted({archive_of(b["file"], out) for b in bad})
     lines = [f"{b['file']}: {b['problem']} (in {archive_of(b['file'], out)})" for b in bad]
     note = out / "BAD_FILES.txt"

@@ -54,16 +54,21 @@ generated in ``.<name>.partial-XXXX`` beside ``out`` and renamed at the end;
 """
 from __future__ import annotations
 
+import colorsys
 import functools
 import json
 import math
+import multiprocessing as mp
 import os
 import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
+import tifffile
+from tqdm.auto import tqdm
 
 from ..rectangles import rects_from_params
 from .cornell import PAPER_OBJECTS  # Table II/IV object -> the names standing for it
@@ -196,7 +201,6 @@ def _camera_dirs() -> np.ndarray:
 
 
 def _smooth_noise(rng, shape_small, shape=(H, W)) -> np.ndarray:
-    import cv2
     g = rng.standard_normal(shape_small).astype(np.float32)
     return cv2.resize(g, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
 
@@ -215,7 +219,6 @@ def background_scene(seed: int, bg: int) -> dict:
     board at the table's far end (sometimes), a wall behind. Ray-plane
     intersections per pixel; camera depth t is the camera-frame z (dirs have z = 1).
     """
-    import cv2
     rng = np.random.default_rng([seed, 5_000_000 + bg])
     cam = Camera(height=0.67 + rng.uniform(-0.03, 0.03), pitch=math.radians(36 + rng.uniform(-2.5, 2.5)),
                  yaw=math.radians(rng.uniform(-3, 3)))
@@ -459,7 +462,6 @@ class ObjectSpec:
 
 
 def _hsv(h, s, v):
-    import colorsys
     return colorsys.hsv_to_rgb(h % 1.0, float(np.clip(s, 0, 1)), float(np.clip(v, 0, 1)))
 
 
@@ -752,7 +754,6 @@ def render_image(seed: int, plan: ImagePlan):
     """Render one image: ``dict(rgb (H,W,3) uint8, depth (H,W) float32 range m, cloud
     ((n,3) mm, (n,) index) or None, pos/neg (K,4,2), mask (object pixels), valid
     (measured pixels), obj, pose)``. Poses are redrawn until a positive exists."""
-    import cv2
     scene = background_scene(seed, plan.background)
     obj = make_object(seed, plan.object_id, plan.family, plan.object_name)
     rng = np.random.default_rng([seed, plan.image_id])
@@ -1037,7 +1038,6 @@ def _write_bytes(path: Path, data: bytes) -> None:
 def _png_bytes(rgb: np.ndarray) -> bytes:
     """8-bit RGB PNG; OpenCV's encoder with Huffman-only zlib is about 2x faster than
     Pillow's at a similar size (~420 kB, as the real files)."""
-    import cv2
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]),
                            [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
     if not ok:
@@ -1046,7 +1046,6 @@ def _png_bytes(rgb: np.ndarray) -> bytes:
 
 
 def _write_tiff(path: Path, depth: np.ndarray) -> None:
-    import tifffile
     tifffile.imwrite(path, depth.astype(np.float32), photometric="minisblack", metadata=None)
 
 
@@ -1054,7 +1053,6 @@ def write_background(out: Path, seed: int, bg: int) -> None:
     scene = background_scene(seed, bg)
     rng = np.random.default_rng([seed, 6_000_000 + bg])
     rgb = scene["rgb"] * rng.uniform(0.97, 1.03)
-    import cv2
     rgb = cv2.GaussianBlur(rgb, (3, 3), 0.7) + _normals(seed, rng, rgb.shape) * np.float32(2.2)
     _write_bytes(out / "backgrounds" / f"pcdb{bg:04d}r.png", _png_bytes(np.clip(np.round(rgb), 0, 255).astype(np.uint8)))
 
@@ -1086,7 +1084,6 @@ def write_image(out: Path, seed: int, plan: ImagePlan) -> dict:
 
 
 def _init_worker():
-    import cv2
     cv2.setNumThreads(1)
 
 
@@ -1125,7 +1122,6 @@ def write_synthetic_dataset(out, images: int = 885, seed: int = 0, pointclouds: 
         results = []
         bar = None
         if progress:
-            from tqdm.auto import tqdm
             bar = tqdm(total=len(tasks), desc="synthetic Cornell", unit="file set")
         if workers <= 1:
             for t in tasks:
@@ -1133,7 +1129,6 @@ def write_synthetic_dataset(out, images: int = 885, seed: int = 0, pointclouds: 
                 if bar is not None:
                     bar.update()
         else:
-            import multiprocessing as mp
             ctx = mp.get_context("spawn")
             with ctx.Pool(workers, initializer=_init_worker) as pool:
                 # images of one background in one chunk keep the per-process scene cache warm

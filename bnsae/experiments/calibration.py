@@ -43,16 +43,17 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from sklearn.linear_model import LogisticRegression
 
 from .. import config
 from ..config import CHANNELS
 from ..data.cornell import CornellDataset, load_dataset, rect_params
 from ..data.splits import group_column, kfold_indices
+from ..detection import object_mask, table_surface
 from ..features import dataset_features, prepare_inputs
 from ..training import data_fingerprint
 from .recognition import Study, cross_validation
 
-CALIBRATION_VERSION = 1
 JUMP_M = 0.02                  # a depth step above 2 cm between neighbours counts as an edge artefact
 LINEAR_TOL_M = 2e-6            # |second difference| below this: the pixel is on an exactly linear run
 TABLE_BAND_M = 0.01            # table pixels: within 1 cm of the fitted table surface, off the object
@@ -131,7 +132,6 @@ def distribution_overlap(a, b, bins: int = 24, lo: float = math.log(0.2), hi: fl
 
 def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None) -> dict:
     """Depth-noise statistics of one range image (metres, 0 = no depth); see the module doc."""
-    from ..detection import object_mask, table_surface
     d = np.asarray(depth, dtype=np.float32)
     H, W = d.shape
     b = BORDER
@@ -208,7 +208,6 @@ def logistic_regression_cv(study: Study, k: int = 5, seed: int = 0, C: float = 0
     :func:`bnsae.data.splits.kfold_indices` over image ids with ``seed``, the same
     as :func:`~bnsae.experiments.recognition.cross_validation`'s.
     """
-    from sklearn.linear_model import LogisticRegression
     fs = study.features
     rows = []
     for f, (tr, te) in enumerate(kfold_indices(group_column(study.table, "image"), k, seed)):

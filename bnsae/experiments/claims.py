@@ -25,6 +25,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ..models import canonical_method
+from . import recognition
+
 N_BOOT = 2000            # bootstrap resamples
 LEVEL = 0.95             # interval coverage
 REPRODUCES = "reproduces"
@@ -168,7 +171,6 @@ def _scored(pred: pd.DataFrame) -> set:
 
 
 def _name(base: str, reading: str) -> str:
-    from ..models import canonical_method
     return canonical_method(f"{base}:{reading}")
 
 
@@ -286,7 +288,6 @@ def recognition_claims(study, table: str, readings, pred: pd.DataFrame | None = 
     here); the cross-validated ones come from
     :func:`bnsae.experiments.recognition.cross_validation_predictions` (cached).
     """
-    from . import recognition
     if table == "table1":
         methods = list(TABLE1_OTHERS) + [_name("sae+bnsae", r) for r in readings]
         score = table1_claims

@@ -21,26 +21,26 @@ names the Cornell objects each row averages.
 from __future__ import annotations
 
 import dataclasses
+import io
+import json
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
-from .. import config
-from ..data.cornell import PAPER_OBJECTS, root_fingerprint
+from .. import cache, config
+from ..data.cornell import PAPER_OBJECTS, load_dataset, root_fingerprint
 from ..data.splits import kfold_indices
-from ..detection import Evaluator, detect
+from ..detection import Evaluator, detect, object_mask, search_windows
 from ..estimators import NetworkEstimator
-from ..features import FEATURE_VERSION, dataset_features
+from ..features import dataset_features
 from ..metrics import rectangle_metric
-from ..mining import MINING_VERSION, search_evaluator_cached
-from ..training import TRAIN_VERSION, with_configs
-
-from ..paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_TABLE_II,  # noqa: F401
-                     PAPER_TABLE_IV, PAPER_TABLES, detection_verdict)
-
-DETECTION_VERSION = 3   # 2: margin ranking, band candidate rule, top-5/oracle columns, detectors; 3: vertex-order rerank
+from ..mining import search_evaluator_cached
+from ..paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_TABLE_II, PAPER_TABLE_IV,  # noqa: F401
+                     PAPER_TABLES, detection_verdict)
+from ..training import with_configs
 
 PAPER_OBJECT_NAMES = PAPER_OBJECTS      # paper object -> z.txt names (bnsae.data.cornell)
 
@@ -115,7 +115,6 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
     rows = []
     bar = None
     if progress:
-        from tqdm.auto import tqdm
         n_search = sum(min(int((fold_of_image == f).sum()), cap or 10**9) for f in range(folds))
         bar = tqdm(total=n_search, desc=f"detect {method} ({split}-wise, {detector})", unit="img")
     for f in range(folds):
@@ -169,7 +168,6 @@ def search_ceiling(ds, cfg=None, prof=None, image_ids=None, progress: bool = Fal
     The share of images with ``oracle`` True bounds any evaluator's top-1 accuracy.
     ``cfg``: a :class:`~bnsae.config.SearchConfig` (default the profile's).
     """
-    from ..detection import object_mask, search_windows
     prof = prof or config.profile()
     cfg = cfg or prof.search
     recs = [r for r in ds.records if r.has_depth and len(r.pos)]
@@ -177,7 +175,6 @@ def search_ceiling(ds, cfg=None, prof=None, image_ids=None, progress: bool = Fal
         keep = {int(i) for i in image_ids}
         recs = [r for r in recs if r.image_id in keep]
     if progress:
-        from tqdm.auto import tqdm
         recs = tqdm(recs, desc="search ceiling", unit="img")
     rows = []
     for rec in recs:
@@ -359,18 +356,15 @@ def detection_results(ds, methods=None, folds: int | None = None, split: str = "
     Returns ``(per_image, summary)``: all methods' per-image rows in one
     DataFrame (columns ``method``, ``detector``) and one summary row per method.
     """
-    import io
-    import json
 
-    from .. import cache
     prof = prof or config.profile()
     detector = _check_detector(detector or prof.experiment.detector)
     methods = list(methods or prof.experiment.detection_methods)
     frames, sums = [], []
     for m in methods:
-        key = {"method": m, "folds": folds or prof.experiment.folds, "split": split, "seed": seed,
-               "detector": detector, "data": _dataset_key(ds), "profile": config.as_dict(prof),
-               "code": [TRAIN_VERSION, FEATURE_VERSION, MINING_VERSION, DETECTION_VERSION]}
+        key = cache.make_key(("train", "features", "mining", "detection"), method=m,
+                             folds=folds or prof.experiment.folds, split=split, seed=seed, detector=detector,
+                             data=_dataset_key(ds), profile=config.as_dict(prof))
 
         def build(m=m):
             return detection_accuracy(ds, m, folds, split, prof, seed, progress, detector=detector)
@@ -406,7 +400,6 @@ def detect_on(train_ds, test_ds, method: str = "sae+bnsae", prof=None, seed: int
     rows = []
     recs = [r for r in test_ds.records if r.has_depth and len(r.pos)]
     if progress:
-        from tqdm.auto import tqdm
         recs = tqdm(recs, desc=f"detect {method} ({detector})", unit="img")
     for rec in recs:
         det = detect(test_ds.load_rgb(rec), test_ds.load_depth(rec, source=prof.features.depth_source), ev,
@@ -420,7 +413,6 @@ def detect_command(train_root, test_root=None, method: str = "sae+bnsae", folds:
                    profile=None, progress: bool = True, detector: str | None = None, split: str = "image") -> dict:
     """``python -m bnsae detect``: top-1 detection accuracy, top-5, the search's ceiling
     (``oracle``), images searched, per-object top-1 IoU; mean and std over folds."""
-    from ..data.cornell import load_dataset
     prof = config.profile(profile)
     detector = _check_detector(detector or prof.experiment.detector)
     ds = load_dataset(train_root)

@@ -14,8 +14,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
-from ..config import CHANNELS, FeatureConfig, feature_preset
+from ..config import CHANNELS, FeatureConfig, feature_preset, with_feature_preset
+from ..features import raw_rectangle_features
+from .recognition import cross_validation, load_study
 
 REFERENCE_FILES = {"matlab-surfnorm": "lenz_features_matlab_surfnorm.npz",
                    "octave-surfnorm": "lenz_features_octave_surfnorm.npz"}
@@ -63,7 +66,6 @@ def reference_correlations(ds, path, cfg: FeatureConfig | None = None, device="c
     masks' agreement. ``ds`` is the :class:`~bnsae.data.cornell.CornellDataset` the
     reference was computed on. Returns ``{"n", "median_r": {ch: r}, "min_r": {ch: r},
     "per_rect": {ch: (N,)}, "depth_mask_agree", "colour_mask_agree"}``."""
-    from ..features import raw_rectangle_features
     cfg = cfg if cfg is not None else feature_preset("lenz")
     ref = load_reference(path)
     xs, ms = [], []
@@ -97,7 +99,6 @@ def reference_table(ds, root=None) -> "pd.DataFrame | None":
     """Median per-rectangle correlation per channel and mask agreement, for the ``lenz``
     preset against both reference files and the ``default`` preset (table surface off)
     against the MATLAB-surfnorm one; None when ``root`` holds no reference."""
-    import pandas as pd
     root = Path(root if root is not None else ds.root)
     rows = []
     for name, variant, cfg in (("lenz", "matlab-surfnorm", feature_preset("lenz")),
@@ -131,9 +132,6 @@ def compare_presets(root, prof, methods=("sae-reg", "sae+bnsae"), folds: int = 5
     (setting, method) with mean, std and per-fold accuracies. Cached like
     :func:`bnsae.experiments.recognition.cross_validation` (the profile, features
     included, is part of every key)."""
-    import pandas as pd
-    from ..config import with_feature_preset
-    from .recognition import cross_validation, load_study
     rows = []
     for name in (variants or PRESET_VARIANTS):
         preset, over = PRESET_VARIANTS[name]

@@ -31,20 +31,20 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 from .. import cache, config
 from ..baselines import BASELINES, baseline_inputs, make_baseline
 from ..data.cornell import CornellDataset, load_dataset
 from ..data.default import default_root
-from ..data.splits import rectangle_split
+from ..data.splits import group_column, kfold_indices, rectangle_split
 from ..estimators import HiddenLayerSVM, NetworkEstimator
 from ..features import FeatureSet, dataset_features
 from ..models import DEFAULT_READING, READINGS, VARIANTS, canonical_method, is_variant, parse_method
-from ..features import FEATURE_VERSION
-from ..training import TRAIN_VERSION, data_fingerprint
-
-from ..paper import (PAPER_ABLATION_DROP_PP, PAPER_GAIN_PP, PAPER_TABLE1, PAPER_TABLE3,  # noqa: F401
-                     PAPER_TIME_RATIO)
+from ..paper import PAPER_ABLATION_DROP_PP, PAPER_GAIN_PP, PAPER_TABLE1, PAPER_TABLE3, PAPER_TIME_RATIO  # noqa: F401
+from ..training import data_fingerprint
 
 TABLE1_METHODS = ("chance", "shape", "jiang", "jiang+fpfh", "sae-l1", "sae-reg", "sae+bnsae") + tuple(
     f"sae+bnsae:{r}" for r in READINGS if r != DEFAULT_READING)
@@ -162,8 +162,8 @@ def _baseline_matrix(study: Study, name: str, progress: bool):
             return {k: z[k] for k in z.files}
 
     if name in ("jiang", "jiang+fpfh"):
-        key = {"baseline": name, "root": str(study.root), "data": study.fingerprint,
-               "cfg": config.as_dict(study.prof.baselines), "crop_frame": FEATURE_VERSION}
+        key = cache.make_key("features", baseline=name, root=str(study.root), data=study.fingerprint,
+                             cfg=config.as_dict(study.prof.baselines))    # "features": the crop frame
         got = cache.cached("baseline-features", key, "npz", build, save, load)
     else:
         got = build()
@@ -296,7 +296,7 @@ def _prediction_rows(target: Study, te, out: dict, seed: int) -> pd.DataFrame:
 
 
 def _cached_predictions(key: dict, build) -> pd.DataFrame:
-    key = dict(key, code=[TRAIN_VERSION, FEATURE_VERSION])
+    key = cache.make_key(("train", "features"), **key)
     return cache.cached("predictions", key, "json", build,
                         lambda df, tmp: df.to_json(tmp, orient="split", index=False),
                         lambda p: pd.read_json(io.StringIO(Path(p).read_text()), orient="split"))
@@ -543,9 +543,6 @@ def separability_check(study: Study, seed: int = 0) -> pd.DataFrame:
     """Is the data trivially separable? Chance, majority class, shape only, and a
     linear classifier (logistic regression) on the raw 24x24x7 patches, on the
     paper split for ``seed``: accuracy (%) on the test rectangles."""
-    from sklearn.linear_model import LogisticRegression
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
     tr, te = study.split(seed)
     y = study.y
     raw = np.asarray(study.features.x) * (np.asarray(study.features.mask) > 0.75)
@@ -583,7 +580,6 @@ def cross_validation(study: Study, methods, k: int | None = None, split: str = "
 def cross_validation_predictions(study: Study, methods, k: int | None = None, split: str = "image", seed: int = 0,
                                  progress: bool = True) -> pd.DataFrame:
     """The per-rectangle predictions behind :func:`cross_validation` (column ``seed`` holds the fold)."""
-    from ..data.splits import group_column, kfold_indices
     k = k or study.prof.experiment.folds
     folds = kfold_indices(group_column(study.table, split), k, seed)
     base = list(dict.fromkeys([_base_method(m) for m in methods] + ["shape"]))

@@ -34,8 +34,8 @@ Modules: :mod:`~bnsae.features.geometry` (crop frame, crop grid, atlas),
 way and what was measured: docs/features.md and docs/decisions.md ("Features: one path").
 """
 from ..config import CHANNELS
-from .dataset import FEATURE_VERSION, FeatureSet, dataset_features, rectangles_features
 from .dataset import _compute_dataset  # noqa: F401  (dataset_features calls it through here; a test replaces it)
+from .dataset import FeatureSet, dataset_features, rectangles_features
 from .extract import (RawFeatures, image_raw_features, image_rectangle_features, image_symmetric_inputs,
                       raw_rectangle_features)
 from .geometry import Atlas, crop_grid, crop_rectangles, rect_frames
@@ -47,7 +47,7 @@ from .whiten import (FeatureWhitener, binarize, casewise_depth_whiten, channel_s
                      scaled_mask, to_network_input)
 
 __all__ = [
-    "CHANNELS", "FEATURE_VERSION", "YUV_MATRIX", "YUV_SCALE",
+    "CHANNELS", "YUV_MATRIX", "YUV_SCALE",
     # steps 1-6 and the extractor
     "rect_frames", "crop_grid", "crop_rectangles", "Atlas", "fit_table_surface", "rgb_to_yuv",
     "open3d_normal_image", "image_channels", "masked_depth", "remove_depth_outliers", "fill_holes",

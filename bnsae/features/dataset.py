@@ -18,18 +18,14 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .. import config
-from ..cache import cached
+from ..cache import cached, make_key
 from ..config import CHANNELS, FeatureConfig
 from ..data.cornell import root_fingerprint
 from ._common import default_cfg, device_of
 from .extract import raw_rectangle_features
 from .whiten import casewise_depth_whiten
 
-# bump when the feature computation changes (cache key); 2: fast batched path; 3: table fit by
-# normal equations (rounding-level); 4: crop frame a proper rotation (no mirrored crops), presets
-FEATURE_VERSION = 4
-
-__all__ = ["FEATURE_VERSION", "FeatureSet", "dataset_features", "rectangles_features"]
+__all__ = ["FeatureSet", "dataset_features", "rectangles_features"]
 
 
 @dataclass
@@ -158,11 +154,9 @@ def dataset_features(ds, cfg: FeatureConfig | None = None, device=None, cache: b
         return _computed(ds, cfg, device, progress, chunk_images, raw)
     root = Path(ds.root).resolve()
     ids = ",".join(str(int(r.image_id)) for r in ds.records)
-    key = {"root": str(root), "fingerprint": root_fingerprint(root),
-           "images": hashlib.sha256(ids.encode()).hexdigest()[:16],
-           "cfg": config.as_dict(cfg), "version": FEATURE_VERSION}
-    if raw:
-        key["raw"] = True
+    key = make_key("features", root=str(root), fingerprint=root_fingerprint(root),
+                   images=hashlib.sha256(ids.encode()).hexdigest()[:16], cfg=config.as_dict(cfg),
+                   **({"raw": True} if raw else {}))
     return cached("features", key, "npz",
                   build=lambda: _computed(ds, cfg, device, progress, chunk_images, raw),
                   save=lambda fs, tmp: fs._save(tmp), load=FeatureSet._load)

@@ -18,7 +18,7 @@ __all__ = ["VERTEX_ORDERS", "HALF_TURN", "flip_features", "PATCH_SYMMETRIES", "t
 # Vertex orders of one physical rectangle and what each does to the patch in the crop
 # frame of geometry.rect_frames (a proper rotation, columns along p2->p1): swapping p1<->p2 (and
 # p3<->p4) reverses ex and ey, a half turn; reversing the list keeps ex, ey and the
-# origin, the same patch; both together: the half turn. (Before FEATURE_VERSION 4 the
+# origin, the same patch; both together: the half turn. (Before feature code version 4 the
 # frame followed the winding and these orders gave mirror images.)
 VERTEX_ORDERS = {"cols": (1, 0, 3, 2), "rows": (3, 2, 1, 0), "both": (2, 3, 0, 1)}
 HALF_TURN = {"cols": True, "rows": False, "both": True}
