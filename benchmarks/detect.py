@@ -33,8 +33,8 @@ the median over images is reported.
 ``--compare-with ROOT`` also searches each image with the checkout at ``ROOT`` (e.g. the code before
 a change; benchmarks/versions.py), the same network and whitener handed over through their state,
 alternately with this one, ``--repeats`` times each, and reports the ratio of the medians over images
-of each image's fastest one-pass search (other / this: above 1, this checkout is faster) and whether
-both picked the same rectangle on every image.
+of each image's fastest one-pass search and the geometric mean of the per-image ratios (other / this:
+above 1, this checkout is faster), and whether both picked the same rectangle on every image.
 
 The last line is one JSON object: candidates, seconds_per_image,
 candidates_per_s, cascade_seconds_per_image, matmul_peak_gflops,
@@ -88,9 +88,12 @@ def compare_versions(root, ds, recs, whitener, model, prof, dev, repeats: int) -
         same &= bool(np.allclose(got["this"].top, got["other"].top, atol=1e-6))
         print(f"pcd{rec.image_id:04d}: one-pass {other_s[-1]:.3f} s (other) vs {this_s[-1]:.3f} s (this)")
     ratio = float(np.median(other_s) / np.median(this_s))
+    geo = float(np.exp(np.mean(np.log(np.array(other_s) / np.array(this_s)))))
     print(f"median one-pass {np.median(other_s):.3f} s (other) vs {np.median(this_s):.3f} s (this): ratio "
-          f"{ratio:.3f} (fastest of {repeats} alternating runs per image); same best rectangle on every image: {same}")
-    return {"ratio_other_over_this": round(ratio, 3), "this_seconds_per_image": round(float(np.median(this_s)), 3),
+          f"{ratio:.3f}, geometric mean of the per-image ratios {geo:.3f} (fastest of {repeats} alternating runs "
+          f"per image); same best rectangle on every image: {same}")
+    return {"ratio_other_over_this": round(ratio, 3), "geomean_ratio": round(geo, 3),
+            "this_seconds_per_image": round(float(np.median(this_s)), 3),
             "other_seconds_per_image": round(float(np.median(other_s)), 3), "same_best": same}
 
 
