@@ -159,6 +159,24 @@ def test_ci_twin_is_hard_in_the_way_cornell_is(ci_twin):
     assert pos.median() > 1.0 > neg.median()
 
 
+def test_ci_twin_surfaces_face_the_camera_as_cornells_do(ci_twin):
+    """Generator 3 (docs/twin.md): the twin's objects are lower and flatter, so the surface normals
+    inside the depth masks face the camera about as squarely as the real sample's. Measured (paper
+    features, positives): the real sample's Nz mean 0.735, median 0.83, 13% of the entries below 0.4;
+    generator 2's 150-image twin 0.55, 0.49, 46%; generator 3's 0.65, 0.80, 32% (33% on this CI
+    twin). The calibration table's tolerance on the mean is 0.735 - 0.5 * 0.265 = 0.60."""
+    prof = config.profile("ci")
+    fs = cal.study_of(ci_twin, prof).features
+    st = cal.feature_statistics(fs.x, fs.mask, fs.y, prof.features.mask_threshold).set_index(["channel", "label"])
+    assert st.loc[("Nz", 1), "mean"] > 0.60 and st.loc[("Nz", 0), "mean"] > 0.60
+    assert st.loc[("Nz", 1), "std"] < 0.265 * 1.3                # within the table's 30% of the real std
+    S = fs.x.shape[1] // 7
+    pos = np.asarray(fs.y) == 1
+    nz = np.asarray(fs.x)[pos, 6 * S:][np.asarray(fs.mask)[pos, 6 * S:] > prof.features.mask_threshold]
+    assert np.median(nz) > 0.7                                   # generator 2: 0.49
+    assert (nz < 0.4).mean() < 0.4                               # fewer steep walls: generator 2 had 0.46
+
+
 def test_size_matched_recognition_averages_seeded_samples(synth_root):
     """The twin's recognition rows at the reference's size: one sample equals the recognition
     statistics of that seeded sample; two samples average them and report their spread."""

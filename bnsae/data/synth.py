@@ -75,7 +75,10 @@ from .cornell import PAPER_OBJECTS  # Table II/IV object -> the names standing f
 from .pointcloud import format_pcd
 
 H, W = 480, 640
-GENERATOR_VERSION = 2                # 2: rectangles and depth noise calibrated on the real sample (docs/twin.md)
+# 2: rectangles and depth noise calibrated on the real sample; 3: flatter objects (superellipse
+# cross-sections of the lying tubes), less saturated colours and shorter negative plates (SHAPE_FIT,
+# RECT_FIT["neg_margin"]; docs/twin.md, "Generator 3")
+GENERATOR_VERSION = 3
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -331,6 +334,47 @@ def _seg_dist(a, b, p0, p1):
     return np.hypot(a - p0[0] - s * da, b - p0[1] - s * db), s
 
 
+# Object-shape settings (generator 3, docs/twin.md), fitted to the feature rows of the real sample's
+# training folds. Cornell's objects are everyday objects with flat faces, mostly low on the table, so
+# a lying tube's cross-section is a superellipse |x/r|^p + |z/r - 1|^p = 1 (p = 2: generator 2's
+# circle; larger p: a flatter top); every part's height is scaled by ``height`` and its footprint
+# (lengths, widths, radii) by ``footprint`` (generator 2: 1 and 1). The height moves the normals'
+# and depth rows; the footprint brings the object size and the positives' opening back.
+SHAPE_FIT = dict(section_power=4.0, height=0.55, footprint=1.1)
+# Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
+# 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
+# the real sample's V channel is redder than generator 2's, its U channel is not bluer).
+COLOUR_FIT = dict(saturation=(0.1, 0.5), white_balance=(1.07, 0.965, 1.0))
+
+
+def _lower(h):
+    """Generator 3's object heights: ``SHAPE_FIT["height"]`` times generator 2's."""
+    return SHAPE_FIT["height"] * np.asarray(h)
+
+
+_LENGTHS = ("p0", "p1", "c", "hs", "r0", "r1", "rc", "r", "w0", "w1", "th", "cav_c", "cav_hs", "at", "half")
+_FREQUENCIES = ("f1", "f2", "f3", "freq")
+
+
+def _enlarge(g: dict, k: float) -> None:
+    """Scale the footprint lengths of a part's or site's geometry (or a texture) by ``k`` in place;
+    heights (hz, e, zc, rz, toe, heel, sole) are left alone, texture frequencies divided by ``k``."""
+    for key in _LENGTHS:
+        if key in g:
+            g[key] = np.asarray(g[key], dtype=float) * k if np.ndim(g[key]) else float(g[key]) * k
+    for key in _FREQUENCIES:
+        if key in g:
+            g[key] = float(g[key]) / k
+
+
+def _section(d, r):
+    """Height of a lying tube's top at distance ``d`` (< r) from its axis: the superellipse
+    cross-section of power ``SHAPE_FIT["section_power"]`` resting on the table."""
+    p = SHAPE_FIT["section_power"]
+    q = np.clip(np.abs(d) / r, 0.0, 1.0)
+    return r + r * (1.0 - q ** p) ** (1.0 / p)
+
+
 @dataclass
 class Part:
     """One primitive of an object, in the object's local frame (metres).
@@ -348,12 +392,17 @@ class Part:
     dark: bool = False
 
     def height(self, a, b):
+        """Height (m) above the table at local points; 0 off the part. Generator 3 lowers every
+        part by :func:`_lower` (footprints unchanged)."""
+        return _lower(self._height(a, b))
+
+    def _height(self, a, b):
         g = self.geo
         k = self.kind
         if k == "tube":
             d, s = _seg_dist(a, b, g["p0"], g["p1"])
             r = g["r0"] + (g["r1"] - g["r0"]) * s
-            return np.where(d < r, r + np.sqrt(np.maximum(r * r - d * d, 0)), 0.0)
+            return np.where(d < r, _section(d, r), 0.0)
         if k == "arc":
             c = g["c"]
             ang = np.arctan2(b - c[1], a - c[0])
@@ -362,7 +411,7 @@ class Part:
             qa, qb = c[0] + g["rc"] * np.cos(ang), c[1] + g["rc"] * np.sin(ang)
             d = np.hypot(a - qa, b - qb)
             r = g["r1"] + (g["r0"] - g["r1"]) * np.sin(np.pi * s) ** 0.6
-            return np.where(d < r, r + np.sqrt(np.maximum(r * r - d * d, 0)), 0.0)
+            return np.where(d < r, _section(d, r), 0.0)
         if k == "box":
             qa = np.abs(a - g["c"][0]) - g["hs"][0]
             qb = np.abs(b - g["c"][1]) - g["hs"][1]
@@ -469,7 +518,7 @@ def _rand_colour(rng, dark_p=0.15):
     if rng.random() < dark_p:
         g = rng.uniform(0.05, 0.14)
         return (g, g, g * rng.uniform(0.9, 1.1)), True
-    return _hsv(rng.random(), rng.uniform(0.4, 1.0), rng.uniform(0.35, 0.95)), False
+    return _hsv(rng.random(), rng.uniform(*COLOUR_FIT["saturation"]), rng.uniform(0.35, 0.95)), False
 
 
 @functools.lru_cache(maxsize=64)
@@ -586,6 +635,13 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
                                toe, section="rect", positive=False))
     else:
         raise ValueError(f"unknown family {family!r}")
+    k = SHAPE_FIT["footprint"]                                      # generator 3: larger, lower objects
+    for p in parts:
+        _enlarge(p.geo, k)
+        _enlarge(p.tex, k)
+    for site in sites:
+        _enlarge(site.geo, k)
+        site.ztop = float(_lower(site.ztop * k if site.section == "round" else site.ztop))
     # centre the footprint on the local origin and measure it on a 2 mm grid
     g = np.arange(-0.3, 0.3, 0.002)
     ga, gb = np.meshgrid(g, g)
@@ -792,6 +848,7 @@ def render_image(seed: int, plan: ImagePlan):
     obj_rgb = ren["alb"] * lum[:, None] * (0.45 + 0.6 * ndl)[:, None] + 60 * spec[:, None]
     box[idx] = obj_rgb
     rgb[sl] = box.reshape(shape + (3,))
+    rgb *= np.asarray(COLOUR_FIT["white_balance"], dtype=np.float32)
     rgb = cv2.GaussianBlur(rgb, (3, 3), 0.7)
     rgb += _normals(seed, rng, rgb.shape) * np.float32(2.2)
     rgb = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
@@ -921,8 +978,10 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # the positives and negatives per image, the positives' opening margin over the part (px) and plate
 # length median (px), their angle (deg) and centre (px) spread, the negatives' opening and plate
 # medians (px) and the shares of the five kinds (rotated, narrow, off, edge, askew).
+# ``neg_margin`` (generator 3): the negatives' plates reach this far (px) past the part (generator 2
+# used ``pos_margin``, and its negatives' plates came out too long: w/h median 0.56 against 0.67).
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(6.0, 24.0), pos_plate=27.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
-                neg_opening=21.0, neg_plate=22.0, neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
+                neg_opening=21.0, neg_plate=22.0, neg_margin=(4.0, 20.0), neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
 
 
 def _plate_length(rng, median):
@@ -970,7 +1029,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         # Cornell's annotators drew negatives with a short opening and long plates (real sample:
         # w/h median 0.67 against 1.4 for positives): a positive-sized rectangle turned across the part
         w = _plate_length(rng, RECT_FIT["neg_opening"])
-        h = max(part_px + rng.uniform(*RECT_FIT["pos_margin"]), _plate_length(rng, RECT_FIT["neg_plate"]))
+        h = max(part_px + rng.uniform(*RECT_FIT["neg_margin"]), _plate_length(rng, RECT_FIT["neg_plate"]))
         flip = rng.random() < 0.45
         if kind == "rotated":                                        # closing along the part: plates on it
             th += math.radians(90 + rng.normal(0, 12))
@@ -1052,7 +1111,7 @@ def _write_tiff(path: Path, depth: np.ndarray) -> None:
 def write_background(out: Path, seed: int, bg: int) -> None:
     scene = background_scene(seed, bg)
     rng = np.random.default_rng([seed, 6_000_000 + bg])
-    rgb = scene["rgb"] * rng.uniform(0.97, 1.03)
+    rgb = scene["rgb"] * rng.uniform(0.97, 1.03) * np.asarray(COLOUR_FIT["white_balance"], dtype=np.float32)
     rgb = cv2.GaussianBlur(rgb, (3, 3), 0.7) + _normals(seed, rng, rgb.shape) * np.float32(2.2)
     _write_bytes(out / "backgrounds" / f"pcdb{bg:04d}r.png", _png_bytes(np.clip(np.round(rgb), 0, 255).astype(np.uint8)))
 
