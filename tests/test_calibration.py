@@ -163,7 +163,7 @@ def test_ci_twin_surfaces_face_the_camera_as_cornells_do(ci_twin):
     """Generator 3 (docs/twin.md): the twin's objects are lower and flatter, so the surface normals
     inside the depth masks face the camera about as squarely as the real sample's. Measured (paper
     features, positives): the real sample's Nz mean 0.735, median 0.83, 13% of the entries below 0.4;
-    generator 2's 150-image twin 0.55, 0.49, 46%; generator 3's 0.65, 0.80, 32% (33% on this CI
+    generator 2's 150-image twin 0.55, 0.49, 46%; generator 3's about 0.65, 0.80, 32% (33% on this CI
     twin). The calibration table's tolerance on the mean is 0.735 - 0.5 * 0.265 = 0.60."""
     prof = config.profile("ci")
     fs = cal.study_of(ci_twin, prof).features

@@ -76,8 +76,9 @@ from .pointcloud import format_pcd
 
 H, W = 480, 640
 # 2: rectangles and depth noise calibrated on the real sample; 3: flatter objects (superellipse
-# cross-sections of the lying tubes), less saturated colours and shorter negative plates (SHAPE_FIT,
-# RECT_FIT["neg_margin"]; docs/twin.md, "Generator 3")
+# cross-sections of the lying tubes, lower and larger objects), less saturated colours and a camera
+# white balance, shorter negative plates, wider positive openings (SHAPE_FIT, COLOUR_FIT,
+# RECT_FIT["neg_margin"], RECT_FIT["pos_margin"]; docs/twin.md, "Generator 3")
 GENERATOR_VERSION = 3
 MARKER = "SYNTH_COMPLETE.json"
 
@@ -980,7 +981,9 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # medians (px) and the shares of the five kinds (rotated, narrow, off, edge, askew).
 # ``neg_margin`` (generator 3): the negatives' plates reach this far (px) past the part (generator 2
 # used ``pos_margin``, and its negatives' plates came out too long: w/h median 0.56 against 0.67).
-RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(6.0, 24.0), pos_plate=27.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
+# ``pos_margin`` is 8-27 px in generator 3 (generator 2: 6-24): SHAPE_FIT's lower objects have
+# narrower silhouettes, and the narrower openings made shape alone too weak a cue (docs/twin.md).
+RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(8.0, 27.0), pos_plate=27.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
                 neg_opening=21.0, neg_plate=22.0, neg_margin=(4.0, 20.0), neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
 
 
