@@ -394,7 +394,7 @@ class Part:
 
     def height(self, a, b):
         """Height (m) above the table at local points; 0 off the part. Generator 3 lowers every
-        part by :func:`_lower` (footprints unchanged)."""
+        part by :func:`_lower`; :func:`make_object` scales the footprints."""
         return _lower(self._height(a, b))
 
     def _height(self, a, b):
