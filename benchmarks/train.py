@@ -40,6 +40,7 @@ from dataclasses import replace
 import torch
 
 from bnsae import config, training
+from bnsae.paper import PAPER_TABLE3
 from versions import alternate, load_other  # benchmarks/versions.py
 
 
@@ -102,9 +103,7 @@ def training_flops(variant, res: training.TrainResult, n, d, h1, h2, n_test) -> 
 
 
 def run(variant, data, train_cfg, prof):
-    td = training.TrainData(data["x_train"], data["mask_train"], data["y_train"], data["x_test"], data["y_test"],
-                            data["x_val"], data["y_val"])
-    res = training.algorithm1(variant, td, replace(prof, train=train_cfg), seed=0, progress=False)
+    res = training.train_model(variant, **data, prof=prof, train=train_cfg, seed=0, progress=False)
     n, d = data["x_train"].shape
     fl = training_flops(variant, res, n, d, prof.sae.hidden, prof.bnsae.hidden, len(data["y_test"]))
     h = res.history
@@ -200,7 +199,8 @@ def main():
         out[variant.replace("+", "_") + "_seconds"] = round(res.seconds, 2)
     peak = max(peak, matmul_peak_gflops())       # re-measure: take the better of the two
     gflops = total_fl / total_s / 1e9
-    print("paper (Table III): sae+bnsae 542 s, bnsae+bnsae 215 s (hardware not stated)")
+    print(f"paper (Table III): sae+bnsae {PAPER_TABLE3['sae+bnsae'][1]:.0f} s, "
+          f"bnsae+bnsae {PAPER_TABLE3['bnsae+bnsae'][1]:.0f} s (hardware not stated)")
     out.update({"gflops": round(gflops, 1), "matmul_peak_gflops": round(peak, 1),
                 "efficiency": round(gflops / peak, 3)})
     print(json.dumps(out))

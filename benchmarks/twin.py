@@ -14,7 +14,6 @@ training sets the twin's row is within tolerance: the targets generator 3 was fi
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import tempfile
 import time
@@ -33,35 +32,23 @@ from bnsae.experiments import calibration
 TARGET_S = 120.0          # issue 12: the 885-image paper-profile twin in under 2 minutes
 
 
-@contextlib.contextmanager
-def _only_images(ds):
-    """``calibration.statistics`` of any root measures ``ds`` (a subset) instead, for the folds."""
-    load = calibration.load_dataset
-    calibration.load_dataset = lambda root: ds
-    try:
-        yield
-    finally:
-        calibration.load_dataset = load
-
-
 def fold_columns(table: pd.DataFrame, twin_root, real_root, prof) -> pd.DataFrame:
     """``table`` with, per row, the real value's range over the folds' training sets and the
     number of those sets the twin's row is within tolerance of (cheap rows only)."""
     cal = config.calibration(prof)
-    twin = calibration.statistics(twin_root, prof, recognition=False)
+    twin = calibration.statistics(twin_root, prof, recognition=False)   # raw values (the table holds gaps)
     real = load_dataset(real_root)
     ids = np.array([r.image_id for r in real.records])
     per = []
     for tr, _ in kfold_indices(ids, cal.folds, cal.seed):
-        with _only_images(real.subset(ids[tr])):
-            fold = calibration.statistics(real_root, prof, recognition=False)
+        fold = calibration.statistics(real.subset(ids[tr]), prof, recognition=False)
         per.append(calibration.compare(twin, fold).set_index("statistic"))
     key = table.statistic
     vals = np.array([p.real.reindex(key).to_numpy() for p in per])
     ok = np.array([p["pass"].reindex(key).fillna(False).to_numpy(dtype=bool) for p in per])
     has = np.isfinite(vals).all(axis=0)
-    return table.assign(**{"folds real min": np.where(has, np.nanmin(np.where(has, vals, 0), axis=0), np.nan),
-                           "folds real max": np.where(has, np.nanmax(np.where(has, vals, 0), axis=0), np.nan),
+    return table.assign(**{"folds real min": np.where(has, vals.min(axis=0), np.nan),
+                           "folds real max": np.where(has, vals.max(axis=0), np.nan),
                            "folds pass": np.where(has, ok.sum(axis=0), -1)})
 
 

@@ -42,13 +42,14 @@ import torch
 from tqdm.auto import tqdm
 
 from . import cache, config
-from .data.cornell import rect_params, rects_from_params, root_fingerprint
+from .data.cornell import root_fingerprint
 from .detection import Evaluator, object_mask, search_windows
 from .estimators import NetworkEstimator
 from .features import (PATCH_SYMMETRIES, FeatureSet, FeatureWhitener, dataset_features, rectangles_features,
                        transform_patch)
 from .metrics import paired_rectangle_metric, rectangle_metric
 from .models import model_from_payload, model_payload
+from .rectangles import rect_params, rects_from_params
 
 
 @dataclasses.dataclass

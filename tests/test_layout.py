@@ -18,7 +18,6 @@ LOCAL_IMPORTS_ALLOWED = {
     "config.py": {"torch"},                          # config is imported first by everything; torch only for device()
     "data/cornell.py": {"pandas", "PIL", "tifffile", ".pointcloud"},   # the reader stays a leaf (test_paper)
     "data/pointcloud.py": {"pandas"},                # imported by the reader, a leaf
-    "paper.py": {"pandas"},                          # a leaf: the paper's figures without pandas
     "features/steps.py": {"open3d"},                 # optional, heavy: only for FeatureConfig.normals == "open3d"
     "baselines.py": {"open3d"},                      # optional, heavy: only for the FPFH baseline
     "reproduce.py": {"open3d"},                      # optional: only to print its version

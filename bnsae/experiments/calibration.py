@@ -188,9 +188,10 @@ def feature_statistics(x, mask, y, threshold: float = 0.75) -> pd.DataFrame:
 # --------------------------------------------------------------------------- recognition
 def study_of(root, prof: config.Profile, images: int | None = None, seed: int = 0,
              progress: bool = False) -> Study:
-    """A :class:`~bnsae.experiments.recognition.Study` of ``root`` (or of a seeded sample of
-    ``images`` of its images, for cheap iteration), features from ``prof.features``."""
-    ds = load_dataset(root)
+    """A :class:`~bnsae.experiments.recognition.Study` of ``root`` (a Cornell root, or a loaded
+    :class:`CornellDataset` such as a subset of one; or a seeded sample of ``images`` of its
+    images, for cheap iteration), features from ``prof.features``."""
+    ds = root if isinstance(root, CornellDataset) else load_dataset(root)
     if images is not None and images < len(ds):
         ds = ds.subset([r.image_id for r in _sample_records(ds, images, seed)])
     fs = dataset_features(ds, prof.features, progress=progress)
@@ -198,7 +199,7 @@ def study_of(root, prof: config.Profile, images: int | None = None, seed: int = 
     key = pd.MultiIndex.from_arrays([np.asarray(fs.image_ids), np.asarray(fs.rect_index)])
     table = table.set_index(["image_id", "rect_index"]).loc[key].reset_index()
     fp = data_fingerprint(fs.x, fs.mask, fs.y, fs.rects, fs.image_ids, fs.rect_index)
-    return Study(Path(root), ds, fs, table, prof, fingerprint=fp)
+    return Study(Path(ds.root), ds, fs, table, prof, fingerprint=fp)
 
 
 def logistic_regression_cv(study: Study, k: int = 5, seed: int = 0, C: float = 0.01) -> pd.DataFrame:
@@ -280,7 +281,7 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
             rows.append({"group": "recognition", "statistic": f"accuracy {r['method']} (%)",
                          "value": float(r["accuracy_%"]), "spread": float(r["std_%"])})
     out = pd.DataFrame(rows)
-    out.attrs.update(root=str(root), images=n_img, rectangles=len(rs),
+    out.attrs.update(root=str(study.root), images=n_img, rectangles=len(rs),
                      protocol=f"image-wise {cal.folds}-fold (seed {cal.seed})")
     return out
 
