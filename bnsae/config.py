@@ -284,7 +284,10 @@ class CalibrationConfig:
     """Calibration of a root against the real sample (:mod:`bnsae.experiments.calibration`, issue 12)."""
     folds: int = 5                      # image-wise k-fold recognition rows (Lenz's protocol)
     seed: int = 0                       # fold assignment and image samples
-    depth_images: int | None = 60       # images whose depth statistics are measured (a seeded sample; None = all)
+    # Images whose depth statistics are measured (a seeded sample; None = all). All in the paper
+    # profile: on the 885-image twin, 60-image samples (seeds 0-4) put the object-size median
+    # anywhere from 2573 to 3380 px, against 2924 px over all images (docs/twin.md, generator 4).
+    depth_images: int | None = None
     logreg_C: float = 0.01              # logistic regression on the 4032 features (as benchmarks/features.py)
     networks: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")   # network rows of the recognition table
     # The twin's recognition rows are measured on seeded samples of as many images as the
@@ -293,6 +296,10 @@ class CalibrationConfig:
     # fold against 49) would look easier than its images are. False: the twin's own images.
     match_size: bool = True
     size_samples: int = 3
+    # A root's own recognition rows (the real sample's) are the mean over this many fold
+    # assignments (seeds ``seed``, ``seed + 1``, ...): on the real sample one assignment alone
+    # moves bnsae+bnsae by 4.7 points (88.0 with seed 0, 83.3 with seed 1; docs/twin.md).
+    fold_seeds: int = 3
 
 
 @dataclass(frozen=True)
@@ -330,7 +337,8 @@ PROFILES = {
 
 # Kept beside PROFILES, not inside Profile: every prediction cache key holds the profile (less
 # detection, recognition_key), and a new Profile field would invalidate them all.
-CALIBRATION = {"paper": CalibrationConfig(), "ci": CalibrationConfig(depth_images=12, networks=(), size_samples=1)}
+CALIBRATION = {"paper": CalibrationConfig(), "ci": CalibrationConfig(depth_images=12, networks=(), size_samples=1,
+                                                                          fold_seeds=1)}
 
 
 def calibration(prof: "Profile | None" = None) -> CalibrationConfig:

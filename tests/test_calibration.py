@@ -1,7 +1,9 @@
 """Calibration statistics (bnsae.experiments.calibration) on a constructed root with known values."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -201,3 +203,55 @@ def test_calibration_table_measures_a_larger_twin_at_the_reference_size(synth_ro
     assert "twin sample spread" in t.columns
     assert t.attrs["twin"]["recognition"].endswith("samples of 6 images, averaged")
     assert t.attrs["twin"]["images"] == 16          # the other rows: all the twin's images
+
+
+def _records(sizes, with_ids=True):
+    """Fake dataset records: object k has ``sizes[k]`` images, consecutive ids."""
+    recs, i = [], 0
+    for k, n in enumerate(sizes):
+        for _ in range(n):
+            recs.append(SimpleNamespace(image_id=i, object_id=k if with_ids else None, has_depth=True))
+            i += 1
+    return SimpleNamespace(records=recs)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_size_matched_samples_keep_objects_whole(seed):
+    """A sample of about n images is whole objects (every image of each chosen object), within
+    half the largest object of n, seeded; without object ids it is exactly n single images."""
+    sizes = [4, 4, 1, 4, 3, 4, 2, 4, 4, 5, 4, 4]
+    ds = _records(sizes)
+    n = 17
+    pick = cal._sample_records(ds, n, seed, whole_objects=True)
+    objs = {r.object_id for r in pick}
+    assert len(pick) == sum(sizes[o] for o in objs)                 # whole objects only
+    assert abs(len(pick) - n) <= max(sizes) / 2
+    assert [r.image_id for r in pick] == sorted(r.image_id for r in pick)
+    assert [r.image_id for r in cal._sample_records(ds, n, seed, whole_objects=True)] == [r.image_id for r in pick]
+    single = cal._sample_records(ds, n, seed)                        # depth statistics: single images
+    assert len(single) == n
+    no_ids = cal._sample_records(_records(sizes, with_ids=False), n, seed, whole_objects=True)
+    assert len(no_ids) == n
+    assert len(cal._sample_records(ds, 100, seed, whole_objects=True)) == sum(sizes)
+
+
+def test_whole_object_samples_differ_by_seed():
+    ds = _records([4] * 12)
+    picks = {tuple(r.object_id for r in cal._sample_records(ds, 16, s, whole_objects=True)) for s in range(5)}
+    assert len(picks) > 1 and all(len(p) == 16 for p in picks)
+
+
+def test_a_roots_recognition_rows_average_fold_assignments(root, monkeypatch):
+    """statistics() averages the recognition rows over CalibrationConfig.fold_seeds fold seeds,
+    with the spread over seeds beside them; compare() carries both sides' sample spreads."""
+    prof = config.profile("ci")
+    monkeypatch.setitem(config.CALIBRATION, "ci", dataclasses.replace(config.calibration(prof), fold_seeds=2))
+    st = cal.statistics(root, prof, recognition=True, networks=()).set_index("statistic")
+    study = cal.study_of(root, prof)
+    per = [cal.recognition_statistics(study, (), 5, s, 0.01).set_index("method") for s in (0, 1)]
+    for m in ("chance", "logreg"):
+        a, b = (p.loc[m, "accuracy_%"] for p in per)
+        assert st.loc[f"accuracy {m} (%)", "value"] == pytest.approx((a + b) / 2)
+        assert st.loc[f"accuracy {m} (%)", "sample_spread"] == pytest.approx(abs(a - b) / 2)
+    t = cal.compare(st.reset_index(), st.reset_index())
+    assert {"twin sample spread", "real sample spread"} <= set(t.columns)

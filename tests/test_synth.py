@@ -233,3 +233,15 @@ def test_cornell_loader_reads_it(ds):
     rec = d.records[0]
     assert rec.background_path is not None and rec.background_path.is_file()
     assert rec.pos.shape[1:] == (4, 2)
+
+
+def test_objects_appear_in_as_many_images_as_cornells_do():
+    """Images per object follow Cornell's object map (IMAGES_PER_OBJECT: mostly 4, mean 3.67),
+    consecutive; the paper's 885 images then show about its 240 objects."""
+    plan = synth.make_plan(885, 0, 20, 11)
+    oids = [p.object_id for p in plan]
+    assert oids == sorted(oids)                                          # consecutive runs
+    runs = np.bincount(oids)[:-1]                                        # the last run may be cut short
+    assert set(runs) <= set(synth.IMAGES_PER_OBJECT)
+    assert 3.5 < runs.mean() < 3.85 and (runs == 4).mean() > 0.7
+    assert 225 <= len(set(oids)) <= 255

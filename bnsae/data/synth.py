@@ -20,8 +20,9 @@ real sample in ``../shared/cornell``):
   handle, box, bottle/can, light bulb, shoe), each an analytic height field
   over the table, ray-marched per pixel (vertical walls, occlusion and
   perspective come out right). Each object (an object id with fixed size and
-  colours) appears in 3-6 consecutive images with a new pose, as Cornell's
-  objects do (object-wise folds need that).
+  colours) appears in consecutive images with a new pose each, as many as
+  Cornell's objects do (:data:`IMAGES_PER_OBJECT`: mostly 4; object-wise
+  folds need that).
 * **Depth sensor.** Axial noise sigma(z) = 1.2 mm + 1.9 mm (z - 0.4 m)^2
   (Nguyen, Izadi & Lovell, 3DIMPVT 2012), disparity quantisation to 1/8 px
   with f*b = 525 px * 7.5 cm, millimetre output; holes in the projector's
@@ -78,14 +79,20 @@ H, W = 480, 640
 # 2: rectangles and depth noise calibrated on the real sample; 3: flatter objects (superellipse
 # cross-sections of the lying tubes, lower and larger objects), less saturated colours and a camera
 # white balance, shorter negative plates, wider positive openings (SHAPE_FIT, COLOUR_FIT,
-# RECT_FIT["neg_margin"], RECT_FIT["pos_margin"]; docs/twin.md, "Generator 3")
-GENERATOR_VERSION = 3
+# RECT_FIT["neg_margin"], RECT_FIT["pos_margin"]; docs/twin.md, "Generator 3"); 4: as many images
+# per object as Cornell's objects have (IMAGES_PER_OBJECT; docs/twin.md, "Samples of whole objects")
+GENERATOR_VERSION = 4
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
 FOCAL = 525.0
 CX, CY = 319.5, 239.5
 FB = 525.0 * 0.075                  # focal (px) * projector baseline (m): disparity = FB / z px
+
+# How many images show one object, as in Cornell's object map: of the 282 objects that z.txt names
+# for its 1035 images (ids 0000-1034), 14 appear in 1 image, 11 in 2, 30 in 3, 226 in 4 and 1 in 5
+# (mean 3.67; the paper's 885 images show 240 objects, 3.69). Generators 1-3 drew 3-6 (mean 4.5).
+IMAGES_PER_OBJECT = {1: 14, 2: 11, 3: 30, 4: 226, 5: 1}
 
 # object families: Cornell object names used for each (the first ones are the
 # paper's Table II names where the paper lists the family)
@@ -131,6 +138,10 @@ class ImagePlan:
     quirks: tuple = ()
 
 
+_RUNS = np.array(list(IMAGES_PER_OBJECT))
+_RUN_P = np.array(list(IMAGES_PER_OBJECT.values()), float) / sum(IMAGES_PER_OBJECT.values())
+
+
 def make_plan(images: int, seed: int, pointclouds: int, backgrounds: int) -> list[ImagePlan]:
     """Which object, background, point cloud and quirks each image gets (deterministic)."""
     if images < 1 or backgrounds < 1:
@@ -148,7 +159,7 @@ def make_plan(images: int, seed: int, pointclouds: int, backgrounds: int) -> lis
         fam = str(order.pop())
         names = FAMILIES[fam]
         name = names[int(rng.integers(len(names)))]
-        run = int(rng.integers(3, 7))
+        run = int(rng.choice(_RUNS, p=_RUN_P))
         for _ in range(min(run, images - k)):
             plan.append(ImagePlan(ids[k], oid, fam, name, 0, False))
             k += 1

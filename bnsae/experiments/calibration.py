@@ -28,8 +28,9 @@ docs/twin.md records the design, the tolerances and the measured table):
   variants the profile's :class:`~bnsae.config.CalibrationConfig` names
   (:func:`bnsae.config.calibration`). Accuracy grows with the training images,
   so the twin's rows are measured at the reference's size
-  (:func:`size_matched_recognition`: seeded samples of as many images as the
-  real sample has, averaged), not on all 885 images.
+  (:func:`size_matched_recognition`: seeded samples of about as many images as
+  the real sample has, whole objects, averaged), not on all 885 images; the real
+  sample's rows are averaged over ``CalibrationConfig.fold_seeds`` fold assignments.
 
 Features follow the profile's :class:`~bnsae.config.FeatureConfig`, whatever
 its preset: calibration never fixes its own.
@@ -151,12 +152,34 @@ def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None) -> 
             "hole_fraction": float((~(d > 0)).mean())}
 
 
-def _sample_records(ds: CornellDataset, n: int | None, seed: int):
+def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects: bool = False):
+    """A seeded sample of about ``n`` of the images with depth (None or too many: all), in id order.
+
+    ``whole_objects`` (where every image names its object): every image of each sampled object,
+    objects drawn in a seeded order until the count is nearest ``n``. The real sample is 16 whole
+    objects (3.8 images each), so image-wise folds find the object of 97% of its test images among
+    the training images; a sample of single images of the 150-image twin has 2 images per object
+    and finds 75-82% (docs/twin.md, "Samples of whole objects"). Networks that learn an object's
+    look gain from the first, so a size-matched sample keeps objects whole.
+    """
     recs = [r for r in ds.records if r.has_depth]
     if n is None or n >= len(recs):
         return recs
-    pick = np.sort(np.random.default_rng(seed).choice(len(recs), size=n, replace=False))
-    return [recs[i] for i in pick]
+    rng = np.random.default_rng(seed)
+    if not (whole_objects and all(r.object_id is not None for r in recs)):
+        pick = np.sort(rng.choice(len(recs), size=n, replace=False))
+        return [recs[i] for i in pick]
+    objects = np.unique([r.object_id for r in recs])
+    count = {o: sum(r.object_id == o for r in recs) for o in objects}
+    chosen, total = set(), 0
+    for o in rng.permutation(objects):
+        if total >= n:
+            break
+        if total + count[o] - n > n - total:          # this object overshoots by more than it lacks: skip it
+            continue
+        chosen.add(o)
+        total += count[o]
+    return [r for r in recs if r.object_id in chosen]
 
 
 def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 0) -> pd.DataFrame:
@@ -189,11 +212,12 @@ def feature_statistics(x, mask, y, threshold: float = 0.75) -> pd.DataFrame:
 def study_of(root, prof: config.Profile, images: int | None = None, seed: int = 0,
              progress: bool = False) -> Study:
     """A :class:`~bnsae.experiments.recognition.Study` of ``root`` (a Cornell root, or a loaded
-    :class:`CornellDataset` such as a subset of one; or a seeded sample of ``images`` of its
-    images, for cheap iteration), features from ``prof.features``."""
+    :class:`CornellDataset` such as a subset of one; or a seeded sample of about ``images`` of its
+    images, whole objects where the images name them, as the real sample is), features from
+    ``prof.features``."""
     ds = root if isinstance(root, CornellDataset) else load_dataset(root)
     if images is not None and images < len(ds):
-        ds = ds.subset([r.image_id for r in _sample_records(ds, images, seed)])
+        ds = ds.subset([r.image_id for r in _sample_records(ds, images, seed, whole_objects=True)])
     fs = dataset_features(ds, prof.features, progress=progress)
     table = ds.rectangles()
     key = pd.MultiIndex.from_arrays([np.asarray(fs.image_ids), np.asarray(fs.rect_index)])
@@ -239,6 +263,8 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     ``images``: a seeded sample of the root's images for every statistic (None: all);
     the depth statistics use at most ``config.calibration(prof).depth_images`` of them.
     ``networks``: the network variants of the recognition rows (default: the profile's).
+    The recognition rows are the mean over ``CalibrationConfig.fold_seeds`` fold assignments
+    (``spread``: the mean std over folds; ``sample_spread``: the std over assignments).
     """
     prof = prof or config.profile()
     cal = config.calibration(prof)
@@ -275,14 +301,13 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
         rows.append({"group": "features", "statistic": f"feature {r.channel} {who} mean", "value": float(r.mean),
                      "scale": float(r.std)})
         add("features", f"feature {r.channel} {who} std", r.std)
-    if recognition:
-        rec = recognition_statistics(study, networks, cal.folds, cal.seed, cal.logreg_C, progress)
-        for _, r in rec.iterrows():
-            rows.append({"group": "recognition", "statistic": f"accuracy {r['method']} (%)",
-                         "value": float(r["accuracy_%"]), "spread": float(r["std_%"])})
     out = pd.DataFrame(rows)
+    if recognition:
+        per = [recognition_statistics(study, networks, cal.folds, cal.seed + k, cal.logreg_C, progress).assign(sample=k)
+               for k in range(cal.fold_seeds)]
+        out = pd.concat([out, _averaged_recognition(per)], ignore_index=True)
     out.attrs.update(root=str(study.root), images=n_img, rectangles=len(rs),
-                     protocol=f"image-wise {cal.folds}-fold (seed {cal.seed})")
+                     protocol=f"image-wise {cal.folds}-fold, mean over fold seeds {cal.seed}-{cal.seed + cal.fold_seeds - 1}")
     return out
 
 
@@ -316,8 +341,9 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.Data
         if group == "recognition":
             row[f"{na} spread"] = float(A["spread"].get(s, np.nan)) if "spread" in A else np.nan
             row[f"{nb} spread"] = float(B["spread"].get(s, np.nan)) if "spread" in B else np.nan
-            if "sample_spread" in A:
-                row[f"{na} sample spread"] = float(A["sample_spread"].get(s, np.nan))
+            for who, T in ((na, A), (nb, B)):
+                if "sample_spread" in T:
+                    row[f"{who} sample spread"] = float(T["sample_spread"].get(s, np.nan))
         rows.append(row)
     out = pd.DataFrame(rows)
     out.attrs.update({na: a.attrs, nb: b.attrs})
@@ -339,6 +365,13 @@ def size_matched_recognition(root, prof: config.Profile, images: int, networks=N
         study = study_of(root, prof, images, seed, progress)
         per.append(recognition_statistics(study, networks, cal.folds, seed, cal.logreg_C, progress)
                    .assign(sample=k))
+    return _averaged_recognition(per)
+
+
+def _averaged_recognition(per) -> pd.DataFrame:
+    """:func:`recognition_statistics` tables (one per sample or fold seed) averaged: rows
+    ``group, statistic, value, spread`` (the mean over tables of the std over folds) and
+    ``sample_spread`` (the std of the tables' means, ddof 0)."""
     rec = pd.concat(per, ignore_index=True)
     agg = rec.groupby("method", sort=False).agg(value=("accuracy_%", "mean"), spread=("std_%", "mean"),
                                                 sample_spread=("accuracy_%", lambda v: float(np.std(v))))
