@@ -80,7 +80,7 @@ H, W = 480, 640
 # cross-sections of the lying tubes, lower and larger objects), less saturated colours and a camera
 # white balance, shorter negative plates, wider positive openings (SHAPE_FIT, COLOUR_FIT,
 # RECT_FIT["neg_margin"], RECT_FIT["pos_margin"]; docs/twin.md, "Generator 3"); 4: as many images
-# per object as Cornell's objects have (IMAGES_PER_OBJECT; docs/twin.md, "Samples of whole objects")
+# per object as Cornell's objects have (IMAGES_PER_OBJECT; docs/twin.md, "Images per object (generator 4)")
 GENERATOR_VERSION = 4
 MARKER = "SYNTH_COMPLETE.json"
 
