@@ -138,15 +138,13 @@ class ImagePlan:
     quirks: tuple = ()
 
 
-_RUNS = np.array(list(IMAGES_PER_OBJECT))
-_RUN_P = np.array(list(IMAGES_PER_OBJECT.values()), float) / sum(IMAGES_PER_OBJECT.values())
-
-
 def make_plan(images: int, seed: int, pointclouds: int, backgrounds: int) -> list[ImagePlan]:
     """Which object, background, point cloud and quirks each image gets (deterministic)."""
     if images < 1 or backgrounds < 1:
         raise ValueError("need at least one image and one background")
     rng = np.random.default_rng([seed, 7_000_001])
+    runs = np.array(list(IMAGES_PER_OBJECT))
+    run_p = np.array(list(IMAGES_PER_OBJECT.values()), float) / sum(IMAGES_PER_OBJECT.values())
     ids = image_ids(images)
     fams = list(FAMILIES)
     plan: list[ImagePlan] = []
@@ -159,7 +157,7 @@ def make_plan(images: int, seed: int, pointclouds: int, backgrounds: int) -> lis
         fam = str(order.pop())
         names = FAMILIES[fam]
         name = names[int(rng.integers(len(names)))]
-        run = int(rng.choice(_RUNS, p=_RUN_P))
+        run = int(rng.choice(runs, p=run_p))
         for _ in range(min(run, images - k)):
             plan.append(ImagePlan(ids[k], oid, fam, name, 0, False))
             k += 1

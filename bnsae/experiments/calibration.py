@@ -169,16 +169,15 @@ def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects:
     if not (whole_objects and all(r.object_id is not None for r in recs)):
         pick = np.sort(rng.choice(len(recs), size=n, replace=False))
         return [recs[i] for i in pick]
-    objects = np.unique([r.object_id for r in recs])
-    count = {o: sum(r.object_id == o for r in recs) for o in objects}
+    objects, sizes = np.unique([r.object_id for r in recs], return_counts=True)
     chosen, total = set(), 0
-    for o in rng.permutation(objects):
+    for i in rng.permutation(len(objects)):
         if total >= n:
             break
-        if total + count[o] - n > n - total:          # this object overshoots by more than it lacks: skip it
+        if total + sizes[i] - n > n - total:          # this object overshoots by more than it lacks: skip it
             continue
-        chosen.add(o)
-        total += count[o]
+        chosen.add(objects[i])
+        total += sizes[i]
     return [r for r in recs if r.object_id in chosen]
 
 
@@ -303,9 +302,9 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
         add("features", f"feature {r.channel} {who} std", r.std)
     out = pd.DataFrame(rows)
     if recognition:
-        per = [recognition_statistics(study, networks, cal.folds, cal.seed + k, cal.logreg_C, progress).assign(sample=k)
-               for k in range(cal.fold_seeds)]
-        out = pd.concat([out, _averaged_recognition(per)], ignore_index=True)
+        seeds = range(cal.seed, cal.seed + cal.fold_seeds)
+        out = pd.concat([out, _averaged_recognition([(study, s) for s in seeds], networks, cal, progress)],
+                        ignore_index=True)
     out.attrs.update(root=str(study.root), images=n_img, rectangles=len(rs),
                      protocol=f"image-wise {cal.folds}-fold, mean over fold seeds {cal.seed}-{cal.seed + cal.fold_seeds - 1}")
     return out
@@ -359,20 +358,18 @@ def size_matched_recognition(root, prof: config.Profile, images: int, networks=N
     cal = config.calibration(prof)
     networks = cal.networks if networks is None else tuple(networks)
     samples = cal.size_samples if samples is None else int(samples)
-    per = []
-    for k in range(samples):
-        seed = cal.seed + k
-        study = study_of(root, prof, images, seed, progress)
-        per.append(recognition_statistics(study, networks, cal.folds, seed, cal.logreg_C, progress)
-                   .assign(sample=k))
-    return _averaged_recognition(per)
+    seeds = range(cal.seed, cal.seed + samples)
+    return _averaged_recognition(((study_of(root, prof, images, s, progress), s) for s in seeds),
+                                 networks, cal, progress)
 
 
-def _averaged_recognition(per) -> pd.DataFrame:
-    """:func:`recognition_statistics` tables (one per sample or fold seed) averaged: rows
-    ``group, statistic, value, spread`` (the mean over tables of the std over folds) and
-    ``sample_spread`` (the std of the tables' means, ddof 0)."""
-    rec = pd.concat(per, ignore_index=True)
+def _averaged_recognition(runs, networks, cal: config.CalibrationConfig, progress: bool) -> pd.DataFrame:
+    """:func:`recognition_statistics` of each ``(study, fold seed)`` in ``runs`` (samples of a
+    root, or one root under several fold assignments), averaged: rows ``group, statistic, value,
+    spread`` (the mean over runs of the std over folds) and ``sample_spread`` (the std of the
+    runs' means, ddof 0)."""
+    rec = pd.concat([recognition_statistics(st, networks, cal.folds, s, cal.logreg_C, progress) for st, s in runs],
+                    ignore_index=True)
     agg = rec.groupby("method", sort=False).agg(value=("accuracy_%", "mean"), spread=("std_%", "mean"),
                                                 sample_spread=("accuracy_%", lambda v: float(np.std(v))))
     return pd.DataFrame([{"group": "recognition", "statistic": f"accuracy {m} (%)", "value": float(r.value),
