@@ -21,6 +21,15 @@ SIGMA = 0.001                                   # table noise (m)
 OBJ = (slice(200, 260), slice(300, 360))        # 60 x 60 px object, 5 cm above the table
 HOLE = (slice(30, 50), slice(30, 50))           # 20 x 20 px without depth (inside Lenz's 100 px frame)
 FLAT_ROWS = slice(10, 20)                       # noise-free rows: exactly linear depth
+BACKGROUNDS = [(200, 200, 200), (230, 220, 210), (250, 240, 200)]   # uniform table colours (RGB)
+
+
+def _yuv(rgb):
+    """Lenz step 5 by hand: Y = (.3R + .5881G + .1118B) / 255, U = (-.15R - .2941G + .3882B) / 128,
+    V = (.35R - .2941G - .0559B) / 128."""
+    r, g, b = rgb
+    return np.array([(.3 * r + .5881 * g + .1118 * b) / 255, (-.15 * r - .2941 * g + .3882 * b) / 128,
+                     (.35 * r - .2941 * g - .0559 * b) / 128])
 
 
 def _depth(rng) -> np.ndarray:
@@ -44,6 +53,13 @@ def _write_root(root: Path) -> Path:
         neg = rects_from_params([330], [230], [np.pi / 6], [20], [40])
         Path(f"{stem}cpos.txt").write_text(format_rectangles(pos))
         Path(f"{stem}cneg.txt").write_text(format_rectangles(neg))
+    (root / "backgrounds").mkdir()
+    for b, colour in enumerate(BACKGROUNDS):
+        bg = np.zeros((480, 640, 3), np.uint8)
+        bg[100:380, 100:540] = colour                # the inner frame; the 100 px border is ignored
+        Image.fromarray(bg).save(root / "backgrounds" / f"pcdb{b + 1:04d}r.png")
+    (root / "z.txt").write_text("".join(f"{100 + k:04d} {k} object{k} pcdb_{k % 3 + 1:04d}\n"
+                                        for k in range(N_IMAGES - 1)))   # the last image names no background
     return root
 
 
@@ -79,6 +95,23 @@ def test_depth_statistics_of_a_known_image():
     assert s["jump_fraction"] == pytest.approx(jumps / (480 * 639))
     linear = 10 * 638 + 20 * 18                  # the flat rows and the hole's inner run (second differences)
     assert s["linear_fraction"] == pytest.approx(linear / (480 * 638), abs=2e-3)   # + rare noise coincidences
+
+
+def test_table_colour_of_the_backgrounds(root):
+    ds = load_dataset(root)
+    bg = cal.background_statistics(ds)
+    assert len(bg) == 3                          # distinct backgrounds named by the images, each once
+    for row, colour in zip(bg.itertuples(), BACKGROUNDS):
+        np.testing.assert_allclose([row.Y, row.U, row.V], _yuv(colour), atol=1e-9)
+    grey = np.full((480, 640, 3), 255, np.uint8)
+    grey[100:380, 100:540] = 128
+    np.testing.assert_allclose(cal.table_colour(grey), _yuv((128, 128, 128)))   # border pixels do not count
+    st = cal.statistics(root, config.profile("ci"), recognition=False).set_index("statistic").value
+    want = np.median([_yuv(c) for c in BACKGROUNDS], axis=0)
+    for c, w in zip("YUV", want):
+        assert st[f"table colour {c} (backgrounds)"] == pytest.approx(w)
+    no_bg = ds.subset([N_IMAGES + 99])           # the image without a background: NaN, so the row fails
+    assert np.isnan(cal.background_statistics(no_bg).Y.median())
 
 
 def test_feature_statistics_by_channel_and_class():
@@ -159,6 +192,16 @@ def test_ci_twin_is_hard_in_the_way_cornell_is(ci_twin):
     pos, neg = rs[rs.label == 1].aspect, rs[rs.label == 0].aspect
     assert 0.1 < cal.distribution_overlap(pos, neg) < 0.7
     assert pos.median() > 1.0 > neg.median()
+
+
+def test_ci_twin_table_is_white_as_cornells_is(ci_twin):
+    """Generator 5 (docs/twin.md): every real background is one white table, median (Y, U, V)
+    (0.83, -0.107, 0.028) with a spread of 0.03 in Y; generators 1-4 drew wood, blue and green
+    tables too (their V median 0.058, Y spread 0.12). The twin's backgrounds are near-neutral whites."""
+    bg = cal.background_statistics(load_dataset(ci_twin))
+    assert len(bg) >= 2
+    assert bg.Y.min() > 0.6 and 0.72 < bg.Y.median() < 0.92 and bg.Y.std(ddof=0) < 0.08
+    assert bg.V.abs().max() < 0.08 and bg.U.between(-0.14, -0.07).all()   # a neutral grey's U is -0.056 Y 255/128
 
 
 def test_ci_twin_surfaces_face_the_camera_as_cornells_do(ci_twin):

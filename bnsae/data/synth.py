@@ -80,8 +80,10 @@ H, W = 480, 640
 # cross-sections of the lying tubes, lower and larger objects), less saturated colours and a camera
 # white balance, shorter negative plates, wider positive openings (SHAPE_FIT, COLOUR_FIT,
 # RECT_FIT["neg_margin"], RECT_FIT["pos_margin"]; docs/twin.md, "Generator 3"); 4: as many images
-# per object as Cornell's objects have (IMAGES_PER_OBJECT; docs/twin.md, "Images per object (generator 4)")
-GENERATOR_VERSION = 4
+# per object as Cornell's objects have (IMAGES_PER_OBJECT; docs/twin.md, "Images per object (generator 4)");
+# 5: the real sample's white table (TABLE_PALETTE) and more saturated objects (COLOUR_FIT["saturation"];
+# docs/twin.md, "Generator 5: the white table")
+GENERATOR_VERSION = 5
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -218,10 +220,12 @@ def _smooth_noise(rng, shape_small, shape=(H, W)) -> np.ndarray:
     return cv2.resize(g, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
 
 
-TABLE_PALETTE = [
-    (0.93, 0.92, 0.90), (0.90, 0.90, 0.88), (0.86, 0.82, 0.74), (0.72, 0.55, 0.38),
-    (0.80, 0.80, 0.78), (0.74, 0.80, 0.86), (0.62, 0.72, 0.58), (0.95, 0.94, 0.93),
-]
+# Table albedos (generator 5, docs/twin.md "Generator 5: the white table"): every background of the
+# real sample is the same white table, median (Y, U, V) of its inner frame (0.83, -0.107, 0.028) in
+# Lenz's YUV with a spread of 0.03 in Y over its 11 backgrounds (`calibration.background_statistics`).
+# Generators 1-4 drew wood, blue, green and grey tables (Y 0.64, V 0.058, spread 0.12 in Y). These
+# near-neutral whites, under the scene light and ``COLOUR_FIT["white_balance"]``, give (0.81, -0.103, 0.037).
+TABLE_PALETTE = [(0.99, 1.04, 1.00), (0.95, 1.00, 0.97), (1.02, 1.07, 1.03), (0.93, 0.98, 0.95)]
 
 
 @functools.lru_cache(maxsize=16)
@@ -269,10 +273,6 @@ def background_scene(seed: int, bg: int) -> dict:
     # colours
     base = np.array(TABLE_PALETTE[int(rng.integers(len(TABLE_PALETTE)))]) * rng.uniform(0.95, 1.03, 3)
     tex = 0.035 * _smooth_noise(rng, (6, 8)) + 0.02 * _smooth_noise(rng, (30, 40))
-    if base[0] - base[2] > 0.25:                                    # wood: grain along the table
-        ang = rng.uniform(0, math.pi)
-        s = P[..., 0] * math.cos(ang) + P[..., 1] * math.sin(ang)
-        tex = tex + 0.06 * np.sin(2 * math.pi * s / rng.uniform(0.01, 0.03) + 3 * _smooth_noise(rng, (8, 10)))
     albedo = (base[None, None, :] * (1 + tex[..., None])).astype(np.float32)
     for _ in range(int(rng.integers(2, 9))):                        # marks and stains on the table
         cx, cy = tab["x0"] + rng.uniform(-0.4, 0.4), tab["y0"] + rng.uniform(-0.2, 0.45)
@@ -353,8 +353,10 @@ def _seg_dist(a, b, p0, p1):
 SHAPE_FIT = dict(section_power=4.0, height=0.55, footprint=1.1)
 # Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
 # 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
-# the real sample's V channel is redder than generator 2's, its U channel is not bluer).
-COLOUR_FIT = dict(saturation=(0.1, 0.5), white_balance=(1.07, 0.965, 1.0))
+# the real sample's V channel is redder than generator 2's, its U channel is not bluer). Generator 5
+# widens the saturation from 0.1-0.5 to 0.15-0.65: with the white table alone, the V channel's spread
+# inside positives fell to 0.044 against 0.055-0.068 on the real sample's training folds.
+COLOUR_FIT = dict(saturation=(0.15, 0.65), white_balance=(1.07, 0.965, 1.0))
 
 
 def _lower(h):

@@ -18,6 +18,10 @@ docs/twin.md records the design, the tolerances and the measured table):
   exactly linear along the row (the signature of inpainted holes in tiff-only
   mirrors), the share of depth jumps above 2 cm (edge artefacts) and the
   share of pixels without depth (holes left open);
+* **colour**: the table's colour, from the object-free background images the
+  root's images name (``backgrounds/``): per background the median Y, U and V
+  (Lenz's YUV, the colour features' units) over the inner frame, then the
+  median over backgrounds;
 * **features**: per channel of Lenz's 7 (docs/method.md s.3, after the case-wise
   depth whitening, inside the binarised mask) and per class, the mean (as a gap
   in units of the reference's standard deviation) and the standard deviation;
@@ -51,7 +55,7 @@ from ..config import CHANNELS
 from ..data.cornell import CornellDataset, load_dataset, rect_params
 from ..data.splits import group_column, kfold_indices
 from ..detection import object_mask, table_surface
-from ..features import dataset_features, prepare_inputs
+from ..features import YUV_MATRIX, YUV_SCALE, dataset_features, prepare_inputs
 from ..training import data_fingerprint
 from .recognition import Study, cross_validation
 
@@ -96,7 +100,7 @@ def _tolerance(name: str) -> Tolerance:
         return Tolerance("absolute", 0.5)
     if name.startswith("feature"):
         return REL30
-    if "fraction" in name:
+    if "fraction" in name or name.startswith("table colour"):
         return Tolerance("absolute", 0.05)
     return REL50
 
@@ -179,6 +183,27 @@ def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects:
         chosen.add(objects[i])
         total += sizes[i]
     return [r for r in recs if r.object_id in chosen]
+
+
+def table_colour(rgb: np.ndarray) -> np.ndarray:
+    """Median ``(Y, U, V)`` (Lenz step 5's YUV: Y/255, U/128, V/128) of a background image's
+    inner frame (``BORDER`` px off each side)."""
+    a = np.asarray(rgb, dtype=np.float64)
+    H, W = a.shape[:2]
+    inner = a[BORDER:H - BORDER, BORDER:W - BORDER, :3].reshape(-1, 3)
+    return np.median(inner @ (YUV_MATRIX / YUV_SCALE[:, None]).T, axis=0)
+
+
+def background_statistics(ds: CornellDataset) -> pd.DataFrame:
+    """One row per distinct background image named by ``ds``'s images: path, Y, U, V
+    (:func:`table_colour`)."""
+    paths = sorted({r.background_path for r in ds.records if r.background_path is not None})
+    rows = []
+    for p in paths:
+        rec = next(r for r in ds.records if r.background_path == p)
+        y, u, v = table_colour(ds.load_background(rec))
+        rows.append({"background": str(p), "Y": y, "U": u, "V": v})
+    return pd.DataFrame(rows, columns=["background", "Y", "U", "V"])
 
 
 def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 0) -> pd.DataFrame:
@@ -294,6 +319,9 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     add("depth", "linear-run (inpainted) fraction", im.linear_fraction.mean())
     add("depth", "depth jump (> 2 cm) fraction", im.jump_fraction.mean())
     add("depth", "hole (no depth) fraction", im.hole_fraction.mean())
+    bg = background_statistics(ds)
+    for c in "YUV":
+        add("colour", f"table colour {c} (backgrounds)", bg[c].median() if len(bg) else np.nan)
     fst = feature_statistics(study.features.x, study.features.mask, study.y, prof.features.mask_threshold)
     for r in fst.itertuples():
         who = "positive" if r.label == 1 else "negative"
