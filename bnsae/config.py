@@ -294,12 +294,15 @@ class CalibrationConfig:
     # reference root has (the real sample: 61), ``size_samples`` of them, averaged: accuracy
     # grows with training images, so the full 885-image twin (about 700 training images a
     # fold against 49) would look easier than its images are. False: the twin's own images.
+    # Five samples, and five fold assignments below (generator 5; three before): bnsae+bnsae's
+    # samples of the 885-image twin spread from 77.1% to 88.1%, so the mean of three has a standard
+    # error of 2.4 points, near the 3-point tolerance (docs/twin.md, "Five samples").
     match_size: bool = True
-    size_samples: int = 3
+    size_samples: int = 5
     # A root's own recognition rows (the real sample's) are the mean over this many fold
     # assignments (seeds ``seed``, ``seed + 1``, ...): on the real sample one assignment alone
-    # moves bnsae+bnsae by 4.7 points (88.0 with seed 0, 83.3 with seed 1; docs/twin.md).
-    fold_seeds: int = 3
+    # moves bnsae+bnsae by 4.1 points (88.0 with seed 0, 83.9 with seed 1; docs/twin.md).
+    fold_seeds: int = 5
 
 
 @dataclass(frozen=True)
