@@ -102,10 +102,10 @@ def test_table_colour_of_the_backgrounds(root):
     bg = cal.background_statistics(ds)
     assert len(bg) == 3                          # distinct backgrounds named by the images, each once
     for row, colour in zip(bg.itertuples(), BACKGROUNDS):
-        np.testing.assert_allclose([row.Y, row.U, row.V], _yuv(colour), atol=1e-9)
+        np.testing.assert_allclose([row.Y, row.U, row.V], _yuv(colour), atol=1e-6)   # float32 YUV
     grey = np.full((480, 640, 3), 255, np.uint8)
     grey[100:380, 100:540] = 128
-    np.testing.assert_allclose(cal.table_colour(grey), _yuv((128, 128, 128)))   # border pixels do not count
+    np.testing.assert_allclose(cal.table_colour(grey), _yuv((128, 128, 128)), atol=1e-6)   # border pixels do not count
     st = cal.statistics(root, config.profile("ci"), recognition=False).set_index("statistic").value
     want = np.median([_yuv(c) for c in BACKGROUNDS], axis=0)
     for c, w in zip("YUV", want):

@@ -222,7 +222,8 @@ def _smooth_noise(rng, shape_small, shape=(H, W)) -> np.ndarray:
 
 # Table albedos (generator 5, docs/twin.md "Generator 5: the white table"): every background of the
 # real sample is the same white table, median (Y, U, V) of its inner frame (0.83, -0.107, 0.028) in
-# Lenz's YUV with a spread of 0.03 in Y over its 11 backgrounds (`calibration.background_statistics`).
+# Lenz's YUV with a spread of 0.03 in Y over its 11 background files (`calibration.table_colour` of each;
+# its 61 images name one of them, Y 0.817).
 # Generators 1-4 drew wood, blue, green and grey tables (Y 0.64, V 0.058, spread 0.12 in Y). These
 # near-neutral whites, under the scene light and ``COLOUR_FIT["white_balance"]``, give (0.81, -0.103, 0.037).
 TABLE_PALETTE = [(0.99, 1.04, 1.00), (0.95, 1.00, 0.97), (1.02, 1.07, 1.03), (0.93, 0.98, 0.95)]

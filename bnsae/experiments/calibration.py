@@ -55,7 +55,7 @@ from ..config import CHANNELS
 from ..data.cornell import CornellDataset, load_dataset, rect_params
 from ..data.splits import group_column, kfold_indices
 from ..detection import object_mask, table_surface
-from ..features import YUV_MATRIX, YUV_SCALE, dataset_features, prepare_inputs
+from ..features import dataset_features, prepare_inputs, rgb_to_yuv
 from ..training import data_fingerprint
 from .recognition import Study, cross_validation
 
@@ -188,20 +188,22 @@ def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects:
 def table_colour(rgb: np.ndarray) -> np.ndarray:
     """Median ``(Y, U, V)`` (Lenz step 5's YUV: Y/255, U/128, V/128) of a background image's
     inner frame (``BORDER`` px off each side)."""
-    a = np.asarray(rgb, dtype=np.float64)
+    a = np.asarray(rgb)
     H, W = a.shape[:2]
-    inner = a[BORDER:H - BORDER, BORDER:W - BORDER, :3].reshape(-1, 3)
-    return np.median(inner @ (YUV_MATRIX / YUV_SCALE[:, None]).T, axis=0)
+    inner = rgb_to_yuv(np.ascontiguousarray(a[BORDER:H - BORDER, BORDER:W - BORDER, :3])).reshape(-1, 3)
+    return np.median(inner.numpy().astype(np.float64), axis=0)
 
 
 def background_statistics(ds: CornellDataset) -> pd.DataFrame:
     """One row per distinct background image named by ``ds``'s images: path, Y, U, V
     (:func:`table_colour`)."""
-    paths = sorted({r.background_path for r in ds.records if r.background_path is not None})
+    first = {}
+    for r in ds.records:
+        if r.background_path is not None:
+            first.setdefault(r.background_path, r)
     rows = []
-    for p in paths:
-        rec = next(r for r in ds.records if r.background_path == p)
-        y, u, v = table_colour(ds.load_background(rec))
+    for p in sorted(first):
+        y, u, v = table_colour(ds.load_background(first[p]))
         rows.append({"background": str(p), "Y": y, "U": u, "V": v})
     return pd.DataFrame(rows, columns=["background", "Y", "U", "V"])
 
