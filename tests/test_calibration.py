@@ -22,6 +22,7 @@ OBJ = (slice(200, 260), slice(300, 360))        # 60 x 60 px object, 5 cm above 
 HOLE = (slice(30, 50), slice(30, 50))           # 20 x 20 px without depth (inside Lenz's 100 px frame)
 FLAT_ROWS = slice(10, 20)                       # noise-free rows: exactly linear depth
 BACKGROUNDS = [(200, 200, 200), (230, 220, 210), (250, 240, 200)]   # uniform table colours (RGB)
+OBJECT_RGB = (20, 20, 250)
 
 
 def _yuv(rgb):
@@ -30,6 +31,12 @@ def _yuv(rgb):
     r, g, b = rgb
     return np.array([(.3 * r + .5881 * g + .1118 * b) / 255, (-.15 * r - .2941 * g + .3882 * b) / 128,
                      (.35 * r - .2941 * g - .0559 * b) / 128])
+
+
+def _background(colour) -> np.ndarray:
+    bg = np.zeros((480, 640, 3), np.uint8)
+    bg[100:380, 100:540] = colour                    # the inner frame; the 100 px border is ignored
+    return bg
 
 
 def _depth(rng) -> np.ndarray:
@@ -46,7 +53,8 @@ def _write_root(root: Path) -> Path:
     (root / "01").mkdir(parents=True)
     for k in range(N_IMAGES):
         stem = root / "01" / f"pcd{100 + k:04d}"
-        rgb = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+        rgb = _background(BACKGROUNDS[k % 3]) + rng.integers(0, 10, (480, 640, 3), dtype=np.uint8)  # |diff| <= 27
+        rgb[OBJ] = OBJECT_RGB                      # the object: sum |RGB - background| well above 100
         Image.fromarray(rgb).save(f"{stem}r.png")
         tifffile.imwrite(f"{stem}d.tiff", _depth(rng))
         pos = rects_from_params([330, 330], [230, 230], [0.0, np.pi / 2], [40, 40], [20, 20])
@@ -55,9 +63,7 @@ def _write_root(root: Path) -> Path:
         Path(f"{stem}cneg.txt").write_text(format_rectangles(neg))
     (root / "backgrounds").mkdir()
     for b, colour in enumerate(BACKGROUNDS):
-        bg = np.zeros((480, 640, 3), np.uint8)
-        bg[100:380, 100:540] = colour                # the inner frame; the 100 px border is ignored
-        Image.fromarray(bg).save(root / "backgrounds" / f"pcdb{b + 1:04d}r.png")
+        Image.fromarray(_background(colour)).save(root / "backgrounds" / f"pcdb{b + 1:04d}r.png")
     (root / "z.txt").write_text("".join(f"{100 + k:04d} {k} object{k} pcdb_{k % 3 + 1:04d}\n"
                                         for k in range(N_IMAGES - 1)))   # the last image names no background
     return root
@@ -134,6 +140,8 @@ def test_statistics_and_recognition_rows(root):
     assert st["negative aspect w/h median"] == pytest.approx(0.5, abs=1e-4)
     assert st["aspect overlap of positives and negatives"] == 0
     assert st["object size (px) median"] == 3600
+    assert st["object size from the background (px) median"] == 3600      # the 5 images naming a background
+    assert st["depth object mask off the object (fraction of images)"] == 0
     assert st["hole (no depth) fraction"] == pytest.approx(400 / (480 * 640))
     assert st["accuracy shape (%)"] == 100.0         # positives and negatives differ in shape only
     assert 0 <= st["accuracy chance (%)"] <= 100 and 0 <= st["accuracy logreg (%)"] <= 100
@@ -298,3 +306,20 @@ def test_a_roots_recognition_rows_average_fold_assignments(root, monkeypatch):
         assert st.loc[f"accuracy {m} (%)", "sample_spread"] == pytest.approx(abs(a - b) / 2)
     t = cal.compare(st.reset_index(), st.reset_index())
     assert {"twin sample spread", "real sample spread"} <= set(t.columns)
+
+
+def test_background_object_beside_the_depth_mask():
+    bg = _background((200, 200, 200))
+    rgb = bg.copy()
+    rgb[OBJ] = OBJECT_RGB
+    on = np.zeros((480, 640), bool)
+    on[OBJ] = True
+    off = np.zeros((480, 640), bool)
+    off[110:130, 110:400] = True                       # a blob along the far table edge, not the object
+    part = off.copy()
+    part[OBJ] = True                                   # 3600 of 9400 px on the object: 38%, not off
+    assert cal.background_object(rgb, bg, on) == {"object_bg_px": 3600.0, "depth_mask_off": 0.0}
+    assert cal.background_object(rgb, bg, off)["depth_mask_off"] == 1.0
+    assert cal.background_object(rgb, bg, part)["depth_mask_off"] == 0.0
+    assert cal.background_object(rgb, bg, np.zeros_like(on))["depth_mask_off"] == 1.0     # no depth blob at all
+    assert np.isnan(cal.background_object(rgb, None, on)["object_bg_px"])

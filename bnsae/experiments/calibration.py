@@ -12,7 +12,9 @@ docs/twin.md records the design, the tolerances and the measured table):
   overlap of the positives' and negatives' aspect distributions (histogram
   intersection on ``log(w / h)``; 1 = same distribution, 0 = disjoint);
 * **depth** (on a seeded sample of images): object size in pixels (Lenz's
-  object region from depth, :func:`bnsae.detection.object_mask`), the table's
+  object region from depth, :func:`bnsae.detection.object_mask`), the object's
+  size as detection finds it from the background image, and the share of
+  images whose depth mask lies mostly off that object, the table's
   residual rms after a robust polynomial fit (:func:`bnsae.detection.table_surface`),
   the pixel-to-pixel noise on the table, the share of pixels whose depth is
   exactly linear along the row (the signature of inpainted holes in tiff-only
@@ -61,6 +63,7 @@ from .recognition import Study, cross_validation
 
 JUMP_M = 0.02                  # a depth step above 2 cm between neighbours counts as an edge artefact
 LINEAR_TOL_M = 2e-6            # |second difference| below this: the pixel is on an exactly linear run
+DEPTH_MASK_ON = 0.2            # a depth object mask with less of it on the background-image object misses it
 TABLE_BAND_M = 0.01            # table pixels: within 1 cm of the fitted table surface, off the object
 BORDER = 100                   # Lenz's 100 px frame, ignored for the depth statistics
 
@@ -137,6 +140,11 @@ def distribution_overlap(a, b, bins: int = 24, lo: float = math.log(0.2), hi: fl
 
 def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None) -> dict:
     """Depth-noise statistics of one range image (metres, 0 = no depth); see the module doc."""
+    return _depth_statistics_and_mask(depth, rgb)[0]
+
+
+def _depth_statistics_and_mask(depth: np.ndarray, rgb: np.ndarray | None = None) -> tuple[dict, np.ndarray]:
+    """:func:`depth_image_statistics` and the object mask from depth it used."""
     d = np.asarray(depth, dtype=np.float32)
     H, W = d.shape
     b = BORDER
@@ -153,7 +161,7 @@ def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None) -> 
     return {"object_px": float(mask.sum()), "table_rms_mm": 1000 * float(rms), "pixel_noise_mm": 1000 * float(pix),
             "linear_fraction": float((d2 < LINEAR_TOL_M).mean()),
             "jump_fraction": float((np.abs(np.diff(d, axis=1)) > JUMP_M).mean()),
-            "hole_fraction": float((~(d > 0)).mean())}
+            "hole_fraction": float((~(d > 0)).mean())}, mask
 
 
 def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects: bool = False):
@@ -208,15 +216,30 @@ def background_statistics(ds: CornellDataset) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["background", "Y", "U", "V"])
 
 
+def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask: np.ndarray) -> dict:
+    """The object as detection finds it (Lenz's step 1 with a background image,
+    ``sum_c |RGB - background| > 100``, :func:`bnsae.detection.object_mask`) beside the depth mask:
+    ``object_bg_px`` (its size) and ``depth_mask_off`` (1.0 when under 20% of the depth mask lies on
+    it: the depth blob is not the object). Both NaN without a background."""
+    if background is None:
+        return {"object_bg_px": np.nan, "depth_mask_off": np.nan}
+    mask, _ = object_mask(rgb, background, None, dataclasses.replace(config.SearchConfig(), border=BORDER))
+    on = (mask & depth_mask).sum() / max(int(depth_mask.sum()), 1)
+    return {"object_bg_px": float(mask.sum()), "depth_mask_off": float(on < DEPTH_MASK_ON)}
+
+
 def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 0) -> pd.DataFrame:
-    """One row per image of a seeded sample of ``images`` (None: all): counts and depth statistics."""
+    """One row per image of a seeded sample of ``images`` (None: all): counts, depth statistics and
+    the object from the background image (:func:`background_object`)."""
     rows = []
     for rec in _sample_records(ds, images, seed):
         depth = ds.load_depth(rec)
         if depth is None:
             continue
-        rows.append({"image_id": rec.image_id, "positives": len(rec.pos), "negatives": len(rec.neg),
-                     **depth_image_statistics(depth, ds.load_rgb(rec))})
+        rgb = ds.load_rgb(rec)
+        st, depth_mask = _depth_statistics_and_mask(depth, rgb)
+        rows.append({"image_id": rec.image_id, "positives": len(rec.pos), "negatives": len(rec.neg), **st,
+                     **background_object(rgb, ds.load_background(rec), depth_mask)})
     return pd.DataFrame(rows)
 
 
@@ -316,6 +339,8 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
         distribution_overlap(rs.aspect[rs.label == 1], rs.aspect[rs.label == 0]))
     im = image_statistics(ds, cal.depth_images, cal.seed)
     add("depth", "object size (px) median", im.object_px.median())
+    add("depth", "object size from the background (px) median", im.object_bg_px.median())
+    add("depth", "depth object mask off the object (fraction of images)", im.depth_mask_off.mean())
     add("depth", "table residual rms (mm)", im.table_rms_mm.median())
     add("depth", "pixel noise on the table (mm)", im.pixel_noise_mm.median())
     add("depth", "linear-run (inpainted) fraction", im.linear_fraction.mean())
