@@ -66,6 +66,7 @@ LINEAR_TOL_M = 2e-6            # |second difference| below this: the pixel is on
 DEPTH_MASK_ON = 0.2            # a depth object mask with less of it on the background-image object misses it
 TABLE_BAND_M = 0.01            # table pixels: within 1 cm of the fitted table surface, off the object
 BORDER = 100                   # Lenz's 100 px frame, ignored for the depth statistics
+_SEARCH = dataclasses.replace(config.SearchConfig(), border=BORDER)   # object_mask's settings here
 
 
 @dataclass(frozen=True)
@@ -138,18 +139,16 @@ def distribution_overlap(a, b, bins: int = 24, lo: float = math.log(0.2), hi: fl
     return float(np.minimum(ha, hb).sum())
 
 
-def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None) -> dict:
-    """Depth-noise statistics of one range image (metres, 0 = no depth); see the module doc."""
-    return _depth_statistics_and_mask(depth, rgb)[0]
-
-
-def _depth_statistics_and_mask(depth: np.ndarray, rgb: np.ndarray | None = None) -> tuple[dict, np.ndarray]:
-    """:func:`depth_image_statistics` and the object mask from depth it used."""
+def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None,
+                           background: np.ndarray | None = None) -> dict:
+    """Depth-noise statistics of one range image (metres, 0 = no depth), and with ``rgb`` and its
+    ``background`` the object from the background image beside the depth mask
+    (:func:`background_object`); see the module doc."""
     d = np.asarray(depth, dtype=np.float32)
     H, W = d.shape
     b = BORDER
     rgb = np.zeros((H, W, 3), np.uint8) if rgb is None else rgb
-    mask, _ = object_mask(rgb, None, d, dataclasses.replace(config.SearchConfig(), border=b))
+    mask, _ = object_mask(rgb, None, d, _SEARCH)
     inner = (slice(b, H - b), slice(b, W - b))
     res = (d - table_surface(d, border=b))[inner]
     table = (np.abs(res) < TABLE_BAND_M) & ~mask[inner] & (d[inner] > 0)
@@ -161,7 +160,7 @@ def _depth_statistics_and_mask(depth: np.ndarray, rgb: np.ndarray | None = None)
     return {"object_px": float(mask.sum()), "table_rms_mm": 1000 * float(rms), "pixel_noise_mm": 1000 * float(pix),
             "linear_fraction": float((d2 < LINEAR_TOL_M).mean()),
             "jump_fraction": float((np.abs(np.diff(d, axis=1)) > JUMP_M).mean()),
-            "hole_fraction": float((~(d > 0)).mean())}, mask
+            "hole_fraction": float((~(d > 0)).mean()), **background_object(rgb, background, mask)}
 
 
 def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects: bool = False):
@@ -223,7 +222,7 @@ def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask
     it: the depth blob is not the object). Both NaN without a background."""
     if background is None:
         return {"object_bg_px": np.nan, "depth_mask_off": np.nan}
-    mask, _ = object_mask(rgb, background, None, dataclasses.replace(config.SearchConfig(), border=BORDER))
+    mask, _ = object_mask(rgb, background, None, _SEARCH)
     on = (mask & depth_mask).sum() / max(int(depth_mask.sum()), 1)
     return {"object_bg_px": float(mask.sum()), "depth_mask_off": float(on < DEPTH_MASK_ON)}
 
@@ -231,15 +230,15 @@ def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask
 def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 0) -> pd.DataFrame:
     """One row per image of a seeded sample of ``images`` (None: all): counts, depth statistics and
     the object from the background image (:func:`background_object`)."""
-    rows = []
+    rows, backgrounds = [], {}                   # each background file read once (11 serve 885 twin images)
     for rec in _sample_records(ds, images, seed):
         depth = ds.load_depth(rec)
         if depth is None:
             continue
-        rgb = ds.load_rgb(rec)
-        st, depth_mask = _depth_statistics_and_mask(depth, rgb)
-        rows.append({"image_id": rec.image_id, "positives": len(rec.pos), "negatives": len(rec.neg), **st,
-                     **background_object(rgb, ds.load_background(rec), depth_mask)})
+        if rec.background_path not in backgrounds:
+            backgrounds[rec.background_path] = ds.load_background(rec)
+        rows.append({"image_id": rec.image_id, "positives": len(rec.pos), "negatives": len(rec.neg),
+                     **depth_image_statistics(depth, ds.load_rgb(rec), backgrounds[rec.background_path])})
     return pd.DataFrame(rows)
 
 
