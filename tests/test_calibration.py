@@ -139,7 +139,7 @@ def test_statistics_and_recognition_rows(root):
     assert st["positive width (opening, px) median"] == pytest.approx(40, abs=1e-3)
     assert st["negative aspect w/h median"] == pytest.approx(0.5, abs=1e-4)
     assert st["aspect overlap of positives and negatives"] == 0
-    assert st["object size (px) median"] == 3600
+    assert st["object size from depth (px, mask on the object) median"] == 3600
     assert st["object size from the background (px) median"] == 3600      # the 5 images naming a background
     assert st["depth object mask off the object (fraction of images)"] == 0
     assert st["hole (no depth) fraction"] == pytest.approx(400 / (480 * 640))
@@ -200,6 +200,10 @@ def test_ci_twin_is_hard_in_the_way_cornell_is(ci_twin):
     pos, neg = rs[rs.label == 1].aspect, rs[rs.label == 0].aspect
     assert 0.1 < cal.distribution_overlap(pos, neg) < 0.7
     assert pos.median() > 1.0 > neg.median()
+    # the openings overlap too: the negatives' widest quarter reaches into the positives' narrowest
+    # tenth (real sample: 75th percentile 26.6 px against 10th 18.9 px; docs/twin.md, "Generator 6")
+    w = rs.width
+    assert np.percentile(w[rs.label == 0], 75) > np.percentile(w[rs.label == 1], 10)
 
 
 def test_ci_twin_table_is_white_as_cornells_is(ci_twin):
@@ -323,3 +327,11 @@ def test_background_object_beside_the_depth_mask():
     assert cal.background_object(rgb, bg, part)["depth_mask_off"] == 0.0
     assert cal.background_object(rgb, bg, np.zeros_like(on))["depth_mask_off"] == 1.0     # no depth blob at all
     assert np.isnan(cal.background_object(rgb, None, on)["object_bg_px"])
+
+
+def test_depth_object_size_leaves_out_the_images_whose_mask_is_off_the_object():
+    im = pd.DataFrame({"object_px": [100.0, 200.0, 7000.0, 300.0, 7400.0],
+                       "depth_mask_off": [0.0, 0.0, 1.0, np.nan, 1.0]})
+    assert cal.depth_object_size(im) == 200.0                  # median of 100, 200, 300 (NaN: no background, kept)
+    assert im.object_px.median() == 300.0                      # the plain median the row used to take
+    assert np.isnan(cal.depth_object_size(im.iloc[[2, 4]]))     # every mask off the object: no size

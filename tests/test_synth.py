@@ -104,8 +104,9 @@ def test_rectangles_inside_image_and_shaped_like_cornell(ds):
     h = lambda r: np.linalg.norm(r[:, 2] - r[:, 1], axis=1)
     assert 3.5 < len(pos) / N < 8 and 1.5 < len(neg) / N < 5
     # Cornell's proportions (positives w/h > 1 > negatives) are checked on the CI twin's 60 images in
-    # tests/test_calibration.py (3 objects here are too few); shape alone must not separate the classes:
-    assert np.percentile(w(neg), 75) > np.percentile(w(pos), 25)
+    # tests/test_calibration.py (3 objects here are too few), and so is the overlap of the classes'
+    # openings (``test_ci_twin_is_hard_in_the_way_cornell_is``); here: negatives narrower at the median
+    assert np.median(w(neg)) < np.median(w(pos))
 
 
 def test_rect_from_params_is_one_rectangle_of_bnsae_rectangles():

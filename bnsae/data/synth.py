@@ -82,8 +82,10 @@ H, W = 480, 640
 # RECT_FIT["neg_margin"], RECT_FIT["pos_margin"]; docs/twin.md, "Generator 3"); 4: as many images
 # per object as Cornell's objects have (IMAGES_PER_OBJECT; docs/twin.md, "Images per object (generator 4)");
 # 5: the real sample's white table (TABLE_PALETTE) and more saturated objects (COLOUR_FIT["saturation"];
-# docs/twin.md, "Generator 5: the white table")
-GENERATOR_VERSION = 5
+# docs/twin.md, "Generator 5: the white table"); 6: the table fills the view as the real sample's does
+# (SCENE_FIT), objects at the real sample's size in the image (SHAPE_FIT), openings and plates refitted
+# (RECT_FIT; docs/twin.md, "Generator 6: the table fills the view, objects at the real size")
+GENERATOR_VERSION = 6
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -226,6 +228,17 @@ def _smooth_noise(rng, shape_small, shape=(H, W)) -> np.ndarray:
 # its 61 images name one of them, Y 0.817).
 # Generators 1-4 drew wood, blue, green and grey tables (Y 0.64, V 0.058, spread 0.12 in Y). These
 # near-neutral whites, under the scene light and ``COLOUR_FIT["white_balance"]``, give (0.81, -0.103, 0.037).
+# Scene layout (generator 6, docs/twin.md "Generator 6: the table fills the view"), read off the real sample's
+# 61 depth images (rows where the table begins, column by column, and the table's share of the search frame):
+# its white table fills the 100 px search frame (93% of it is table within 1 cm of the fitted surface) and
+# its far edge, where the upright backboard stands, lies at rows 120-134 across the middle columns. The board
+# spans the image from its left edge to about column 440. Generators 1-5 drew a table 0.84-1.12 m wide whose
+# sides showed inside the frame (79% table), the far edge at rows 141-149 and a board in 70% of the sessions.
+# ``far``: the far edge behind the image centre's table point (m); ``half_width`` (m); ``board``: the share of
+# sessions with a board; ``board_right``: where the board ends, right of the table's centre (m); ``light``:
+# the lamp's level (generators 1-5: 200-240; the twin's backgrounds came out darker in Y than the real ones,
+# 0.74 against 0.83 median, once the frame held table only).
+SCENE_FIT = dict(far=(0.57, 0.66), half_width=(0.75, 1.0), board=1.0, board_right=(0.25, 0.6), light=(215.0, 240.0))
 TABLE_PALETTE = [(0.99, 1.04, 1.00), (0.95, 1.00, 0.97), (1.02, 1.07, 1.03), (0.93, 0.98, 0.95)]
 
 
@@ -245,9 +258,10 @@ def background_scene(seed: int, bg: int) -> dict:
     dw = dc @ R.T                                                   # (H, W, 3) world dirs, t = camera z
     centre_y = cam.height / math.tan(cam.pitch)                     # table point at the image centre
     tab = dict(x0=rng.uniform(-0.08, 0.08), y0=centre_y + rng.uniform(-0.05, 0.05),
-               half_w=rng.uniform(0.42, 0.56), near=0.25, far=rng.uniform(0.42, 0.55),
+               half_w=rng.uniform(*SCENE_FIT["half_width"]), near=0.25, far=rng.uniform(*SCENE_FIT["far"]),
                rot=math.radians(rng.uniform(-6, 6)))
-    board = rng.random() < 0.7
+    board = rng.random() < SCENE_FIT["board"]
+    board_x = (tab["x0"] - tab["half_w"] - 0.05, tab["x0"] + rng.uniform(*SCENE_FIT["board_right"]))
     board_y = tab["y0"] + tab["far"]
     wall_y = board_y + rng.uniform(0.15, 0.3)
     inf = np.full((H, W), np.inf)
@@ -263,7 +277,7 @@ def background_scene(seed: int, bg: int) -> dict:
         t_floor = np.where(dw[..., 2] < 0, (-0.02 - O[2]) / dw[..., 2], np.inf)
         t_board = np.where(dw[..., 1] > 0, (board_y - O[1]) / dw[..., 1], np.inf)
         Pb = O + dw * t_board[..., None]
-        ok_b = board & (np.abs(Pb[..., 0] - tab["x0"]) < tab["half_w"] + 0.05) & (Pb[..., 2] < 0.55) & (Pb[..., 2] > -0.02)
+        ok_b = board & (Pb[..., 0] > board_x[0]) & (Pb[..., 0] < board_x[1]) & (Pb[..., 2] < 0.55) & (Pb[..., 2] > -0.02)
         t_board = np.where(ok_b, t_board, np.inf)
         t_wall = np.where(dw[..., 1] > 0, (wall_y - O[1]) / dw[..., 1], np.inf)
     ts = np.stack([t_tab, t_floor, t_board, t_wall, inf])
@@ -272,7 +286,9 @@ def background_scene(seed: int, bg: int) -> dict:
     t = np.where(np.isfinite(t), t, 3.0)
     P = O + dw * t[..., None]
     # colours
-    base = np.array(TABLE_PALETTE[int(rng.integers(len(TABLE_PALETTE)))]) * rng.uniform(0.95, 1.03, 3)
+    # generator 6: a common brightness factor and a small per-channel one (the real backgrounds' U spans
+    # -0.109 to -0.102 over 11 files; a per-channel 0.95-1.03 gave the twin -0.13 to -0.06)
+    base = np.array(TABLE_PALETTE[int(rng.integers(len(TABLE_PALETTE)))]) * rng.uniform(0.95, 1.03) * rng.uniform(0.99, 1.01, 3)
     tex = 0.035 * _smooth_noise(rng, (6, 8)) + 0.02 * _smooth_noise(rng, (30, 40))
     albedo = (base[None, None, :] * (1 + tex[..., None])).astype(np.float32)
     for _ in range(int(rng.integers(2, 9))):                        # marks and stains on the table
@@ -294,7 +310,7 @@ def background_scene(seed: int, bg: int) -> dict:
     albedo[surf >= 3] = wallc.astype(np.float32)
     light = dict(pos=np.array([rng.uniform(-0.4, 0.4), centre_y + rng.uniform(-0.3, 0.3), rng.uniform(1.2, 2.0)]),
                  dir=_unit(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.2), 1.0])),
-                 level=rng.uniform(200, 240))
+                 level=rng.uniform(*SCENE_FIT["light"]))
     dist = np.linalg.norm(P - light["pos"], axis=-1)
     lum = light["level"] * (light["pos"][2] / dist) ** 1.5
     rr = ((np.arange(W) - CX) / W) ** 2 + ((np.arange(H)[:, None] - CY) / H) ** 2
@@ -351,7 +367,11 @@ def _seg_dist(a, b, p0, p1):
 # circle; larger p: a flatter top); every part's height is scaled by ``height`` and its footprint
 # (lengths, widths, radii) by ``footprint`` (generator 2: 1 and 1). The height moves the normals'
 # and depth rows; the footprint brings the object size and the positives' opening back.
-SHAPE_FIT = dict(section_power=4.0, height=0.55, footprint=1.1)
+# Generator 6 (docs/twin.md, "Generator 6"): footprint 1.1 -> 1.55 and height 0.55 -> 0.45. Measured by
+# the mask detection uses (background image), generator 5's objects were 45% smaller than the real
+# sample's (1443 px against 2612 px, median over images); at 1.55 a 150-image twin gives 2514 px. The
+# lower height keeps the depth feature's spread inside positives within its row (+28%; at 0.55, +32%).
+SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.55, size_sd=0.3)
 # Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
 # 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
 # the real sample's V channel is redder than generator 2's, its U channel is not bluer). Generator 5
@@ -648,7 +668,8 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
                                toe, section="rect", positive=False))
     else:
         raise ValueError(f"unknown family {family!r}")
-    k = SHAPE_FIT["footprint"]                                      # generator 3: larger, lower objects
+    # generator 3: larger, lower objects; generator 6: each object's own size factor (log-normal)
+    k = SHAPE_FIT["footprint"] * math.exp(SHAPE_FIT["size_sd"] * float(np.clip(rng.standard_normal(), -1.5, 1.5)))
     for p in parts:
         _enlarge(p.geo, k)
         _enlarge(p.tex, k)
@@ -995,8 +1016,11 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # used ``pos_margin``, and its negatives' plates came out too long: w/h median 0.56 against 0.67).
 # ``pos_margin`` is 8-27 px in generator 3 (generator 2: 6-24): SHAPE_FIT's lower objects have
 # narrower silhouettes, and the narrower openings made shape alone too weak a cue (docs/twin.md).
-RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(8.0, 27.0), pos_plate=27.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
-                neg_opening=21.0, neg_plate=22.0, neg_margin=(4.0, 20.0), neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
+# Generator 6: with the larger parts, ``pos_margin`` 8-27 -> 6-24 px, ``pos_plate`` 27 -> 30 px and
+# ``neg_margin`` 4-20 -> 0-10 px bring the openings, plates and aspects back to the real medians
+# (positive aspect 1.67 against 1.40 before, 1.42 after, on a 150-image twin).
+RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(6.0, 24.0), pos_plate=30.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
+                neg_opening=21.0, neg_plate=22.0, neg_margin=(0.0, 10.0), neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
 
 
 def _plate_length(rng, median):
@@ -1012,6 +1036,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     pw = np.array([1.0 if s.kind != "wall" else 0.5 for s in psites])
     pw = pw / pw.sum()
     pos: list[np.ndarray] = []
+    lengths: dict[int, float] = {}                                  # _site_length_px per site (fixed pose)
     tries = 0
     while len(pos) < n_pos and tries < 100:
         tries += 1
@@ -1020,7 +1045,9 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         w = part_px + rng.uniform(*RECT_FIT["pos_margin"])
         h = _plate_length(rng, RECT_FIT["pos_plate"])
         if site.kind == "segment":                                  # short parts (bulb base, neck): short plates
-            h = min(h, max(10.0, _site_length_px(cam, pose, site) * rng.uniform(0.6, 1.0)))
+            if id(site) not in lengths:
+                lengths[id(site)] = _site_length_px(cam, pose, site)
+            h = min(h, max(10.0, lengths[id(site)] * rng.uniform(0.6, 1.0)))
         th += math.radians(rng.normal(0, RECT_FIT["pos_angle_sd"]))      # annotators' spread
         cc = cc + rng.normal(0, RECT_FIT["pos_centre_sd"], 2)
         r = rect_from_params(cc[0], cc[1], th, w, h, rng.random() < 0.45)

@@ -12,7 +12,8 @@ docs/twin.md records the design, the tolerances and the measured table):
   overlap of the positives' and negatives' aspect distributions (histogram
   intersection on ``log(w / h)``; 1 = same distribution, 0 = disjoint);
 * **depth** (on a seeded sample of images): object size in pixels (Lenz's
-  object region from depth, :func:`bnsae.detection.object_mask`), the object's
+  object region from depth, :func:`bnsae.detection.object_mask`, on the images
+  where it lies on the object: :func:`depth_object_size`), the object's
   size as detection finds it from the background image, and the share of
   images whose depth mask lies mostly off that object, the table's
   residual rms after a robust polynomial fit (:func:`bnsae.detection.table_surface`),
@@ -242,6 +243,14 @@ def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 
     return pd.DataFrame(rows)
 
 
+def depth_object_size(im: pd.DataFrame) -> float:
+    """Median depth-mask object size (``object_px``) of :func:`image_statistics` rows, leaving out the
+    images whose depth mask lies off the object (``depth_mask_off`` 1; NaN, no background: kept). On
+    those the mask is another blob: on the real sample, 7 of 61 images (flat sunglasses and markers)
+    give blobs of about 7400 px, which lift the median of all 61 from 2322 px to 2655 px."""
+    return float(im.object_px[~(im.depth_mask_off == 1)].median())
+
+
 def feature_statistics(x, mask, y, threshold: float = 0.75) -> pd.DataFrame:
     """Per (channel, class): mean and std of feature entries inside the binarised mask."""
     x, m, y = np.asarray(x), np.asarray(mask) > threshold, np.asarray(y)
@@ -337,7 +346,7 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     add("rectangles", "aspect overlap of positives and negatives",
         distribution_overlap(rs.aspect[rs.label == 1], rs.aspect[rs.label == 0]))
     im = image_statistics(ds, cal.depth_images, cal.seed)
-    add("depth", "object size (px) median", im.object_px.median())
+    add("depth", "object size from depth (px, mask on the object) median", depth_object_size(im))
     add("depth", "object size from the background (px) median", im.object_bg_px.median())
     add("depth", "depth object mask off the object (fraction of images)", im.depth_mask_off.mean())
     add("depth", "table residual rms (mm)", im.table_rms_mm.median())
