@@ -299,9 +299,13 @@ def test_same_numbers_as_before_the_split_into_stages(tiny, optimizer):
     prof = T.with_configs(None, **TINY, train=_tiny_train(optimizer))
     res = T.algorithm1("sae+bnsae", tiny, prof, seed=0, device="cpu", progress=False)
     loss, sums = RECORDED[optimizer]
-    assert res.history.loss.tolist() == pytest.approx(loss, rel=1e-7)
+    # Recorded on one machine; another CPU's kernels round differently (session 24's machine: up to
+    # 2.6e-5 relative in the L-BFGS losses, whose line search amplifies the last bits, and 1.5e-5
+    # absolute in the classifier weights' sum, a sum of terms of both signs), so the check is to 2e-4
+    # relative and 1e-4 absolute: a change to the algorithm moves these numbers by far more.
+    assert res.history.loss.tolist() == pytest.approx(loss, rel=2e-4)
     got = {k: v.double().sum().item() for k, v in res.model.state_dict().items() if v.is_floating_point()}
-    assert got == pytest.approx(sums, rel=1e-7, abs=1e-11)
+    assert got == pytest.approx(sums, rel=2e-4, abs=1e-4)
 
 
 @pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
