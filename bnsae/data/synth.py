@@ -369,7 +369,7 @@ def _seg_dist(a, b, p0, p1):
 # and depth rows; the footprint brings the object size and the positives' opening back.
 # Generator 6 (docs/twin.md, "Generator 6"): footprint 1.1 -> 1.55 and height 0.55 -> 0.45. Measured by
 # the mask detection uses (background image), generator 5's objects were 45% smaller than the real
-# sample's (1443 px against 2612 px, median over images); at 1.55 a 150-image twin gives 2514 px. The
+# sample's (1443 px against 2612 px, median over images); generator 6's 885 images give 2668 px. The
 # lower height keeps the depth feature's spread inside positives within its row (+28%; at 0.55, +32%).
 SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.55, size_sd=0.3)
 # Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
@@ -1036,7 +1036,8 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     pw = np.array([1.0 if s.kind != "wall" else 0.5 for s in psites])
     pw = pw / pw.sum()
     pos: list[np.ndarray] = []
-    lengths: dict[int, float] = {}                                  # _site_length_px per site (fixed pose)
+    # projected plate stretch of each segment site: fixed for the pose, and drawing nothing from rng
+    lengths = {id(s): _site_length_px(cam, pose, s) for s in psites if s.kind == "segment"}
     tries = 0
     while len(pos) < n_pos and tries < 100:
         tries += 1
@@ -1045,8 +1046,6 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         w = part_px + rng.uniform(*RECT_FIT["pos_margin"])
         h = _plate_length(rng, RECT_FIT["pos_plate"])
         if site.kind == "segment":                                  # short parts (bulb base, neck): short plates
-            if id(site) not in lengths:
-                lengths[id(site)] = _site_length_px(cam, pose, site)
             h = min(h, max(10.0, lengths[id(site)] * rng.uniform(0.6, 1.0)))
         th += math.radians(rng.normal(0, RECT_FIT["pos_angle_sd"]))      # annotators' spread
         cc = cc + rng.normal(0, RECT_FIT["pos_centre_sd"], 2)
