@@ -12,6 +12,7 @@ import tifffile
 from PIL import Image
 
 from bnsae import config
+from bnsae.data import synth
 from bnsae.data.cornell import load_dataset, rects_from_params
 from bnsae.data.synth import format_rectangles
 from bnsae.experiments import calibration as cal
@@ -204,6 +205,31 @@ def test_ci_twin_is_hard_in_the_way_cornell_is(ci_twin):
     # tenth (real sample: 75th percentile 26.6 px against 10th 18.9 px; docs/twin.md, "Generator 6")
     w = rs.width
     assert np.percentile(w[rs.label == 0], 75) > np.percentile(w[rs.label == 1], 10)
+
+
+def test_ci_twin_rectangles_are_drawn_in_proportion_as_cornells_are(ci_twin):
+    """Generator 7 (docs/twin.md): on the real sample a positive's log opening and log plate length
+    correlate (0.49; negatives 0.26), and its negatives' plates stay under about 44 px (90th
+    percentile 43.8). Generator 6 drew them independently (correlation -0.01) and let the negatives'
+    plates follow wide parts to 60 px."""
+    rs = cal.rectangle_statistics(load_dataset(ci_twin))
+    pos, neg = rs[rs.label == 1], rs[rs.label == 0]
+    assert np.corrcoef(np.log(pos.width), np.log(pos.height))[0, 1] > 0.25
+    assert np.corrcoef(np.log(neg.width), np.log(neg.height))[0, 1] > 0.0
+    assert neg.height.max() <= synth.RECT_FIT["neg_plate_max"] + 0.01          # the files round vertices
+    assert np.percentile(pos.height, 5) >= 0.9 * synth.RECT_FIT["pos_plate_min"]
+
+
+def test_ci_twin_has_flat_objects_the_depth_mask_misses(ci_twin):
+    """Generator 7: the "flat" family (sunglasses, scissors) lies lower than the depth object mask's
+    8 mm, as 7 of the real sample's 61 images do (sunglasses, markers: the mask is another blob there).
+    On the twin the depth mask is off the object on some images, and they are flat or thin objects."""
+    ds = load_dataset(ci_twin)
+    im = cal.image_statistics(ds)
+    names = {r.image_id: r.object_name for r in ds.records}
+    off = im[im.depth_mask_off == 1]
+    assert 0 < len(off) < 0.4 * len(im)
+    assert set(off.image_id.map(names)) <= {"Sun_Glasses", "Scissors", "Marker", "Light_Bulb", "Spatula"}
 
 
 def test_ci_twin_table_is_white_as_cornells_is(ci_twin):

@@ -246,3 +246,40 @@ def test_objects_appear_in_as_many_images_as_cornells_do():
     assert set(runs) <= set(synth.IMAGES_PER_OBJECT)
     assert 3.5 < runs.mean() < 3.85 and (runs == 4).mean() > 0.7
     assert 225 <= len(set(oids)) <= 255
+
+
+def test_blue_yellow_scales_one_opponent_axis_and_keeps_the_rest():
+    """Generator 7's COLOUR_FIT["blue_yellow"]: B - (R + G) / 2 scaled by a, R + G + B and R - G kept."""
+    col = np.array([[0.2, 0.5, 0.9], [0.8, 0.7, 0.1], [0.4, 0.4, 0.4]])
+    out = synth._blue_yellow(col, 0.5)
+    by = lambda c: c[..., 2] - (c[..., 0] + c[..., 1]) / 2
+    np.testing.assert_allclose(by(out), 0.5 * by(col))
+    np.testing.assert_allclose(out.sum(-1), col.sum(-1))
+    np.testing.assert_allclose(out[:, 0] - out[:, 1], col[:, 0] - col[:, 1])
+    np.testing.assert_allclose(out[2], col[2])                           # a grey stays grey
+    # by hand: (0.2, 0.5, 0.9): B - (R+G)/2 = 0.55, half of it removed: 0.275 -> R, G + 0.0917, B - 0.1833
+    np.testing.assert_allclose(out[0], [0.2 + 0.275 / 3, 0.5 + 0.275 / 3, 0.9 - 2 * 0.275 / 3])
+    np.testing.assert_allclose(synth._blue_yellow(col, 1.0), col)
+    assert synth._blue_yellow(np.array([0.0, 0.0, 1.0]), 0.0).min() >= 0.0    # clipped into 0..1
+
+
+@pytest.mark.parametrize("name", ["Sun_Glasses", "Scissors"])
+def test_flat_objects_are_lower_than_the_depth_masks_threshold(name):
+    """Generator 7's flat family lies under SearchConfig.depth_min_height_m (8 mm) everywhere, has
+    a positive grasp site and a footprint of several centimetres."""
+    from bnsae.config import SearchConfig
+    for oid in range(6):
+        obj = synth.make_object(0, oid, "flat", name)
+        g = np.arange(-0.15, 0.15, 0.001)
+        a, b = np.meshgrid(g, g)
+        h = obj.height(a, b)
+        assert 0 < h.max() < SearchConfig().depth_min_height_m
+        assert (h > 0).sum() * 1e-6 > 8e-4                                 # over 8 cm^2 of footprint
+        assert any(s.positive for s in obj.sites)
+
+
+def test_ring_part_is_an_annulus():
+    p = synth.Part("ring", dict(c=np.zeros(2), hs=(0.02, 0.01), inner=0.5, hz=0.01), (0.5, 0.5, 0.5))
+    a = np.array([0.0, 0.015, 0.0, 0.025, 0.0])
+    b = np.array([0.0, 0.0, 0.008, 0.0, 0.004])
+    np.testing.assert_allclose(p.height(a, b), synth._lower([0.0, 0.01, 0.01, 0.0, 0.0]))

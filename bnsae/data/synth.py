@@ -84,8 +84,11 @@ H, W = 480, 640
 # 5: the real sample's white table (TABLE_PALETTE) and more saturated objects (COLOUR_FIT["saturation"];
 # docs/twin.md, "Generator 5: the white table"); 6: the table fills the view as the real sample's does
 # (SCENE_FIT), objects at the real sample's size in the image (SHAPE_FIT), openings and plates refitted
-# (RECT_FIT; docs/twin.md, "Generator 6: the table fills the view, objects at the real size")
-GENERATOR_VERSION = 6
+# (RECT_FIT; docs/twin.md, "Generator 6: the table fills the view, objects at the real size"); 7: flat
+# objects (the "flat" family: sunglasses, scissors), the blue-yellow axis of object colours narrowed
+# (COLOUR_FIT["blue_yellow"]), plates that grow with the opening as annotators drew them (RECT_FIT;
+# docs/twin.md, "Generator 7: flat objects, less blue and yellow, rectangles drawn in proportion")
+GENERATOR_VERSION = 7
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -99,7 +102,9 @@ FB = 525.0 * 0.075                  # focal (px) * projector baseline (m): dispa
 IMAGES_PER_OBJECT = {1: 14, 2: 11, 3: 30, 4: 226, 5: 1}
 
 # object families: Cornell object names used for each (the first ones are the
-# paper's Table II names where the paper lists the family)
+# paper's Table II names where the paper lists the family). "flat" (generator 7): objects lower than
+# the 8 mm the depth object mask needs, as Cornell's sunglasses (8 of the 282 objects z.txt names)
+# and scissors (9) are; on the real sample the depth mask misses 7 of 61 images, all sunglasses or markers
 FAMILIES = {
     "bar": ("Marker", "Flashlight", "Rolling_Pin", "Marker"),
     "curved": ("Banana",),
@@ -109,6 +114,7 @@ FAMILIES = {
     "bottle": ("Bottle", "Spices_Bottle", "Aluminum_Can"),
     "bulb": ("Light_Bulb",),
     "shoe": ("Shoe",),
+    "flat": ("Sun_Glasses", "Scissors"),
 }
 
 QUIRK_RATES = {"empty_cneg": 0.015, "crlf": 0.03, "nan_rect": 0.01}
@@ -376,8 +382,20 @@ SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.55, size_sd=0.3)
 # 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
 # the real sample's V channel is redder than generator 2's, its U channel is not bluer). Generator 5
 # widens the saturation from 0.1-0.5 to 0.15-0.65: with the white table alone, the V channel's spread
-# inside positives fell to 0.044 against 0.055-0.068 on the real sample's training folds.
-COLOUR_FIT = dict(saturation=(0.15, 0.65), white_balance=(1.07, 0.965, 1.0))
+# inside positives fell to 0.044 against 0.055-0.068 on the real sample's training folds. Generator 7
+# narrows the blue-yellow axis to ``blue_yellow`` of its width: the median U of the real sample's
+# objects (background mask) spreads 0.052 over its images, generator 6's 0.126, and the U feature's
+# spread inside negatives was +37-54% (docs/twin.md, "Generator 7"); 0.6 overshot (-27% inside positives).
+COLOUR_FIT = dict(saturation=(0.15, 0.65), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75)
+
+
+def _blue_yellow(col: np.ndarray, a: float) -> np.ndarray:
+    """Scale the blue-yellow opponent axis ``B - (R + G) / 2`` of RGB colours (..., 3) by ``a``, keeping
+    ``R + G + B`` and ``R - G`` (generator 7: the real sample's objects are less blue and less yellow
+    than hues drawn uniformly; ``COLOUR_FIT["blue_yellow"]``)."""
+    by = (1.0 - a) * (col[..., 2] - 0.5 * (col[..., 0] + col[..., 1]))
+    out = col + np.stack([by / 3.0, by / 3.0, -2.0 * by / 3.0], axis=-1)
+    return np.clip(out, 0.0, 1.0)
 
 
 def _lower(h):
@@ -416,7 +434,8 @@ class Part:
     tube along a circular arc: centre c, radius rc, angles a0..a1, radius r0
     mid / r1 ends), ``box`` (rounded box: centre c, half sizes hs, height hz, edge
     radius e), ``dome`` (ellipsoid cap: centre c, semi-axes hs, rz, centre height zc),
-    ``shoe`` (footprint half sizes hs, toe/heel heights, collar cavity).
+    ``shoe`` (footprint half sizes hs, toe/heel heights, collar cavity), ``ring`` (flat elliptic
+    annulus: centre c, outer semi-axes hs, inner/outer ratio inner, height hz).
     """
     kind: str
     geo: dict
@@ -455,6 +474,9 @@ class Part:
         if k == "dome":
             q = 1 - ((a - g["c"][0]) / g["hs"][0]) ** 2 - ((b - g["c"][1]) / g["hs"][1]) ** 2
             return np.where(q > 0, g["zc"] + g["rz"] * np.sqrt(np.maximum(q, 0)), 0.0)
+        if k == "ring":
+            q = ((a - g["c"][0]) / g["hs"][0]) ** 2 + ((b - g["c"][1]) / g["hs"][1]) ** 2
+            return np.where((q < 1) & (q >= g["inner"] ** 2), g["hz"], 0.0)
         if k == "shoe":
             la, lb = g["hs"]
             q = (np.abs(a) / la) ** 2.4 + (np.abs(b) / lb) ** 2.4
@@ -486,7 +508,7 @@ class Part:
             col = col * (1 - t["amp"] * (np.sin(s * t["freq"]) > 0)[..., None])
         if "sole" in t:                                             # shoe sole band
             col = np.where((z < t["sole"])[..., None], np.asarray(t["sole_col"]), col)
-        return col
+        return _blue_yellow(col, COLOUR_FIT["blue_yellow"])
 
 
 @dataclass
@@ -654,7 +676,7 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
         sites.append(GraspSite("segment", dict(p0=[-rg * 0.3, 0], p1=[rg * 0.3, 0], w0=2 * rg, w1=2 * rg, s0=0.3, s1=0.7),
                                2 * rg, positive=rg <= 0.036))
     elif family == "shoe":
-        la, lb = U(0.11, 0.15), U(0.04, 0.055)
+        la, lb = U(0.15, 0.19), U(0.022, 0.032)                    # generator 7: narrower, longer (docs/twin.md)
         toe, heel = U(0.03, 0.05), U(0.07, 0.1)
         cav_hs = (la * U(0.3, 0.4), lb - U(0.008, 0.013))
         cav_c = la - cav_hs[0] - U(0.012, 0.02)
@@ -665,7 +687,41 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
         sites.append(GraspSite("wall", dict(c=cav_c, hs=cav_hs, th=th, a0=-math.pi * 0.55, a1=math.pi * 0.55, s0=0.0, s1=1.0),
                                0.9 * heel, section="rect"))
         sites.append(GraspSite("segment", dict(p0=[-la * 0.6, 0], p1=[la * 0.5, 0], w0=2 * lb, w1=2 * lb, s0=0, s1=1),
-                               toe, section="rect", positive=False))
+                               toe, section="rect", positive=2 * lb <= 0.06))   # across the body
+    elif family == "flat" and name == "Sun_Glasses":                  # folded, lying on the lenses
+        fcol, fdark = _rand_colour(rng, 0.6)
+        lcol = (U(0.04, 0.1),) * 3
+        cx, la, lb = U(0.028, 0.032), U(0.022, 0.026), U(0.017, 0.02)
+        for sgn in (-1, 1):
+            parts.append(Part("dome", dict(c=np.array([sgn * cx, 0.0]), hs=(la, lb), zc=0.002, rz=0.005), lcol, {}, True))
+        parts.append(Part("box", dict(c=np.array([0.0, 0.6 * lb]), hs=(cx - 0.6 * la, 0.0025), hz=0.007, e=0.002), fcol, {}, fdark))
+        parts.append(Part("box", dict(c=np.array([0.0, -0.25 * lb]), hs=(cx + la - 0.003, 0.0025), hz=U(0.008, 0.011), e=0.002),
+                          fcol, {}, fdark))                          # the folded temples across the lenses
+        sites.append(GraspSite("segment", dict(p0=[-0.004, 0.6 * lb], p1=[0.004, 0.6 * lb], w0=0.005, w1=0.005, s0=0, s1=1),
+                               0.01, section="rect"))               # across the bridge
+        for sgn in (-1, 1):                                         # across the hinge end of the frame
+            x = sgn * (cx + la - 0.004)
+            sites.append(GraspSite("segment", dict(p0=[x, -0.6 * lb], p1=[x, 0.6 * lb], w0=0.008, w1=0.008, s0=0.2, s1=0.8),
+                                   0.012, section="rect"))
+        sites.append(GraspSite("segment", dict(p0=[-cx - la / 2, 0], p1=[cx + la / 2, 0], w0=2 * lb, w1=2 * lb, s0=0.1, s1=0.9),
+                               0.012, section="rect", positive=False))
+    elif family == "flat":                                          # scissors, closed, lying flat
+        metal = _hsv(0, 0, U(0.35, 0.65))
+        hcol, hdark = _rand_colour(rng, 0.3)
+        bl, bw = U(0.08, 0.11), U(0.007, 0.009)
+        parts.append(Part("box", dict(c=np.array([bl / 2, 0.0]), hs=(bl / 2, bw), hz=0.006, e=0.002), metal))
+        ra, rb = U(0.02, 0.025), U(0.012, 0.015)
+        for sgn in (-1, 1):
+            parts.append(Part("ring", dict(c=np.array([-ra, sgn * rb * 1.05]), hs=(ra, rb), inner=U(0.5, 0.65), hz=0.009),
+                              hcol, {}, hdark))
+        sites.append(GraspSite("segment", dict(p0=[0.004, 0], p1=[bl, 0], w0=2 * bw, w1=0.8 * bw, s0=0.1, s1=0.8), 0.008,
+                               section="rect"))                     # across the blades
+        sites.append(GraspSite("segment", dict(p0=[-2 * ra, 0], p1=[0.0, 0], w0=4.2 * rb, w1=4.2 * rb, s0=0.3, s1=0.7),
+                               0.013, section="rect", positive=4.2 * rb <= 0.05))   # across both handles
+        for sgn in (-1, 1):                                         # across one ring's outer bar
+            y = sgn * rb * 1.05 * 1.8
+            sites.append(GraspSite("segment", dict(p0=[-1.5 * ra, y], p1=[-0.5 * ra, y], w0=0.006, w1=0.006, s0=0.2, s1=0.8),
+                                   0.013, section="rect"))
     else:
         raise ValueError(f"unknown family {family!r}")
     # generator 3: larger, lower objects; generator 6: each object's own size factor (log-normal)
@@ -1019,12 +1075,26 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # Generator 6: with the larger parts, ``pos_margin`` 8-27 -> 6-24 px, ``pos_plate`` 27 -> 30 px and
 # ``neg_margin`` 4-20 -> 0-10 px bring the openings, plates and aspects back to the real medians
 # (positive aspect 1.67 against 1.40 before, 1.42 after, on a 150-image twin).
-RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_margin=(6.0, 24.0), pos_plate=30.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
-                neg_opening=21.0, neg_plate=22.0, neg_margin=(0.0, 10.0), neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
+# Generator 7 (docs/twin.md, "Generator 7"): the real sample's annotators drew in proportion. The log
+# opening and log plate length correlate (0.49 in positives, 0.26 in negatives; generator 6: -0.01 and
+# 0.07), so a positive's plates scale with its opening (``pos_plate_slope``), a negative's opening with
+# its plates (``neg_opening_slope``), and a positive's opening with its part (``pos_scale``; log sd of
+# the openings 0.42 against 0.48 real, generator 6 0.32), past it by ``pos_margin`` (thin parts: the real
+# marker positives open 25.1 px, their negatives 17.1 px). Short segment sites keep plates of at least
+# ``pos_plate_min`` px (real 10th percentile 16.8 px; generator 6 11.4), a negative's plates stay under
+# ``neg_plate_max`` px (real 90th percentile 43.8; generator 6 59.5) and their median ``neg_plate``
+# rose 22 -> 27 px. On 300 images the classes' aspect overlap fell from 0.41 to 0.30 (real 0.31).
+RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=30.0,
+                pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
+                neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
+                neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
+# reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
+# a negative with plates neg_plate an opening of median neg_opening (near the real sample's medians)
+RECT_REF = dict(pos_opening=36.0, neg_plate=32.0)
 
 
-def _plate_length(rng, median):
-    return float(np.clip(median * math.exp(0.3 * rng.standard_normal()), 10, 60))
+def _plate_length(rng, median, sd=0.3):
+    return float(np.clip(median * math.exp(sd * rng.standard_normal()), 10, 60))
 
 
 def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
@@ -1043,10 +1113,11 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         tries += 1
         site = psites[int(rng.choice(len(psites), p=pw))]
         cc, th, part_px = _site_image(cam, pose, site, rng)
-        w = part_px + rng.uniform(*RECT_FIT["pos_margin"])
-        h = _plate_length(rng, RECT_FIT["pos_plate"])
+        w = part_px * rng.uniform(*RECT_FIT["pos_scale"]) + rng.uniform(*RECT_FIT["pos_margin"])
+        grow = (w / RECT_REF["pos_opening"]) ** RECT_FIT["pos_plate_slope"]      # drawn in proportion
+        h = _plate_length(rng, RECT_FIT["pos_plate"] * grow, RECT_FIT["pos_plate_sd"])
         if site.kind == "segment":                                  # short parts (bulb base, neck): short plates
-            h = min(h, max(10.0, lengths[id(site)] * rng.uniform(0.6, 1.0)))
+            h = min(h, max(RECT_FIT["pos_plate_min"], lengths[id(site)] * rng.uniform(0.6, 1.0)))
         th += math.radians(rng.normal(0, RECT_FIT["pos_angle_sd"]))      # annotators' spread
         cc = cc + rng.normal(0, RECT_FIT["pos_centre_sd"], 2)
         r = rect_from_params(cc[0], cc[1], th, w, h, rng.random() < 0.45)
@@ -1069,8 +1140,9 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         cc, th, part_px = _site_image(cam, pose, site, rng, s=rng.uniform(0.05, 0.95))
         # Cornell's annotators drew negatives with a short opening and long plates (real sample:
         # w/h median 0.67 against 1.4 for positives): a positive-sized rectangle turned across the part
-        w = _plate_length(rng, RECT_FIT["neg_opening"])
         h = max(part_px + rng.uniform(*RECT_FIT["neg_margin"]), _plate_length(rng, RECT_FIT["neg_plate"]))
+        h = min(h, RECT_FIT["neg_plate_max"])
+        w = _plate_length(rng, RECT_FIT["neg_opening"] * (h / RECT_REF["neg_plate"]) ** RECT_FIT["neg_opening_slope"])
         flip = rng.random() < 0.45
         if kind == "rotated":                                        # closing along the part: plates on it
             th += math.radians(90 + rng.normal(0, 12))
@@ -1084,7 +1156,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             if part_px < 20:
                 continue
             w = part_px * rng.uniform(0.4, 0.8)
-            h = max(h, _plate_length(rng, RECT_FIT["neg_plate"]))
+            h = min(max(h, _plate_length(rng, RECT_FIT["neg_plate"])), RECT_FIT["neg_plate_max"])
             th += math.radians(rng.normal(0, 8))
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
             ok = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.5
