@@ -9,7 +9,7 @@ import pytest
 import tifffile
 from PIL import Image
 
-from bnsae.config import SynthConfig
+from bnsae.config import SearchConfig, SynthConfig
 from bnsae.data import synth
 from bnsae.data.pointcloud import pcd_to_images, range_image, read_pcd
 
@@ -267,7 +267,6 @@ def test_blue_yellow_scales_one_opponent_axis_and_keeps_the_rest():
 def test_flat_objects_are_lower_than_the_depth_masks_threshold(name):
     """Generator 7's flat family lies under SearchConfig.depth_min_height_m (8 mm) everywhere, has
     a positive grasp site and a footprint of several centimetres."""
-    from bnsae.config import SearchConfig
     for oid in range(6):
         obj = synth.make_object(0, oid, "flat", name)
         g = np.arange(-0.15, 0.15, 0.001)

@@ -1097,6 +1097,11 @@ def _plate_length(rng, median, sd=0.3):
     return float(np.clip(median * math.exp(sd * rng.standard_normal()), 10, 60))
 
 
+def _negative_plates(rng, floor: float) -> float:
+    """A negative's plate length (px): a ``neg_plate`` draw, at least ``floor``, at most ``neg_plate_max``."""
+    return min(max(floor, _plate_length(rng, RECT_FIT["neg_plate"])), RECT_FIT["neg_plate_max"])
+
+
 def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     """Positive and negative rectangles ((P,4,2), (Q,4,2)) labelled from the scene geometry."""
     cam = scene["cam"]
@@ -1140,8 +1145,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         cc, th, part_px = _site_image(cam, pose, site, rng, s=rng.uniform(0.05, 0.95))
         # Cornell's annotators drew negatives with a short opening and long plates (real sample:
         # w/h median 0.67 against 1.4 for positives): a positive-sized rectangle turned across the part
-        h = max(part_px + rng.uniform(*RECT_FIT["neg_margin"]), _plate_length(rng, RECT_FIT["neg_plate"]))
-        h = min(h, RECT_FIT["neg_plate_max"])
+        h = _negative_plates(rng, part_px + rng.uniform(*RECT_FIT["neg_margin"]))
         w = _plate_length(rng, RECT_FIT["neg_opening"] * (h / RECT_REF["neg_plate"]) ** RECT_FIT["neg_opening_slope"])
         flip = rng.random() < 0.45
         if kind == "rotated":                                        # closing along the part: plates on it
@@ -1156,7 +1160,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             if part_px < 20:
                 continue
             w = part_px * rng.uniform(0.4, 0.8)
-            h = min(max(h, _plate_length(rng, RECT_FIT["neg_plate"])), RECT_FIT["neg_plate_max"])
+            h = _negative_plates(rng, h)
             th += math.radians(rng.normal(0, 8))
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
             ok = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.5
