@@ -282,3 +282,18 @@ def test_ring_part_is_an_annulus():
     a = np.array([0.0, 0.015, 0.0, 0.025, 0.0])
     b = np.array([0.0, 0.0, 0.008, 0.0, 0.004])
     np.testing.assert_allclose(p.height(a, b), synth._lower([0.0, 0.01, 0.01, 0.0, 0.0]))
+
+
+def test_markers_straddle_the_depth_masks_threshold():
+    """Generator 8: markers are thin enough that some lie under SearchConfig.depth_min_height_m
+    (the real sample's depth mask misses 2 of its 4 marker images) and some stand above it."""
+    tops = []
+    for oid in range(40):
+        obj = synth.make_object(0, oid, "bar", "Marker")
+        g = np.arange(-0.15, 0.15, 0.0005)
+        a, b = np.meshgrid(g, g)
+        tops.append(obj.height(a, b).max())
+    tops = np.array(tops)
+    thr = SearchConfig().depth_min_height_m
+    assert 0.2 < (tops < thr).mean() < 0.8
+    assert tops.max() < 2.5 * thr

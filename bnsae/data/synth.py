@@ -87,8 +87,10 @@ H, W = 480, 640
 # (RECT_FIT; docs/twin.md, "Generator 6: the table fills the view, objects at the real size"); 7: flat
 # objects (the "flat" family: sunglasses, scissors), the blue-yellow axis of object colours narrowed
 # (COLOUR_FIT["blue_yellow"]), plates that grow with the opening as annotators drew them (RECT_FIT;
-# docs/twin.md, "Generator 7: flat objects, less blue and yellow, rectangles drawn in proportion")
-GENERATOR_VERSION = 7
+# docs/twin.md, "Generator 7: flat objects, less blue and yellow, rectangles drawn in proportion"); 8: the
+# positives' centres spread as the annotators' do (RECT_FIT["pos_centre_sd"] 7 -> 10 px) and thinner
+# markers (docs/twin.md, "Generator 8: where the annotators put the centre, thinner markers")
+GENERATOR_VERSION = 8
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -585,7 +587,9 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
     sites: list[GraspSite] = []
     if family == "bar":
         L = U(0.11, 0.2) if name == "Marker" else U(0.16, 0.3)
-        r = U(0.006, 0.011) if name == "Marker" else U(0.013, 0.024)
+        # generator 8: markers r 6-11 -> 4-8 mm (real marker images: 700 px from the background, 2 of 4
+        # missed by the depth mask; generator 7's markers: 1160 px, none missed)
+        r = U(0.004, 0.008) if name == "Marker" else U(0.013, 0.024)
         col, dark = _rand_colour(rng, 0.25)
         p0, p1 = np.array([-L / 2, 0]), np.array([L / 2, 0])
         parts.append(Part("tube", dict(p0=p0, p1=p1, r0=r, r1=r), col,
@@ -1084,8 +1088,11 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # ``pos_plate_min`` px (real 10th percentile 16.8 px; generator 6 11.4), a negative's plates stay under
 # ``neg_plate_max`` px (real 90th percentile 43.8; generator 6 59.5) and their median ``neg_plate``
 # rose 22 -> 27 px. On 300 images the classes' aspect overlap fell from 0.41 to 0.30 (real 0.31).
+# Generator 8: ``pos_centre_sd`` 7 -> 10 px, the spread of a positive's centre about its site. Shape
+# alone does not see where a rectangle lies; the features do, and with 7 px logistic regression on
+# them scored 3.95 points above the real sample (docs/twin.md, "Generator 8").
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=30.0,
-                pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=7.0,
+                pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
                 neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
