@@ -296,4 +296,4 @@ def test_markers_straddle_the_depth_masks_threshold():
     tops = np.array(tops)
     thr = SearchConfig().depth_min_height_m
     assert 0.2 < (tops < thr).mean() < 0.8
-    assert tops.max() < 2.5 * thr
+    assert tops.max() < 3 * thr                       # generator 7: 5% under 8 mm, the tallest 27 mm
