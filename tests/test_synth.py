@@ -263,14 +263,19 @@ def test_blue_yellow_scales_one_opponent_axis_and_keeps_the_rest():
     assert synth._blue_yellow(np.array([0.0, 0.0, 1.0]), 0.0).min() >= 0.0    # clipped into 0..1
 
 
+def _local_grid(step: float):
+    """An object's local frame sampled every ``step`` m over 30 x 30 cm (metres, as Part.height takes)."""
+    g = np.arange(-0.15, 0.15, step)
+    return np.meshgrid(g, g)
+
+
 @pytest.mark.parametrize("name", ["Sun_Glasses", "Scissors"])
 def test_flat_objects_are_lower_than_the_depth_masks_threshold(name):
     """Generator 7's flat family lies under SearchConfig.depth_min_height_m (8 mm) everywhere, has
     a positive grasp site and a footprint of several centimetres."""
+    a, b = _local_grid(0.001)
     for oid in range(6):
         obj = synth.make_object(0, oid, "flat", name)
-        g = np.arange(-0.15, 0.15, 0.001)
-        a, b = np.meshgrid(g, g)
         h = obj.height(a, b)
         assert 0 < h.max() < SearchConfig().depth_min_height_m
         assert (h > 0).sum() * 1e-6 > 8e-4                                 # over 8 cm^2 of footprint
@@ -287,13 +292,8 @@ def test_ring_part_is_an_annulus():
 def test_markers_straddle_the_depth_masks_threshold():
     """Generator 8: markers are thin enough that some lie under SearchConfig.depth_min_height_m
     (the real sample's depth mask misses 2 of its 4 marker images) and some stand above it."""
-    tops = []
-    for oid in range(40):
-        obj = synth.make_object(0, oid, "bar", "Marker")
-        g = np.arange(-0.15, 0.15, 0.0005)
-        a, b = np.meshgrid(g, g)
-        tops.append(obj.height(a, b).max())
-    tops = np.array(tops)
+    a, b = _local_grid(0.0005)
+    tops = np.array([synth.make_object(0, oid, "bar", "Marker").height(a, b).max() for oid in range(40)])
     thr = SearchConfig().depth_min_height_m
     assert 0.2 < (tops < thr).mean() < 0.8
     assert tops.max() < 3 * thr                       # generator 7: 5% under 8 mm, the tallest 27 mm

@@ -588,7 +588,7 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
     if family == "bar":
         L = U(0.11, 0.2) if name == "Marker" else U(0.16, 0.3)
         # generator 8: markers r 6-11 -> 4-8 mm (real marker images: 700 px from the background, 2 of 4
-        # missed by the depth mask; generator 7's markers: 1160 px, none missed)
+        # missed by the depth mask; generator 7 with 10 px centres: 1160 px, none of 50 missed)
         r = U(0.004, 0.008) if name == "Marker" else U(0.013, 0.024)
         col, dark = _rand_colour(rng, 0.25)
         p0, p1 = np.array([-L / 2, 0]), np.array([L / 2, 0])
