@@ -294,11 +294,12 @@ class CalibrationConfig:
     # reference root has (the real sample: 61), ``size_samples`` of them, averaged: accuracy
     # grows with training images, so the full 885-image twin (about 700 training images a
     # fold against 49) would look easier than its images are. False: the twin's own images.
-    # Five samples, and five fold assignments below (generator 5; three before): bnsae+bnsae's
-    # samples of the 885-image twin spread from 77.1% to 88.1%, so the mean of three has a standard
-    # error of 2.4 points, near the 3-point tolerance (docs/twin.md, "Five samples").
+    # Ten samples (generator 8; five from generator 5, three before), against five fold
+    # assignments below: bnsae+bnsae's samples of the generator-8 twin spread 3.0 points (20
+    # samples, 77.6% to 90.6%), its fold assignments of the real sample 1.3, so ten samples give the
+    # twin's mean about the real mean's standard error (0.7 against 0.6; docs/twin.md, "Ten samples").
     match_size: bool = True
-    size_samples: int = 5
+    size_samples: int = 10
     # A root's own recognition rows (the real sample's) are the mean over this many fold
     # assignments (seeds ``seed``, ``seed + 1``, ...): on the real sample one assignment alone
     # moves bnsae+bnsae by 4.1 points (88.0 with seed 0, 83.9 with seed 1; docs/twin.md).
