@@ -91,6 +91,20 @@ def test_rectangle_statistics_of_the_constructed_root(root):
     assert cal.distribution_overlap(pos.aspect, pos.aspect) == pytest.approx(1.0)
 
 
+def test_nearest_distances_by_hand():
+    c = [[0, 0], [3, 4], [10, 0], [50, 50], [0, 0]]
+    d = cal.nearest_distances(c, [1, 1, 1, 2, 3])
+    np.testing.assert_allclose(d[:3], [5.0, 5.0, np.hypot(7, 4)])       # (10,0) is nearest to (3,4)
+    assert np.isnan(d[3]) and np.isnan(d[4])                          # alone in its image: no neighbour
+    assert cal.nearest_distances(np.zeros((0, 2)), []).shape == (0,)
+
+
+def test_positive_spacing_of_the_constructed_root(root):
+    sp = cal.positive_spacing(load_dataset(root))
+    assert len(sp) == 2 * N_IMAGES and set(sp.image_id) == set(range(100, 100 + N_IMAGES))
+    np.testing.assert_allclose(sp.nearest, 0.0, atol=1e-3)            # both positives share one centre
+
+
 def test_depth_statistics_of_a_known_image():
     d = _depth(np.random.default_rng(1))
     s = cal.depth_image_statistics(d)
@@ -140,6 +154,8 @@ def test_statistics_and_recognition_rows(root):
     assert st["positive width (opening, px) median"] == pytest.approx(40, abs=1e-3)
     assert st["negative aspect w/h median"] == pytest.approx(0.5, abs=1e-4)
     assert st["aspect overlap of positives and negatives"] == 0
+    assert st["positive spacing (px, to the nearest other positive) median"] == pytest.approx(0, abs=1e-3)
+    assert st["positives within 10 px of another (fraction)"] == 1.0
     assert st["object size from depth (px, mask on the object) median"] == 3600
     assert st["object size from the background (px) median"] == 3600      # the 5 images naming a background
     assert st["depth object mask off the object (fraction of images)"] == 0
@@ -218,6 +234,16 @@ def test_ci_twin_rectangles_are_drawn_in_proportion_as_cornells_are(ci_twin):
     assert np.corrcoef(np.log(neg.width), np.log(neg.height))[0, 1] > 0.0
     assert neg.height.max() <= synth.RECT_FIT["neg_plate_max"] + 0.01          # the files round vertices
     assert np.percentile(pos.height, 5) >= 0.9 * synth.RECT_FIT["pos_plate_min"]
+
+
+def test_ci_twin_positives_are_spaced_as_cornells_are(ci_twin):
+    """Generator 9 (docs/twin.md): the real sample's annotators drew no two positives of an image
+    within 5 px of each other (1.4% within 10 px, median distance to the nearest other positive 18.2
+    px); generator 8 drew 62% of them within 10 px of another (median 7.5 px)."""
+    sp = cal.positive_spacing(load_dataset(ci_twin)).nearest.dropna()
+    assert len(sp) > 20
+    assert sp.min() >= synth.RECT_FIT["pos_min_sep"] - 0.01                  # the files round vertices
+    assert (sp < cal.NEAR_PX).mean() < 0.05 and sp.median() > 12
 
 
 def test_ci_twin_has_flat_objects_the_depth_mask_misses(ci_twin):

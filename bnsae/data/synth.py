@@ -35,7 +35,8 @@ real sample in ``../shared/cornell``):
   is the gripper's closing direction and ``|p1 p2|`` its opening; the winding
   ``p2->p3`` is left or right at random, as in the real files). Positives: the
   plates straddle a graspable part (its width within the opening, closing
-  across the part's axis, centred on it, plates off the object). Negatives:
+  across the part's axis, centred on it, plates off the object), no two of an
+  image within ``RECT_FIT["pos_min_sep"]`` px of each other. Negatives:
   closing along the part (plates land on it), an opening narrower than the
   part (Cornell-like proportions), off the object, or one plate on the
   object's edge. Negatives of the last three kinds take positive-like shapes,
@@ -89,8 +90,10 @@ H, W = 480, 640
 # (COLOUR_FIT["blue_yellow"]), plates that grow with the opening as annotators drew them (RECT_FIT;
 # docs/twin.md, "Generator 7: flat objects, less blue and yellow, rectangles drawn in proportion"); 8: the
 # positives' centres spread as the annotators' do (RECT_FIT["pos_centre_sd"] 7 -> 10 px) and thinner
-# markers (docs/twin.md, "Generator 8: where the annotators put the centre, thinner markers")
-GENERATOR_VERSION = 8
+# markers (docs/twin.md, "Generator 8: where the annotators put the centre, thinner markers"); 9: no
+# two positives of an image closer than the annotators drew them (RECT_FIT["pos_min_sep"]; docs/twin.md,
+# "Generator 9: positives spaced as the annotators spaced them")
+GENERATOR_VERSION = 9
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -1012,19 +1015,34 @@ def rect_from_params(cx, cy, theta, w, h, flip=False) -> np.ndarray:
     return rects_from_params(cx, cy, theta, w, h, flip)[0]
 
 
+@functools.lru_cache(maxsize=64)
+def _zone_grid(u0: float, u1: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (n*n, 1) sample fractions along p1->p2 and p1->p4 of :func:`_zone_fraction` (read-only)."""
+    uu, vv = np.meshgrid(np.linspace(u0, u1, n), np.linspace(0.05, 0.95, n))
+    uu, vv = uu.reshape(-1, 1), vv.reshape(-1, 1)
+    uu.flags.writeable = vv.flags.writeable = False
+    return uu, vv
+
+
 def _zone_fraction(mask: np.ndarray, rect: np.ndarray, u0: float, u1: float, n: int = 7) -> float:
     """Share of object pixels in the part of ``rect`` between fractions u0..u1 of p1->p2."""
     p1, p2, p4 = rect[0], rect[1], rect[3]
-    uu, vv = np.meshgrid(np.linspace(u0, u1, n), np.linspace(0.05, 0.95, n))
-    pts = p1 + uu.reshape(-1, 1) * (p2 - p1) + vv.reshape(-1, 1) * (p4 - p1)
-    x = np.clip(np.round(pts[:, 0]).astype(int), 0, W - 1)
-    y = np.clip(np.round(pts[:, 1]).astype(int), 0, H - 1)
-    return float(mask[y, x].mean())
+    uu, vv = _zone_grid(float(u0), float(u1), int(n))
+    pts = p1 + uu * (p2 - p1) + vv * (p4 - p1)
+    x = np.minimum(np.maximum(np.round(pts[:, 0]).astype(int), 0), W - 1)
+    y = np.minimum(np.maximum(np.round(pts[:, 1]).astype(int), 0), H - 1)
+    inside = mask[y, x]
+    return np.count_nonzero(inside) / inside.size
 
 
 def _inside(rect: np.ndarray, margin: float = 1.0) -> bool:
     return bool((rect[:, 0] >= margin).all() and (rect[:, 0] <= W - 1 - margin).all()
                 and (rect[:, 1] >= margin).all() and (rect[:, 1] <= H - 1 - margin).all())
+
+
+_SECTION_ANGLES = np.linspace(0, 2 * np.pi, 12, endpoint=False)     # a round part's cross-section
+_SECTION_COS, _SECTION_SIN = np.cos(_SECTION_ANGLES), np.sin(_SECTION_ANGLES)
+_BOX_X, _BOX_Z = np.array([-1, 1, 1, -1]), np.array([0, 0, 1, 1])    # a flat part's (x, z) corners
 
 
 def _site_image(cam: Camera, pose, site: GraspSite, rng, s=None):
@@ -1038,16 +1056,15 @@ def _site_image(cam: Camera, pose, site: GraspSite, rng, s=None):
     c, s_ = math.cos(phi), math.sin(phi)
     centre, axis, width = site.sample(rng, s)
     across = np.array([-axis[1], axis[0]])
-    al = np.linspace(0, 2 * np.pi, 12, endpoint=False)
     if site.section == "round":
-        xs, zs = width / 2 * np.cos(al), site.ztop / 2 * (1 + np.sin(al))
+        xs, zs = width / 2 * _SECTION_COS, site.ztop / 2 * (1 + _SECTION_SIN)
     else:
-        xs = np.r_[-1, 1, 1, -1] * width / 2
-        zs = np.r_[0, 0, 1, 1] * site.ztop
+        xs = _BOX_X * width / 2
+        zs = _BOX_Z * site.ztop
     loc = centre[None, :] + xs[:, None] * across[None, :]
-    pts = np.c_[X0 + c * loc[:, 0] - s_ * loc[:, 1], Y0 + s_ * loc[:, 0] + c * loc[:, 1], zs]
+    pts = np.column_stack([X0 + c * loc[:, 0] - s_ * loc[:, 1], Y0 + s_ * loc[:, 0] + c * loc[:, 1], zs])
     ax = np.array([[c * axis[0] - s_ * axis[1], s_ * axis[0] + c * axis[1], 0.0]]) * 0.01
-    mid = np.r_[X0 + c * centre[0] - s_ * centre[1], Y0 + s_ * centre[0] + c * centre[1], site.ztop / 2]
+    mid = np.array([X0 + c * centre[0] - s_ * centre[1], Y0 + s_ * centre[0] + c * centre[1], site.ztop / 2])
     uv = cam.project(np.vstack([pts, mid - ax, mid + ax]))
     a_img = _unit(uv[-1] - uv[-2])
     close = np.array([-a_img[1], a_img[0]])
@@ -1091,8 +1108,14 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # Generator 8: ``pos_centre_sd`` 7 -> 10 px, the spread of a positive's centre about its site. Shape
 # alone does not see where a rectangle lies; the features do, and with 7 px logistic regression on
 # them scored 3.95 points above the real sample (docs/twin.md, "Generator 8").
+# Generator 9: a positive whose centre lies within ``pos_min_sep`` px of another positive's is redrawn.
+# The real sample's annotators drew no two positives of an image within 5 px of each other and 1.4% of
+# them within 10 px (10th percentile of the distance to the nearest other positive 12.9 px, median
+# 18.2); generator 8, drawing each centre independently, put 34% within 5 px and 62% within 10
+# (median 7.5), so its positives covered less of the object (docs/twin.md, "Generator 9").
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=30.0,
                 pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
+                pos_min_sep=12.0,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
                 neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
@@ -1118,10 +1141,11 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     pw = np.array([1.0 if s.kind != "wall" else 0.5 for s in psites])
     pw = pw / pw.sum()
     pos: list[np.ndarray] = []
+    centres: list[np.ndarray] = []                                  # the positives' centres
     # projected plate stretch of each segment site: fixed for the pose, and drawing nothing from rng
     lengths = {id(s): _site_length_px(cam, pose, s) for s in psites if s.kind == "segment"}
     tries = 0
-    while len(pos) < n_pos and tries < 100:
+    while len(pos) < n_pos and tries < 400:
         tries += 1
         site = psites[int(rng.choice(len(psites), p=pw))]
         cc, th, part_px = _site_image(cam, pose, site, rng)
@@ -1132,7 +1156,10 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             h = min(h, max(RECT_FIT["pos_plate_min"], lengths[id(site)] * rng.uniform(0.6, 1.0)))
         th += math.radians(rng.normal(0, RECT_FIT["pos_angle_sd"]))      # annotators' spread
         cc = cc + rng.normal(0, RECT_FIT["pos_centre_sd"], 2)
-        r = rect_from_params(cc[0], cc[1], th, w, h, rng.random() < 0.45)
+        flip = rng.random() < 0.45
+        if any(np.hypot(*(q - cc)) < RECT_FIT["pos_min_sep"] for q in centres):
+            continue                                                  # the same grasp drawn twice
+        r = rect_from_params(cc[0], cc[1], th, w, h, flip)
         if not _inside(r):
             continue
         plates = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0))
@@ -1141,6 +1168,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             plates = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0))
         if plates < 0.2 and middle > 0.25:
             pos.append(r)
+            centres.append(r.mean(0))
     neg: list[np.ndarray] = []
     tries = 0
     kinds = ["rotated", "narrow", "off", "edge", "askew"]

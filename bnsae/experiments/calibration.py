@@ -10,7 +10,11 @@ docs/twin.md records the design, the tolerances and the measured table):
   negatives; the concentration of their angles (mean resultant length of
   ``2 theta``: 0 = every orientation equally often, 1 = one orientation); the
   overlap of the positives' and negatives' aspect distributions (histogram
-  intersection on ``log(w / h)``; 1 = same distribution, 0 = disjoint);
+  intersection on ``log(w / h)``; 1 = same distribution, 0 = disjoint); the
+  spacing of an image's positives (:func:`positive_spacing`: the distance from
+  each positive's centre to the nearest other positive's centre of its image,
+  median, and the share closer than ``NEAR_PX``: annotators do not draw the
+  same grasp twice);
 * **depth** (on a seeded sample of images): object size in pixels (Lenz's
   object region from depth, :func:`bnsae.detection.object_mask`, on the images
   where it lies on the object: :func:`depth_object_size`), the object's
@@ -119,6 +123,35 @@ def rectangle_statistics(ds: CornellDataset) -> pd.DataFrame:
     return pd.DataFrame({"image_id": t.image_id.to_numpy(), "label": t.label.to_numpy(), "width": w,
                          "height": h, "aspect": w / np.maximum(h, 1e-9),
                          "angle_deg": np.degrees(theta) % 180.0})
+
+
+NEAR_PX = 10.0          # two positives' centres closer than this count as the same grasp drawn twice
+
+
+def nearest_distances(centres, groups) -> np.ndarray:
+    """Distance from each point of ``centres`` (N, 2) to the nearest other point with the same
+    ``groups`` label (NaN where a point is alone in its group)."""
+    c, g = np.asarray(centres, dtype=np.float64).reshape(-1, 2), np.asarray(groups)
+    out = np.full(len(c), np.nan)
+    for key in np.unique(g):
+        idx = np.flatnonzero(g == key)
+        if len(idx) < 2:
+            continue
+        d = np.linalg.norm(c[idx, None] - c[None, idx], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        out[idx] = d.min(1)
+    return out
+
+
+def positive_spacing(ds: CornellDataset) -> pd.DataFrame:
+    """One row per usable positive: image_id and ``nearest`` (px), the distance from its centre
+    (the mean of its 4 vertices) to the nearest other positive's centre of the same image (NaN for
+    an image's only positive)."""
+    t = ds.rectangles()
+    keep = t.label.to_numpy() == 1
+    centres = ds.all_rects()[keep].mean(axis=1)
+    ids = t.image_id.to_numpy()[keep]
+    return pd.DataFrame({"image_id": ids, "nearest": nearest_distances(centres, ids)})
 
 
 def angle_concentration(angle_deg) -> float:
@@ -345,6 +378,9 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
         add("rectangles", f"{who} angle concentration", angle_concentration(g.angle_deg))
     add("rectangles", "aspect overlap of positives and negatives",
         distribution_overlap(rs.aspect[rs.label == 1], rs.aspect[rs.label == 0]))
+    sp = positive_spacing(ds).nearest.dropna()
+    add("rectangles", "positive spacing (px, to the nearest other positive) median", sp.median())
+    add("rectangles", f"positives within {NEAR_PX:g} px of another (fraction)", (sp < NEAR_PX).mean())
     im = image_statistics(ds, cal.depth_images, cal.seed)
     add("depth", "object size from depth (px, mask on the object) median", depth_object_size(im))
     add("depth", "object size from the background (px) median", im.object_bg_px.median())
