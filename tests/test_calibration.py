@@ -100,7 +100,7 @@ def test_nearest_distances_by_hand():
 
 
 def test_positive_spacing_of_the_constructed_root(root):
-    sp = cal.positive_spacing(load_dataset(root))
+    sp = cal.positive_spacing(cal.rectangle_statistics(load_dataset(root)))
     assert len(sp) == 2 * N_IMAGES and set(sp.image_id) == set(range(100, 100 + N_IMAGES))
     np.testing.assert_allclose(sp.nearest, 0.0, atol=1e-3)            # both positives share one centre
 
@@ -240,7 +240,7 @@ def test_ci_twin_positives_are_spaced_as_cornells_are(ci_twin):
     """Generator 9 (docs/twin.md): the real sample's annotators drew no two positives of an image
     within 5 px of each other (1.4% within 10 px, median distance to the nearest other positive 18.2
     px); generator 8 drew 62% of them within 10 px of another (median 7.5 px)."""
-    sp = cal.positive_spacing(load_dataset(ci_twin)).nearest.dropna()
+    sp = cal.positive_spacing(cal.rectangle_statistics(load_dataset(ci_twin))).nearest.dropna()
     assert len(sp) > 20
     assert sp.min() >= synth.RECT_FIT["pos_min_sep"] - 0.01                  # the files round vertices
     assert (sp < cal.NEAR_PX).mean() < 0.05 and sp.median() > 12

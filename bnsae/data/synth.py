@@ -1112,10 +1112,11 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # The real sample's annotators drew no two positives of an image within 5 px of each other and 1.4% of
 # them within 10 px (10th percentile of the distance to the nearest other positive 12.9 px, median
 # 18.2); generator 8, drawing each centre independently, put 34% within 5 px and 62% within 10
-# (median 7.5), so its positives covered less of the object (docs/twin.md, "Generator 9").
+# (median 7.5), so its positives covered less of the object (docs/twin.md, "Generator 9"). The
+# redraws need ``pos_tries`` draws per image (100 before), or images average 3.56 positives (real 4.84).
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=30.0,
                 pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
-                pos_min_sep=12.0,
+                pos_min_sep=12.0, pos_tries=400,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
                 neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
@@ -1145,7 +1146,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     # projected plate stretch of each segment site: fixed for the pose, and drawing nothing from rng
     lengths = {id(s): _site_length_px(cam, pose, s) for s in psites if s.kind == "segment"}
     tries = 0
-    while len(pos) < n_pos and tries < 400:
+    while len(pos) < n_pos and tries < RECT_FIT["pos_tries"]:
         tries += 1
         site = psites[int(rng.choice(len(psites), p=pw))]
         cc, th, part_px = _site_image(cam, pose, site, rng)

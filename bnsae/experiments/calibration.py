@@ -116,12 +116,13 @@ def _tolerance(name: str) -> Tolerance:
 
 # --------------------------------------------------------------------------- per-rectangle and per-image
 def rectangle_statistics(ds: CornellDataset) -> pd.DataFrame:
-    """One row per usable rectangle (``ds.rectangles()`` order): image_id, label, width,
-    height, aspect (``w / h``), angle (degrees of ``p1->p2``, modulo 180)."""
+    """One row per usable rectangle (``ds.rectangles()`` order): image_id, label, centre ``cx``,
+    ``cy`` (the mean of the 4 vertices), width, height, aspect (``w / h``), angle (degrees of
+    ``p1->p2``, modulo 180)."""
     t = ds.rectangles()
-    _, _, theta, w, h = rect_params(ds.all_rects())
-    return pd.DataFrame({"image_id": t.image_id.to_numpy(), "label": t.label.to_numpy(), "width": w,
-                         "height": h, "aspect": w / np.maximum(h, 1e-9),
+    cx, cy, theta, w, h = rect_params(ds.all_rects())
+    return pd.DataFrame({"image_id": t.image_id.to_numpy(), "label": t.label.to_numpy(), "cx": cx, "cy": cy,
+                         "width": w, "height": h, "aspect": w / np.maximum(h, 1e-9),
                          "angle_deg": np.degrees(theta) % 180.0})
 
 
@@ -143,15 +144,13 @@ def nearest_distances(centres, groups) -> np.ndarray:
     return out
 
 
-def positive_spacing(ds: CornellDataset) -> pd.DataFrame:
-    """One row per usable positive: image_id and ``nearest`` (px), the distance from its centre
-    (the mean of its 4 vertices) to the nearest other positive's centre of the same image (NaN for
-    an image's only positive)."""
-    t = ds.rectangles()
-    keep = t.label.to_numpy() == 1
-    centres = ds.all_rects()[keep].mean(axis=1)
-    ids = t.image_id.to_numpy()[keep]
-    return pd.DataFrame({"image_id": ids, "nearest": nearest_distances(centres, ids)})
+def positive_spacing(rs: pd.DataFrame) -> pd.DataFrame:
+    """One row per positive of ``rs`` (a :func:`rectangle_statistics` table): image_id and
+    ``nearest`` (px), the distance from its centre to the nearest other positive's centre of the
+    same image (NaN for an image's only positive)."""
+    p = rs[rs.label == 1]
+    ids = p.image_id.to_numpy()
+    return pd.DataFrame({"image_id": ids, "nearest": nearest_distances(p[["cx", "cy"]].to_numpy(), ids)})
 
 
 def angle_concentration(angle_deg) -> float:
@@ -378,7 +377,7 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
         add("rectangles", f"{who} angle concentration", angle_concentration(g.angle_deg))
     add("rectangles", "aspect overlap of positives and negatives",
         distribution_overlap(rs.aspect[rs.label == 1], rs.aspect[rs.label == 0]))
-    sp = positive_spacing(ds).nearest.dropna()
+    sp = positive_spacing(rs).nearest.dropna()
     add("rectangles", "positive spacing (px, to the nearest other positive) median", sp.median())
     add("rectangles", f"positives within {NEAR_PX:g} px of another (fraction)", (sp < NEAR_PX).mean())
     im = image_statistics(ds, cal.depth_images, cal.seed)
