@@ -290,6 +290,11 @@ class CalibrationConfig:
     depth_images: int | None = None
     logreg_C: float = 0.01              # logistic regression on the 4032 features (as benchmarks/features.py)
     networks: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")   # network rows of the recognition table
+    # Hand-crafted baselines of the recognition table (image-wise folds, like every row): the
+    # Jiang-style features put the real sample 3.9 points below sae-reg (Table I's protocol)
+    # where 61-image twin samples put them level with it (docs/twin.md, "REPORT's protocol at
+    # the sample's size"). A few seconds a sample.
+    baselines: tuple = ("jiang",)
     # The twin's recognition rows are measured on seeded samples of as many images as the
     # reference root has (the real sample: 61), ``size_samples`` of them, averaged: accuracy
     # grows with training images, so the full 885-image twin (about 700 training images a

@@ -162,6 +162,9 @@ def test_statistics_and_recognition_rows(root):
     assert st["hole (no depth) fraction"] == pytest.approx(400 / (480 * 640))
     assert st["accuracy shape (%)"] == 100.0         # positives and negatives differ in shape only
     assert 0 <= st["accuracy chance (%)"] <= 100 and 0 <= st["accuracy logreg (%)"] <= 100
+    assert 0 <= st["accuracy jiang (%)"] <= 100       # CalibrationConfig.baselines: a Jiang-style row
+    rec = [n for n in st.index if n.startswith("accuracy")]
+    assert rec == [f"accuracy {m} (%)" for m in ("chance", "shape", "logreg", "jiang")]
     assert {f"feature {c} positive std" for c in config.CHANNELS} <= set(st.index)
 
 

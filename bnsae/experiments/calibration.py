@@ -35,7 +35,8 @@ docs/twin.md records the design, the tolerances and the measured table):
 * **recognition** by the image-wise k-fold protocol
   (:func:`bnsae.experiments.recognition.cross_validation`): chance, shape only,
   logistic regression on the 4032 whitened features (as
-  ``benchmarks/features.py`` measures the table-plane option), and the network
+  ``benchmarks/features.py`` measures the table-plane option), the hand-crafted
+  baselines (Jiang-style features with a linear SVM, Table I's row) and the network
   variants the profile's :class:`~bnsae.config.CalibrationConfig` names
   (:func:`bnsae.config.calibration`). Accuracy grows with the training images,
   so the twin's rows are measured at the reference's size
@@ -332,13 +333,14 @@ def logistic_regression_cv(study: Study, k: int = 5, seed: int = 0, C: float = 0
 
 
 def recognition_statistics(study: Study, networks=(), k: int = 5, seed: int = 0, C: float = 0.01,
-                           progress: bool = False) -> pd.DataFrame:
-    """Image-wise k-fold accuracy (%) of chance, shape, logistic regression and ``networks``:
-    one row per method with mean and std over folds."""
-    cv = cross_validation(study, ["chance", "shape", *networks], k, "image", seed, progress)
-    rows = [{"method": m, "accuracy_%": 100 * float(cv.set_index("method").loc[m, "accuracy_mean"]),
-             "std_%": 100 * float(cv.set_index("method").loc[m, "accuracy_std"])}
-            for m in ["chance", "shape", *networks]]
+                           progress: bool = False, baselines=()) -> pd.DataFrame:
+    """Image-wise k-fold accuracy (%) of chance, shape, logistic regression, the hand-crafted
+    ``baselines`` (e.g. ``"jiang"``) and ``networks``: one row per method with mean and std over
+    folds, in that order."""
+    methods = ["chance", "shape", *baselines, *networks]
+    cv = cross_validation(study, methods, k, "image", seed, progress).set_index("method")
+    rows = [{"method": m, "accuracy_%": 100 * float(cv.loc[m, "accuracy_mean"]),
+             "std_%": 100 * float(cv.loc[m, "accuracy_std"])} for m in methods]
     lr = logistic_regression_cv(study, k, seed, C)
     rows.insert(2, {"method": "logreg", "accuracy_%": 100 * lr.accuracy.mean(), "std_%": 100 * lr.accuracy.std(ddof=0)})
     return pd.DataFrame(rows)
@@ -466,7 +468,8 @@ def _averaged_recognition(runs, networks, cal: config.CalibrationConfig, progres
     root, or one root under several fold assignments), averaged: rows ``group, statistic, value,
     spread`` (the mean over runs of the std over folds) and ``sample_spread`` (the std of the
     runs' means, ddof 0)."""
-    rec = pd.concat([recognition_statistics(st, networks, cal.folds, s, cal.logreg_C, progress) for st, s in runs],
+    rec = pd.concat([recognition_statistics(st, networks, cal.folds, s, cal.logreg_C, progress, cal.baselines)
+                     for st, s in runs],
                     ignore_index=True)
     agg = rec.groupby("method", sort=False).agg(value=("accuracy_%", "mean"), spread=("std_%", "mean"),
                                                 sample_spread=("accuracy_%", lambda v: float(np.std(v))))
