@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -163,6 +164,9 @@ def test_statistics_and_recognition_rows(root):
     assert st["accuracy shape (%)"] == 100.0         # positives and negatives differ in shape only
     assert 0 <= st["accuracy chance (%)"] <= 100 and 0 <= st["accuracy logreg (%)"] <= 100
     assert 0 <= st["accuracy jiang (%)"] <= 100       # CalibrationConfig.baselines: a Jiang-style row
+    chroma = [math.hypot(*(_yuv(OBJECT_RGB)[1:] - _yuv(BACKGROUNDS[k % 3])[1:])) for k in range(N_IMAGES - 1)]
+    assert st["object-table chroma distance (UV, object against the background under it) median"] == \
+        pytest.approx(np.median(chroma), abs=1e-4)         # the images naming a background
     rec = [n for n in st.index if n.startswith("accuracy")]
     assert rec == [f"accuracy {m} (%)" for m in ("chance", "shape", "logreg", "jiang")]
     assert {f"feature {c} positive std" for c in config.CHANNELS} <= set(st.index)
@@ -377,11 +381,16 @@ def test_background_object_beside_the_depth_mask():
     off[110:130, 110:400] = True                       # a blob along the far table edge, not the object
     part = off.copy()
     part[OBJ] = True                                   # 3600 of 9400 px on the object: 38%, not off
-    assert cal.background_object(rgb, bg, on) == {"object_bg_px": 3600.0, "depth_mask_off": 0.0}
+    got = cal.background_object(rgb, bg, on)
+    assert (got["object_bg_px"], got["depth_mask_off"]) == (3600.0, 0.0)
+    # Lenz's (U, V) of (20, 20, 250) and of grey 200, by hand: (0.68881, -0.10045) and (-0.08734, 0)
+    assert got["chroma_contrast"] == pytest.approx(math.hypot(0.68881 + 0.08734, -0.10045), abs=1e-4)
     assert cal.background_object(rgb, bg, off)["depth_mask_off"] == 1.0
     assert cal.background_object(rgb, bg, part)["depth_mask_off"] == 0.0
     assert cal.background_object(rgb, bg, np.zeros_like(on))["depth_mask_off"] == 1.0     # no depth blob at all
     assert np.isnan(cal.background_object(rgb, None, on)["object_bg_px"])
+    assert np.isnan(cal.background_object(rgb, None, on)["chroma_contrast"])
+    assert np.isnan(cal.background_object(bg.copy(), bg, on)["chroma_contrast"])   # no object pixels
 
 
 def test_depth_object_size_leaves_out_the_images_whose_mask_is_off_the_object():

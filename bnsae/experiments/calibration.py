@@ -253,12 +253,21 @@ def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask
     """The object as detection finds it (Lenz's step 1 with a background image,
     ``sum_c |RGB - background| > 100``, :func:`bnsae.detection.object_mask`) beside the depth mask:
     ``object_bg_px`` (its size) and ``depth_mask_off`` (1.0 when under 20% of the depth mask lies on
-    it: the depth blob is not the object). Both NaN without a background."""
+    it: the depth blob is not the object), and ``chroma_contrast``: the distance in Lenz's (U, V)
+    between the object's median colour and the median colour of the background image under the
+    same pixels (the table the object hides; NaN without object pixels). All NaN without a
+    background."""
     if background is None:
-        return {"object_bg_px": np.nan, "depth_mask_off": np.nan}
+        return {"object_bg_px": np.nan, "depth_mask_off": np.nan, "chroma_contrast": np.nan}
     mask, _ = object_mask(rgb, background, None, _SEARCH)
     on = (mask & depth_mask).sum() / max(int(depth_mask.sum()), 1)
-    return {"object_bg_px": float(mask.sum()), "depth_mask_off": float(on < DEPTH_MASK_ON)}
+    chroma = np.nan
+    if mask.any():
+        uv = [np.median(rgb_to_yuv(np.ascontiguousarray(np.asarray(a)[mask][:, :3])).numpy()[:, 1:], axis=0)
+              for a in (rgb, background)]
+        chroma = float(np.hypot(*(uv[0] - uv[1])))
+    return {"object_bg_px": float(mask.sum()), "depth_mask_off": float(on < DEPTH_MASK_ON),
+            "chroma_contrast": chroma}
 
 
 def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 0) -> pd.DataFrame:
@@ -394,6 +403,8 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     bg = background_statistics(ds)
     for c in "YUV":
         add("colour", f"table colour {c} (backgrounds)", bg[c].median() if len(bg) else np.nan)
+    add("colour", "object-table chroma distance (UV, object against the background under it) median",
+        im.chroma_contrast.median())
     fst = feature_statistics(study.features.x, study.features.mask, study.y, prof.features.mask_threshold)
     for r in fst.itertuples():
         who = "positive" if r.label == 1 else "negative"
