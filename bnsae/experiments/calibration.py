@@ -249,6 +249,11 @@ def background_statistics(ds: CornellDataset) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["background", "Y", "U", "V"])
 
 
+def _median_uv(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median Lenz (U, V) of ``rgb``'s pixels under ``mask``."""
+    return np.median(rgb_to_yuv(np.asarray(rgb)[mask][:, :3]).numpy()[:, 1:], axis=0)
+
+
 def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask: np.ndarray) -> dict:
     """The object as detection finds it (Lenz's step 1 with a background image,
     ``sum_c |RGB - background| > 100``, :func:`bnsae.detection.object_mask`) beside the depth mask:
@@ -261,11 +266,7 @@ def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask
         return {"object_bg_px": np.nan, "depth_mask_off": np.nan, "chroma_contrast": np.nan}
     mask, _ = object_mask(rgb, background, None, _SEARCH)
     on = (mask & depth_mask).sum() / max(int(depth_mask.sum()), 1)
-    chroma = np.nan
-    if mask.any():
-        uv = [np.median(rgb_to_yuv(np.ascontiguousarray(np.asarray(a)[mask][:, :3])).numpy()[:, 1:], axis=0)
-              for a in (rgb, background)]
-        chroma = float(np.hypot(*(uv[0] - uv[1])))
+    chroma = float(np.hypot(*(_median_uv(rgb, mask) - _median_uv(background, mask)))) if mask.any() else np.nan
     return {"object_bg_px": float(mask.sum()), "depth_mask_off": float(on < DEPTH_MASK_ON),
             "chroma_contrast": chroma}
 
