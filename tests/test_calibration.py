@@ -167,6 +167,9 @@ def test_statistics_and_recognition_rows(root):
     chroma = [math.hypot(*(_yuv(OBJECT_RGB)[1:] - _yuv(BACKGROUNDS[k % 3])[1:])) for k in range(N_IMAGES - 1)]
     assert st["object-table chroma distance (UV, object against the background under it) median"] == \
         pytest.approx(np.median(chroma), abs=1e-4)         # the images naming a background
+    # every rectangle lies inside the 60 x 60 px object: plates on it, no middle off it
+    assert st["positives with their plates on the object (fraction, background object)"] == 1.0
+    assert st["negatives with the middle off the object (fraction, background object)"] == 0.0
     rec = [n for n in st.index if n.startswith("accuracy")]
     assert rec == [f"accuracy {m} (%)" for m in ("chance", "shape", "logreg", "jiang")]
     assert {f"feature {c} positive std" for c in config.CHANNELS} <= set(st.index)
@@ -391,6 +394,29 @@ def test_background_object_beside_the_depth_mask():
     assert np.isnan(cal.background_object(rgb, None, on)["object_bg_px"])
     assert np.isnan(cal.background_object(rgb, None, on)["chroma_contrast"])
     assert np.isnan(cal.background_object(bg.copy(), bg, on)["chroma_contrast"])   # no object pixels
+
+
+def test_part_coverage_by_hand():
+    """A 120 x 60 px rectangle along x from (10, 10): its grid points sit at x = 15, 25, ..., 125 and
+    y = 15, 25, ..., 65 (no rounding), 4 x 6 of them a third."""
+    rect = np.array([[[10, 10], [130, 10], [130, 70], [10, 70]]], float)
+    mask = np.zeros((100, 200), bool)
+    mask[:, :50] = True                                            # x < 50: the first third only
+    np.testing.assert_allclose(cal.part_coverage(mask, rect), [[1, 0, 0]])
+    np.testing.assert_allclose(cal.part_coverage(mask, rect[:, [1, 0, 3, 2]]), [[0, 0, 1]])   # p1 on the right
+    mask[40:, :] = False                                           # and y < 40: 3 of each column's 6 points
+    np.testing.assert_allclose(cal.part_coverage(mask, rect), [[0.5, 0, 0]])
+    band = np.zeros((100, 200), bool)
+    band[:, 50:90] = True                                          # x 50..89: the middle third
+    np.testing.assert_allclose(cal.part_coverage(band, rect), [[0, 1, 0]])
+    out = rect - [0, 40]                                           # y = -25 .. 25: 3 of 6 rows outside the image
+    np.testing.assert_allclose(cal.part_coverage(np.ones((100, 200), bool), out), [[0.5, 0.5, 0.5]])
+    assert cal.part_coverage(mask, np.zeros((0, 4, 2))).shape == (0, 3)
+    counts = cal._coverage_counts(band, rect, np.vstack([rect, np.full((1, 4, 2), np.nan)]))
+    # the positive's plates are off the band, the negative's middle on it; the NaN negative is not counted
+    assert counts == {"pos_n": 1.0, "pos_plates_on": 0.0, "neg_n": 1.0, "neg_middle_off": 0.0}
+    counts = cal._coverage_counts(mask, rect, rect)
+    assert counts["neg_middle_off"] == 1.0 and counts["pos_plates_on"] == 0.0   # plates (0.5 + 0) / 2 = 0.25
 
 
 def test_depth_object_size_leaves_out_the_images_whose_mask_is_off_the_object():

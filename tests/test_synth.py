@@ -314,3 +314,25 @@ def test_window_depth_loses_structures_narrower_than_the_window():
     assert (np.abs(seen - 0.65) < 1e-6).sum() > 0.97 * 30 * 30        # only the corners are rounded
     np.testing.assert_allclose(seen[:, :12], 0.70, atol=1e-6)         # the plane elsewhere unchanged
     assert synth._window_depth(t, 1) is t
+
+
+def test_positives_across_a_flat_top_keep_plates_on_the_object(monkeypatch):
+    """``RECT_FIT["pos_on_p"]`` (off by default): positives on a wide flat-topped part open about
+    its silhouette and keep their plates on it, so more positives have a plate on the object."""
+    plan = synth.make_plan(60, 1, 0, 2)
+    shoes = [p for p in plan if p.family == "shoe"][:2]
+    assert len(shoes) == 2
+
+    def plates_on(p_on):
+        monkeypatch.setitem(synth.RECT_FIT, "pos_on_p", p_on)
+        on = []
+        for p in shoes:
+            res = synth.render_image(1, p)
+            for q in res["pos"]:
+                on.append(max(synth._zone_fraction(res["mask"], q, 0.0, 0.14),
+                              synth._zone_fraction(res["mask"], q, 0.86, 1.0)) >= 0.2)
+        return np.mean(on)
+
+    assert synth.RECT_FIT["pos_on_p"] == 0.0
+    off, on = plates_on(0.0), plates_on(1.0)
+    assert on > off + 0.2 and on > 0.8          # (shoes: the collar wall already puts one plate inside)

@@ -97,7 +97,9 @@ H, W = 480, 640
 # two positives of an image closer than the annotators drew them (RECT_FIT["pos_min_sep"]; docs/twin.md,
 # "Generator 9: positives spaced as the annotators spaced them"); 10: the Kinect's correlation window
 # loses raised structures narrower than it (DEPTH_FIT["window_px"], _window_depth; docs/twin.md,
-# "Generator 10: what the correlation window cannot see")
+# "Generator 10: what the correlation window cannot see"). A generator 11 (positives across a wide flat
+# part's top, RECT_FIT["pos_on_p"]) was measured and not made the default (docs/twin.md, "Generator 11
+# trials: where the annotators put the plates")
 GENERATOR_VERSION = 10
 MARKER = "SYNTH_COMPLETE.json"
 
@@ -1135,11 +1137,18 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # 18.2); generator 8, drawing each centre independently, put 34% within 5 px and 62% within 10
 # (median 7.5), so its positives covered less of the object (docs/twin.md, "Generator 9"). The
 # redraws need ``pos_tries`` draws per image (100 before), or images average 3.56 positives (real 4.84).
+# ``pos_on_p`` (0: off, and then no random draw, so generator 10's files are unchanged): the share of
+# positive draws on a flat-topped ("rect") part at least ``pos_on_min_px`` wide that open
+# ``pos_on_scale`` times the part's silhouette, no margin, and keep their plates wherever they land, as
+# the real sample's annotators drew 22% of its positives (plates mostly on the object as the background
+# image shows it; generator 10: none). Trial C of docs/twin.md, "Generator 11 trials", set it to 0.8 with
+# the "off" negatives' share 0.10 -> 0.02: the Jiang-style row came within 3 points of the sample, but
+# sae-reg and bnsae+bnsae fell 4.5 and 6.5 points below it, so the default stays generator 10's.
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=30.0,
                 pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
                 pos_min_sep=12.0, pos_tries=400,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
-                neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3))
+                neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3), pos_on_p=0.0, pos_on_scale=(0.85, 1.0), pos_on_min_px=25.0)
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
 # a negative with plates neg_plate an opening of median neg_opening (near the real sample's medians)
 RECT_REF = dict(pos_opening=36.0, neg_plate=32.0)
@@ -1171,7 +1180,14 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         tries += 1
         site = psites[int(rng.choice(len(psites), p=pw))]
         cc, th, part_px = _site_image(cam, pose, site, rng)
-        w = part_px * rng.uniform(*RECT_FIT["pos_scale"]) + rng.uniform(*RECT_FIT["pos_margin"])
+        # on a flat-topped part (box, shoe, frame, blades) annotators also drew the opening across the
+        # part's top, its plates on the faces and body around it (``pos_on_p``; off by default)
+        on_faces = (RECT_FIT["pos_on_p"] > 0 and site.section == "rect"              # 0: no draw at all
+                    and part_px >= RECT_FIT["pos_on_min_px"] and rng.random() < RECT_FIT["pos_on_p"])
+        if on_faces:
+            w = part_px * rng.uniform(*RECT_FIT["pos_on_scale"])
+        else:
+            w = part_px * rng.uniform(*RECT_FIT["pos_scale"]) + rng.uniform(*RECT_FIT["pos_margin"])
         grow = (w / RECT_REF["pos_opening"]) ** RECT_FIT["pos_plate_slope"]      # drawn in proportion
         h = _plate_length(rng, RECT_FIT["pos_plate"] * grow, RECT_FIT["pos_plate_sd"])
         if site.kind == "segment":                                  # short parts (bulb base, neck): short plates
@@ -1188,7 +1204,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         middle = _zone_fraction(mask, r, 0.35, 0.65)
         if site.kind == "wall":                                      # one plate goes inside the shoe
             plates = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0))
-        if plates < 0.2 and middle > 0.25:
+        if (on_faces or plates < 0.2) and middle > 0.25:
             pos.append(r)
             centres.append(r.mean(0))
     neg: list[np.ndarray] = []

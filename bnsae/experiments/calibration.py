@@ -14,7 +14,10 @@ docs/twin.md records the design, the tolerances and the measured table):
   spacing of an image's positives (:func:`positive_spacing`: the distance from
   each positive's centre to the nearest other positive's centre of its image,
   median, and the share closer than ``NEAR_PX``: annotators do not draw the
-  same grasp twice);
+  same grasp twice); where a rectangle's parts lie on the object as detection
+  finds it from the background image (:func:`part_coverage`, on the depth
+  sample's images): the share of positives whose plates lie mostly on it and
+  of negatives whose middle lies off it;
 * **depth** (on a seeded sample of images): object size in pixels (Lenz's
   object region from depth, :func:`bnsae.detection.object_mask`, on the images
   where it lies on the object: :func:`depth_object_size`), the object's
@@ -174,10 +177,11 @@ def distribution_overlap(a, b, bins: int = 24, lo: float = math.log(0.2), hi: fl
 
 
 def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None,
-                           background: np.ndarray | None = None) -> dict:
+                           background: np.ndarray | None = None, pos=None, neg=None) -> dict:
     """Depth-noise statistics of one range image (metres, 0 = no depth), and with ``rgb`` and its
-    ``background`` the object from the background image beside the depth mask
-    (:func:`background_object`); see the module doc."""
+    ``background`` the object from the background image beside the depth mask, and with the
+    image's rectangles ``pos``, ``neg`` where their parts lie on it (:func:`background_object`);
+    see the module doc."""
     d = np.asarray(depth, dtype=np.float32)
     H, W = d.shape
     b = BORDER
@@ -194,7 +198,7 @@ def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None,
     return {"object_px": float(mask.sum()), "table_rms_mm": 1000 * float(rms), "pixel_noise_mm": 1000 * float(pix),
             "linear_fraction": float((d2 < LINEAR_TOL_M).mean()),
             "jump_fraction": float((np.abs(np.diff(d, axis=1)) > JUMP_M).mean()),
-            "hole_fraction": float((~(d > 0)).mean()), **background_object(rgb, background, mask)}
+            "hole_fraction": float((~(d > 0)).mean()), **background_object(rgb, background, mask, pos, neg)}
 
 
 def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects: bool = False):
@@ -254,21 +258,66 @@ def _median_uv(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.median(rgb_to_yuv(np.asarray(rgb)[mask][:, :3]).numpy()[:, 1:], axis=0)
 
 
-def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask: np.ndarray) -> dict:
+_COVER_U = (np.arange(12) + 0.5) / 12       # a rectangle's sample grid: 12 along p1->p2 (the opening),
+_COVER_V = (np.arange(6) + 0.5) / 6         # 6 along p1->p4 (the plates)
+PLATES_ON, MIDDLE_OFF = 0.7, 0.1            # plates "on the object": coverage above 0.7; middle "off it": below 0.1
+
+
+def part_coverage(mask: np.ndarray, rects) -> np.ndarray:
+    """(n, 3): the share of each rectangle's three parts along the opening p1->p2 (first plate
+    third, middle third, second plate third) that lies inside ``mask``, sampled on a 12 x 6 grid
+    (4 x 6 points a part, nearest pixel; points outside the image count as off the mask).
+    ``rects``: (n, 4, 2) finite corners in Cornell's order (docs/twin.md, "Where a rectangle's parts
+    lie")."""
+    R = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+    m = np.asarray(mask, dtype=bool)
+    p1, p2, p4 = R[:, 0], R[:, 1], R[:, 3]
+    U, V = np.meshgrid(_COVER_U, _COVER_V, indexing="ij")                        # (12, 6)
+    P = (p1[:, None, None] + U[None, ..., None] * (p2 - p1)[:, None, None]
+         + V[None, ..., None] * (p4 - p1)[:, None, None])                         # (n, 12, 6, 2)
+    x, y = np.round(P[..., 0]).astype(int), np.round(P[..., 1]).astype(int)
+    inside = (x >= 0) & (x < m.shape[1]) & (y >= 0) & (y < m.shape[0])
+    cov = inside & m[np.clip(y, 0, m.shape[0] - 1), np.clip(x, 0, m.shape[1] - 1)]
+    return cov.reshape(len(R), 3, 4 * 6).mean(-1)
+
+
+def _coverage_counts(mask: np.ndarray, pos, neg) -> dict:
+    """Per image: positives and negatives (finite ones), positives whose plates (the mean of the two
+    plate thirds) lie mostly on the object, negatives whose middle third lies off it."""
+    out = {}
+    for who, R in (("pos", pos), ("neg", neg)):
+        R = np.asarray(R, dtype=np.float64).reshape(-1, 4, 2)
+        R = R[np.isfinite(R).all(axis=(1, 2))]
+        c = part_coverage(mask, R)
+        out[f"{who}_n"] = float(len(R))
+        if who == "pos":
+            out["pos_plates_on"] = float(((c[:, 0] + c[:, 2]) / 2 > PLATES_ON).sum())
+        else:
+            out["neg_middle_off"] = float((c[:, 1] < MIDDLE_OFF).sum())
+    return out
+
+
+def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask: np.ndarray,
+                      pos=None, neg=None) -> dict:
     """The object as detection finds it (Lenz's step 1 with a background image,
     ``sum_c |RGB - background| > 100``, :func:`bnsae.detection.object_mask`) beside the depth mask:
     ``object_bg_px`` (its size) and ``depth_mask_off`` (1.0 when under 20% of the depth mask lies on
     it: the depth blob is not the object), and ``chroma_contrast``: the distance in Lenz's (U, V)
     between the object's median colour and the median colour of the background image under the
-    same pixels (the table the object hides; NaN without object pixels). All NaN without a
-    background."""
+    same pixels (the table the object hides; NaN without object pixels). With the image's
+    rectangles ``pos`` and ``neg`` also the counts of :func:`_coverage_counts` (where their parts
+    lie on that object, :func:`part_coverage`). All NaN without a background."""
+    cover = pos is not None and neg is not None
     if background is None:
-        return {"object_bg_px": np.nan, "depth_mask_off": np.nan, "chroma_contrast": np.nan}
+        nan = {"object_bg_px": np.nan, "depth_mask_off": np.nan, "chroma_contrast": np.nan}
+        if cover:
+            nan.update({k: np.nan for k in ("pos_n", "pos_plates_on", "neg_n", "neg_middle_off")})
+        return nan
     mask, _ = object_mask(rgb, background, None, _SEARCH)
     on = (mask & depth_mask).sum() / max(int(depth_mask.sum()), 1)
     chroma = float(np.hypot(*(_median_uv(rgb, mask) - _median_uv(background, mask)))) if mask.any() else np.nan
     return {"object_bg_px": float(mask.sum()), "depth_mask_off": float(on < DEPTH_MASK_ON),
-            "chroma_contrast": chroma}
+            "chroma_contrast": chroma, **(_coverage_counts(mask, pos, neg) if cover else {})}
 
 
 def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 0) -> pd.DataFrame:
@@ -282,7 +331,8 @@ def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 
         if rec.background_path not in backgrounds:
             backgrounds[rec.background_path] = ds.load_background(rec)
         rows.append({"image_id": rec.image_id, "positives": len(rec.pos), "negatives": len(rec.neg),
-                     **depth_image_statistics(depth, ds.load_rgb(rec), backgrounds[rec.background_path])})
+                     **depth_image_statistics(depth, ds.load_rgb(rec), backgrounds[rec.background_path],
+                                              rec.pos, rec.neg)})
     return pd.DataFrame(rows)
 
 
@@ -393,6 +443,10 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     add("rectangles", "positive spacing (px, to the nearest other positive) median", sp.median())
     add("rectangles", f"positives within {NEAR_PX:g} px of another (fraction)", (sp < NEAR_PX).mean())
     im = image_statistics(ds, cal.depth_images, cal.seed)
+    add("rectangles", "positives with their plates on the object (fraction, background object)",
+        im.pos_plates_on.sum() / im.pos_n.sum() if im.pos_n.sum() > 0 else np.nan)
+    add("rectangles", "negatives with the middle off the object (fraction, background object)",
+        im.neg_middle_off.sum() / im.neg_n.sum() if im.neg_n.sum() > 0 else np.nan)
     add("depth", "object size from depth (px, mask on the object) median", depth_object_size(im))
     add("depth", "object size from the background (px) median", im.object_bg_px.median())
     add("depth", "depth object mask off the object (fraction of images)", im.depth_mask_off.mean())
