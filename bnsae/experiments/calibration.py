@@ -267,8 +267,8 @@ def part_coverage(mask: np.ndarray, rects) -> np.ndarray:
     """(n, 3): the share of each rectangle's three parts along the opening p1->p2 (first plate
     third, middle third, second plate third) that lies inside ``mask``, sampled on a 12 x 6 grid
     (4 x 6 points a part, nearest pixel; points outside the image count as off the mask).
-    ``rects``: (n, 4, 2) finite corners in Cornell's order (docs/twin.md, "Where a rectangle's parts
-    lie")."""
+    ``rects``: (n, 4, 2) finite corners in Cornell's order (docs/twin.md, "Generator 11 trials: where
+    the annotators put the plates")."""
     R = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
     m = np.asarray(mask, dtype=bool)
     p1, p2, p4 = R[:, 0], R[:, 1], R[:, 3]
