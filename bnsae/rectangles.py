@@ -60,6 +60,22 @@ def rects_from_params(cx, cy, theta, width, height, flip=False) -> np.ndarray:
     return np.stack([c - u - v, c + u - v, c + u + v, c - u + v], axis=1)
 
 
+def rect_points(rects, u, v) -> np.ndarray:
+    """Points at fraction ``u`` of the way along ``p1->p2`` (the opening) and ``v`` along
+    ``p1->p4`` (the plates) of each rectangle: ``p1 + u (p2 - p1) + v (p4 - p1)``.
+
+    ``rects`` ``(N, 4, 2)``; ``u`` and ``v`` broadcast to one grid shape ``G``; returns
+    ``(N, *G, 2)``. Where a rectangle's parts lie (the twin's labelling,
+    :func:`bnsae.data.synth.grasp_rectangles`; the calibration's
+    :func:`bnsae.experiments.calibration.part_coverage`) is read at these points.
+    """
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+    u, v = (np.asarray(a, dtype=np.float64)[None, ..., None] for a in np.broadcast_arrays(u, v))
+    shape = (len(r),) + (1,) * (u.ndim - 2) + (2,)
+    p1, p2, p4 = (r[:, k].reshape(shape) for k in (0, 1, 3))
+    return p1 + u * (p2 - p1) + v * (p4 - p1)
+
+
 # --------------------------------------------------------------------------- area
 def signed_area(poly) -> np.ndarray:
     """Shoelace signed area of polygons ``(..., V, 2)`` -> ``(...)``: positive when the

@@ -171,3 +171,16 @@ def test_old_names_are_this_module():
     assert metrics.polygon_area is polygon_area
     assert detection.rects_from_params is rects_from_params
     assert rectangles.__name__ == "bnsae.rectangles"
+
+
+def test_rect_points_by_hand():
+    """p1 + u (p2 - p1) + v (p4 - p1), over a grid, for each rectangle, either winding."""
+    r = np.array([[[10, 10], [130, 10], [130, 70], [10, 70]],
+                  [[0, 0], [0, 4], [-2, 4], [-2, 0]]], float)          # the second: p1->p2 along +y
+    u, v = np.meshgrid([0.0, 0.5, 1.0], [0.0, 1.0], indexing="ij")
+    p = rectangles.rect_points(r, u, v)
+    assert p.shape == (2, 3, 2, 2)
+    np.testing.assert_allclose(p[0, :, 0], [[10, 10], [70, 10], [130, 10]])       # v = 0: along p1->p2
+    np.testing.assert_allclose(p[0, 2, 1], [130, 70])                             # u = v = 1: p3
+    np.testing.assert_allclose(p[1, 1, 1], [-2, 2])                               # halfway up, across to p4
+    assert rectangles.rect_points(np.zeros((0, 4, 2)), u, v).shape == (0, 3, 2, 2)

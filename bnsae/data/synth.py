@@ -75,7 +75,7 @@ import numpy as np
 import tifffile
 from tqdm.auto import tqdm
 
-from ..rectangles import rects_from_params
+from ..rectangles import rect_points, rects_from_params
 from .cornell import PAPER_OBJECTS  # Table II/IV object -> the names standing for it
 from .pointcloud import format_pcd
 
@@ -1040,18 +1040,16 @@ def rect_from_params(cx, cy, theta, w, h, flip=False) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _zone_grid(u0: float, u1: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The (n*n, 1) sample fractions along p1->p2 and p1->p4 of :func:`_zone_fraction` (read-only)."""
+    """The (n*n,) sample fractions along p1->p2 and p1->p4 of :func:`_zone_fraction` (read-only)."""
     uu, vv = np.meshgrid(np.linspace(u0, u1, n), np.linspace(0.05, 0.95, n))
-    uu, vv = uu.reshape(-1, 1), vv.reshape(-1, 1)
+    uu, vv = uu.reshape(-1), vv.reshape(-1)
     uu.flags.writeable = vv.flags.writeable = False
     return uu, vv
 
 
 def _zone_fraction(mask: np.ndarray, rect: np.ndarray, u0: float, u1: float, n: int = 7) -> float:
     """Share of object pixels in the part of ``rect`` between fractions u0..u1 of p1->p2."""
-    p1, p2, p4 = rect[0], rect[1], rect[3]
-    uu, vv = _zone_grid(float(u0), float(u1), int(n))
-    pts = p1 + uu * (p2 - p1) + vv * (p4 - p1)
+    pts = rect_points(rect[None], *_zone_grid(float(u0), float(u1), int(n)))[0]
     x = np.minimum(np.maximum(np.round(pts[:, 0]).astype(int), 0), W - 1)
     y = np.minimum(np.maximum(np.round(pts[:, 1]).astype(int), 0), H - 1)
     inside = mask[y, x]

@@ -67,6 +67,7 @@ from ..data.cornell import CornellDataset, load_dataset, rect_params
 from ..data.splits import group_column, kfold_indices
 from ..detection import object_mask, table_surface
 from ..features import dataset_features, prepare_inputs, rgb_to_yuv
+from ..rectangles import rect_points
 from ..training import data_fingerprint
 from .recognition import Study, cross_validation
 
@@ -258,43 +259,40 @@ def _median_uv(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.median(rgb_to_yuv(np.asarray(rgb)[mask][:, :3]).numpy()[:, 1:], axis=0)
 
 
-_COVER_U = (np.arange(12) + 0.5) / 12       # a rectangle's sample grid: 12 along p1->p2 (the opening),
-_COVER_V = (np.arange(6) + 0.5) / 6         # 6 along p1->p4 (the plates)
+_COVER_U, _COVER_V = np.meshgrid((np.arange(12) + 0.5) / 12,      # a rectangle's sample grid: 12 along
+                                   (np.arange(6) + 0.5) / 6,       # p1->p2 (the opening), 6 along p1->p4
+                                   indexing="ij")
 PLATES_ON, MIDDLE_OFF = 0.7, 0.1            # plates "on the object": coverage above 0.7; middle "off it": below 0.1
+_COVER_KEYS = ("pos_n", "pos_plates_on", "neg_n", "neg_middle_off")
 
 
 def part_coverage(mask: np.ndarray, rects) -> np.ndarray:
     """(n, 3): the share of each rectangle's three parts along the opening p1->p2 (first plate
     third, middle third, second plate third) that lies inside ``mask``, sampled on a 12 x 6 grid
-    (4 x 6 points a part, nearest pixel; points outside the image count as off the mask).
-    ``rects``: (n, 4, 2) finite corners in Cornell's order (docs/twin.md, "Generator 11 trials: where
-    the annotators put the plates")."""
-    R = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+    (:func:`bnsae.rectangles.rect_points`; 4 x 6 points a part, nearest pixel; points outside the
+    image count as off the mask). ``rects``: (n, 4, 2) finite corners in Cornell's order
+    (docs/twin.md, "Generator 11 trials: where the annotators put the plates")."""
     m = np.asarray(mask, dtype=bool)
-    p1, p2, p4 = R[:, 0], R[:, 1], R[:, 3]
-    U, V = np.meshgrid(_COVER_U, _COVER_V, indexing="ij")                        # (12, 6)
-    P = (p1[:, None, None] + U[None, ..., None] * (p2 - p1)[:, None, None]
-         + V[None, ..., None] * (p4 - p1)[:, None, None])                         # (n, 12, 6, 2)
+    P = rect_points(rects, _COVER_U, _COVER_V)                                  # (n, 12, 6, 2)
     x, y = np.round(P[..., 0]).astype(int), np.round(P[..., 1]).astype(int)
     inside = (x >= 0) & (x < m.shape[1]) & (y >= 0) & (y < m.shape[0])
     cov = inside & m[np.clip(y, 0, m.shape[0] - 1), np.clip(x, 0, m.shape[1] - 1)]
-    return cov.reshape(len(R), 3, 4 * 6).mean(-1)
+    return cov.reshape(len(P), 3, 4 * 6).mean(-1)
+
+
+def _finite(rects) -> np.ndarray:
+    R = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+    return R[np.isfinite(R).all(axis=(1, 2))]
 
 
 def _coverage_counts(mask: np.ndarray, pos, neg) -> dict:
-    """Per image: positives and negatives (finite ones), positives whose plates (the mean of the two
-    plate thirds) lie mostly on the object, negatives whose middle third lies off it."""
-    out = {}
-    for who, R in (("pos", pos), ("neg", neg)):
-        R = np.asarray(R, dtype=np.float64).reshape(-1, 4, 2)
-        R = R[np.isfinite(R).all(axis=(1, 2))]
-        c = part_coverage(mask, R)
-        out[f"{who}_n"] = float(len(R))
-        if who == "pos":
-            out["pos_plates_on"] = float(((c[:, 0] + c[:, 2]) / 2 > PLATES_ON).sum())
-        else:
-            out["neg_middle_off"] = float((c[:, 1] < MIDDLE_OFF).sum())
-    return out
+    """Per image (``_COVER_KEYS``): positives and negatives (finite ones), positives whose plates
+    (the mean of the two plate thirds) lie mostly on the object, negatives whose middle third lies
+    off it."""
+    pos, neg = _finite(pos), _finite(neg)
+    cp, cn = part_coverage(mask, pos), part_coverage(mask, neg)
+    return {"pos_n": float(len(pos)), "pos_plates_on": float(((cp[:, 0] + cp[:, 2]) / 2 > PLATES_ON).sum()),
+            "neg_n": float(len(neg)), "neg_middle_off": float((cn[:, 1] < MIDDLE_OFF).sum())}
 
 
 def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask: np.ndarray,
@@ -309,10 +307,8 @@ def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask
     lie on that object, :func:`part_coverage`). All NaN without a background."""
     cover = pos is not None and neg is not None
     if background is None:
-        nan = {"object_bg_px": np.nan, "depth_mask_off": np.nan, "chroma_contrast": np.nan}
-        if cover:
-            nan.update({k: np.nan for k in ("pos_n", "pos_plates_on", "neg_n", "neg_middle_off")})
-        return nan
+        return dict.fromkeys(("object_bg_px", "depth_mask_off", "chroma_contrast") + (_COVER_KEYS if cover else ()),
+                             np.nan)
     mask, _ = object_mask(rgb, background, None, _SEARCH)
     on = (mask & depth_mask).sum() / max(int(depth_mask.sum()), 1)
     chroma = float(np.hypot(*(_median_uv(rgb, mask) - _median_uv(background, mask)))) if mask.any() else np.nan
