@@ -119,6 +119,21 @@ def test_depth_statistics_of_a_known_image():
     assert s["linear_fraction"] == pytest.approx(linear / (480 * 638), abs=2e-3)   # + rare noise coincidences
 
 
+def test_table_gradient_under_the_positives_by_hand():
+    """``_table_gradient``: |grad| of the fitted table (mm per px) at the positives' mean centre."""
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float64)
+    plane = 1.0 + 0.001 * xx + 0.002 * yy                       # 1 and 2 mm a px
+    pos = rects_from_params([300, 340], [200, 240], [0.0, 0.5], [40, 30], [20, 20])
+    assert cal._table_gradient(plane, pos) == pytest.approx(1000 * math.hypot(0.001, 0.002))
+    bowl = 1.0 + 1e-5 * (xx - 320) ** 2                          # d/dx = 2e-5 (x - 320): 0.4 mm a px at x = 340
+    assert cal._table_gradient(bowl, rects_from_params([340], [100], [0.3], [30], [10])) == pytest.approx(0.4)
+    assert np.isnan(cal._table_gradient(plane, np.zeros((0, 4, 2))))
+    assert np.isnan(cal._table_gradient(plane, np.full((1, 4, 2), np.nan)))    # no finite positive
+    assert np.isnan(cal._table_gradient(plane, None))
+    s = cal.depth_image_statistics(plane.astype(np.float32), pos=pos)        # through the robust fit
+    assert s["table_gradient_mm_px"] == pytest.approx(1000 * math.hypot(0.001, 0.002), rel=1e-3)
+
+
 def test_table_colour_of_the_backgrounds(root):
     ds = load_dataset(root)
     bg = cal.background_statistics(ds)
@@ -161,6 +176,9 @@ def test_statistics_and_recognition_rows(root):
     assert st["object size from the background (px) median"] == 3600      # the 5 images naming a background
     assert st["depth object mask off the object (fraction of images)"] == 0
     assert st["hole (no depth) fraction"] == pytest.approx(400 / (480 * 640))
+    assert st["rectangle centre row (px) median"] == pytest.approx(230, abs=1e-3)
+    assert st["rectangle centre column (px) median"] == pytest.approx(330, abs=1e-3)
+    assert st["table range gradient at the positives (mm per px) median"] < 0.05   # a flat table
     assert st["accuracy shape (%)"] == 100.0         # positives and negatives differ in shape only
     assert 0 <= st["accuracy chance (%)"] <= 100 and 0 <= st["accuracy logreg (%)"] <= 100
     assert 0 <= st["accuracy jiang (%)"] <= 100       # CalibrationConfig.baselines: a Jiang-style row
@@ -198,6 +216,8 @@ def test_compare_gaps_tolerances_and_missing_rows():
     assert not t.loc["object size (px) median", "pass"]                                     # missing on the twin
     assert not t.loc["table residual rms (mm)", "pass"]                                     # missing on the real side
     assert cal.Tolerance("absolute", 3).passes(89.0, 86.0) and not cal.Tolerance("absolute", 3).passes(90.1, 86.0)
+    assert str(cal._tolerance("rectangle centre row (px) median")) == "±20"              # px, not %
+    assert str(cal._tolerance("table range gradient at the positives (mm per px) median")) == "±15%"
     assert not cal.Tolerance("relative", 0.15).passes(1.2, 1.45)
 
 
@@ -259,13 +279,17 @@ def test_ci_twin_positives_are_spaced_as_cornells_are(ci_twin):
 def test_ci_twin_has_flat_objects_the_depth_mask_misses(ci_twin):
     """Generator 7: the "flat" family (sunglasses, scissors) lies lower than the depth object mask's
     8 mm, as 7 of the real sample's 61 images do (sunglasses, markers: the mask is another blob there).
-    On the twin the depth mask is off the object on some images, and they are flat or thin objects."""
+    On the twin the depth mask is off the object on some images, and they are mostly flat or thin
+    objects (generator 11: on one of the CI twin's shoe images the strip of backboard inside the frame
+    is a larger depth blob than the low shoe's, and the mask takes it, as it takes other blobs on the
+    real images)."""
     ds = load_dataset(ci_twin)
     im = cal.image_statistics(ds)
     names = {r.image_id: r.object_name for r in ds.records}
     off = im[im.depth_mask_off == 1]
     assert 0 < len(off) < 0.4 * len(im)
-    assert set(off.image_id.map(names)) <= {"Sun_Glasses", "Scissors", "Marker", "Light_Bulb", "Spatula"}
+    flat = off.image_id.map(names).isin({"Sun_Glasses", "Scissors", "Marker", "Light_Bulb", "Spatula"})
+    assert flat.mean() >= 0.8
 
 
 def test_ci_twin_table_is_white_as_cornells_is(ci_twin):

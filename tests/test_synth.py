@@ -61,7 +61,8 @@ def test_image_and_depth_files(ds):
         assert d.shape == (480, 640) and d.dtype == np.float32
         assert (d > 0).all()                                             # holes are inpainted, as the mirrors
         body = np.delete(d, 0, axis=1)                                   # column 0 holds the spurious 3 cm quirk
-        assert 0.65 < body.min() < 0.85 and 1.6 < body.max() < 2.3       # oblique view: 0.75-2.0 m of range
+        assert 0.65 < body.min() < 0.85 and 1.6 < body.max() < 2.4       # oblique view: 0.75-2.0 m of range
+        # (the real sample's farthest pixel is at 2.03-2.04 m; the twin's board reads up to ~2.3 m plus noise)
         assert np.median(d[400:, 200:440]) < np.median(d[:80, 200:440])  # near rows closer than far rows
         assert 0.02 < d[432:471, 0].mean() < 0.04
         bg = np.array(Image.open(ds / "backgrounds" / "pcdb0002r.png"))
@@ -261,6 +262,34 @@ def test_blue_yellow_scales_one_opponent_axis_and_keeps_the_rest():
     np.testing.assert_allclose(out[0], [0.2 + 0.275 / 3, 0.5 + 0.275 / 3, 0.9 - 2 * 0.275 / 3])
     np.testing.assert_allclose(synth._blue_yellow(col, 1.0), col)
     assert synth._blue_yellow(np.array([0.0, 0.0, 1.0]), 0.0).min() >= 0.0    # clipped into 0..1
+
+
+def test_hue_draws_warm_hues_from_the_same_single_draw(monkeypatch):
+    """Generator 11's COLOUR_FIT["warm"]: a uniform draw below ``warm`` maps onto the warm hues, the
+    rest onto the whole circle; with ``warm`` = 0 the draw is the hue (generator 10's colours)."""
+    monkeypatch.setitem(synth.COLOUR_FIT, "warm", 0.6)
+    monkeypatch.setitem(synth.COLOUR_FIT, "warm_hues", (0.0, 0.17))
+    assert synth._hue(0.0) == 0.0
+    assert synth._hue(0.3) == pytest.approx(0.085)          # half-way through the warm draws
+    assert synth._hue(0.6) == pytest.approx(0.0)            # the circle starts again at red
+    assert synth._hue(0.8) == pytest.approx(0.5)            # (0.8 - 0.6) / 0.4
+    u = np.random.default_rng(0).random(20000)
+    h = np.array([synth._hue(x) for x in u])
+    assert np.mean(h < 0.17) == pytest.approx(0.6 + 0.4 * 0.17, abs=0.02)
+    monkeypatch.setitem(synth.COLOUR_FIT, "warm", 0.0)
+    assert [synth._hue(x) for x in (0.0, 0.25, 0.9)] == [0.0, 0.25, 0.9]
+
+
+def test_object_pose_draws_its_centre_inside_pose_fit(monkeypatch):
+    """Generator 11's POSE_FIT: the object's centre lies within its offsets of the table's centre point."""
+    scene = synth.background_scene(0, 1)
+    monkeypatch.setitem(synth.POSE_FIT, "x", (-0.178, -0.038))
+    monkeypatch.setitem(synth.POSE_FIT, "y", (-0.265, -0.095))
+    rng = np.random.default_rng(3)
+    xy = np.array([synth._object_pose(scene, None, rng)[:2] for _ in range(500)])
+    dx, dy = xy[:, 0] - scene["table"]["x0"], xy[:, 1] - scene["table"]["y0"]
+    assert dx.min() >= -0.178 and dx.max() <= -0.038 and dy.min() >= -0.265 and dy.max() <= -0.095
+    assert dx.max() - dx.min() > 0.12 and dy.max() - dy.min() > 0.15      # spread over the whole range
 
 
 def _local_grid(step: float):

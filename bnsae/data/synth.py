@@ -97,10 +97,13 @@ H, W = 480, 640
 # two positives of an image closer than the annotators drew them (RECT_FIT["pos_min_sep"]; docs/twin.md,
 # "Generator 9: positives spaced as the annotators spaced them"); 10: the Kinect's correlation window
 # loses raised structures narrower than it (DEPTH_FIT["window_px"], _window_depth; docs/twin.md,
-# "Generator 10: what the correlation window cannot see"). A generator 11 (positives across a wide flat
-# part's top, RECT_FIT["pos_on_p"]) was measured and not made the default (docs/twin.md, "Generator 11
-# trials: where the annotators put the plates")
-GENERATOR_VERSION = 10
+# "Generator 10: what the correlation window cannot see"). Positives across a wide flat part's top
+# (RECT_FIT["pos_on_p"]) were measured as a generator 11 and not made the default (docs/twin.md,
+# "Generator 11 trials: where the annotators put the plates"); 11: objects where the real sample's lie
+# in the image (POSE_FIT; smaller footprint, SHAPE_FIT), warmer and less saturated object colours
+# (COLOUR_FIT["warm"], COLOUR_FIT["saturation"]; docs/twin.md, "Generator 11: objects where the real
+# ones lie, warmer colours")
+GENERATOR_VERSION = 11
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -389,7 +392,8 @@ def _seg_dist(a, b, p0, p1):
 # the mask detection uses (background image), generator 5's objects were 45% smaller than the real
 # sample's (1443 px against 2612 px, median over images); generator 6's 885 images give 2668 px. The
 # lower height keeps the depth feature's spread inside positives within its row (+28%; at 0.55, +32%).
-SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.55, size_sd=0.3)
+# Generator 11: footprint 1.55 -> 1.41, as its objects lie nearer the camera (POSE_FIT), 8% larger in the image.
+SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.41, size_sd=0.3)
 # Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
 # 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
 # the real sample's V channel is redder than generator 2's, its U channel is not bluer). Generator 5
@@ -398,7 +402,23 @@ SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.55, size_sd=0.3)
 # narrows the blue-yellow axis to ``blue_yellow`` of its width: the median U of the real sample's
 # objects (background mask) spreads 0.052 over its images, generator 6's 0.126, and the U feature's
 # spread inside negatives was +37-54% (docs/twin.md, "Generator 7"); 0.6 overshot (-27% inside positives).
-COLOUR_FIT = dict(saturation=(0.15, 0.65), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75)
+# Generator 11 draws 60% of the hues among the warm ones (red to yellow, ``warm_hues``) and the saturation
+# from 0.1-0.5: the real sample's objects are redder than its table, generator 10's greener and bluer,
+# and its object-table chroma distance was +35% (docs/twin.md, "Generator 11: objects where the real
+# ones lie, warmer colours").
+COLOUR_FIT = dict(saturation=(0.1, 0.5), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75, warm=0.6,
+                  warm_hues=(0.0, 0.17))
+
+
+def _hue(u: float) -> float:
+    """A hue in turns from one uniform draw ``u`` (generator 11): with probability ``COLOUR_FIT["warm"]``
+    uniform over the warm hues ``COLOUR_FIT["warm_hues"]`` (red to yellow), else uniform over the circle.
+    One draw either way, so the random stream is the same as generator 10's (``warm`` = 0: ``u``)."""
+    w = COLOUR_FIT["warm"]
+    if u < w:
+        a, b = COLOUR_FIT["warm_hues"]
+        return a + (b - a) * u / w
+    return (u - w) / (1.0 - w)
 
 
 def _blue_yellow(col: np.ndarray, a: float) -> np.ndarray:
@@ -585,7 +605,7 @@ def _rand_colour(rng, dark_p=0.15):
     if rng.random() < dark_p:
         g = rng.uniform(0.05, 0.14)
         return (g, g, g * rng.uniform(0.9, 1.1)), True
-    return _hsv(rng.random(), rng.uniform(*COLOUR_FIT["saturation"]), rng.uniform(0.35, 0.95)), False
+    return _hsv(_hue(rng.random()), rng.uniform(*COLOUR_FIT["saturation"]), rng.uniform(0.35, 0.95)), False
 
 
 @functools.lru_cache(maxsize=64)
@@ -865,10 +885,19 @@ def _render_object(scene: dict, obj: ObjectSpec, pose: tuple):
                 shadow=sh.reshape(shape), part=part, zhit=zhit)
 
 
+# Where the object lies (generator 11, docs/twin.md "Generator 11: objects where the real ones lie"):
+# offsets (m) of its centre from the table point under the image centre, X to the right, Y away from
+# the camera. The real sample's rectangles are centred at image row 280 and column 265 (medians; 10-90%:
+# rows 238-310, columns 222-296), generator 10's (offsets X -0.12..0.12, Y -0.1..0.07) at row 241 and
+# column 319: its objects lay farther, where the table's range grows 3.1 mm a row against 2.2.
+POSE_FIT = dict(x=(-0.178, -0.038), y=(-0.265, -0.095))
+
+
 def _object_pose(scene: dict, obj: ObjectSpec, rng) -> tuple:
+    """Centre (X, Y) on the table (m) and yaw (rad) of the object (``POSE_FIT``)."""
     tab = scene["table"]
-    X0 = tab["x0"] + rng.uniform(-0.12, 0.12)
-    Y0 = tab["y0"] + rng.uniform(-0.1, 0.07)
+    X0 = tab["x0"] + rng.uniform(*POSE_FIT["x"])
+    Y0 = tab["y0"] + rng.uniform(*POSE_FIT["y"])
     return X0, Y0, rng.uniform(0, 2 * math.pi)
 
 
@@ -1141,7 +1170,7 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # the real sample's annotators drew 22% of its positives (plates mostly on the object as the background
 # image shows it; generator 10: none). Trial C of docs/twin.md, "Generator 11 trials", set it to 0.8 with
 # the "off" negatives' share 0.10 -> 0.02: the Jiang-style row came within 3 points of the sample, but
-# sae-reg and bnsae+bnsae fell 4.5 and 6.5 points below it, so the default stays generator 10's.
+# sae-reg and bnsae+bnsae fell 4.5 and 6.5 points below it, so it stays off (generators 10 and 11).
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=30.0,
                 pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
                 pos_min_sep=12.0, pos_tries=400,

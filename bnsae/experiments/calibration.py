@@ -14,7 +14,8 @@ docs/twin.md records the design, the tolerances and the measured table):
   spacing of an image's positives (:func:`positive_spacing`: the distance from
   each positive's centre to the nearest other positive's centre of its image,
   median, and the share closer than ``NEAR_PX``: annotators do not draw the
-  same grasp twice); where a rectangle's parts lie on the object as detection
+  same grasp twice); the median row and column of the rectangles' centres (where
+  the objects lie in the image, ``CENTRE_PX``); where a rectangle's parts lie on the object as detection
   finds it from the background image (:func:`part_coverage`, on the depth
   sample's images): the share of positives whose plates lie mostly on it and
   of negatives whose middle lies off it;
@@ -24,7 +25,8 @@ docs/twin.md records the design, the tolerances and the measured table):
   size as detection finds it from the background image, and the share of
   images whose depth mask lies mostly off that object, the table's
   residual rms after a robust polynomial fit (:func:`bnsae.detection.table_surface`),
-  the pixel-to-pixel noise on the table, the share of pixels whose depth is
+  the pixel-to-pixel noise on the table, the table's range gradient under each
+  image's positives (:func:`_table_gradient`), the share of pixels whose depth is
   exactly linear along the row (the signature of inpainted holes in tiff-only
   mirrors), the share of depth jumps above 2 cm (edge artefacts) and the
   share of pixels without depth (holes left open);
@@ -97,6 +99,7 @@ class Tolerance:
 
 REL15, REL20, REL30, REL50 = (Tolerance("relative", v) for v in (0.15, 0.20, 0.30, 0.50))
 POINTS3 = Tolerance("absolute", 3.0)
+CENTRE_PX = Tolerance("absolute", 20.0)      # where rectangles lie in the image: within 20 px (a plate's length)
 
 
 def _tolerance(name: str) -> Tolerance:
@@ -104,6 +107,8 @@ def _tolerance(name: str) -> Tolerance:
     medians within 15%; the rest are this module's choices, docs/twin.md)."""
     if name.startswith("accuracy"):
         return POINTS3
+    if name.startswith("rectangle centre"):
+        return CENTRE_PX
     if name.endswith("median"):
         return REL15
     if "per image" in name:
@@ -189,7 +194,8 @@ def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None,
     rgb = np.zeros((H, W, 3), np.uint8) if rgb is None else rgb
     mask, _ = object_mask(rgb, None, d, _SEARCH)
     inner = (slice(b, H - b), slice(b, W - b))
-    res = (d - table_surface(d, border=b))[inner]
+    surface = table_surface(d, border=b)
+    res = (d - surface)[inner]
     table = (np.abs(res) < TABLE_BAND_M) & ~mask[inner] & (d[inner] > 0)
     r = res[table]
     rms = 1.4826 * np.median(np.abs(r - np.median(r))) if r.size else np.nan
@@ -199,7 +205,23 @@ def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None,
     return {"object_px": float(mask.sum()), "table_rms_mm": 1000 * float(rms), "pixel_noise_mm": 1000 * float(pix),
             "linear_fraction": float((d2 < LINEAR_TOL_M).mean()),
             "jump_fraction": float((np.abs(np.diff(d, axis=1)) > JUMP_M).mean()),
-            "hole_fraction": float((~(d > 0)).mean()), **background_object(rgb, background, mask, pos, neg)}
+            "hole_fraction": float((~(d > 0)).mean()), "table_gradient_mm_px": _table_gradient(surface, pos),
+            **background_object(rgb, background, mask, pos, neg)}
+
+
+def _table_gradient(surface: np.ndarray, pos) -> float:
+    """The fitted table's range gradient (mm per px, magnitude; central differences of
+    :func:`bnsae.detection.table_surface`) at the mean centre of an image's finite positives
+    (NaN without one): how fast the table's range changes under the rectangles, which the
+    camera's tilt and where the object lies both set (docs/twin.md, "Generator 11: objects where
+    the real ones lie, warmer colours")."""
+    P = _finite(pos) if pos is not None else np.zeros((0, 4, 2))
+    if not len(P):
+        return np.nan
+    H, W = surface.shape
+    x, y = np.round(P.reshape(-1, 2).mean(0)).astype(int)
+    x, y = int(np.clip(x, 1, W - 2)), int(np.clip(y, 1, H - 2))
+    return 500.0 * float(np.hypot(surface[y, x + 1] - surface[y, x - 1], surface[y + 1, x] - surface[y - 1, x]))
 
 
 def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects: bool = False):
@@ -438,6 +460,8 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     sp = positive_spacing(rs).nearest.dropna()
     add("rectangles", "positive spacing (px, to the nearest other positive) median", sp.median())
     add("rectangles", f"positives within {NEAR_PX:g} px of another (fraction)", (sp < NEAR_PX).mean())
+    add("rectangles", "rectangle centre row (px) median", rs.cy.median())
+    add("rectangles", "rectangle centre column (px) median", rs.cx.median())
     im = image_statistics(ds, cal.depth_images, cal.seed)
     add("rectangles", "positives with their plates on the object (fraction, background object)",
         im.pos_plates_on.sum() / im.pos_n.sum() if im.pos_n.sum() > 0 else np.nan)
@@ -447,6 +471,7 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     add("depth", "object size from the background (px) median", im.object_bg_px.median())
     add("depth", "depth object mask off the object (fraction of images)", im.depth_mask_off.mean())
     add("depth", "table residual rms (mm)", im.table_rms_mm.median())
+    add("depth", "table range gradient at the positives (mm per px) median", im.table_gradient_mm_px.median())
     add("depth", "pixel noise on the table (mm)", im.pixel_noise_mm.median())
     add("depth", "linear-run (inpainted) fraction", im.linear_fraction.mean())
     add("depth", "depth jump (> 2 cm) fraction", im.jump_fraction.mean())
