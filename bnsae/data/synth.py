@@ -392,7 +392,7 @@ def _seg_dist(a, b, p0, p1):
 # the mask detection uses (background image), generator 5's objects were 45% smaller than the real
 # sample's (1443 px against 2612 px, median over images); generator 6's 885 images give 2668 px. The
 # lower height keeps the depth feature's spread inside positives within its row (+28%; at 0.55, +32%).
-# Generator 11: footprint 1.55 -> 1.41, as its objects lie nearer the camera (POSE_FIT), 8% larger in the image.
+# Generator 11: footprint 1.55 -> 1.41, as its objects lie nearer the camera (POSE_FIT) and so larger in the image.
 SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.41, size_sd=0.3)
 # Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
 # 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
@@ -885,11 +885,12 @@ def _render_object(scene: dict, obj: ObjectSpec, pose: tuple):
                 shadow=sh.reshape(shape), part=part, zhit=zhit)
 
 
-# Where the object lies (generator 11, docs/twin.md "Generator 11: objects where the real ones lie"):
+# Where the object lies (generator 11, docs/twin.md "Generator 11: objects where the real ones lie, warmer colours"):
 # offsets (m) of its centre from the table point under the image centre, X to the right, Y away from
 # the camera. The real sample's rectangles are centred at image row 280 and column 265 (medians; 10-90%:
 # rows 238-310, columns 222-296), generator 10's (offsets X -0.12..0.12, Y -0.1..0.07) at row 241 and
-# column 319: its objects lay farther, where the table's range grows 3.1 mm a row against 2.2.
+# column 319: its objects lay farther, where the table's range grows faster down the image (2.95 mm
+# a px under its positives against the sample's 1.94; generator 11: 293, 265 and 2.10).
 POSE_FIT = dict(x=(-0.178, -0.038), y=(-0.265, -0.095))
 
 
