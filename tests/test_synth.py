@@ -280,16 +280,62 @@ def test_hue_draws_warm_hues_from_the_same_single_draw(monkeypatch):
     assert [synth._hue(x) for x in (0.0, 0.25, 0.9)] == [0.0, 0.25, 0.9]
 
 
+def test_spread_maps_one_draw_by_hand():
+    """Generator 12's pose law: uniform is ``lo + (hi - lo) u`` (generator 11's draw, bit for bit), the
+    symmetric triangular law's inverse distribution function at hand-computed points, an unknown law
+    an error that names it."""
+    rng, ref = np.random.default_rng(5), np.random.default_rng(5)
+    assert [synth._spread(rng.uniform(), -0.2, 0.1, "uniform") for _ in range(4)] == \
+        [ref.uniform(-0.2, 0.1) for _ in range(4)]
+    # F(t) = 2 t^2 below the middle: u = 0.125 -> t = 0.25; u = 0.5 -> 0.5; u = 0.98 -> 1 - sqrt(0.01) = 0.9
+    for u, t in ((0.0, 0.0), (0.125, 0.25), (0.5, 0.5), (0.875, 0.75), (0.98, 0.9)):
+        assert synth._spread(u, 1.0, 3.0, "triangular") == pytest.approx(1.0 + 2.0 * t)
+    u = np.random.default_rng(0).uniform(size=20000)
+    t = np.array([synth._spread(x, 0.0, 1.0, "triangular") for x in u])
+    assert np.quantile(t, 0.75) - np.quantile(t, 0.25) == pytest.approx(1 - 2 ** -0.5, abs=0.01)  # 0.293
+    with pytest.raises(ValueError, match="normal"):
+        synth._spread(0.5, 0.0, 1.0, "normal")
+
+
+def _box_object(half_a: float, half_b: float) -> synth.ObjectSpec:
+    box = synth.Part("box", dict(c=np.array([0.0, 0.0]), hs=(half_a, half_b), hz=0.02, e=0.002), (0.5, 0.5, 0.5))
+    return synth.ObjectSpec(object_id=0, family="box", name="Box", parts=[box], sites=[],
+                            radius=float(np.hypot(half_a, half_b)) + 0.01, zmax=0.02)
+
+
+def test_near_extent_of_a_box_by_hand():
+    """A 20 x 6 cm box reaches 3 cm toward the camera lying across the Y axis (yaw 0), 10 cm along it
+    (yaw 90 degrees: local a points along world Y), 13 / sqrt(2) = 9.2 cm at 45 degrees (grid step 2.8 mm)."""
+    obj = _box_object(0.10, 0.03)
+    assert synth._near_extent(obj, 0.0) == pytest.approx(0.03, abs=0.004)
+    assert synth._near_extent(obj, np.pi / 2) == pytest.approx(0.10, abs=0.004)
+    assert synth._near_extent(obj, np.pi / 4) == pytest.approx(0.13 / np.sqrt(2), abs=0.004)
+    assert synth._near_extent(obj, np.pi) == pytest.approx(synth._near_extent(obj, 0.0), abs=1e-9)
+
+
 def test_object_pose_draws_its_centre_inside_pose_fit(monkeypatch):
-    """Generator 11's POSE_FIT: the object's centre lies within its offsets of the table's centre point."""
+    """POSE_FIT: the object's centre lies within its offsets of the table's centre point (``near`` 0),
+    drawn peaked at the middle (triangular: 27% of the draws within the middle 14.6% of the
+    range, against 14.6% for a uniform law), and ``near`` moves it away from the camera by that
+    share of the footprint's reach toward it, the yaw and the offsets drawn as before."""
     scene = synth.background_scene(0, 1)
+    obj = _box_object(0.10, 0.03)
     monkeypatch.setitem(synth.POSE_FIT, "x", (-0.178, -0.038))
-    monkeypatch.setitem(synth.POSE_FIT, "y", (-0.265, -0.095))
+    monkeypatch.setitem(synth.POSE_FIT, "y", (-0.331, -0.161))
+    monkeypatch.setitem(synth.POSE_FIT, "near", 0.0)
     rng = np.random.default_rng(3)
-    xy = np.array([synth._object_pose(scene, None, rng)[:2] for _ in range(500)])
-    dx, dy = xy[:, 0] - scene["table"]["x0"], xy[:, 1] - scene["table"]["y0"]
-    assert dx.min() >= -0.178 and dx.max() <= -0.038 and dy.min() >= -0.265 and dy.max() <= -0.095
+    P = np.array([synth._object_pose(scene, obj, rng) for _ in range(2000)])
+    dx, dy = P[:, 0] - scene["table"]["x0"], P[:, 1] - scene["table"]["y0"]
+    assert dx.min() >= -0.178 and dx.max() <= -0.038 and dy.min() >= -0.331 and dy.max() <= -0.161
     assert dx.max() - dx.min() > 0.12 and dy.max() - dy.min() > 0.15      # spread over the whole range
+    mid = np.abs(dy - (-0.246)) < 0.17 * 0.073                            # the middle 14.6%: 1 - (1 - 0.146)^2 = 27%
+    assert mid.mean() == pytest.approx(1 - (1 - 0.146) ** 2, abs=0.03)
+    monkeypatch.setitem(synth.POSE_FIT, "near", 0.8)
+    P0 = synth._object_pose(scene, obj, np.random.default_rng(3))
+    monkeypatch.setitem(synth.POSE_FIT, "near", 0.0)
+    P1 = synth._object_pose(scene, obj, np.random.default_rng(3))
+    assert P0[0] == P1[0] and P0[2] == P1[2]
+    assert P0[1] - P1[1] == pytest.approx(0.8 * synth._near_extent(obj, P1[2]))
 
 
 def _local_grid(step: float):

@@ -102,8 +102,10 @@ H, W = 480, 640
 # "Generator 11 trials: where the annotators put the plates"); 11: objects where the real sample's lie
 # in the image (POSE_FIT; smaller footprint, SHAPE_FIT), warmer and less saturated object colours
 # (COLOUR_FIT["warm"], COLOUR_FIT["saturation"]; docs/twin.md, "Generator 11: objects where the real
-# ones lie, warmer colours")
-GENERATOR_VERSION = 11
+# ones lie, warmer colours"); 12: object centres drawn peaked (triangular), long objects reaching away from
+# the camera (POSE_FIT["law"], POSE_FIT["near"]; footprint 1.41 -> 1.35; docs/twin.md, "Generator 12: objects
+# placed as the real ones are")
+GENERATOR_VERSION = 12
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -393,7 +395,9 @@ def _seg_dist(a, b, p0, p1):
 # sample's (1443 px against 2612 px, median over images); generator 6's 885 images give 2668 px. The
 # lower height keeps the depth feature's spread inside positives within its row (+28%; at 0.55, +32%).
 # Generator 11: footprint 1.55 -> 1.41, as its objects lie nearer the camera (POSE_FIT) and so larger in the image.
-SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.41, size_sd=0.3)
+# Generator 12: 1.41 -> 1.35, as its objects lie nearer still (POSE_FIT) and fewer are cut by the frame (the
+# depth-mask object size, 2768 px at 1.41 against the sample's 2322, +19%; at 1.35: 2561 px, +10%).
+SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.35, size_sd=0.3)
 # Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
 # 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
 # the real sample's V channel is redder than generator 2's, its U channel is not bluer). Generator 5
@@ -891,15 +895,51 @@ def _render_object(scene: dict, obj: ObjectSpec, pose: tuple):
 # rows 238-310, columns 222-296), generator 10's (offsets X -0.12..0.12, Y -0.1..0.07) at row 241 and
 # column 319: its objects lay farther, where the table's range grows faster down the image (2.95 mm
 # a px under its positives against the sample's 1.94; generator 11: 293, 265 and 2.10).
-POSE_FIT = dict(x=(-0.178, -0.038), y=(-0.265, -0.095))
+# Generator 12 (docs/twin.md, "Generator 12: objects placed as the real ones are"): the real objects'
+# bounding boxes are centred tightly (centre row IQR 16 px, generator 11: 31) and a taller object reaches
+# farther up the image rather than down (centre row against box height: slope -0.20; generator 11 +0.06),
+# so that under 2% of them reach the bottom of the 100 px frame (generator 11: 18%, whose depth masks
+# then take the backboard). So the offsets are drawn triangular (``law``), and the centre moves away from
+# the camera by ``near`` times the footprint's reach toward it (:func:`_near_extent`); ``y`` moves 0.066 m
+# nearer to keep the rectangles' centre row (293) and the table's gradient under them (2.16 mm a px).
+POSE_FIT = dict(x=(-0.178, -0.038), y=(-0.331, -0.161), law="triangular", near=0.8)
+
+
+def _spread(u: float, lo: float, hi: float, law: str) -> float:
+    """A value in ``[lo, hi]`` from one uniform draw ``u`` in [0, 1): ``"uniform"``, or ``"triangular"``
+    (symmetric, peaked at the middle: the inverse of its distribution function)."""
+    if law == "uniform":
+        return lo + (hi - lo) * u
+    if law == "triangular":
+        t = math.sqrt(u / 2.0) if u < 0.5 else 1.0 - math.sqrt((1.0 - u) / 2.0)
+        return lo + (hi - lo) * t
+    raise ValueError(f"POSE_FIT law {law!r}: expected 'uniform' or 'triangular'")
 
 
 def _object_pose(scene: dict, obj: ObjectSpec, rng) -> tuple:
-    """Centre (X, Y) on the table (m) and yaw (rad) of the object (``POSE_FIT``)."""
+    """Centre (X, Y) on the table (m) and yaw (rad) of the object (``POSE_FIT``): one uniform draw each,
+    the offsets through :func:`_spread`, Y then moved away from the camera by ``POSE_FIT["near"]`` times
+    the footprint's reach toward it at that yaw (generator 12)."""
     tab = scene["table"]
-    X0 = tab["x0"] + rng.uniform(*POSE_FIT["x"])
-    Y0 = tab["y0"] + rng.uniform(*POSE_FIT["y"])
-    return X0, Y0, rng.uniform(0, 2 * math.pi)
+    X0 = tab["x0"] + _spread(rng.uniform(), *POSE_FIT["x"], POSE_FIT["law"])
+    Y0 = tab["y0"] + _spread(rng.uniform(), *POSE_FIT["y"], POSE_FIT["law"])
+    phi = rng.uniform(0, 2 * math.pi)
+    if POSE_FIT["near"]:
+        Y0 += POSE_FIT["near"] * _near_extent(obj, phi)
+    return X0, Y0, phi
+
+
+def _near_extent(obj: ObjectSpec, phi: float) -> float:
+    """How far (m) the object's footprint (where :meth:`ObjectSpec.height` > 0, on an 81 x 81 grid over
+    its bounding radius) reaches from its centre toward the camera (-Y) at yaw ``phi``: the largest
+    ``-(sin(phi) a + cos(phi) b)``, as :func:`_render_object` puts local (a, b) at world offset
+    ``(cos(phi) a - sin(phi) b, sin(phi) a + cos(phi) b)``; 0 for an empty footprint."""
+    g = np.linspace(-obj.radius, obj.radius, 81)
+    a, b = np.meshgrid(g, g)
+    on = obj.height(a, b) > 0
+    if not on.any():
+        return 0.0
+    return float(max(0.0, -(math.sin(phi) * a[on] + math.cos(phi) * b[on]).min()))
 
 
 @functools.lru_cache(maxsize=4)
