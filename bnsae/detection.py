@@ -104,7 +104,7 @@ def table_surface(depth: np.ndarray, border: int = 0, degree: int = 4, iters: in
 
 
 def object_mask(rgb: np.ndarray, background: np.ndarray | None = None, depth: np.ndarray | None = None,
-                cfg: SearchConfig | None = None):
+                cfg: SearchConfig | None = None, surface: np.ndarray | None = None):
     """Lenz's object region (docs/method.md s.8, step 1): ``(mask (H, W) bool, region (x0, y0, x1, y1))``.
 
     With ``background``: ``sum_c |rgb - background| > cfg.background_threshold``.
@@ -117,6 +117,8 @@ def object_mask(rgb: np.ndarray, background: np.ndarray | None = None, depth: np
     bounding box padded by ``cfg.pad`` px (clipped to the image) is the search
     region; ``x1, y1`` are exclusive. With neither input, or no blob found,
     the mask is empty and the region is the image inside the border.
+    ``surface``: the depth image's table surface when the caller has already fitted it
+    (``table_surface(depth, border=cfg.border)``), so that it is not fitted twice.
     """
     cfg = cfg or profile().search
     H, W = rgb.shape[:2]
@@ -125,7 +127,11 @@ def object_mask(rgb: np.ndarray, background: np.ndarray | None = None, depth: np
         raw = diff > cfg.background_threshold
     elif depth is not None:
         depth = np.asarray(depth, dtype=np.float32)
-        raw = (depth > 0) & (table_surface(depth, border=int(cfg.border)) - depth > cfg.depth_min_height_m)
+        if surface is None:
+            surface = table_surface(depth, border=int(cfg.border))
+        elif np.shape(surface) != depth.shape:
+            raise ValueError(f"object_mask: surface of shape {np.shape(surface)} for a depth image of {depth.shape}")
+        raw = (depth > 0) & (surface - depth > cfg.depth_min_height_m)
     else:
         raw = np.zeros((H, W), bool)
     b = int(cfg.border)

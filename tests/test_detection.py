@@ -7,7 +7,7 @@ import pytest
 from bnsae.config import SearchConfig, profile
 from bnsae.rectangles import rect_params, rects_from_params
 from bnsae.detection import (Evaluator, band_width, detect, detect_cascade, generate_candidates, object_mask,
-                             score_heatmap, search_region, search_windows)
+                             score_heatmap, search_region, search_windows, table_surface)
 from bnsae.metrics import rectangle_metric
 
 H, W = 480, 640
@@ -64,6 +64,14 @@ def test_object_mask_from_depth_above_table():
     mask, region = object_mask(np.zeros((H, W, 3), np.uint8), depth=depth, cfg=PAPER)
     assert (mask == box).all()
     assert region == (280, 200, 400, 290)
+    # a surface the caller fitted already gives the same mask; one of another shape is refused
+    fitted = table_surface(depth, border=int(PAPER.border))
+    again, region2 = object_mask(np.zeros((H, W, 3), np.uint8), depth=depth, cfg=PAPER, surface=fitted)
+    assert (again == box).all() and region2 == region
+    lowered, _ = object_mask(np.zeros((H, W, 3), np.uint8), depth=depth, cfg=PAPER, surface=fitted - 0.05)
+    assert not (lowered & box).any()                      # read against the surface given: 3 cm < 5 cm
+    with pytest.raises(ValueError, match="surface of shape"):
+        object_mask(np.zeros((H, W, 3), np.uint8), depth=depth, cfg=PAPER, surface=fitted[:-1])
 
 
 def test_search_region_is_the_padded_clipped_box_of_the_mask():

@@ -313,6 +313,19 @@ def test_near_extent_of_a_box_by_hand():
     assert synth._near_extent(obj, np.pi) == pytest.approx(synth._near_extent(obj, 0.0), abs=1e-9)
 
 
+def test_footprint_is_evaluated_once_per_object(monkeypatch):
+    """``ObjectSpec.footprint`` holds the grid points under the object (a 20 x 6 cm box: about
+    0.2 x 0.06 / 2.8 mm^2 of them) and is not re-evaluated by later pose draws."""
+    obj = _box_object(0.10, 0.03)
+    step = 2 * obj.radius / 80
+    assert len(obj.footprint) == pytest.approx(0.20 * 0.06 / step ** 2, rel=0.15)
+    assert np.abs(obj.footprint[:, 0]).max() <= 0.10 and np.abs(obj.footprint[:, 1]).max() <= 0.03
+    calls = []
+    monkeypatch.setattr(synth.ObjectSpec, "height", lambda self, a, b: calls.append(1) or np.zeros_like(a))
+    synth._near_extent(obj, 0.3), synth._near_extent(obj, 1.2)
+    assert calls == []                                    # the cached points, not a new evaluation
+
+
 def test_object_pose_draws_its_centre_inside_pose_fit(monkeypatch):
     """POSE_FIT: the object's centre lies within its offsets of the table's centre point (``near`` 0),
     drawn peaked at the middle (triangular: 27% of the draws within the middle 14.6% of the

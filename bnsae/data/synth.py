@@ -600,6 +600,15 @@ class ObjectSpec:
         hs = np.stack([p.height(a, b) for p in self.parts])
         return np.argmax(hs, axis=0)
 
+    @functools.cached_property
+    def footprint(self) -> np.ndarray:
+        """``(N, 2)`` local ``(a, b)`` points (m) where :meth:`height` > 0 on an 81 x 81 grid over the
+        bounding radius; fixed per object, so evaluated once (:func:`_near_extent` rotates it)."""
+        g = np.linspace(-self.radius, self.radius, 81)
+        a, b = np.meshgrid(g, g)
+        on = self.height(a, b) > 0
+        return np.stack([a[on], b[on]], axis=1)
+
 
 def _hsv(h, s, v):
     return colorsys.hsv_to_rgb(h % 1.0, float(np.clip(s, 0, 1)), float(np.clip(v, 0, 1)))
@@ -934,12 +943,10 @@ def _near_extent(obj: ObjectSpec, phi: float) -> float:
     its bounding radius) reaches from its centre toward the camera (-Y) at yaw ``phi``: the largest
     ``-(sin(phi) a + cos(phi) b)``, as :func:`_render_object` puts local (a, b) at world offset
     ``(cos(phi) a - sin(phi) b, sin(phi) a + cos(phi) b)``; 0 for an empty footprint."""
-    g = np.linspace(-obj.radius, obj.radius, 81)
-    a, b = np.meshgrid(g, g)
-    on = obj.height(a, b) > 0
-    if not on.any():
+    ab = obj.footprint
+    if not len(ab):
         return 0.0
-    return float(max(0.0, -(math.sin(phi) * a[on] + math.cos(phi) * b[on]).min()))
+    return float(max(0.0, -(math.sin(phi) * ab[:, 0] + math.cos(phi) * ab[:, 1]).min()))
 
 
 @functools.lru_cache(maxsize=4)

@@ -192,9 +192,9 @@ def depth_image_statistics(depth: np.ndarray, rgb: np.ndarray | None = None,
     H, W = d.shape
     b = BORDER
     rgb = np.zeros((H, W, 3), np.uint8) if rgb is None else rgb
-    mask, _ = object_mask(rgb, None, d, _SEARCH)
-    inner = (slice(b, H - b), slice(b, W - b))
     surface = table_surface(d, border=b)
+    mask, _ = object_mask(rgb, None, d, _SEARCH, surface=surface)
+    inner = (slice(b, H - b), slice(b, W - b))
     res = (d - surface)[inner]
     table = (np.abs(res) < TABLE_BAND_M) & ~mask[inner] & (d[inner] > 0)
     r = res[table]
