@@ -124,7 +124,8 @@ def test_rect_from_params_is_one_rectangle_of_bnsae_rectangles():
 
 
 def test_labels_follow_the_scene(ds):
-    """Positive centres lie on the object; many negatives do not; the opening exceeds the part."""
+    """Positive centres lie on the object; so do nearly all negatives' (generator 13: drawn on the object,
+    their middle on it, as the real annotators drew 98% of theirs), but not all: the "off" kind."""
     plan = synth.make_plan(N, SEED, PCS, BGS)
     on_pos, on_neg = [], []
     for p in plan[:6]:
@@ -135,7 +136,7 @@ def test_labels_follow_the_scene(ds):
                 c = np.round(q.mean(0)).astype(int)
                 acc.append(mask[max(c[1] - 3, 0):c[1] + 4, max(c[0] - 3, 0):c[0] + 4].any())
     assert np.mean(on_pos) > 0.95
-    assert np.mean(on_neg) < 0.9
+    assert 0.8 < np.mean(on_neg) < 1.0
 
 
 def test_z_txt_consistent(ds):
@@ -424,3 +425,61 @@ def test_positives_across_a_flat_top_keep_plates_on_the_object(monkeypatch):
     assert synth.RECT_FIT["pos_on_p"] == 0.0
     off, on = plates_on(0.0), plates_on(1.0)
     assert on > off + 0.2 and on > 0.8          # (shoes: the collar wall already puts one plate inside)
+
+
+def test_family_weights_thin_a_family_turn_by_turn(monkeypatch):
+    """``FAMILY_WEIGHTS``: a family of weight w keeps each of its turns with probability w (generator
+    13: the light bulb 0.25, as z.txt names Light_Bulb on 6 of its 1035 images); weight 0 drops it,
+    no weights is the plain rotation (each family a ninth of the images)."""
+    assert synth.FAMILY_WEIGHTS == {"bulb": 0.25}                         # the default (generator 13)
+
+    def bulb_share(weights):
+        monkeypatch.setattr(synth, "FAMILY_WEIGHTS", weights)
+        plan = synth.make_plan(885, 0, 0, 11)
+        assert len(plan) == 885 and [p.image_id for p in plan] == synth.image_ids(885)
+        return np.mean([p.family == "bulb" for p in plan])
+
+    assert bulb_share({}) == pytest.approx(1 / 9, abs=0.02)
+    assert bulb_share({"bulb": 0.0}) == 0.0
+    assert 0.015 < bulb_share({"bulb": 0.25}) < 0.05
+
+
+def test_negatives_drawn_on_the_object_keep_their_middle_on_it(monkeypatch):
+    """``RECT_FIT["neg_middle_on"]`` (generator 13: 0.25): a negative of any kind but "off" is kept only
+    with over a quarter of its middle third on the object, as the real annotators drew 98% of theirs
+    (docs/twin.md, "Generator 13"); an "off" negative lies wholly beside it. Without the rule some
+    negatives (the "edge" kind on thin parts) have their middle beside the object."""
+    assert synth.RECT_FIT["neg_middle_on"] == 0.25
+    plan = synth.make_plan(60, 1, 0, 2)[:24]
+
+    def middles(rule):
+        monkeypatch.setitem(synth.RECT_FIT, "neg_middle_on", rule)
+        out = []
+        for p in plan:
+            res = synth.render_image(1, p)
+            for q in res["neg"]:
+                out.append((synth._zone_fraction(res["mask"], q, 1 / 3, 2 / 3),
+                            synth._zone_fraction(res["mask"], q, 0.0, 1.0, 9)))
+        return np.array(out)
+
+    kept = middles(0.25)
+    assert len(kept) > 30
+    assert ((kept[:, 0] > 0.25) | (kept[:, 1] < 0.03)).all()
+    free = middles(0.0)
+    assert ((free[:, 0] <= 0.25) & (free[:, 1] >= 0.03)).any()
+
+
+def test_saturation_maps_one_draw_by_hand(monkeypatch):
+    """``_saturation``: with no vivid or pale share it is ``rng.uniform(*saturation)`` bit for bit (the
+    generator 12 draw); with shares it maps the one draw piecewise (vivid, then pale, then the rest)."""
+    lo, hi = synth.COLOUR_FIT["saturation"]
+    assert synth.COLOUR_FIT["vivid"][0] == 0 and synth.COLOUR_FIT["pale"][0] == 0
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    assert [synth._saturation(a.random()) for _ in range(500)] == [b.uniform(lo, hi) for _ in range(500)]
+    monkeypatch.setitem(synth.COLOUR_FIT, "vivid", (0.2, (0.5, 0.9)))
+    monkeypatch.setitem(synth.COLOUR_FIT, "pale", (0.1, (0.0, 0.08)))
+    monkeypatch.setitem(synth.COLOUR_FIT, "saturation", (0.1, 0.45))
+    assert synth._saturation(0.1) == pytest.approx(0.7)                  # half-way through the vivid share
+    assert synth._saturation(0.25) == pytest.approx(0.04)                 # half-way through the pale share
+    assert synth._saturation(0.37) == pytest.approx(0.135)                # the rest: 0.1 of its way at 0.37
+    assert synth._saturation(0.65) == pytest.approx(0.275)                # ... and half-way at (0.3 + 1) / 2

@@ -104,8 +104,10 @@ H, W = 480, 640
 # (COLOUR_FIT["warm"], COLOUR_FIT["saturation"]; docs/twin.md, "Generator 11: objects where the real
 # ones lie, warmer colours"); 12: object centres drawn peaked (triangular), long objects reaching away from
 # the camera (POSE_FIT["law"], POSE_FIT["near"]; footprint 1.41 -> 1.35; docs/twin.md, "Generator 12: objects
-# placed as the real ones are")
-GENERATOR_VERSION = 12
+# placed as the real ones are"); 13: negatives drawn on the object keep their middle on it and few are
+# off it (RECT_FIT["neg_middle_on"], RECT_FIT["neg_kinds"]), a quarter as many light bulbs (FAMILY_WEIGHTS),
+# shorter positive plates (RECT_FIT["pos_plate"]; docs/twin.md, "Generator 13: negatives drawn on the object")
+GENERATOR_VERSION = 13
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -133,6 +135,13 @@ FAMILIES = {
     "shoe": ("Shoe",),
     "flat": ("Sun_Glasses", "Scissors"),
 }
+
+# the share of a family's turns it takes (1: every turn of the families' rotation; below 1 a turn is
+# kept with that probability, one draw, else the next family takes it); {} is generator 12's plan.
+# Generator 13: the light bulb 0.25 (3% of the images, was 11%): it stands for Light_Bulb alone, which
+# z.txt names on 6 of its 1035 images, and its white glass on the white table is what the background
+# image's object misses most (a third of its rectangles' middles; docs/twin.md, "Generator 13").
+FAMILY_WEIGHTS: dict = {"bulb": 0.25}
 
 QUIRK_RATES = {"empty_cneg": 0.015, "crlf": 0.03, "nan_rect": 0.01}
 
@@ -182,6 +191,9 @@ def make_plan(images: int, seed: int, pointclouds: int, backgrounds: int) -> lis
         if not order:
             order = list(rng.permutation(fams))
         fam = str(order.pop())
+        w = FAMILY_WEIGHTS.get(fam, 1.0)
+        if w < 1.0 and rng.random() >= w:                           # this turn goes to the next family
+            continue
         names = FAMILIES[fam]
         name = names[int(rng.integers(len(names)))]
         run = int(rng.choice(runs, p=run_p))
@@ -411,7 +423,7 @@ SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.35, size_sd=0.3)
 # and its object-table chroma distance was +35% (docs/twin.md, "Generator 11: objects where the real
 # ones lie, warmer colours").
 COLOUR_FIT = dict(saturation=(0.1, 0.5), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75, warm=0.6,
-                  warm_hues=(0.0, 0.17))
+                  warm_hues=(0.0, 0.17), vivid=(0.0, (0.5, 0.9)), pale=(0.0, (0.0, 0.08)))
 
 
 def _hue(u: float) -> float:
@@ -618,7 +630,22 @@ def _rand_colour(rng, dark_p=0.15):
     if rng.random() < dark_p:
         g = rng.uniform(0.05, 0.14)
         return (g, g, g * rng.uniform(0.9, 1.1)), True
-    return _hsv(_hue(rng.random()), rng.uniform(*COLOUR_FIT["saturation"]), rng.uniform(0.35, 0.95)), False
+    return _hsv(_hue(rng.random()), _saturation(rng.random()), rng.uniform(0.35, 0.95)), False
+
+
+def _saturation(u: float) -> float:
+    """An object colour's saturation from one uniform draw ``u``: with probability ``COLOUR_FIT["vivid"][0]``
+    uniform over the vivid range ``COLOUR_FIT["vivid"][1]``, with probability ``COLOUR_FIT["pale"][0]`` over
+    the pale range ``COLOUR_FIT["pale"][1]``, else uniform over ``COLOUR_FIT["saturation"]`` (both shares 0:
+    ``rng.uniform(*saturation)`` of generator 12, bit for bit)."""
+    p, (vlo, vhi) = COLOUR_FIT["vivid"]
+    q, (plo, phi) = COLOUR_FIT["pale"]
+    if u < p:
+        return vlo + (vhi - vlo) * u / p
+    if u < p + q:
+        return plo + (phi - plo) * (u - p) / q
+    lo, hi = COLOUR_FIT["saturation"]
+    return lo + (hi - lo) * (u - p - q) / (1.0 - p - q) if p + q else lo + (hi - lo) * u
 
 
 @functools.lru_cache(maxsize=64)
@@ -1219,11 +1246,19 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # image shows it; generator 10: none). Trial C of docs/twin.md, "Generator 11 trials", set it to 0.8 with
 # the "off" negatives' share 0.10 -> 0.02: the Jiang-style row came within 3 points of the sample, but
 # sae-reg and bnsae+bnsae fell 4.5 and 6.5 points below it, so it stays off (generators 10 and 11).
-RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=30.0,
+# Generator 13 (docs/twin.md, "Generator 13: negatives drawn on the object"): the real sample's
+# annotators drew 97.7% of their negatives with the middle third on the object (background image; the
+# training folds' 5th percentile of that share 0.17-0.29), generator 12 80%: a negative of any kind but
+# "off" is now kept only with over ``neg_middle_on`` of its middle third on the rendered object, and the
+# "off" kind is 0.02 of the draws (the folds' 0.7-2.9% of negatives off the object; rotated 0.30 -> 0.33,
+# askew 0.30 -> 0.35). ``pos_plate`` 30 -> 27.5 px: with fewer bulbs (short plates on their bases) the
+# positives' plate median rose to 28.0 px (+16% against the sample's 24.2).
+RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=27.5,
                 pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
                 pos_min_sep=12.0, pos_tries=400,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
-                neg_kinds=(0.3, 0.15, 0.1, 0.15, 0.3), pos_on_p=0.0, pos_on_scale=(0.85, 1.0), pos_on_min_px=25.0)
+                neg_kinds=(0.33, 0.15, 0.02, 0.15, 0.35), neg_middle_on=0.25,
+                pos_on_p=0.0, pos_on_scale=(0.85, 1.0), pos_on_min_px=25.0)
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
 # a negative with plates neg_plate an opening of median neg_opening (near the real sample's medians)
 RECT_REF = dict(pos_opening=36.0, neg_plate=32.0)
@@ -1325,6 +1360,8 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             th += math.radians(rng.normal(0, 6))
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
             ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
+        if ok and kind != "off" and RECT_FIT["neg_middle_on"] > 0:    # drawn on the object: its middle on it
+            ok = _zone_fraction(mask, r, 1 / 3, 2 / 3) > RECT_FIT["neg_middle_on"]
         if ok and _inside(r):
             neg.append(r)
     P = np.array(pos).reshape(-1, 4, 2)
