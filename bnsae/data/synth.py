@@ -421,7 +421,9 @@ SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.35, size_sd=0.3)
 # Generator 11 draws 60% of the hues among the warm ones (red to yellow, ``warm_hues``) and the saturation
 # from 0.1-0.5: the real sample's objects are redder than its table, generator 10's greener and bluer,
 # and its object-table chroma distance was +35% (docs/twin.md, "Generator 11: objects where the real
-# ones lie, warmer colours").
+# ones lie, warmer colours"). ``vivid`` and ``pale`` (generator 13's trials T4-T5, off: share 0): shares of
+# the saturation draw taken from a vivid or a pale range instead (:func:`_saturation`); neither raised the
+# V spread inside positives without pushing the chroma distance or the Jiang-style row over its tolerance.
 COLOUR_FIT = dict(saturation=(0.1, 0.5), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75, warm=0.6,
                   warm_hues=(0.0, 0.17), vivid=(0.0, (0.5, 0.9)), pale=(0.0, (0.0, 0.08)))
 
