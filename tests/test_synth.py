@@ -405,6 +405,12 @@ def test_window_depth_loses_structures_narrower_than_the_window():
     assert synth._window_depth(t, 1) is t
 
 
+def _renders_with(monkeypatch, key: str, value, plans, seed: int = 1):
+    """``render_image`` of each plan with ``RECT_FIT[key]`` set to ``value``."""
+    monkeypatch.setitem(synth.RECT_FIT, key, value)
+    return [synth.render_image(seed, p) for p in plans]
+
+
 def test_positives_across_a_flat_top_keep_plates_on_the_object(monkeypatch):
     """``RECT_FIT["pos_on_p"]`` (off by default): positives on a wide flat-topped part open about
     its silhouette and keep their plates on it, so more positives have a plate on the object."""
@@ -413,14 +419,9 @@ def test_positives_across_a_flat_top_keep_plates_on_the_object(monkeypatch):
     assert len(shoes) == 2
 
     def plates_on(p_on):
-        monkeypatch.setitem(synth.RECT_FIT, "pos_on_p", p_on)
-        on = []
-        for p in shoes:
-            res = synth.render_image(1, p)
-            for q in res["pos"]:
-                on.append(max(synth._zone_fraction(res["mask"], q, 0.0, 0.14),
-                              synth._zone_fraction(res["mask"], q, 0.86, 1.0)) >= 0.2)
-        return np.mean(on)
+        return np.mean([max(synth._zone_fraction(res["mask"], q, 0.0, 0.14),
+                            synth._zone_fraction(res["mask"], q, 0.86, 1.0)) >= 0.2
+                        for res in _renders_with(monkeypatch, "pos_on_p", p_on, shoes) for q in res["pos"]])
 
     assert synth.RECT_FIT["pos_on_p"] == 0.0
     off, on = plates_on(0.0), plates_on(1.0)
@@ -453,14 +454,9 @@ def test_negatives_drawn_on_the_object_keep_their_middle_on_it(monkeypatch):
     plan = synth.make_plan(60, 1, 0, 2)[:24]
 
     def middles(rule):
-        monkeypatch.setitem(synth.RECT_FIT, "neg_middle_on", rule)
-        out = []
-        for p in plan:
-            res = synth.render_image(1, p)
-            for q in res["neg"]:
-                out.append((synth._zone_fraction(res["mask"], q, 1 / 3, 2 / 3),
-                            synth._zone_fraction(res["mask"], q, 0.0, 1.0, 9)))
-        return np.array(out)
+        return np.array([(synth._zone_fraction(res["mask"], q, 1 / 3, 2 / 3),
+                          synth._zone_fraction(res["mask"], q, 0.0, 1.0, 9))
+                         for res in _renders_with(monkeypatch, "neg_middle_on", rule, plan) for q in res["neg"]])
 
     kept = middles(0.25)
     assert len(kept) > 30

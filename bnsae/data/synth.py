@@ -647,7 +647,7 @@ def _saturation(u: float) -> float:
     if u < p + q:
         return plo + (phi - plo) * (u - p) / q
     lo, hi = COLOUR_FIT["saturation"]
-    return lo + (hi - lo) * (u - p - q) / (1.0 - p - q) if p + q else lo + (hi - lo) * u
+    return lo + (hi - lo) * (u - p - q) / (1.0 - p - q)
 
 
 @functools.lru_cache(maxsize=64)
