@@ -449,3 +449,24 @@ def test_depth_object_size_leaves_out_the_images_whose_mask_is_off_the_object():
     assert cal.depth_object_size(im) == 200.0                  # median of 100, 200, 300 (NaN: no background, kept)
     assert im.object_px.median() == 300.0                      # the plain median the row used to take
     assert np.isnan(cal.depth_object_size(im.iloc[[2, 4]]))     # every mask off the object: no size
+
+
+def test_edge_fringe_is_zero_without_false_colour_and_sees_a_mosaic(monkeypatch):
+    """``edge_fringe``: a grey square on a grey table has no colour off the local median (0), and
+    neither has the same scene tinted uniformly; the scene through the twin's Bayer camera
+    (``synth._camera``) has false colour on the square's edges; no object: NaN."""
+    from bnsae.data import synth
+    bg = np.full((480, 640, 3), 200, np.uint8)
+    rgb = bg.copy()
+    rgb[OBJ] = 60
+    mask = np.zeros((480, 640), bool)
+    mask[OBJ] = True
+    assert cal.edge_fringe(rgb, mask) == 0.0
+    tint = np.clip(rgb.astype(int) + (12, -5, 20), 0, 255).astype(np.uint8)
+    assert cal.edge_fringe(tint, mask) == 0.0
+    monkeypatch.setattr(synth, "CAMERA_FIT", dict(bayer=True, noise=0.0, blur=0.0))
+    seen = synth._camera(rgb.astype(np.float32), np.zeros(rgb.shape, np.float32))
+    assert cal.edge_fringe(seen, mask) > 0.05
+    assert np.isnan(cal.edge_fringe(rgb, np.zeros_like(mask)))
+    assert cal.background_object(seen, bg, mask)["edge_fringe"] > 0.05      # about the background object
+    assert np.isnan(cal.background_object(rgb, None, mask)["edge_fringe"])

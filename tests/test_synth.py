@@ -123,20 +123,28 @@ def test_rect_from_params_is_one_rectangle_of_bnsae_rectangles():
     np.testing.assert_array_equal(b, [[-2, 1], [2, 1], [2, -1], [-2, -1]])
 
 
-def test_labels_follow_the_scene(ds):
-    """Positive centres lie on the object; so do nearly all negatives' (generator 13: drawn on the object,
-    their middle on it, as the real annotators drew 98% of theirs), but not all: the "off" kind."""
-    plan = synth.make_plan(N, SEED, PCS, BGS)
-    on_pos, on_neg = [], []
-    for p in plan[:6]:
+def _centres_on(plans, which):
+    """For each ``which`` ("pos" or "neg") rectangle of the plans' renders: is there object within 3 px
+    of its centre?"""
+    on = []
+    for p in plans:
         res = synth.render_image(SEED, p)
-        mask = res["mask"]
-        for r, acc in ((res["pos"], on_pos), (res["neg"], on_neg)):
-            for q in r:
-                c = np.round(q.mean(0)).astype(int)
-                acc.append(mask[max(c[1] - 3, 0):c[1] + 4, max(c[0] - 3, 0):c[0] + 4].any())
-    assert np.mean(on_pos) > 0.95
-    assert 0.8 < np.mean(on_neg) < 1.0
+        for q in res[which]:
+            c = np.round(q.mean(0)).astype(int)
+            on.append(res["mask"][max(c[1] - 3, 0):c[1] + 4, max(c[0] - 3, 0):c[0] + 4].any())
+    return np.array(on)
+
+
+def test_labels_follow_the_scene(ds, monkeypatch):
+    """Positive centres lie on the object; so do nearly all negatives' (generator 13: drawn on the object,
+    their middle on it, as the real annotators drew 98% of theirs), but not those of the "off" kind (2%
+    of the draws): with every draw of that kind, none."""
+    plan = synth.make_plan(N, SEED, PCS, BGS)[:6]
+    assert _centres_on(plan, "pos").mean() > 0.95
+    assert _centres_on(plan, "neg").mean() > 0.8
+    monkeypatch.setitem(synth.RECT_FIT, "neg_kinds", (0.0, 0.0, 1.0, 0.0, 0.0))      # "off" only
+    off = _centres_on(plan, "neg")
+    assert len(off) >= 6 and not off.any()
 
 
 def test_z_txt_consistent(ds):
@@ -445,6 +453,20 @@ def test_family_weights_thin_a_family_turn_by_turn(monkeypatch):
     assert 0.015 < bulb_share({"bulb": 0.25}) < 0.05
 
 
+@pytest.mark.parametrize("weights, says", [
+    ({"lamp": 0.5}, "names no family"),
+    ({"bulb": 1.5}, r"\[0, 1\]"),
+    ({"bulb": -0.1}, r"\[0, 1\]"),
+    ({f: 0.0 for f in synth.FAMILIES}, "every family weight 0"),
+])
+def test_family_weights_that_cannot_plan_are_refused(monkeypatch, weights, says):
+    """A weight outside [0, 1], a name that is no family, or every family at 0 (which would leave the
+    rotation turning forever) is a ValueError naming the problem, before any draw."""
+    monkeypatch.setattr(synth, "FAMILY_WEIGHTS", weights)
+    with pytest.raises(ValueError, match=says):
+        synth.make_plan(20, 0, 0, 2)
+
+
 def test_negatives_drawn_on_the_object_keep_their_middle_on_it(monkeypatch):
     """``RECT_FIT["neg_middle_on"]`` (generator 13: 0.25): a negative of any kind but "off" is kept only
     with over a quarter of its middle third on the object, as the real annotators drew 98% of theirs
@@ -479,3 +501,66 @@ def test_saturation_maps_one_draw_by_hand(monkeypatch):
     assert synth._saturation(0.25) == pytest.approx(0.04)                 # half-way through the pale share
     assert synth._saturation(0.37) == pytest.approx(0.135)                # the rest: 0.1 of its way at 0.37
     assert synth._saturation(0.65) == pytest.approx(0.275)                # ... and half-way at (0.3 + 1) / 2
+
+
+def test_camera_without_the_mosaic_is_blur_then_white_noise(monkeypatch):
+    """``_camera`` with ``bayer`` False: the optics' 3x3 Gaussian, then ``noise`` times the normals,
+    rounded and clipped (generators 1-13's colour camera, written out by hand here)."""
+    rng = np.random.default_rng(0)
+    rgb = rng.uniform(-20, 280, (16, 20, 3)).astype(np.float32)
+    z = rng.standard_normal((16, 20, 3)).astype(np.float32)
+    monkeypatch.setattr(synth, "CAMERA_FIT", dict(bayer=False, noise=2.2, blur=0.7))
+    import cv2
+    want = np.clip(np.rint(cv2.GaussianBlur(rgb, (3, 3), 0.7) + z * np.float32(2.2)), 0, 255).astype(np.uint8)
+    assert np.array_equal(synth._camera(rgb, z), want)
+
+
+def test_camera_mosaic_keeps_flat_colours_and_puts_false_colour_at_edges(monkeypatch):
+    """``_camera`` with ``bayer``: an RGGB mosaic interpolated back. A flat colour comes back as it was
+    (no noise, no blur); across a sharp grey step (no colour anywhere in the scene) the interpolation
+    makes colour, the demosaiced camera's fringe the real images show (docs/twin.md, "Generator 14");
+    with noise on, the flat grey's pixel colours spread less than white RGB noise of the same level."""
+    monkeypatch.setattr(synth, "CAMERA_FIT", dict(bayer=True, noise=0.0, blur=0.0))
+    flat = np.broadcast_to(np.float32([200, 100, 30]), (12, 12, 3)).copy()
+    out = synth._camera(flat, np.zeros_like(flat))
+    assert (out[2:-2, 2:-2] == (200, 100, 30)).all()
+    step = np.full((12, 12, 3), 40, np.float32)
+    step[:, 6:] = 220                                                      # a vertical grey edge
+    out = synth._camera(step, np.zeros_like(step)).astype(int)
+    spread = out.max(-1) - out.min(-1)                                     # 0 where the pixel is grey
+    assert spread[2:-2, 2:4].max() == 0 and spread[2:-2, 8:10].max() == 0   # flat sides stay grey
+    assert spread[2:-2, 5:7].max() > 40                                    # colour at the step
+    z = np.random.default_rng(1).standard_normal((64, 64, 3)).astype(np.float32)
+    grey = np.full((64, 64, 3), 128, np.float32)
+    monkeypatch.setitem(synth.CAMERA_FIT, "noise", 4.0)
+    mosaic = synth._camera(grey, z).astype(float)
+    monkeypatch.setitem(synth.CAMERA_FIT, "bayer", False)
+    white = synth._camera(grey, z).astype(float)
+    chroma = lambda im: (im[4:-4, 4:-4, 0] - im[4:-4, 4:-4, 1]).std()    # noqa: E731
+    assert 0.3 * chroma(white) < chroma(mosaic) < 0.9 * chroma(white)
+
+
+def test_positive_plates_overlap_the_object_at_most_pos_plates_max(monkeypatch):
+    """``RECT_FIT["pos_plates_max"]`` (0.2, generators 1-14; 0.3 was a generator-14 trial): a positive is
+    kept only while each of its plate ends (the outer 14% of the opening) has under that share on the
+    rendered object (shoes' collar walls, where one plate goes inside, aside), so a larger value keeps
+    positives whose ends overlap the object more (docs/twin.md, "Generator 14")."""
+    assert synth.RECT_FIT["pos_plates_max"] == 0.2 and synth.RECT_FIT["pos_on_p"] == 0.0
+    plan = [p for p in synth.make_plan(60, 1, 0, 2) if p.family != "shoe"][:12]
+
+    def plates(v):
+        return np.array([max(synth._zone_fraction(res["mask"], q, 0.0, 0.14),
+                             synth._zone_fraction(res["mask"], q, 0.86, 1.0))
+                         for res in _renders_with(monkeypatch, "pos_plates_max", v, plan) for q in res["pos"]])
+
+    tight, loose = plates(0.2), plates(0.5)
+    assert tight.max() < 0.2 and loose.max() < 0.5
+    assert (loose >= 0.2).mean() > 0.05
+
+
+def test_the_default_camera_is_the_demosaiced_one():
+    """Generator 14's colour camera: the Bayer mosaic behind optics of sigma 0.5 px, fitted to the real
+    sample's edge fringe (docs/twin.md, "Generator 14"); 8-bit RGB of the render's shape comes out."""
+    assert synth.CAMERA_FIT == dict(bayer=True, noise=2.2, blur=0.5) and synth.GENERATOR_VERSION == 14
+    out = synth._camera(np.full((8, 10, 3), 100.0, np.float32), np.zeros((8, 10, 3), np.float32))
+    assert out.dtype == np.uint8 and out.shape == (8, 10, 3)

@@ -106,8 +106,12 @@ H, W = 480, 640
 # the camera (POSE_FIT["law"], POSE_FIT["near"]; footprint 1.41 -> 1.35; docs/twin.md, "Generator 12: objects
 # placed as the real ones are"); 13: negatives drawn on the object keep their middle on it and few are
 # off it (RECT_FIT["neg_middle_on"], RECT_FIT["neg_kinds"]), a quarter as many light bulbs (FAMILY_WEIGHTS),
-# shorter positive plates (RECT_FIT["pos_plate"]; docs/twin.md, "Generator 13: negatives drawn on the object")
-GENERATOR_VERSION = 13
+# shorter positive plates (RECT_FIT["pos_plate"]; docs/twin.md, "Generator 13: negatives drawn on the object");
+# 14: a demosaiced colour camera (CAMERA_FIT: an RGGB Bayer mosaic, sharper optics), the false colour on
+# the objects' edges the real images show, and less saturated objects (COLOUR_FIT["saturation"]); the
+# positives' plate ends kept to under RECT_FIT["pos_plates_max"] = 0.2 of them on the object, as before (0.3
+# was tried: bnsae+bnsae 3.8 points below the sample; docs/twin.md, "Generator 14: a demosaiced camera")
+GENERATOR_VERSION = 14
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -183,6 +187,14 @@ def make_plan(images: int, seed: int, pointclouds: int, backgrounds: int) -> lis
     run_p = np.array(list(IMAGES_PER_OBJECT.values()), float) / sum(IMAGES_PER_OBJECT.values())
     ids = image_ids(images)
     fams = list(FAMILIES)
+    unknown = sorted(set(FAMILY_WEIGHTS) - set(fams))
+    if unknown:
+        raise ValueError(f"FAMILY_WEIGHTS names no family of FAMILIES: {unknown}")
+    bad = {f: w for f, w in FAMILY_WEIGHTS.items() if not 0.0 <= w <= 1.0}
+    if bad:
+        raise ValueError(f"FAMILY_WEIGHTS must lie in [0, 1] (a share of each turn): {bad}")
+    if all(FAMILY_WEIGHTS.get(f, 1.0) == 0.0 for f in fams):
+        raise ValueError("FAMILY_WEIGHTS gives every family weight 0: no image could be planned")
     plan: list[ImagePlan] = []
     oid = 0
     order: list[str] = []
@@ -424,7 +436,7 @@ SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.35, size_sd=0.3)
 # ones lie, warmer colours"). ``vivid`` and ``pale`` (generator 13's trials T4-T5, off: share 0): shares of
 # the saturation draw taken from a vivid or a pale range instead (:func:`_saturation`); neither raised the
 # V spread inside positives without pushing the chroma distance or the Jiang-style row over its tolerance.
-COLOUR_FIT = dict(saturation=(0.1, 0.5), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75, warm=0.6,
+COLOUR_FIT = dict(saturation=(0.08, 0.4), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75, warm=0.6,
                   warm_hues=(0.0, 0.17), vivid=(0.0, (0.5, 0.9)), pale=(0.0, (0.0, 0.08)))
 
 
@@ -994,6 +1006,37 @@ def _normals(seed: int, rng, shape) -> np.ndarray:
     return bank[off:off + n].reshape(shape)
 
 
+# The colour camera (generator 14). ``bayer`` False: optics blur, then white RGB noise of
+# ``noise`` levels per channel (generators 1-13). True: the blurred image is sampled through an RGGB
+# Bayer mosaic (one colour per pixel, the Kinect v1's colour sensor), the noise added to that raw
+# image, and the three colours interpolated back bilinearly (OpenCV's demosaicing); this puts the
+# false colour of a demosaiced camera at luminance edges, which the real sample's images show:
+# U and V 5x and 4x further off their local median at the 2% strongest Y edges than the twin's
+# (docs/twin.md, "Generator 14: a demosaiced camera"). The same noise draws either way, so the random stream (and every
+# depth file) is unchanged. ``blur``: the optics' Gaussian sigma (px). Generator 14: the mosaic, and
+# ``blur`` 0.7 -> 0.5, fitted to the fringe row on the real sample's training folds (0.109-0.117;
+# 150-image twins: blur 0.45 0.129, 0.5 0.110, 0.6 0.077; the old camera 0.015).
+CAMERA_FIT = dict(bayer=True, noise=2.2, blur=0.5)
+
+
+def _bayer_code() -> int:
+    """OpenCV's conversion code for an RGGB mosaic (R at (0, 0), B at (1, 1)) to RGB."""
+    return cv2.COLOR_BayerBG2RGB          # OpenCV names the pattern by its second row's 2nd and 3rd pixels
+
+
+def _camera(rgb: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """A float RGB render (H, W, 3) and standard normals of the same shape -> the camera's 8-bit RGB."""
+    c = CAMERA_FIT
+    rgb = cv2.GaussianBlur(rgb, (3, 3), c["blur"]) if c["blur"] > 0 else rgb
+    if not c["bayer"]:
+        return np.clip(np.rint(rgb + noise * np.float32(c["noise"])), 0, 255).astype(np.uint8)
+    raw = np.empty(rgb.shape[:2], np.float32)
+    for (i, j), ch in (((0, 0), 0), ((0, 1), 1), ((1, 0), 1), ((1, 1), 2)):
+        raw[i::2, j::2] = rgb[i::2, j::2, ch] + noise[i::2, j::2, ch] * np.float32(c["noise"])
+    raw8 = np.clip(np.rint(raw), 0, 255).astype(np.uint8)
+    return cv2.cvtColor(raw8, _bayer_code())
+
+
 # Depth-noise settings fitted to the real sample's training folds (docs/twin.md): the share of
 # sigma(z) that is white per pixel and the share that is spatially smooth (the real d.tiff files
 # have 0.4 mm pixel-to-pixel noise but 1 mm rms about a fitted table), the disparity sub-pixel
@@ -1074,9 +1117,7 @@ def render_image(seed: int, plan: ImagePlan):
     box[idx] = obj_rgb
     rgb[sl] = box.reshape(shape + (3,))
     rgb *= np.asarray(COLOUR_FIT["white_balance"], dtype=np.float32)
-    rgb = cv2.GaussianBlur(rgb, (3, 3), 0.7)
-    rgb += _normals(seed, rng, rgb.shape) * np.float32(2.2)
-    rgb = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    rgb = _camera(rgb, _normals(seed, rng, rgb.shape))
     # ---- depth: true camera depth, Kinect model, holes
     t_true = scene["t"].copy()
     tb = t_true[sl].reshape(-1)
@@ -1260,7 +1301,7 @@ RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 
                 pos_min_sep=12.0, pos_tries=400,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
                 neg_kinds=(0.33, 0.15, 0.02, 0.15, 0.35), neg_middle_on=0.25,
-                pos_on_p=0.0, pos_on_scale=(0.85, 1.0), pos_on_min_px=25.0)
+                pos_on_p=0.0, pos_on_scale=(0.85, 1.0), pos_on_min_px=25.0, pos_plates_max=0.2)
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
 # a negative with plates neg_plate an opening of median neg_opening (near the real sample's medians)
 RECT_REF = dict(pos_opening=36.0, neg_plate=32.0)
@@ -1316,7 +1357,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         middle = _zone_fraction(mask, r, 0.35, 0.65)
         if site.kind == "wall":                                      # one plate goes inside the shoe
             plates = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0))
-        if (on_faces or plates < 0.2) and middle > 0.25:
+        if (on_faces or plates < RECT_FIT["pos_plates_max"]) and middle > 0.25:
             pos.append(r)
             centres.append(r.mean(0))
     neg: list[np.ndarray] = []
@@ -1416,8 +1457,7 @@ def write_background(out: Path, seed: int, bg: int) -> None:
     scene = background_scene(seed, bg)
     rng = np.random.default_rng([seed, 6_000_000 + bg])
     rgb = scene["rgb"] * rng.uniform(0.97, 1.03) * np.asarray(COLOUR_FIT["white_balance"], dtype=np.float32)
-    rgb = cv2.GaussianBlur(rgb, (3, 3), 0.7) + _normals(seed, rng, rgb.shape) * np.float32(2.2)
-    _write_bytes(out / "backgrounds" / f"pcdb{bg:04d}r.png", _png_bytes(np.clip(np.round(rgb), 0, 255).astype(np.uint8)))
+    _write_bytes(out / "backgrounds" / f"pcdb{bg:04d}r.png", _png_bytes(_camera(rgb, _normals(seed, rng, rgb.shape))))
 
 
 def write_image(out: Path, seed: int, plan: ImagePlan) -> dict:

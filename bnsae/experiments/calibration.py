@@ -33,7 +33,9 @@ docs/twin.md records the design, the tolerances and the measured table):
 * **colour**: the table's colour, from the object-free background images the
   root's images name (``backgrounds/``): per background the median Y, U and V
   (Lenz's YUV, the colour features' units) over the inner frame, then the
-  median over backgrounds;
+  median over backgrounds; the distance in (U, V) between the object's median
+  colour and the table's under it; and the colour fringe on the object's
+  luminance edges (:func:`edge_fringe`: the false colour of a demosaiced camera);
 * **features**: per channel of Lenz's 7 (docs/method.md s.3, after the case-wise
   depth whitening, inside the binarised mask) and per class, the mean (as a gap
   in units of the reference's standard deviation) and the standard deviation;
@@ -59,6 +61,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 from sklearn.linear_model import LogisticRegression
@@ -317,6 +320,33 @@ def _coverage_counts(mask: np.ndarray, pos, neg) -> dict:
             "neg_n": float(len(neg)), "neg_middle_off": float((cn[:, 1] < MIDDLE_OFF).sum())}
 
 
+FRINGE_GROW, FRINGE_TOP, FRINGE_MIN = 7, 0.10, 50    # px around the object; the strongest tenth of its Y edges
+
+
+def edge_fringe(rgb: np.ndarray, mask: np.ndarray) -> float:
+    """The colour fringe at the object's edges: over the pixels within ``FRINGE_GROW`` px of the
+    object ``mask`` whose luminance gradient (Sobel of Lenz's Y) is among the strongest
+    ``FRINGE_TOP`` of them there, the mean distance between a pixel's colour and the 5 x 5 median of
+    its neighbourhood's, in the opponent axes ``(R - G, B - (R + G) / 2) / 255`` (zero for every grey,
+    which Lenz's U and V are not: his U of grey g is -0.0559 g / 128). A demosaiced colour camera (the
+    Kinect's is a Bayer sensor) puts false colour on luminance edges: 0 for a grey object on a grey
+    table, and for any image tinted uniformly (docs/twin.md, "Generator 14"). NaN with fewer than
+    ``FRINGE_MIN`` edge pixels."""
+    mask = np.asarray(mask, bool)
+    rgb = np.asarray(rgb)[..., :3].astype(np.float32)
+    y = np.ascontiguousarray(rgb_to_yuv(rgb).numpy()[..., 0])
+    grad = np.hypot(cv2.Sobel(y, cv2.CV_32F, 1, 0), cv2.Sobel(y, cv2.CV_32F, 0, 1))
+    near = cv2.dilate(mask.astype(np.uint8), np.ones((2 * FRINGE_GROW + 1,) * 2, np.uint8)) > 0
+    if near.sum() < FRINGE_MIN:
+        return float("nan")
+    edge = near & (grad >= np.quantile(grad[near], 1.0 - FRINGE_TOP)) & (grad > 0)
+    if edge.sum() < FRINGE_MIN:
+        return float("nan")
+    opp = ((rgb[..., 0] - rgb[..., 1]) / 255.0, (rgb[..., 2] - 0.5 * (rgb[..., 0] + rgb[..., 1])) / 255.0)
+    dev = [o - cv2.medianBlur(np.ascontiguousarray(o, dtype=np.float32), 5) for o in opp]
+    return float(np.hypot(*dev)[edge].mean())
+
+
 def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask: np.ndarray,
                       pos=None, neg=None) -> dict:
     """The object as detection finds it (Lenz's step 1 with a background image,
@@ -324,18 +354,21 @@ def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask
     ``object_bg_px`` (its size) and ``depth_mask_off`` (1.0 when under 20% of the depth mask lies on
     it: the depth blob is not the object), and ``chroma_contrast``: the distance in Lenz's (U, V)
     between the object's median colour and the median colour of the background image under the
-    same pixels (the table the object hides; NaN without object pixels). With the image's
+    same pixels (the table the object hides; NaN without object pixels), and ``edge_fringe``
+    (:func:`edge_fringe` about that object). With the image's
     rectangles ``pos`` and ``neg`` also the counts of :func:`_coverage_counts` (where their parts
     lie on that object, :func:`part_coverage`). All NaN without a background."""
     cover = pos is not None and neg is not None
     if background is None:
-        return dict.fromkeys(("object_bg_px", "depth_mask_off", "chroma_contrast") + (_COVER_KEYS if cover else ()),
+        return dict.fromkeys(("object_bg_px", "depth_mask_off", "chroma_contrast", "edge_fringe")
+                             + (_COVER_KEYS if cover else ()),
                              np.nan)
     mask, _ = object_mask(rgb, background, None, _SEARCH)
     on = (mask & depth_mask).sum() / max(int(depth_mask.sum()), 1)
     chroma = float(np.hypot(*(_median_uv(rgb, mask) - _median_uv(background, mask)))) if mask.any() else np.nan
     return {"object_bg_px": float(mask.sum()), "depth_mask_off": float(on < DEPTH_MASK_ON),
-            "chroma_contrast": chroma, **(_coverage_counts(mask, pos, neg) if cover else {})}
+            "chroma_contrast": chroma, "edge_fringe": edge_fringe(rgb, mask) if mask.any() else np.nan,
+            **(_coverage_counts(mask, pos, neg) if cover else {})}
 
 
 def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 0) -> pd.DataFrame:
@@ -481,6 +514,8 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
         add("colour", f"table colour {c} (backgrounds)", bg[c].median() if len(bg) else np.nan)
     add("colour", "object-table chroma distance (UV, object against the background under it) median",
         im.chroma_contrast.median())
+    add("colour", "colour fringe at the object's edges (opponent colour off the 5x5 median, strongest tenth of Y edges) median",
+        im.edge_fringe.median())
     fst = feature_statistics(study.features.x, study.features.mask, study.y, prof.features.mask_threshold)
     for r in fst.itertuples():
         who = "positive" if r.label == 1 else "negative"
