@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import tifffile
@@ -427,8 +428,7 @@ def test_positives_across_a_flat_top_keep_plates_on_the_object(monkeypatch):
     assert len(shoes) == 2
 
     def plates_on(p_on):
-        return np.mean([max(synth._zone_fraction(res["mask"], q, 0.0, 0.14),
-                            synth._zone_fraction(res["mask"], q, 0.86, 1.0)) >= 0.2
+        return np.mean([max(synth._plate_ends(res["mask"], q)) >= 0.2
                         for res in _renders_with(monkeypatch, "pos_on_p", p_on, shoes) for q in res["pos"]])
 
     assert synth.RECT_FIT["pos_on_p"] == 0.0
@@ -510,7 +510,6 @@ def test_camera_without_the_mosaic_is_blur_then_white_noise(monkeypatch):
     rgb = rng.uniform(-20, 280, (16, 20, 3)).astype(np.float32)
     z = rng.standard_normal((16, 20, 3)).astype(np.float32)
     monkeypatch.setattr(synth, "CAMERA_FIT", dict(bayer=False, noise=2.2, blur=0.7))
-    import cv2
     want = np.clip(np.rint(cv2.GaussianBlur(rgb, (3, 3), 0.7) + z * np.float32(2.2)), 0, 255).astype(np.uint8)
     assert np.array_equal(synth._camera(rgb, z), want)
 
@@ -549,8 +548,7 @@ def test_positive_plates_overlap_the_object_at_most_pos_plates_max(monkeypatch):
     plan = [p for p in synth.make_plan(60, 1, 0, 2) if p.family != "shoe"][:12]
 
     def plates(v):
-        return np.array([max(synth._zone_fraction(res["mask"], q, 0.0, 0.14),
-                             synth._zone_fraction(res["mask"], q, 0.86, 1.0))
+        return np.array([max(synth._plate_ends(res["mask"], q))
                          for res in _renders_with(monkeypatch, "pos_plates_max", v, plan) for q in res["pos"]])
 
     tight, loose = plates(0.2), plates(0.5)

@@ -1019,9 +1019,9 @@ def _normals(seed: int, rng, shape) -> np.ndarray:
 CAMERA_FIT = dict(bayer=True, noise=2.2, blur=0.5)
 
 
-def _bayer_code() -> int:
-    """OpenCV's conversion code for an RGGB mosaic (R at (0, 0), B at (1, 1)) to RGB."""
-    return cv2.COLOR_BayerBG2RGB          # OpenCV names the pattern by its second row's 2nd and 3rd pixels
+# OpenCV's code for an RGGB mosaic (R at (0, 0), B at (1, 1)) to RGB: it names the pattern by its
+# second row's 2nd and 3rd pixels
+_RGGB_TO_RGB = cv2.COLOR_BayerBG2RGB
 
 
 def _camera(rgb: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -1034,7 +1034,7 @@ def _camera(rgb: np.ndarray, noise: np.ndarray) -> np.ndarray:
     for (i, j), ch in (((0, 0), 0), ((0, 1), 1), ((1, 0), 1), ((1, 1), 2)):
         raw[i::2, j::2] = rgb[i::2, j::2, ch] + noise[i::2, j::2, ch] * np.float32(c["noise"])
     raw8 = np.clip(np.rint(raw), 0, 255).astype(np.uint8)
-    return cv2.cvtColor(raw8, _bayer_code())
+    return cv2.cvtColor(raw8, _RGGB_TO_RGB)
 
 
 # Depth-noise settings fitted to the real sample's training folds (docs/twin.md): the share of
@@ -1203,6 +1203,11 @@ def _zone_fraction(mask: np.ndarray, rect: np.ndarray, u0: float, u1: float, n: 
     return np.count_nonzero(inside) / inside.size
 
 
+def _plate_ends(mask: np.ndarray, rect: np.ndarray) -> tuple[float, float]:
+    """:func:`_zone_fraction` of ``rect``'s two plate ends, the outer 14% of the opening at each side."""
+    return _zone_fraction(mask, rect, 0.0, 0.14), _zone_fraction(mask, rect, 0.86, 1.0)
+
+
 def _inside(rect: np.ndarray, margin: float = 1.0) -> bool:
     return bool((rect[:, 0] >= margin).all() and (rect[:, 0] <= W - 1 - margin).all()
                 and (rect[:, 1] >= margin).all() and (rect[:, 1] <= H - 1 - margin).all())
@@ -1353,10 +1358,10 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         r = rect_from_params(cc[0], cc[1], th, w, h, flip)
         if not _inside(r):
             continue
-        plates = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0))
+        plates = max(_plate_ends(mask, r))
         middle = _zone_fraction(mask, r, 0.35, 0.65)
         if site.kind == "wall":                                      # one plate goes inside the shoe
-            plates = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0))
+            plates = min(_plate_ends(mask, r))
         if (on_faces or plates < RECT_FIT["pos_plates_max"]) and middle > 0.25:
             pos.append(r)
             centres.append(r.mean(0))
@@ -1377,11 +1382,11 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         if kind == "rotated":                                        # closing along the part: plates on it
             th += math.radians(90 + rng.normal(0, 12))
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
-            ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
+            ok = max(_plate_ends(mask, r)) > 0.3
         elif kind == "askew":                                        # across the part at a wrong angle
             th += math.radians(rng.uniform(15, 40)) * (1 if rng.random() < 0.5 else -1)
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
-            ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
+            ok = max(_plate_ends(mask, r)) > 0.3
         elif kind == "narrow":
             if part_px < 20:
                 continue
@@ -1389,7 +1394,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             h = _negative_plates(rng, h)
             th += math.radians(rng.normal(0, 8))
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
-            ok = min(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.5
+            ok = min(_plate_ends(mask, r)) > 0.5
         elif kind == "off":
             ocx, ocy = cam.project(np.array([pose[0], pose[1], 0.0]))
             rad_px = FOCAL * obj.radius / float(np.linalg.norm(np.array([pose[0], pose[1], 0]) - cam.origin))
@@ -1402,7 +1407,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
             cc = cc + off * np.array([math.cos(th), math.sin(th)])
             th += math.radians(rng.normal(0, 6))
             r = rect_from_params(cc[0], cc[1], th, w, h, flip)
-            ok = max(_zone_fraction(mask, r, 0.0, 0.14), _zone_fraction(mask, r, 0.86, 1.0)) > 0.3
+            ok = max(_plate_ends(mask, r)) > 0.3
         if ok and kind != "off" and RECT_FIT["neg_middle_on"] > 0:    # drawn on the object: its middle on it
             ok = _zone_fraction(mask, r, 1 / 3, 2 / 3) > RECT_FIT["neg_middle_on"]
         if ok and _inside(r):

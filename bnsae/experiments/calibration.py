@@ -367,7 +367,7 @@ def background_object(rgb: np.ndarray, background: np.ndarray | None, depth_mask
     on = (mask & depth_mask).sum() / max(int(depth_mask.sum()), 1)
     chroma = float(np.hypot(*(_median_uv(rgb, mask) - _median_uv(background, mask)))) if mask.any() else np.nan
     return {"object_bg_px": float(mask.sum()), "depth_mask_off": float(on < DEPTH_MASK_ON),
-            "chroma_contrast": chroma, "edge_fringe": edge_fringe(rgb, mask) if mask.any() else np.nan,
+            "chroma_contrast": chroma, "edge_fringe": edge_fringe(rgb, mask),
             **(_coverage_counts(mask, pos, neg) if cover else {})}
 
 
