@@ -540,7 +540,7 @@ def test_camera_mosaic_keeps_flat_colours_and_puts_false_colour_at_edges(monkeyp
 
 
 def test_positive_plates_overlap_the_object_at_most_pos_plates_max(monkeypatch):
-    """``RECT_FIT["pos_plates_max"]`` (0.2, generators 1-14; 0.3 was a generator-14 trial): a positive is
+    """``RECT_FIT["pos_plates_max"]`` (0.2, generators 1-15; 0.3 was a generator-14 trial): a positive is
     kept only while each of its plate ends (the outer 14% of the opening) has under that share on the
     rendered object (shoes' collar walls, where one plate goes inside, aside), so a larger value keeps
     positives whose ends overlap the object more (docs/twin.md, "Generator 14")."""
@@ -559,6 +559,52 @@ def test_positive_plates_overlap_the_object_at_most_pos_plates_max(monkeypatch):
 def test_the_default_camera_is_the_demosaiced_one():
     """Generator 14's colour camera: the Bayer mosaic behind optics of sigma 0.5 px, fitted to the real
     sample's edge fringe (docs/twin.md, "Generator 14"); 8-bit RGB of the render's shape comes out."""
-    assert synth.CAMERA_FIT == dict(bayer=True, noise=2.2, blur=0.5) and synth.GENERATOR_VERSION == 14
+    assert synth.CAMERA_FIT == dict(bayer=True, noise=2.2, blur=0.5) and synth.GENERATOR_VERSION >= 14
     out = synth._camera(np.full((8, 10, 3), 100.0, np.float32), np.zeros((8, 10, 3), np.float32))
     assert out.dtype == np.uint8 and out.shape == (8, 10, 3)
+
+
+def test_colour_with_a_saturation_range_maps_the_same_draw():
+    """``_rand_colour(rng, dark_p, saturation)``: the same three draws as without the range (hue,
+    saturation, value), the saturation mapped uniformly over the range from its draw by hand; without
+    a range it is the object colours' own draw (:func:`synth._saturation`)."""
+    import colorsys
+    for seed in range(20):
+        u = np.random.default_rng(seed).random(4)                          # dark?, hue, saturation, value
+        plain = synth._rand_colour(np.random.default_rng(seed), 0.0)
+        inked = synth._rand_colour(np.random.default_rng(seed), 0.0, (0.4, 0.9))
+        h0, s0, v0 = colorsys.rgb_to_hsv(*plain[0])
+        h1, s1, v1 = colorsys.rgb_to_hsv(*inked[0])
+        assert not plain[1] and not inked[1]
+        assert s1 == pytest.approx(0.4 + 0.5 * u[2], abs=1e-9)
+        assert s0 == pytest.approx(synth._saturation(u[2]), abs=1e-9)
+        assert v1 == pytest.approx(v0) and v0 == pytest.approx(0.35 + 0.6 * u[3])
+        assert h1 == pytest.approx(h0, abs=1e-9)
+
+
+def test_printed_labels_take_their_inks_saturation(monkeypatch):
+    """Generator 15: a box's printed label and a bottle's or can's label stripe are inked with
+    ``COLOUR_FIT["label_saturation"]`` and ``COLOUR_FIT["stripe_saturation"]``; the box's label at
+    generators 1-14's (0, 0.3) comes out paler than at the default (0.5, 1.0), the objects' own
+    colours unchanged (docs/twin.md, "Generator 15: printed labels")."""
+    import colorsys
+    assert synth.COLOUR_FIT["label_saturation"] == (0.5, 1.0) and synth.COLOUR_FIT["stripe_saturation"] == (0.4, 0.9)
+    assert synth.GENERATOR_VERSION == 15
+
+    def inks():
+        synth.make_object.cache_clear()
+        box = [synth.make_object(0, i, "box", "Box") for i in range(30)]
+        bottle = [synth.make_object(0, i, "bottle", "Bottle") for i in range(30)]
+        synth.make_object.cache_clear()
+        sat = lambda c: colorsys.rgb_to_hsv(*c)[1]                          # noqa: E731
+        return (np.array([sat(o.parts[0].tex["col2"]) for o in box]), [o.parts[0].colour for o in box],
+                np.array([sat(o.parts[0].tex["col2"]) for o in bottle]))
+
+    label, body, stripe = inks()
+    assert label.min() >= 0.5 - 1e-9 and stripe.min() >= 0.4 - 1e-9 and stripe.max() <= 0.9 + 1e-9
+    monkeypatch.setitem(synth.COLOUR_FIT, "label_saturation", (0.0, 0.3))
+    monkeypatch.setitem(synth.COLOUR_FIT, "stripe_saturation", None)
+    label0, body0, stripe0 = inks()
+    assert label0.max() <= 0.3 + 1e-9 and body0 == body
+    lo, hi = synth.COLOUR_FIT["saturation"]
+    assert stripe0.max() <= hi + 1e-9 and np.median(stripe0) < np.median(stripe)

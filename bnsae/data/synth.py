@@ -110,8 +110,12 @@ H, W = 480, 640
 # 14: a demosaiced colour camera (CAMERA_FIT: an RGGB Bayer mosaic, sharper optics), the false colour on
 # the objects' edges the real images show, and less saturated objects (COLOUR_FIT["saturation"]); the
 # positives' plate ends kept to under RECT_FIT["pos_plates_max"] = 0.2 of them on the object, as before (0.3
-# was tried: bnsae+bnsae 3.8 points below the sample; docs/twin.md, "Generator 14: a demosaiced camera")
-GENERATOR_VERSION = 14
+# was tried: bnsae+bnsae 3.8 points below the sample; docs/twin.md, "Generator 14: a demosaiced camera");
+# 15: printed labels in vivid inks (COLOUR_FIT["label_saturation"] on the boxes' labels,
+# COLOUR_FIT["stripe_saturation"] on the bottles' and cans'), the objects' own colours a little paler
+# (COLOUR_FIT["saturation"]): the V spread inside positives comes from colour that varies inside one
+# object, not from the spread of the objects' median colours (docs/twin.md, "Generator 15: printed labels")
+GENERATOR_VERSION = 15
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -436,8 +440,15 @@ SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.35, size_sd=0.3)
 # ones lie, warmer colours"). ``vivid`` and ``pale`` (generator 13's trials T4-T5, off: share 0): shares of
 # the saturation draw taken from a vivid or a pale range instead (:func:`_saturation`); neither raised the
 # V spread inside positives without pushing the chroma distance or the Jiang-style row over its tolerance.
-COLOUR_FIT = dict(saturation=(0.08, 0.4), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75, warm=0.6,
-                  warm_hues=(0.0, 0.17), vivid=(0.0, (0.5, 0.9)), pale=(0.0, (0.0, 0.08)))
+# Generator 14: saturation 0.08-0.4. Generator 15: the printed label on a box takes its ink's saturation
+# from ``label_saturation`` (generators 1-14: 0-0.3) and the label stripe of a bottle or can from
+# ``stripe_saturation`` (None: the object colours' own draw, :func:`_saturation`, as generators 1-14),
+# and the object colours' saturation is 0.06-0.34: the real sample's positives' V spread sits inside one
+# object (its boxes' printing), which the object-table chroma distance (the object's median colour) does
+# not see (docs/twin.md, "Generator 15: printed labels").
+COLOUR_FIT = dict(saturation=(0.06, 0.34), white_balance=(1.07, 0.965, 1.0), blue_yellow=0.75, warm=0.6,
+                  warm_hues=(0.0, 0.17), vivid=(0.0, (0.5, 0.9)), pale=(0.0, (0.0, 0.08)),
+                  label_saturation=(0.5, 1.0), stripe_saturation=(0.4, 0.9))
 
 
 def _hue(u: float) -> float:
@@ -640,11 +651,15 @@ def _hsv(h, s, v):
     return colorsys.hsv_to_rgb(h % 1.0, float(np.clip(s, 0, 1)), float(np.clip(v, 0, 1)))
 
 
-def _rand_colour(rng, dark_p=0.15):
+def _rand_colour(rng, dark_p=0.15, saturation=None):
+    """An object colour and whether it is dark; ``saturation`` (lo, hi): drawn uniform over that range
+    instead of :func:`_saturation` (the same draws either way)."""
     if rng.random() < dark_p:
         g = rng.uniform(0.05, 0.14)
         return (g, g, g * rng.uniform(0.9, 1.1)), True
-    return _hsv(_hue(rng.random()), _saturation(rng.random()), rng.uniform(0.35, 0.95)), False
+    h, u = _hue(rng.random()), rng.random()
+    sat = _saturation(u) if saturation is None else saturation[0] + (saturation[1] - saturation[0]) * u
+    return _hsv(h, sat, rng.uniform(0.35, 0.95)), False
 
 
 def _saturation(u: float) -> float:
@@ -735,7 +750,7 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
         else:
             col, dark = _rand_colour(rng, 0.1)
             tex = dict(kind="label", c=(U(-L / 6, L / 6), 0), hs=(L * U(0.2, 0.35), Wd * U(0.25, 0.4)),
-                       freq=U(300, 600), col2=_hsv(rng.random(), U(0, 0.3), U(0.8, 1.0)))
+                       freq=U(300, 600), col2=_hsv(rng.random(), U(*COLOUR_FIT["label_saturation"]), U(0.8, 1.0)))
         parts.append(Part("box", dict(c=np.zeros(2), hs=(L / 2, Wd / 2), hz=Hz, e=min(0.006, Hz / 3)), col, tex, dark))
         sites.append(GraspSite("segment", dict(p0=[-L / 2, 0], p1=[L / 2, 0], w0=Wd, w1=Wd, s0=0.2, s1=0.8), Hz, section="rect",
                                positive=Wd <= 0.085))
@@ -743,7 +758,8 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
         r = U(0.024, 0.038)
         Lb = U(0.1, 0.17) if name != "Aluminum_Can" else U(0.1, 0.12)
         col, dark = _rand_colour(rng, 0.15)
-        label = dict(kind="stripes", at=U(-Lb / 6, Lb / 6), half=Lb * U(0.15, 0.3), col2=_rand_colour(rng, 0.0)[0])
+        label = dict(kind="stripes", at=U(-Lb / 6, Lb / 6), half=Lb * U(0.15, 0.3),
+                     col2=_rand_colour(rng, 0.0, COLOUR_FIT["stripe_saturation"])[0])
         p0, p1 = np.array([-Lb / 2, 0]), np.array([Lb / 2, 0])
         parts.append(Part("tube", dict(p0=p0, p1=p1, r0=r, r1=r), col, label, dark))
         sites.append(GraspSite("segment", dict(p0=p0, p1=p1, w0=2 * r, w1=2 * r, s0=0.25, s1=0.75), 2 * r))
