@@ -565,7 +565,7 @@ def test_the_default_camera_is_the_demosaiced_one():
 
 
 def test_colour_with_a_saturation_range_maps_the_same_draw():
-    """``_rand_colour(rng, dark_p, saturation)``: the same three draws as without the range (hue,
+    """``_rand_colour(rng, dark_p, saturation)``: the same draws as without the range (dark or not, hue,
     saturation, value), the saturation mapped uniformly over the range from its draw by hand; without
     a range it is the object colours' own draw (:func:`synth._saturation`)."""
     import colorsys

@@ -652,13 +652,14 @@ def _hsv(h, s, v):
 
 
 def _rand_colour(rng, dark_p=0.15, saturation=None):
-    """An object colour and whether it is dark; ``saturation`` (lo, hi): drawn uniform over that range
-    instead of :func:`_saturation` (the same draws either way)."""
+    """An object colour and whether it is dark; ``saturation`` (lo, hi): the saturation's draw mapped
+    uniformly onto that range (:func:`_spread`) instead of through :func:`_saturation` (the same four
+    draws either way: dark or not, hue, saturation, value)."""
     if rng.random() < dark_p:
         g = rng.uniform(0.05, 0.14)
         return (g, g, g * rng.uniform(0.9, 1.1)), True
     h, u = _hue(rng.random()), rng.random()
-    sat = _saturation(u) if saturation is None else saturation[0] + (saturation[1] - saturation[0]) * u
+    sat = _saturation(u) if saturation is None else _spread(u, *saturation, "uniform")
     return _hsv(h, sat, rng.uniform(0.35, 0.95)), False
 
 
