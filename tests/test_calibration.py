@@ -470,3 +470,34 @@ def test_edge_fringe_is_zero_without_false_colour_and_sees_a_mosaic(monkeypatch)
     assert np.isnan(cal.edge_fringe(rgb, np.zeros_like(mask)))
     assert cal.background_object(seen, bg, mask)["edge_fringe"] > 0.05      # about the background object
     assert np.isnan(cal.background_object(rgb, None, mask)["edge_fringe"])
+
+
+def test_mix_matched_share_weights_each_object_as_the_reference_does():
+    """``mix_matched_share``: the twin's plates-on share per object name, weighted by the reference's
+    positives on the names both roots hold (at least ``min_positives`` each), beside the reference's
+    own share over the same names (hand values)."""
+    a = {"Box": [10.0, 5.0], "Shoe": [40.0, 4.0], "Mug": [30.0, 30.0]}           # Mug: the twin's alone
+    b = {"Box": [30.0, 9.0], "Shoe": [10.0, 5.0], "Tape": [50.0, 0.0]}           # Tape: the reference's alone
+    va, vb, names = cal.mix_matched_share(a, b, min_positives=10)
+    assert names == ["Box", "Shoe"]
+    assert va == pytest.approx(0.75 * 0.5 + 0.25 * 0.1) and vb == pytest.approx(0.75 * 0.3 + 0.25 * 0.5)
+    va, vb, names = cal.mix_matched_share(a, b, min_positives=20)               # Box 10 on a, Shoe 10 on b
+    assert names == [] and math.isnan(va) and math.isnan(vb)
+
+
+def test_plates_on_by_object_counts_named_images_and_compare_adds_the_matched_row():
+    im = pd.DataFrame({"object_name": ["Box", "Box", None, "Shoe", "Shoe"],
+                       "pos_n": [4.0, 6.0, 5.0, 3.0, np.nan], "pos_plates_on": [1.0, 3.0, 5.0, 0.0, np.nan]})
+    assert cal.plates_on_by_object(im) == {"Box": [10.0, 4.0], "Shoe": [3.0, 0.0]}   # unnamed and NaN left out
+    assert cal.plates_on_by_object(pd.DataFrame()) == {}
+    raw = "positives with their plates on the object (fraction, background object)"
+    a = _stats([("rectangles", raw, 0.05, {}), ("rectangles", "positives per image", 4.0, {})])
+    b = _stats([("rectangles", raw, 0.25, {}), ("rectangles", "positives per image", 4.5, {})])
+    assert cal.PLATES_ON_MIX not in set(cal.compare(a, b).statistic)            # no counts: no row
+    a.attrs["plates_on_by_object"] = {"Box": [40.0, 20.0], "Mug": [100.0, 0.0]}
+    b.attrs["plates_on_by_object"] = {"Box": [30.0, 12.0], "Tape": [30.0, 0.0]}
+    t = cal.compare(a, b)
+    assert list(t.statistic[:2]) == [raw, cal.PLATES_ON_MIX]                    # right after the plain row
+    r = t.set_index("statistic").loc[cal.PLATES_ON_MIX]
+    assert r.twin == pytest.approx(0.5) and r.real == pytest.approx(0.4) and r.tolerance == "±0.05"
+    assert not r["pass"] and not t.set_index("statistic").loc[raw, "pass"]

@@ -421,19 +421,81 @@ def _renders_with(monkeypatch, key: str, value, plans, seed: int = 1):
 
 
 def test_positives_across_a_flat_top_keep_plates_on_the_object(monkeypatch):
-    """``RECT_FIT["pos_on_p"]`` (off by default): positives on a wide flat-topped part open about
-    its silhouette and keep their plates on it, so more positives have a plate on the object."""
+    """``RECT_FIT["pos_on_p"]``: positives on a wide flat-topped part open about its silhouette and
+    keep their plates on it, so more positives have a plate on the object (here on parts of every
+    height and not on the collar walls: generator 11's trials)."""
     plan = synth.make_plan(60, 1, 0, 2)
     shoes = [p for p in plan if p.family == "shoe"][:2]
     assert len(shoes) == 2
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_min_z", 0.0)
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_min_px", 25.0)
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_wall_p", 0.0)
 
     def plates_on(p_on):
         return np.mean([max(synth._plate_ends(res["mask"], q)) >= 0.2
                         for res in _renders_with(monkeypatch, "pos_on_p", p_on, shoes) for q in res["pos"]])
 
-    assert synth.RECT_FIT["pos_on_p"] == 0.0
     off, on = plates_on(0.0), plates_on(1.0)
     assert on > off + 0.2 and on > 0.8          # (shoes: the collar wall already puts one plate inside)
+
+
+def _box_plans(n=3):
+    """Plans of the first ``n`` "Box" objects of a 200-image plan (one image each)."""
+    seen, out = set(), []
+    for p in synth.make_plan(200, 1, 0, 2):
+        if p.object_name == "Box" and p.object_id not in seen:
+            seen.add(p.object_id)
+            out.append(p)
+    assert len(out) >= n
+    return out[:n]
+
+
+def test_tall_boxes_stand_at_the_sample_boxes_height(monkeypatch):
+    """Generator 16: ``SHAPE_FIT["tall_box"]`` maps the Box's height draw onto that range (m above the
+    table, after lowering), the same draw as before (generators 1-15: 7-27 mm once lowered), and
+    leaves the other boxes (decks of cards here) and the colours as they were."""
+    lo, hi = synth.SHAPE_FIT["tall_box"]
+    assert synth.GENERATOR_VERSION == 16 and (lo, hi) == (0.045, 0.16)
+
+    def objects(name):
+        synth.make_object.cache_clear()
+        out = [synth.make_object(0, i, "box", name) for i in range(40)]
+        synth.make_object.cache_clear()
+        return out
+
+    tall, deck = objects("Box"), objects("Deck_of_Cards")
+    monkeypatch.setitem(synth.SHAPE_FIT, "tall_box", None)
+    low, deck0 = objects("Box"), objects("Deck_of_Cards")
+    zt, zl = np.array([o.sites[0].ztop for o in tall]), np.array([o.sites[0].ztop for o in low])
+    assert lo - 1e-9 <= zt.min() and zt.max() <= hi + 1e-9 and zl.max() < 0.03
+    u = (zl / synth.SHAPE_FIT["height"] - 0.015) / 0.045                 # the height draw, 0..1
+    np.testing.assert_allclose(zt, lo + (hi - lo) * u, rtol=1e-9)
+    assert [o.sites[0].ztop for o in deck] == [o.sites[0].ztop for o in deck0]
+    assert all(o.parts[0].colour == q.parts[0].colour for o, q in zip(tall, low))
+    assert all(abs(o.zmax - o.sites[0].ztop - 0.002) < 1e-6 for o in tall)     # the box is the top
+
+
+def test_positives_across_a_tall_top_put_their_plates_on_its_sides(monkeypatch):
+    """Generator 16: on a part standing at least ``pos_on_min_z`` above the table (a tall box), a
+    share ``pos_on_p`` of the positive draws opens about the silhouette, so that its plates lie on the
+    box's sides (both plate thirds mostly on the rendered object, as the calibration row counts);
+    with ``pos_on_p`` 0 the positives keep their plate ends off it, and above ``pos_on_min_z`` no part
+    draws them."""
+    from bnsae.experiments.calibration import PLATES_ON, part_coverage
+    plans = _box_plans(3)
+
+    def plates_on(**fit):
+        for k, v in fit.items():
+            monkeypatch.setitem(synth.RECT_FIT, k, v)
+        res = [synth.render_image(1, p) for p in plans]
+        cov = np.concatenate([part_coverage(r["mask"], r["pos"]) for r in res])
+        return float(((cov[:, 0] + cov[:, 2]) / 2 > PLATES_ON).mean())
+
+    assert synth.RECT_FIT["pos_on_p"] == 0.25 and synth.RECT_FIT["pos_on_min_z"] == 0.025
+    default = plates_on()
+    none = plates_on(pos_on_p=0.0)
+    too_high = plates_on(pos_on_p=1.0, pos_on_min_z=0.5)
+    assert default > 0.3 and none < 0.1 and too_high < 0.1
 
 
 def test_family_weights_thin_a_family_turn_by_turn(monkeypatch):
@@ -540,11 +602,12 @@ def test_camera_mosaic_keeps_flat_colours_and_puts_false_colour_at_edges(monkeyp
 
 
 def test_positive_plates_overlap_the_object_at_most_pos_plates_max(monkeypatch):
-    """``RECT_FIT["pos_plates_max"]`` (0.2, generators 1-15; 0.3 was a generator-14 trial): a positive is
+    """``RECT_FIT["pos_plates_max"]`` (0.2, generators 1-16; 0.3 was a generator-14 trial): a positive is
     kept only while each of its plate ends (the outer 14% of the opening) has under that share on the
     rendered object (shoes' collar walls, where one plate goes inside, aside), so a larger value keeps
     positives whose ends overlap the object more (docs/twin.md, "Generator 14")."""
-    assert synth.RECT_FIT["pos_plates_max"] == 0.2 and synth.RECT_FIT["pos_on_p"] == 0.0
+    assert synth.RECT_FIT["pos_plates_max"] == 0.2
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_p", 0.0)            # generator 16's tall tops keep theirs
     plan = [p for p in synth.make_plan(60, 1, 0, 2) if p.family != "shoe"][:12]
 
     def plates(v):
@@ -589,7 +652,7 @@ def test_printed_labels_take_their_inks_saturation(monkeypatch):
     colours unchanged (docs/twin.md, "Generator 15: printed labels")."""
     import colorsys
     assert synth.COLOUR_FIT["label_saturation"] == (0.5, 1.0) and synth.COLOUR_FIT["stripe_saturation"] == (0.4, 0.9)
-    assert synth.GENERATOR_VERSION == 15
+    assert synth.GENERATOR_VERSION >= 15
 
     def inks():
         synth.make_object.cache_clear()

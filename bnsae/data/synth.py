@@ -114,8 +114,12 @@ H, W = 480, 640
 # 15: printed labels in vivid inks (COLOUR_FIT["label_saturation"] on the boxes' labels,
 # COLOUR_FIT["stripe_saturation"] on the bottles' and cans'), the objects' own colours a little paler
 # (COLOUR_FIT["saturation"]): the V spread inside positives comes from colour that varies inside one
-# object, not from the spread of the objects' median colours (docs/twin.md, "Generator 15: printed labels")
-GENERATOR_VERSION = 15
+# object, not from the spread of the objects' median colours (docs/twin.md, "Generator 15: printed labels");
+# 16: tall boxes (SHAPE_FIT["tall_box"]: the Box's height above the table, as the real sample's boxes
+# stand), and positives across a tall part's top (a tall box's, a shoe's collar wall) opening about its
+# silhouette with their plates on the sides the camera sees (RECT_FIT["pos_on_p"], "pos_on_wall_p",
+# "pos_on_min_z", "pos_on_min_px"; docs/twin.md, "Generator 16: tall boxes, plates on their sides")
+GENERATOR_VERSION = 16
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -425,7 +429,11 @@ def _seg_dist(a, b, p0, p1):
 # Generator 11: footprint 1.55 -> 1.41, as its objects lie nearer the camera (POSE_FIT) and so larger in the image.
 # Generator 12: 1.41 -> 1.35, as its objects lie nearer still (POSE_FIT) and fewer are cut by the frame (the
 # depth-mask object size, 2768 px at 1.41 against the sample's 2322, +19%; at 1.35: 2561 px, +10%).
-SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.35, size_sd=0.3)
+# Generator 16: ``tall_box`` (None: generators 1-15, the Box's height drawn with the other boxes', 7-27 mm
+# once lowered): the Box's height above the table (m, not lowered) from the same draw, as the real
+# sample's boxes stand (height above the table inside the background-image object, per image: median
+# 69 mm, 95th percentile 123 mm; docs/twin.md, "Generator 16: tall boxes, plates on their sides").
+SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.35, size_sd=0.3, tall_box=(0.045, 0.16))
 # Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
 # 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
 # the real sample's V channel is redder than generator 2's, its U channel is not bluer). Generator 5
@@ -745,6 +753,9 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
         L = U(0.09, 0.2)
         Wd = U(0.035, 0.085) if name != "Deck_of_Cards" else U(0.06, 0.065)
         Hz = U(0.015, 0.06) if name != "Remote_Controller" else U(0.015, 0.025)
+        if name == "Box" and SHAPE_FIT["tall_box"] is not None:     # the same draw, mapped to a tall box's
+            lo, hi = SHAPE_FIT["tall_box"]                          # height above the table (m, not lowered)
+            Hz = (lo + (hi - lo) * (Hz - 0.015) / 0.045) / SHAPE_FIT["height"]
         if name == "Remote_Controller":
             col, dark = (U(0.04, 0.1),) * 3, True
             tex = dict(kind="spots", f1=U(250, 400), f2=U(250, 400), f3=0, p1=0, p2=0, thr=0.55, col2=(0.45, 0.45, 0.45))
@@ -1310,7 +1321,7 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # the real sample's annotators drew 22% of its positives (plates mostly on the object as the background
 # image shows it; generator 10: none). Trial C of docs/twin.md, "Generator 11 trials", set it to 0.8 with
 # the "off" negatives' share 0.10 -> 0.02: the Jiang-style row came within 3 points of the sample, but
-# sae-reg and bnsae+bnsae fell 4.5 and 6.5 points below it, so it stays off (generators 10 and 11).
+# sae-reg and bnsae+bnsae fell 4.5 and 6.5 points below it, so it stayed off (generators 10-15).
 # Generator 13 (docs/twin.md, "Generator 13: negatives drawn on the object"): the real sample's
 # annotators drew 97.7% of their negatives with the middle third on the object (background image; the
 # training folds' 5th percentile of that share 0.17-0.29), generator 12 80%: a negative of any kind but
@@ -1318,12 +1329,21 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # "off" kind is 0.02 of the draws (the folds' 0.7-2.9% of negatives off the object; rotated 0.30 -> 0.33,
 # askew 0.30 -> 0.35). ``pos_plate`` 30 -> 27.5 px: with fewer bulbs (short plates on their bases) the
 # positives' plate median rose to 28.0 px (+16% against the sample's 24.2).
+# Generator 16 (docs/twin.md, "Generator 16: tall boxes, plates on their sides"): ``pos_on_p`` 0.25 only
+# on parts whose top stands at least ``pos_on_min_z`` (m) above the table (0: any height, generators 11
+# trials) and whose silhouette is at least ``pos_on_min_px`` wide (25 px before): the tall boxes' tops;
+# ``pos_on_wall_p`` (None: ``pos_on_p``) the share on a shoe's collar wall, 0.9. The real sample's boxes
+# and shoes hold 44% of its positives and 78% of those with their plates on the object (each 0.38); a
+# tall part's sides, which the camera sees, are on the background-image object, and a positive across
+# its top, plates on them, does not look like a negative there as it does on a low slab (generator 11's
+# trial C, generator 14's e1).
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=27.5,
                 pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
                 pos_min_sep=12.0, pos_tries=400,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
                 neg_kinds=(0.33, 0.15, 0.02, 0.15, 0.35), neg_middle_on=0.25,
-                pos_on_p=0.0, pos_on_scale=(0.85, 1.0), pos_on_min_px=25.0, pos_plates_max=0.2)
+                pos_on_p=0.25, pos_on_scale=(0.85, 1.0), pos_on_min_px=10.0, pos_on_min_z=0.025, pos_on_wall_p=0.9,
+                pos_plates_max=0.2)
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
 # a negative with plates neg_plate an opening of median neg_opening (near the real sample's medians)
 RECT_REF = dict(pos_opening=36.0, neg_plate=32.0)
@@ -1355,10 +1375,13 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         tries += 1
         site = psites[int(rng.choice(len(psites), p=pw))]
         cc, th, part_px = _site_image(cam, pose, site, rng)
-        # on a flat-topped part (box, shoe, frame, blades) annotators also drew the opening across the
-        # part's top, its plates on the faces and body around it (``pos_on_p``; off by default)
-        on_faces = (RECT_FIT["pos_on_p"] > 0 and site.section == "rect"              # 0: no draw at all
-                    and part_px >= RECT_FIT["pos_on_min_px"] and rng.random() < RECT_FIT["pos_on_p"])
+        # on a tall flat-topped part (a tall box, a shoe's collar wall) annotators also drew the opening
+        # across the part's top, its plates on the sides around it (``pos_on_p``, ``pos_on_wall_p``)
+        p_on = RECT_FIT["pos_on_p"] if site.kind != "wall" or RECT_FIT["pos_on_wall_p"] is None \
+            else RECT_FIT["pos_on_wall_p"]
+        on_faces = (p_on > 0 and site.section == "rect"                              # 0: no draw at all
+                    and part_px >= RECT_FIT["pos_on_min_px"] and site.ztop >= RECT_FIT["pos_on_min_z"]
+                    and rng.random() < p_on)
         if on_faces:
             w = part_px * rng.uniform(*RECT_FIT["pos_on_scale"])
         else:

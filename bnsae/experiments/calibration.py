@@ -18,7 +18,10 @@ docs/twin.md records the design, the tolerances and the measured table):
   the objects lie in the image, ``CENTRE_PX``); where a rectangle's parts lie on the object as detection
   finds it from the background image (:func:`part_coverage`, on the depth
   sample's images): the share of positives whose plates lie mostly on it and
-  of negatives whose middle lies off it;
+  of negatives whose middle lies off it, and the first share again at the
+  reference's object mix (:func:`mix_matched_share`: per object name both roots
+  hold, weighted by the reference's positives; a 61-image sample's mix of
+  objects is not Cornell's, and this share differs most between objects);
 * **depth** (on a seeded sample of images): object size in pixels (Lenz's
   object region from depth, :func:`bnsae.detection.object_mask`, on the images
   where it lies on the object: :func:`depth_object_size`), the object's
@@ -320,6 +323,42 @@ def _coverage_counts(mask: np.ndarray, pos, neg) -> dict:
             "neg_n": float(len(neg)), "neg_middle_off": float((cn[:, 1] < MIDDLE_OFF).sum())}
 
 
+MIX_MIN_POSITIVES = 20     # an object name enters the mix-matched plates-on row with this many positives on both roots
+PLATES_ON_MIX = "positives with their plates on the object at the reference's object mix (fraction, background object)"
+
+
+def plates_on_by_object(im: pd.DataFrame) -> dict:
+    """``{object name: [positives, positives with their plates on the object]}`` over
+    :func:`image_statistics` rows (their ``object_name``, ``pos_n`` and ``pos_plates_on``); images
+    without a name (no ``z.txt`` line) or without the background object's counts (NaN) are left out."""
+    out: dict = {}
+    if not len(im) or "object_name" not in im:
+        return out
+    ok = im.dropna(subset=["object_name", "pos_n", "pos_plates_on"])
+    for name, n, on in zip(ok.object_name, ok.pos_n, ok.pos_plates_on):
+        got = out.setdefault(str(name), [0.0, 0.0])
+        got[0] += float(n)
+        got[1] += float(on)
+    return out
+
+
+def mix_matched_share(a: dict, b: dict, min_positives: int = MIX_MIN_POSITIVES) -> tuple[float, float, list]:
+    """The share of positives with their plates on the object on root ``a`` at root ``b``'s object mix:
+    ``(sum_o w_o a_o, sum_o w_o b_o, objects)`` over the object names with at least ``min_positives``
+    positives on both roots, ``a_o`` and ``b_o`` each root's share among the positives on objects of
+    that name and ``w_o`` ``b``'s positives on ``o`` over its positives on them all (a direct
+    standardisation; the second number is ``b``'s own share over those objects). ``a``, ``b``:
+    :func:`plates_on_by_object`. ``(nan, nan, [])`` when no name qualifies."""
+    names = [o for o in b if o in a and min(a[o][0], b[o][0]) >= min_positives]
+    if not names:
+        return math.nan, math.nan, []
+    w = np.array([b[o][0] for o in names], dtype=np.float64)
+    w /= w.sum()
+    ra = np.array([a[o][1] / a[o][0] for o in names])
+    rb = np.array([b[o][1] / b[o][0] for o in names])
+    return float(w @ ra), float(w @ rb), names
+
+
 FRINGE_GROW, FRINGE_TOP, FRINGE_MIN = 7, 0.10, 50    # px around the object; the strongest tenth of its Y edges
 
 
@@ -381,7 +420,8 @@ def image_statistics(ds: CornellDataset, images: int | None = None, seed: int = 
             continue
         if rec.background_path not in backgrounds:
             backgrounds[rec.background_path] = ds.load_background(rec)
-        rows.append({"image_id": rec.image_id, "positives": len(rec.pos), "negatives": len(rec.neg),
+        rows.append({"image_id": rec.image_id, "object_name": rec.object_name,
+                     "positives": len(rec.pos), "negatives": len(rec.neg),
                      **depth_image_statistics(depth, ds.load_rgb(rec), backgrounds[rec.background_path],
                                               rec.pos, rec.neg)})
     return pd.DataFrame(rows)
@@ -527,7 +567,7 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
         seeds = range(cal.seed, cal.seed + cal.fold_seeds)
         out = pd.concat([out, _averaged_recognition([(study, s) for s in seeds], networks, cal, progress)],
                         ignore_index=True)
-    out.attrs.update(root=str(study.root), images=n_img, rectangles=len(rs),
+    out.attrs.update(root=str(study.root), images=n_img, rectangles=len(rs), plates_on_by_object=plates_on_by_object(im),
                      protocol=f"image-wise {cal.folds}-fold, mean over fold seeds {cal.seed}-{cal.seed + cal.fold_seeds - 1}")
     return out
 
@@ -566,6 +606,14 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.Data
                 if "sample_spread" in T:
                     row[f"{who} sample spread"] = float(T["sample_spread"].get(s, np.nan))
         rows.append(row)
+    fa, fb = a.attrs.get("plates_on_by_object"), b.attrs.get("plates_on_by_object")
+    if fa is not None and fb is not None:            # after the plain row: the same at b's object mix
+        va, vb, _ = mix_matched_share(fa, fb)
+        tol = _tolerance(PLATES_ON_MIX)
+        at = next((i + 1 for i, r in enumerate(rows) if r["statistic"].startswith("positives with their plates")),
+                  len(rows))
+        rows.insert(at, {"group": "rectangles", "statistic": PLATES_ON_MIX, na: va, nb: vb, "gap": va - vb,
+                         "tolerance": str(tol), "pass": tol.passes(va, vb)})
     out = pd.DataFrame(rows)
     out.attrs.update({na: a.attrs, nb: b.attrs})
     return out
