@@ -434,6 +434,7 @@ def _seg_dist(a, b, p0, p1):
 # sample's boxes stand (height above the table inside the background-image object, per image: median
 # 69 mm, 95th percentile 123 mm; docs/twin.md, "Generator 16: tall boxes, plates on their sides").
 SHAPE_FIT = dict(section_power=4.0, height=0.45, footprint=1.35, size_sd=0.3, tall_box=(0.045, 0.16))
+BOX_HEIGHT = (0.015, 0.06)      # a box's height draw (m, before lowering); "tall_box" maps the Box's onto its range
 # Colour settings (generator 3): object colours take a saturation in ``saturation`` (generator 2:
 # 0.4-1.0), and the camera's white balance multiplies R, G, B by ``white_balance`` (generator 2: none;
 # the real sample's V channel is redder than generator 2's, its U channel is not bluer). Generator 5
@@ -752,10 +753,10 @@ def make_object(seed: int, object_id: int, family: str, name: str) -> ObjectSpec
     elif family == "box":
         L = U(0.09, 0.2)
         Wd = U(0.035, 0.085) if name != "Deck_of_Cards" else U(0.06, 0.065)
-        Hz = U(0.015, 0.06) if name != "Remote_Controller" else U(0.015, 0.025)
+        Hz = U(*BOX_HEIGHT) if name != "Remote_Controller" else U(0.015, 0.025)
         if name == "Box" and SHAPE_FIT["tall_box"] is not None:     # the same draw, mapped to a tall box's
-            lo, hi = SHAPE_FIT["tall_box"]                          # height above the table (m, not lowered)
-            Hz = (lo + (hi - lo) * (Hz - 0.015) / 0.045) / SHAPE_FIT["height"]
+            (lo, hi), (b0, b1) = SHAPE_FIT["tall_box"], BOX_HEIGHT   # height above the table (m, not lowered)
+            Hz = (lo + (hi - lo) * (Hz - b0) / (b1 - b0)) / SHAPE_FIT["height"]
         if name == "Remote_Controller":
             col, dark = (U(0.04, 0.1),) * 3, True
             tex = dict(kind="spots", f1=U(250, 400), f2=U(250, 400), f3=0, p1=0, p2=0, thr=0.55, col2=(0.45, 0.45, 0.45))

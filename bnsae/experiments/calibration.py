@@ -324,6 +324,7 @@ def _coverage_counts(mask: np.ndarray, pos, neg) -> dict:
 
 
 MIX_MIN_POSITIVES = 20     # an object name enters the mix-matched plates-on row with this many positives on both roots
+PLATES_ON_ROW = "positives with their plates on the object (fraction, background object)"
 PLATES_ON_MIX = "positives with their plates on the object at the reference's object mix (fraction, background object)"
 
 
@@ -331,15 +332,11 @@ def plates_on_by_object(im: pd.DataFrame) -> dict:
     """``{object name: [positives, positives with their plates on the object]}`` over
     :func:`image_statistics` rows (their ``object_name``, ``pos_n`` and ``pos_plates_on``); images
     without a name (no ``z.txt`` line) or without the background object's counts (NaN) are left out."""
-    out: dict = {}
     if not len(im) or "object_name" not in im:
-        return out
-    ok = im.dropna(subset=["object_name", "pos_n", "pos_plates_on"])
-    for name, n, on in zip(ok.object_name, ok.pos_n, ok.pos_plates_on):
-        got = out.setdefault(str(name), [0.0, 0.0])
-        got[0] += float(n)
-        got[1] += float(on)
-    return out
+        return {}
+    sums = im.dropna(subset=["object_name", "pos_n", "pos_plates_on"]).groupby("object_name", sort=False)[
+        ["pos_n", "pos_plates_on"]].sum()
+    return {str(name): [float(n), float(on)] for name, (n, on) in sums.iterrows()}
 
 
 def mix_matched_share(a: dict, b: dict, min_positives: int = MIX_MIN_POSITIVES) -> tuple[float, float, list]:
@@ -536,7 +533,7 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     add("rectangles", "rectangle centre row (px) median", rs.cy.median())
     add("rectangles", "rectangle centre column (px) median", rs.cx.median())
     im = image_statistics(ds, cal.depth_images, cal.seed)
-    add("rectangles", "positives with their plates on the object (fraction, background object)",
+    add("rectangles", PLATES_ON_ROW,
         im.pos_plates_on.sum() / im.pos_n.sum() if im.pos_n.sum() > 0 else np.nan)
     add("rectangles", "negatives with the middle off the object (fraction, background object)",
         im.neg_middle_off.sum() / im.neg_n.sum() if im.neg_n.sum() > 0 else np.nan)
@@ -610,8 +607,7 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.Data
     if fa is not None and fb is not None:            # after the plain row: the same at b's object mix
         va, vb, _ = mix_matched_share(fa, fb)
         tol = _tolerance(PLATES_ON_MIX)
-        at = next((i + 1 for i, r in enumerate(rows) if r["statistic"].startswith("positives with their plates")),
-                  len(rows))
+        at = next((i + 1 for i, r in enumerate(rows) if r["statistic"] == PLATES_ON_ROW), len(rows))
         rows.insert(at, {"group": "rectangles", "statistic": PLATES_ON_MIX, na: va, nb: vb, "gap": va - vb,
                          "tolerance": str(tol), "pass": tol.passes(va, vb)})
     out = pd.DataFrame(rows)
