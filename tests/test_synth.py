@@ -455,7 +455,7 @@ def test_tall_boxes_stand_at_the_sample_boxes_height(monkeypatch):
     table, after lowering), the same draw as before (generators 1-15: 7-27 mm once lowered), and
     leaves the other boxes (decks of cards here) and the colours as they were."""
     lo, hi = synth.SHAPE_FIT["tall_box"]
-    assert synth.GENERATOR_VERSION == 16 and (lo, hi) == (0.045, 0.16)
+    assert synth.GENERATOR_VERSION >= 16 and (lo, hi) == (0.045, 0.16)
 
     def objects(name):
         synth.make_object.cache_clear()

@@ -119,7 +119,7 @@ H, W = 480, 640
 # stand), and positives across a tall part's top (a tall box's, a shoe's collar wall) opening about its
 # silhouette with their plates on the sides the camera sees (RECT_FIT["pos_on_p"], "pos_on_wall_p",
 # "pos_on_min_z", "pos_on_min_px"; docs/twin.md, "Generator 16: tall boxes, plates on their sides")
-GENERATOR_VERSION = 16
+GENERATOR_VERSION = 17
 MARKER = "SYNTH_COMPLETE.json"
 
 # camera (Kinect v1-like)
@@ -1237,6 +1237,26 @@ def _plate_ends(mask: np.ndarray, rect: np.ndarray) -> tuple[float, float]:
     return _zone_fraction(mask, rect, 0.0, 0.14), _zone_fraction(mask, rect, 0.86, 1.0)
 
 
+_SPAN_T = np.arange(-200.0, 200.5, 0.5)                      # px along the closing line, both ways
+
+
+def _mask_span(mask: np.ndarray, centre, theta: float) -> float:
+    """The length (px) of the run of ``mask`` pixels on the line through ``centre`` at angle
+    ``theta`` that holds ``centre`` (nearest pixel, 0.5 px steps): the object's silhouette across
+    there as it was rendered. 0 when ``centre`` itself is off the mask."""
+    x = np.round(centre[0] + _SPAN_T * math.cos(theta)).astype(int)
+    y = np.round(centre[1] + _SPAN_T * math.sin(theta)).astype(int)
+    ok = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+    on = ok & mask[np.clip(y, 0, H - 1), np.clip(x, 0, W - 1)]
+    mid = len(_SPAN_T) // 2
+    if not on[mid]:
+        return 0.0
+    off = np.flatnonzero(~on)
+    lo = off[off < mid].max() + 1 if (off < mid).any() else 0
+    hi = off[off > mid].min() - 1 if (off > mid).any() else len(on) - 1
+    return float((hi - lo + 1) * 0.5)
+
+
 def _inside(rect: np.ndarray, margin: float = 1.0) -> bool:
     return bool((rect[:, 0] >= margin).all() and (rect[:, 0] <= W - 1 - margin).all()
                 and (rect[:, 1] >= margin).all() and (rect[:, 1] <= H - 1 - margin).all())
@@ -1343,8 +1363,8 @@ RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 
                 pos_min_sep=12.0, pos_tries=400,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
                 neg_kinds=(0.33, 0.15, 0.02, 0.15, 0.35), neg_middle_on=0.25,
-                pos_on_p=0.25, pos_on_scale=(0.85, 1.0), pos_on_min_px=10.0, pos_on_min_z=0.025, pos_on_wall_p=0.9,
-                pos_plates_max=0.2)
+                pos_on_p=0.15, pos_on_scale=(0.85, 1.0), pos_on_min_px=10.0, pos_on_min_z=0.014, pos_on_wall_p=1.0,
+                pos_on_span=True, pos_wall_weight=2.0, pos_plates_max=0.2)
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
 # a negative with plates neg_plate an opening of median neg_opening (near the real sample's medians)
 RECT_REF = dict(pos_opening=36.0, neg_plate=32.0)
@@ -1365,7 +1385,7 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     n_pos = 2 + int(rng.binomial(6, RECT_FIT["pos_p"]))
     n_neg = 1 + int(rng.binomial(5, RECT_FIT["neg_p"]))
     psites = [s for s in obj.sites if s.positive]
-    pw = np.array([1.0 if s.kind != "wall" else 0.5 for s in psites])
+    pw = np.array([1.0 if s.kind != "wall" else RECT_FIT["pos_wall_weight"] for s in psites])
     pw = pw / pw.sum()
     pos: list[np.ndarray] = []
     centres: list[np.ndarray] = []                                  # the positives' centres
@@ -1384,6 +1404,8 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
                     and part_px >= RECT_FIT["pos_on_min_px"] and site.ztop >= RECT_FIT["pos_on_min_z"]
                     and rng.random() < p_on)
         if on_faces:
+            if RECT_FIT["pos_on_span"]:                              # the silhouette as rendered
+                part_px = min(part_px, _mask_span(mask, cc, th)) or part_px
             w = part_px * rng.uniform(*RECT_FIT["pos_on_scale"])
         else:
             w = part_px * rng.uniform(*RECT_FIT["pos_scale"]) + rng.uniform(*RECT_FIT["pos_margin"])
