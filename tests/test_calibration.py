@@ -501,3 +501,10 @@ def test_plates_on_by_object_counts_named_images_and_compare_adds_the_matched_ro
     r = t.set_index("statistic").loc[cal.PLATES_ON_MIX]
     assert r.twin == pytest.approx(0.5) and r.real == pytest.approx(0.4) and r.tolerance == "±0.05"
     assert not r["pass"] and not t.set_index("statistic").loc[raw, "pass"]
+    # the plain row is shown beside the matched one and not judged; every other row is
+    assert t.set_index("statistic").judged.to_dict() == {raw: False, cal.PLATES_ON_MIX: True,
+                                                          "positives per image": True}
+    assert cal.compare(_stats([("rectangles", raw, 0.05, {})]), b).set_index("statistic").judged[raw]
+    b.attrs["plates_on_by_object"] = {"Box": [10.0, 4.0]}                      # under 20 positives: NaN
+    t = cal.compare(a, b).set_index("statistic")
+    assert np.isnan(t.loc[cal.PLATES_ON_MIX, "real"]) and t.judged[raw] and t.judged[cal.PLATES_ON_MIX]

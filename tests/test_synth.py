@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -491,7 +492,7 @@ def test_positives_across_a_tall_top_put_their_plates_on_its_sides(monkeypatch):
         cov = np.concatenate([part_coverage(r["mask"], r["pos"]) for r in res])
         return float(((cov[:, 0] + cov[:, 2]) / 2 > PLATES_ON).mean())
 
-    assert synth.RECT_FIT["pos_on_p"] == 0.25 and synth.RECT_FIT["pos_on_min_z"] == 0.025
+    assert synth.RECT_FIT["pos_on_p"] == 0.15 and synth.RECT_FIT["pos_on_min_z"] == 0.014   # generator 17
     default = plates_on()
     none = plates_on(pos_on_p=0.0)
     too_high = plates_on(pos_on_p=1.0, pos_on_min_z=0.5)
@@ -599,6 +600,61 @@ def test_camera_mosaic_keeps_flat_colours_and_puts_false_colour_at_edges(monkeyp
     white = synth._camera(grey, z).astype(float)
     chroma = lambda im: (im[4:-4, 4:-4, 0] - im[4:-4, 4:-4, 1]).std()    # noqa: E731
     assert 0.3 * chroma(white) < chroma(mosaic) < 0.9 * chroma(white)
+
+
+def test_mask_span_is_the_run_of_object_pixels_through_the_centre():
+    """``synth._mask_span``: the length of the run of mask pixels through a point along an angle,
+    by hand on a 20 x 40 px block (0.5 px steps: a run of k pixels reads k px); 0 off the mask, and
+    the run stops at the first gap."""
+    m = np.zeros((synth.H, synth.W), bool)
+    m[100:120, 200:240] = True                      # 20 rows, 40 columns
+    m[100:120, 250:260] = True                      # another blob 10 px to the right, past a gap
+    assert synth._mask_span(m, (220.0, 110.0), 0.0) == pytest.approx(40.0, abs=0.5)
+    assert synth._mask_span(m, (220.0, 110.0), math.pi / 2) == pytest.approx(20.0, abs=0.5)
+    assert synth._mask_span(m, (220.0, 110.0), math.pi) == pytest.approx(40.0, abs=0.5)   # either way
+    assert synth._mask_span(m, (220.0, 110.0), math.pi / 4) == pytest.approx(20 * math.sqrt(2), abs=1.0)
+    assert synth._mask_span(m, (245.0, 110.0), 0.0) == 0.0
+
+
+def test_positives_across_a_top_open_no_wider_than_the_rendered_silhouette(monkeypatch):
+    """Generator 17 (``pos_on_span``): a positive drawn across a flat-topped part opens about the
+    narrower of the part's outline and the silhouette as rendered through its centre
+    (:func:`synth._mask_span`); off (generator 16) the outline alone sets it. A stand-in span of 12 px
+    shows the wiring: every box positive then opens at most 12 px, and off it is not consulted (on
+    boxes the rendered silhouette is a few per cent narrower than the outline)."""
+    plans = _box_plans(3)
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_p", 1.0)
+    assert synth.RECT_FIT["pos_on_span"]
+
+    def openings():
+        res = [synth.render_image(1, p) for p in plans]
+        return np.concatenate([np.linalg.norm(r["pos"][:, 1] - r["pos"][:, 0], axis=1) for r in res])
+
+    rendered = openings()
+    monkeypatch.setattr(synth, "_mask_span", lambda mask, centre, theta: 12.0)
+    assert openings().max() <= 12.0 + 1e-6
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_span", False)     # the stand-in is not asked
+    outline = openings()
+    assert np.median(outline) > 30.0 and np.median(rendered) <= np.median(outline)
+
+
+def test_shoe_collar_walls_take_pos_wall_weight_times_a_body_share(monkeypatch):
+    """Generator 17: the collar wall, where a draw across it always keeps its plates on the wall's two
+    faces (``pos_on_wall_p`` 1), takes ``pos_wall_weight`` times a body's share of a shoe's positive
+    draws (0.5 in generators 1-16, now 2), so a larger weight puts more shoe positives' plates on
+    the shoe, as the calibration row counts them."""
+    from bnsae.experiments.calibration import PLATES_ON, part_coverage
+    shoes = [p for p in synth.make_plan(200, 1, 0, 2) if p.family == "shoe"][:6]
+    assert len(shoes) == 6 and synth.RECT_FIT["pos_wall_weight"] == 2.0
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_p", 0.0)              # only the wall draws across
+
+    def plates_on(weight):
+        monkeypatch.setitem(synth.RECT_FIT, "pos_wall_weight", weight)
+        res = [synth.render_image(1, p) for p in shoes]
+        cov = np.concatenate([part_coverage(r["mask"], r["pos"]) for r in res])
+        return float(((cov[:, 0] + cov[:, 2]) / 2 > PLATES_ON).mean())
+
+    assert plates_on(4.0) > plates_on(0.5) + 0.05
 
 
 def test_positive_plates_overlap_the_object_at_most_pos_plates_max(monkeypatch):

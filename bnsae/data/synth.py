@@ -118,7 +118,12 @@ H, W = 480, 640
 # 16: tall boxes (SHAPE_FIT["tall_box"]: the Box's height above the table, as the real sample's boxes
 # stand), and positives across a tall part's top (a tall box's, a shoe's collar wall) opening about its
 # silhouette with their plates on the sides the camera sees (RECT_FIT["pos_on_p"], "pos_on_wall_p",
-# "pos_on_min_z", "pos_on_min_px"; docs/twin.md, "Generator 16: tall boxes, plates on their sides")
+# "pos_on_min_z", "pos_on_min_px"; docs/twin.md, "Generator 16: tall boxes, plates on their sides"); 17:
+# the plates-on positives per object as the real sample's (boxes 0.38, shoes 0.385): fewer across tall box
+# tops (pos_on_p 0.25 -> 0.15), more across shoes' collar walls (RECT_FIT["pos_wall_weight"] 0.5 -> 2,
+# "pos_on_wall_p" 0.9 -> 1), any flat-topped part from 14 mm up (pos_on_min_z 25 -> 14 mm: shoes' bodies,
+# decks of cards), opening no wider than the silhouette as rendered (RECT_FIT["pos_on_span"];
+# docs/twin.md, "Generator 17: plates on the object, object by object")
 GENERATOR_VERSION = 17
 MARKER = "SYNTH_COMPLETE.json"
 
@@ -1358,13 +1363,20 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # tall part's sides, which the camera sees, are on the background-image object, and a positive across
 # its top, plates on them, does not look like a negative there as it does on a low slab (generator 11's
 # trial C, generator 14's e1).
+# Generator 17 (docs/twin.md, "Generator 17: plates on the object, object by object"): generator 16's
+# boxes had their plates on them for 0.56 of their positives (the sample's 0.38, its folds 0.32-0.44) and
+# its shoes 0.19 (0.385; 0.33-0.44). ``pos_on_p`` 0.15 on tops from ``pos_on_min_z`` = 14 mm (shoes'
+# bodies, 15-19 mm, and decks of cards now too); the collar wall takes ``pos_wall_weight`` = 2 times a
+# body's share of a shoe's draws (generators 1-16: 0.5), every one across it (``pos_on_wall_p`` 1); and
+# ``pos_on_span`` (False: generators 11-16) opens such a draw about the narrower of the part's outline
+# and the silhouette as rendered through its centre (``_mask_span``; a few per cent narrower on boxes).
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=27.5,
                 pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
                 pos_min_sep=12.0, pos_tries=400,
                 neg_opening=21.0, neg_opening_slope=0.2, neg_plate=27.0, neg_plate_max=46.0, neg_margin=(0.0, 10.0),
                 neg_kinds=(0.33, 0.15, 0.02, 0.15, 0.35), neg_middle_on=0.25,
                 pos_on_p=0.15, pos_on_scale=(0.85, 1.0), pos_on_min_px=10.0, pos_on_min_z=0.014, pos_on_wall_p=1.0,
-                pos_on_span=True, pos_wall_weight=2.0, pos_plates_max=0.2)
+                pos_on_span=True, pos_wall_weight=0.25, pos_on_family={"shoe": 0.45}, pos_plates_max=0.2)
 # reference sizes (px) of the two slopes: a positive of opening pos_opening has plates of median pos_plate,
 # a negative with plates neg_plate an opening of median neg_opening (near the real sample's medians)
 RECT_REF = dict(pos_opening=36.0, neg_plate=32.0)
@@ -1398,8 +1410,8 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
         cc, th, part_px = _site_image(cam, pose, site, rng)
         # on a tall flat-topped part (a tall box, a shoe's collar wall) annotators also drew the opening
         # across the part's top, its plates on the sides around it (``pos_on_p``, ``pos_on_wall_p``)
-        p_on = RECT_FIT["pos_on_p"] if site.kind != "wall" or RECT_FIT["pos_on_wall_p"] is None \
-            else RECT_FIT["pos_on_wall_p"]
+        p_on = RECT_FIT["pos_on_family"].get(obj.family, RECT_FIT["pos_on_p"]) \
+            if site.kind != "wall" or RECT_FIT["pos_on_wall_p"] is None else RECT_FIT["pos_on_wall_p"]
         on_faces = (p_on > 0 and site.section == "rect"                              # 0: no draw at all
                     and part_px >= RECT_FIT["pos_on_min_px"] and site.ztop >= RECT_FIT["pos_on_min_z"]
                     and rng.random() < p_on)

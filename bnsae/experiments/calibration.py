@@ -570,11 +570,17 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
 
 
 def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.DataFrame:
-    """Two :func:`statistics` tables side by side: ``group, statistic, <a>, <b>, gap, tolerance, pass``.
+    """Two :func:`statistics` tables side by side: ``group, statistic, <a>, <b>, gap, tolerance, pass,
+    judged``.
 
     ``gap = a - b`` (for a feature mean: ``(a - b) / std_b``, the row renamed
     "... mean gap (std)"); a statistic missing on one side has a NaN there and fails.
-    Recognition rows also give each side's spread over folds.
+    Recognition rows also give each side's spread over folds. ``judged`` is True on every row but
+    one: where both tables carry per-object plates-on counts and the share at ``b``'s object mix
+    (:func:`mix_matched_share`) is finite on both sides, the plain plates-on row
+    (``PLATES_ON_ROW``) is shown with its ``pass`` but not judged; the matched row after it is. The
+    plain share also measures which objects the images happen to show (on the real sample boxes and
+    shoes hold 44% of the positives; docs/twin.md, "Generator 17").
     """
     na, nb = names
     A = a.set_index("statistic")
@@ -610,6 +616,10 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.Data
         at = next((i + 1 for i, r in enumerate(rows) if r["statistic"] == PLATES_ON_ROW), len(rows))
         rows.insert(at, {"group": "rectangles", "statistic": PLATES_ON_MIX, na: va, nb: vb, "gap": va - vb,
                          "tolerance": str(tol), "pass": tol.passes(va, vb)})
+        if np.isfinite(va) and np.isfinite(vb) and at > 0 and rows[at - 1]["statistic"] == PLATES_ON_ROW:
+            rows[at - 1]["judged"] = False          # shown beside it; the matched row is the one judged
+    for r in rows:
+        r.setdefault("judged", True)
     out = pd.DataFrame(rows)
     out.attrs.update({na: a.attrs, nb: b.attrs})
     return out
