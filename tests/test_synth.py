@@ -431,6 +431,9 @@ def test_positives_across_a_flat_top_keep_plates_on_the_object(monkeypatch):
     monkeypatch.setitem(synth.RECT_FIT, "pos_on_min_z", 0.0)
     monkeypatch.setitem(synth.RECT_FIT, "pos_on_min_px", 25.0)
     monkeypatch.setitem(synth.RECT_FIT, "pos_on_wall_p", 0.0)
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_family", {})           # generator 17's shoes' own share
+    monkeypatch.setitem(synth.RECT_FIT, "pos_wall_weight", 0.5)
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_span", False)
 
     def plates_on(p_on):
         return np.mean([max(synth._plate_ends(res["mask"], q)) >= 0.2
@@ -638,27 +641,36 @@ def test_positives_across_a_top_open_no_wider_than_the_rendered_silhouette(monke
     assert np.median(outline) > 30.0 and np.median(rendered) <= np.median(outline)
 
 
-def test_shoe_collar_walls_take_pos_wall_weight_times_a_body_share(monkeypatch):
-    """Generator 17: the collar wall, where a draw across it always keeps its plates on the wall's two
-    faces (``pos_on_wall_p`` 1), takes ``pos_wall_weight`` times a body's share of a shoe's positive
-    draws (0.5 in generators 1-16, now 2), so a larger weight puts more shoe positives' plates on
-    the shoe, as the calibration row counts them."""
+def test_shoes_draw_across_their_body_and_wall_at_their_own_shares(monkeypatch):
+    """Generator 17: a shoe's body (15-19 mm high, over ``pos_on_min_z`` 14 mm) draws across its top at
+    the shoe's own share ``pos_on_family["shoe"]`` (0.45; other families ``pos_on_p``), and its collar
+    wall, where a draw across it keeps its plates on the wall's two faces (``pos_on_wall_p`` 1), takes
+    ``pos_wall_weight`` (0.25; 0.5 in generators 1-16) times a body's share of the draws. Either
+    share, raised, puts more of the shoes' positives' plates on the shoe as the calibration row counts
+    them; the family's share leaves the boxes as they were."""
     from bnsae.experiments.calibration import PLATES_ON, part_coverage
     shoes = [p for p in synth.make_plan(200, 1, 0, 2) if p.family == "shoe"][:6]
-    assert len(shoes) == 6 and synth.RECT_FIT["pos_wall_weight"] == 2.0
-    monkeypatch.setitem(synth.RECT_FIT, "pos_on_p", 0.0)              # only the wall draws across
+    assert len(shoes) == 6
+    assert synth.RECT_FIT["pos_wall_weight"] == 0.25 and synth.RECT_FIT["pos_on_family"] == {"shoe": 0.45}
 
-    def plates_on(weight):
-        monkeypatch.setitem(synth.RECT_FIT, "pos_wall_weight", weight)
-        res = [synth.render_image(1, p) for p in shoes]
+    def plates_on(plans, **fit):
+        for k, v in fit.items():
+            monkeypatch.setitem(synth.RECT_FIT, k, v)
+        res = [synth.render_image(1, p) for p in plans]
         cov = np.concatenate([part_coverage(r["mask"], r["pos"]) for r in res])
         return float(((cov[:, 0] + cov[:, 2]) / 2 > PLATES_ON).mean())
 
-    assert plates_on(4.0) > plates_on(0.5) + 0.05
+    default = plates_on(shoes)
+    assert plates_on(shoes, pos_on_family={"shoe": 0.0}) < default - 0.1
+    assert plates_on(shoes, pos_on_family={"shoe": 1.0}) > default + 0.05
+    monkeypatch.setitem(synth.RECT_FIT, "pos_on_family", {"shoe": 0.0})   # only the wall draws across
+    assert plates_on(shoes, pos_wall_weight=4.0) > plates_on(shoes, pos_wall_weight=0.25) + 0.05
+    boxes = _box_plans(3)
+    assert plates_on(boxes, pos_on_family={}) == plates_on(boxes, pos_on_family={"shoe": 1.0})
 
 
 def test_positive_plates_overlap_the_object_at_most_pos_plates_max(monkeypatch):
-    """``RECT_FIT["pos_plates_max"]`` (0.2, generators 1-16; 0.3 was a generator-14 trial): a positive is
+    """``RECT_FIT["pos_plates_max"]`` (0.2, generators 1-17; 0.3 was a generator-14 trial): a positive is
     kept only while each of its plate ends (the outer 14% of the opening) has under that share on the
     rendered object (shoes' collar walls, where one plate goes inside, aside), so a larger value keeps
     positives whose ends overlap the object more (docs/twin.md, "Generator 14")."""

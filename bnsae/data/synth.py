@@ -120,10 +120,11 @@ H, W = 480, 640
 # silhouette with their plates on the sides the camera sees (RECT_FIT["pos_on_p"], "pos_on_wall_p",
 # "pos_on_min_z", "pos_on_min_px"; docs/twin.md, "Generator 16: tall boxes, plates on their sides"); 17:
 # the plates-on positives per object as the real sample's (boxes 0.38, shoes 0.385): fewer across tall box
-# tops (pos_on_p 0.25 -> 0.15), more across shoes' collar walls (RECT_FIT["pos_wall_weight"] 0.5 -> 2,
-# "pos_on_wall_p" 0.9 -> 1), any flat-topped part from 14 mm up (pos_on_min_z 25 -> 14 mm: shoes' bodies,
-# decks of cards), opening no wider than the silhouette as rendered (RECT_FIT["pos_on_span"];
-# docs/twin.md, "Generator 17: plates on the object, object by object")
+# tops (pos_on_p 0.25 -> 0.15), any flat-topped part from 14 mm up (pos_on_min_z 25 -> 14 mm: shoes' bodies,
+# decks of cards), a shoe's body at the shoe's own share (RECT_FIT["pos_on_family"] shoe 0.45), its collar
+# wall less often and always across (RECT_FIT["pos_wall_weight"] 0.5 -> 0.25, "pos_on_wall_p" 0.9 -> 1),
+# opening no wider than the silhouette as rendered (RECT_FIT["pos_on_span"]; docs/twin.md, "Generator 17:
+# plates on the object, object by object")
 GENERATOR_VERSION = 17
 MARKER = "SYNTH_COMPLETE.json"
 
@@ -1365,11 +1366,14 @@ def _site_length_px(cam: Camera, pose, site: GraspSite) -> float:
 # trial C, generator 14's e1).
 # Generator 17 (docs/twin.md, "Generator 17: plates on the object, object by object"): generator 16's
 # boxes had their plates on them for 0.56 of their positives (the sample's 0.38, its folds 0.32-0.44) and
-# its shoes 0.19 (0.385; 0.33-0.44). ``pos_on_p`` 0.15 on tops from ``pos_on_min_z`` = 14 mm (shoes'
-# bodies, 15-19 mm, and decks of cards now too); the collar wall takes ``pos_wall_weight`` = 2 times a
-# body's share of a shoe's draws (generators 1-16: 0.5), every one across it (``pos_on_wall_p`` 1); and
-# ``pos_on_span`` (False: generators 11-16) opens such a draw about the narrower of the part's outline
-# and the silhouette as rendered through its centre (``_mask_span``; a few per cent narrower on boxes).
+# its shoes 0.19 (0.385; 0.33-0.44), whose body (15-19 mm high) never drew across its top. ``pos_on_p``
+# 0.15 on tops from ``pos_on_min_z`` = 14 mm (shoes' bodies and decks of cards now too), a family's own
+# share in ``pos_on_family`` ({}: ``pos_on_p`` for all; shoe 0.45: a tall box's ordinary draws are the
+# ones the plate-end rule turns away, so a box keeps more of its draws across than it makes, a shoe's
+# body does not); the collar wall takes ``pos_wall_weight`` = 0.25 times a body's share of a shoe's
+# draws (generators 1-16: 0.5), every one across it (``pos_on_wall_p`` 1); and ``pos_on_span`` (False:
+# generators 11-16) opens such a draw about the narrower of the part's outline and the silhouette as
+# rendered through its centre (``_mask_span``; a few per cent narrower on boxes).
 RECT_FIT = dict(pos_p=0.47, neg_p=0.37, pos_scale=(1.0, 1.35), pos_margin=(8.0, 18.0), pos_plate=27.5,
                 pos_plate_slope=0.6, pos_plate_sd=0.3, pos_plate_min=16.0, pos_angle_sd=18.0, pos_centre_sd=10.0,
                 pos_min_sep=12.0, pos_tries=400,
