@@ -580,7 +580,8 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.Data
     (:func:`mix_matched_share`) is finite on both sides, the plain plates-on row
     (``PLATES_ON_ROW``) is shown with its ``pass`` but not judged; the matched row after it is. The
     plain share also measures which objects the images happen to show (on the real sample boxes and
-    shoes hold 44% of the positives; docs/twin.md, "Generator 17").
+    shoes hold 44% of the positives; docs/twin.md, "Generator 17: plates on the object, object by
+    object").
     """
     na, nb = names
     A = a.set_index("statistic")
