@@ -454,6 +454,18 @@ def _box_plans(n=3):
     return out[:n]
 
 
+def _plates_on_share(monkeypatch, plans, **fit) -> float:
+    """The share of the positives of ``render_image(1, p)`` over ``plans``, with ``RECT_FIT`` entries
+    ``fit`` set, whose plates lie on the rendered object as the calibration row counts them
+    (:func:`bnsae.experiments.calibration._coverage_counts`)."""
+    from bnsae.experiments.calibration import _coverage_counts
+    for k, v in fit.items():
+        monkeypatch.setitem(synth.RECT_FIT, k, v)
+    counts = [_coverage_counts(r["mask"], r["pos"], r["neg"])
+              for r in (synth.render_image(1, p) for p in plans)]
+    return sum(c["pos_plates_on"] for c in counts) / sum(c["pos_n"] for c in counts)
+
+
 def test_tall_boxes_stand_at_the_sample_boxes_height(monkeypatch):
     """Generator 16: ``SHAPE_FIT["tall_box"]`` maps the Box's height draw onto that range (m above the
     table, after lowering), the same draw as before (generators 1-15: 7-27 mm once lowered), and
@@ -485,15 +497,10 @@ def test_positives_across_a_tall_top_put_their_plates_on_its_sides(monkeypatch):
     box's sides (both plate thirds mostly on the rendered object, as the calibration row counts);
     with ``pos_on_p`` 0 the positives keep their plate ends off it, and above ``pos_on_min_z`` no part
     draws them."""
-    from bnsae.experiments.calibration import PLATES_ON, part_coverage
     plans = _box_plans(3)
 
     def plates_on(**fit):
-        for k, v in fit.items():
-            monkeypatch.setitem(synth.RECT_FIT, k, v)
-        res = [synth.render_image(1, p) for p in plans]
-        cov = np.concatenate([part_coverage(r["mask"], r["pos"]) for r in res])
-        return float(((cov[:, 0] + cov[:, 2]) / 2 > PLATES_ON).mean())
+        return _plates_on_share(monkeypatch, plans, **fit)
 
     assert synth.RECT_FIT["pos_on_p"] == 0.15 and synth.RECT_FIT["pos_on_min_z"] == 0.014   # generator 17
     default = plates_on()
@@ -648,17 +655,12 @@ def test_shoes_draw_across_their_body_and_wall_at_their_own_shares(monkeypatch):
     ``pos_wall_weight`` (0.25; 0.5 in generators 1-16) times a body's share of the draws. Either
     share, raised, puts more of the shoes' positives' plates on the shoe as the calibration row counts
     them; the family's share leaves the boxes as they were."""
-    from bnsae.experiments.calibration import PLATES_ON, part_coverage
     shoes = [p for p in synth.make_plan(200, 1, 0, 2) if p.family == "shoe"][:6]
     assert len(shoes) == 6
     assert synth.RECT_FIT["pos_wall_weight"] == 0.25 and synth.RECT_FIT["pos_on_family"] == {"shoe": 0.45}
 
     def plates_on(plans, **fit):
-        for k, v in fit.items():
-            monkeypatch.setitem(synth.RECT_FIT, k, v)
-        res = [synth.render_image(1, p) for p in plans]
-        cov = np.concatenate([part_coverage(r["mask"], r["pos"]) for r in res])
-        return float(((cov[:, 0] + cov[:, 2]) / 2 > PLATES_ON).mean())
+        return _plates_on_share(monkeypatch, plans, **fit)
 
     default = plates_on(shoes)
     assert plates_on(shoes, pos_on_family={"shoe": 0.0}) < default - 0.1
@@ -667,6 +669,18 @@ def test_shoes_draw_across_their_body_and_wall_at_their_own_shares(monkeypatch):
     assert plates_on(shoes, pos_wall_weight=4.0) > plates_on(shoes, pos_wall_weight=0.25) + 0.05
     boxes = _box_plans(3)
     assert plates_on(boxes, pos_on_family={}) == plates_on(boxes, pos_on_family={"shoe": 1.0})
+
+
+def test_a_zero_wall_weight_on_a_shoe_with_no_other_positive_site_is_an_error(monkeypatch):
+    """A shoe too wide to grasp across its body has the collar wall as its only positive site; with
+    ``pos_wall_weight`` 0 no positive could be drawn, and rendering says so and names the object."""
+    plan = next(p for p in synth.make_plan(400, 1, 0, 2) if p.family == "shoe"
+                and [s.kind for s in synth.make_object(1, p.object_id, "shoe", p.object_name).sites
+                     if s.positive] == ["wall"])
+    synth.render_image(1, plan)                                       # the default weight draws
+    monkeypatch.setitem(synth.RECT_FIT, "pos_wall_weight", 0.0)
+    with pytest.raises(ValueError, match=f"Shoe \\(object {plan.object_id}\\).*pos_wall_weight"):
+        synth.render_image(1, plan)
 
 
 def test_positive_plates_overlap_the_object_at_most_pos_plates_max(monkeypatch):

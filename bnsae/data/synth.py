@@ -1402,6 +1402,9 @@ def grasp_rectangles(scene: dict, obj: ObjectSpec, pose, mask: np.ndarray, rng):
     n_neg = 1 + int(rng.binomial(5, RECT_FIT["neg_p"]))
     psites = [s for s in obj.sites if s.positive]
     pw = np.array([1.0 if s.kind != "wall" else RECT_FIT["pos_wall_weight"] for s in psites])
+    if not pw.sum() > 0:
+        raise ValueError(f"{obj.name} (object {obj.object_id}): its only positive site is a collar wall and "
+                         f"RECT_FIT['pos_wall_weight'] is {RECT_FIT['pos_wall_weight']}: no positive can be drawn")
     pw = pw / pw.sum()
     pos: list[np.ndarray] = []
     centres: list[np.ndarray] = []                                  # the positives' centres

@@ -614,11 +614,12 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.Data
     if fa is not None and fb is not None:            # after the plain row: the same at b's object mix
         va, vb, _ = mix_matched_share(fa, fb)
         tol = _tolerance(PLATES_ON_MIX)
-        at = next((i + 1 for i, r in enumerate(rows) if r["statistic"] == PLATES_ON_ROW), len(rows))
-        rows.insert(at, {"group": "rectangles", "statistic": PLATES_ON_MIX, na: va, nb: vb, "gap": va - vb,
-                         "tolerance": str(tol), "pass": tol.passes(va, vb)})
-        if np.isfinite(va) and np.isfinite(vb) and at > 0 and rows[at - 1]["statistic"] == PLATES_ON_ROW:
-            rows[at - 1]["judged"] = False          # shown beside it; the matched row is the one judged
+        plain = next((i for i, r in enumerate(rows) if r["statistic"] == PLATES_ON_ROW), None)
+        rows.insert(len(rows) if plain is None else plain + 1,
+                    {"group": "rectangles", "statistic": PLATES_ON_MIX, na: va, nb: vb, "gap": va - vb,
+                     "tolerance": str(tol), "pass": tol.passes(va, vb)})
+        if plain is not None and np.isfinite(va) and np.isfinite(vb):
+            rows[plain]["judged"] = False           # shown beside it; the matched row is the one judged
     for r in rows:
         r.setdefault("judged", True)
     out = pd.DataFrame(rows)
