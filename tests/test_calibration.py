@@ -143,10 +143,10 @@ def test_table_colour_of_the_backgrounds(root):
     grey = np.full((480, 640, 3), 255, np.uint8)
     grey[100:380, 100:540] = 128
     np.testing.assert_allclose(cal.table_colour(grey), _yuv((128, 128, 128)), atol=1e-6)   # border pixels do not count
-    st = cal.statistics(root, config.profile("ci"), recognition=False).set_index("statistic").value
+    st = cal.statistics(root, config.profile("ci"), recognition=False).set_index("id").value
     want = np.median([_yuv(c) for c in BACKGROUNDS], axis=0)
     for c, w in zip("YUV", want):
-        assert st[f"table colour {c} (backgrounds)"] == pytest.approx(w)
+        assert st[f"table_{c}"] == pytest.approx(w)
     no_bg = ds.subset([N_IMAGES + 99])           # the image without a background: NaN, so the row fails
     assert np.isnan(cal.background_statistics(no_bg).Y.median())
 
@@ -165,60 +165,74 @@ def test_feature_statistics_by_channel_and_class():
 
 def test_statistics_and_recognition_rows(root):
     prof = config.profile("ci")
-    st = cal.statistics(root, prof, recognition=True, networks=()).set_index("statistic").value
-    assert st["positives per image"] == 2 and st["negatives per image"] == 1
-    assert st["positive width (opening, px) median"] == pytest.approx(40, abs=1e-3)
-    assert st["negative aspect w/h median"] == pytest.approx(0.5, abs=1e-4)
-    assert st["aspect overlap of positives and negatives"] == 0
-    assert st["positive spacing (px, to the nearest other positive) median"] == pytest.approx(0, abs=1e-3)
-    assert st["positives within 10 px of another (fraction)"] == 1.0
-    assert st["object size from depth (px, mask on the object) median"] == 3600
-    assert st["object size from the background (px) median"] == 3600      # the 5 images naming a background
-    assert st["depth object mask off the object (fraction of images)"] == 0
-    assert st["hole (no depth) fraction"] == pytest.approx(400 / (480 * 640))
-    assert st["rectangle centre row (px) median"] == pytest.approx(230, abs=1e-3)
-    assert st["rectangle centre column (px) median"] == pytest.approx(330, abs=1e-3)
-    assert st["table range gradient at the positives (mm per px) median"] < 0.05   # a flat table
-    assert st["accuracy shape (%)"] == 100.0         # positives and negatives differ in shape only
-    assert 0 <= st["accuracy chance (%)"] <= 100 and 0 <= st["accuracy logreg (%)"] <= 100
-    assert 0 <= st["accuracy jiang (%)"] <= 100       # CalibrationConfig.baselines: a Jiang-style row
+    table = cal.statistics(root, prof, recognition=True, networks=())
+    st = table.set_index("id").value
+    assert st["pos_per_image"] == 2 and st["neg_per_image"] == 1
+    assert st["pos_width"] == pytest.approx(40, abs=1e-3)
+    assert st["neg_aspect"] == pytest.approx(0.5, abs=1e-4)
+    assert st["aspect_overlap"] == 0
+    assert st["pos_spacing"] == pytest.approx(0, abs=1e-3)
+    assert st["pos_near"] == 1.0
+    assert st["object_px_depth"] == 3600
+    assert st["object_px_background"] == 3600      # the 5 images naming a background
+    assert st["depth_mask_off"] == 0
+    assert st["hole_fraction"] == pytest.approx(400 / (480 * 640))
+    assert st["centre_row"] == pytest.approx(230, abs=1e-3)
+    assert st["centre_col"] == pytest.approx(330, abs=1e-3)
+    assert st["table_gradient"] < 0.05             # a flat table
+    assert st["accuracy_shape"] == 100.0           # positives and negatives differ in shape only
+    assert 0 <= st["accuracy_chance"] <= 100 and 0 <= st["accuracy_logreg"] <= 100
+    assert 0 <= st["accuracy_jiang"] <= 100        # CalibrationConfig.baselines: a Jiang-style row
     chroma = [math.hypot(*(_yuv(OBJECT_RGB)[1:] - _yuv(BACKGROUNDS[k % 3])[1:])) for k in range(N_IMAGES - 1)]
-    assert st["object-table chroma distance (UV, object against the background under it) median"] == \
-        pytest.approx(np.median(chroma), abs=1e-4)         # the images naming a background
+    assert st["chroma_distance"] == pytest.approx(np.median(chroma), abs=1e-4)   # the images naming a background
     # every rectangle lies inside the 60 x 60 px object: plates on it, no middle off it
-    assert st["positives with their plates on the object (fraction, background object)"] == 1.0
-    assert st["negatives with the middle off the object (fraction, background object)"] == 0.0
+    assert st["pos_plates_on"] == 1.0
+    assert st["neg_middle_off"] == 0.0
     rec = [n for n in st.index if n.startswith("accuracy")]
-    assert rec == [f"accuracy {m} (%)" for m in ("chance", "shape", "logreg", "jiang")]
-    assert {f"feature {c} positive std" for c in config.CHANNELS} <= set(st.index)
+    assert rec == [f"accuracy_{m}" for m in ("chance", "shape", "logreg", "jiang")]
+    assert {f"feature_{c}_pos_std" for c in config.CHANNELS} <= set(st.index)
+    # every id is unique, and each row shows its sentence beside it
+    assert table["id"].is_unique
+    by = table.set_index("id")
+    assert by.loc["pos_plates_on", "statistic"] == \
+        "positives with their plates on the object (fraction, background object)"
+    assert by.loc["accuracy_shape", "statistic"] == "accuracy shape (%)"
+    assert by.loc["feature_Nz_neg_std", ["group", "statistic"]].tolist() == ["features", "feature Nz negative std"]
 
 
 def _stats(rows) -> pd.DataFrame:
-    return pd.DataFrame([{"group": g, "statistic": s, "value": v, **kw} for g, s, v, kw in rows])
+    """A :func:`statistics`-like table of ``(id, value, extra columns)`` rows."""
+    return pd.DataFrame([{"group": cal.row(i).group, "id": i, "statistic": cal.row(i).statistic, "value": v, **kw}
+                         for i, v, kw in rows])
 
 
 def test_compare_gaps_tolerances_and_missing_rows():
-    a = _stats([("rectangles", "positive aspect w/h median", 1.2, {}),
-                ("recognition", "accuracy shape (%)", 84.0, {"spread": 1.0}),
-                ("features", "feature D positive mean", 0.3, {"scale": 2.0}),
-                ("depth", "table residual rms (mm)", 5.0, {})])
-    b = _stats([("rectangles", "positive aspect w/h median", 1.4, {}),
-                ("recognition", "accuracy shape (%)", 86.5, {"spread": 2.0}),
-                ("features", "feature D positive mean", 0.1, {"scale": 0.2}),
-                ("depth", "object size (px) median", 2500.0, {})])
-    t = cal.compare(a, b).set_index("statistic")
-    r = t.loc["positive aspect w/h median"]
+    a = _stats([("pos_aspect", 1.2, {}), ("accuracy_shape", 84.0, {"spread": 1.0}),
+                ("feature_D_pos_mean", 0.3, {"scale": 2.0}), ("table_rms", 5.0, {})])
+    b = _stats([("pos_aspect", 1.4, {}), ("accuracy_shape", 86.5, {"spread": 2.0}),
+                ("feature_D_pos_mean", 0.1, {"scale": 0.2}), ("object_px_background", 2500.0, {})])
+    t = cal.compare(a, b).set_index("id")
+    assert list(t.index) == ["pos_aspect", "accuracy_shape", "feature_D_pos_mean_gap", "object_px_background",
+                             "table_rms"]                                                 # b's order, then a's
+    r = t.loc["pos_aspect"]
     assert r.gap == pytest.approx(-0.2) and r.tolerance == "±15%" and bool(r["pass"])       # 14.3% off
-    r = t.loc["accuracy shape (%)"]
+    assert r.statistic == "positive aspect w/h median" and r.group == "rectangles"
+    r = t.loc["accuracy_shape"]
     assert r.gap == pytest.approx(-2.5) and bool(r["pass"]) and r["real spread"] == 2.0
-    r = t.loc["feature D positive mean gap (std)"]
-    assert r.gap == pytest.approx(1.0) and not r["pass"]                                    # 1 std apart
-    assert not t.loc["object size (px) median", "pass"]                                     # missing on the twin
-    assert not t.loc["table residual rms (mm)", "pass"]                                     # missing on the real side
+    r = t.loc["feature_D_pos_mean_gap"]
+    assert r.gap == pytest.approx(1.0) and not r["pass"] and r.tolerance == "±0.5"          # 1 std apart
+    assert r.statistic == "feature D positive mean gap (std)"
+    assert not t.loc["object_px_background", "pass"]                                        # missing on the twin
+    assert not t.loc["table_rms", "pass"]                                                   # missing on the real side
     assert cal.Tolerance("absolute", 3).passes(89.0, 86.0) and not cal.Tolerance("absolute", 3).passes(90.1, 86.0)
-    assert str(cal._tolerance("rectangle centre row (px) median")) == "±20"              # px, not %
-    assert str(cal._tolerance("table range gradient at the positives (mm per px) median")) == "±15%"
+    assert str(cal.tolerance("centre_row")) == "±20"                                        # px, not %
+    assert str(cal.tolerance("table_gradient")) == "±15%"
+    assert str(cal.tolerance("feature_Y_neg_std")) == "±30%" and str(cal.tolerance("accuracy_sae+bnsae")) == "±3"
     assert not cal.Tolerance("relative", 0.15).passes(1.2, 1.45)
+    with pytest.raises(KeyError, match="unknown calibration row id 'object size'"):
+        cal.row("object size")
+    with pytest.raises(KeyError, match="feature_Q_pos_std"):
+        cal.row("feature_Q_pos_std")                                                        # no channel Q
 
 
 @pytest.fixture(scope="module")
@@ -248,16 +262,16 @@ def test_ci_twin_is_hard_in_the_way_cornell_is(ci_twin):
     assert 0.1 < cal.distribution_overlap(pos, neg) < 0.7
     assert pos.median() > 1.0 > neg.median()
     # the openings overlap too: the negatives' widest quarter reaches into the positives' narrowest
-    # tenth (real sample: 75th percentile 26.6 px against 10th 18.9 px; docs/twin.md, "Generator 6")
+    # tenth (real sample: 75th percentile 26.6 px against 10th 18.9 px)
     w = rs.width
     assert np.percentile(w[rs.label == 0], 75) > np.percentile(w[rs.label == 1], 10)
 
 
 def test_ci_twin_rectangles_are_drawn_in_proportion_as_cornells_are(ci_twin):
-    """Generator 7 (docs/twin.md): on the real sample a positive's log opening and log plate length
-    correlate (0.49; negatives 0.26), and its negatives' plates stay under about 44 px (90th
-    percentile 43.8). Generator 6 drew them independently (correlation -0.01) and let the negatives'
-    plates follow wide parts to 60 px."""
+    """On the real sample a positive's log opening and log plate length correlate (0.49; negatives
+    0.26), and its negatives' plates stay under about 44 px (90th percentile 43.8): the twin draws
+    them together, and caps the negatives' plates (a twin drawing them independently measured a
+    correlation of -0.01, its negatives' plates following wide parts to 60 px)."""
     rs = cal.rectangle_statistics(load_dataset(ci_twin))
     pos, neg = rs[rs.label == 1], rs[rs.label == 0]
     assert np.corrcoef(np.log(pos.width), np.log(pos.height))[0, 1] > 0.25
@@ -267,9 +281,9 @@ def test_ci_twin_rectangles_are_drawn_in_proportion_as_cornells_are(ci_twin):
 
 
 def test_ci_twin_positives_are_spaced_as_cornells_are(ci_twin):
-    """Generator 9 (docs/twin.md): the real sample's annotators drew no two positives of an image
-    within 5 px of each other (1.4% within 10 px, median distance to the nearest other positive 18.2
-    px); generator 8 drew 62% of them within 10 px of another (median 7.5 px)."""
+    """The real sample's annotators drew no two positives of an image within 5 px of each other
+    (1.4% within 10 px, median distance to the nearest other positive 18.2 px); a twin without a
+    minimum separation measured 62% within 10 px of another (median 7.5 px)."""
     sp = cal.positive_spacing(cal.rectangle_statistics(load_dataset(ci_twin))).nearest.dropna()
     assert len(sp) > 20
     assert sp.min() >= synth.RECT_FIT["pos_min_sep"] - 0.01                  # the files round vertices
@@ -277,12 +291,11 @@ def test_ci_twin_positives_are_spaced_as_cornells_are(ci_twin):
 
 
 def test_ci_twin_has_flat_objects_the_depth_mask_misses(ci_twin):
-    """Generator 7: the "flat" family (sunglasses, scissors) lies lower than the depth object mask's
-    8 mm, as 7 of the real sample's 61 images do (sunglasses, markers: the mask is another blob there).
-    On the twin the depth mask is off the object on some images, and they are mostly flat or thin
-    objects (generator 11: on one of the CI twin's shoe images the strip of backboard inside the frame
-    is a larger depth blob than the low shoe's, and the mask takes it, as it takes other blobs on the
-    real images)."""
+    """The "flat" family (sunglasses, scissors) lies lower than the depth object mask's 8 mm, as 7 of
+    the real sample's 61 images do (sunglasses, markers: the mask is another blob there). On the twin
+    the depth mask is off the object on some images, and they are mostly flat or thin objects (on one
+    of the CI twin's shoe images the strip of backboard inside the frame is a larger depth blob than
+    the low shoe's, and the mask takes it, as it takes other blobs on the real images)."""
     ds = load_dataset(ci_twin)
     im = cal.image_statistics(ds)
     names = {r.image_id: r.object_name for r in ds.records}
@@ -293,9 +306,9 @@ def test_ci_twin_has_flat_objects_the_depth_mask_misses(ci_twin):
 
 
 def test_ci_twin_table_is_white_as_cornells_is(ci_twin):
-    """Generator 5 (docs/twin.md): every real background is one white table, median (Y, U, V)
-    (0.83, -0.107, 0.028) with a spread of 0.03 in Y; generators 1-4 drew wood, blue and green
-    tables too (their V median 0.058, Y spread 0.12). The twin's backgrounds are near-neutral whites."""
+    """Every real background is one white table, median (Y, U, V) (0.83, -0.107, 0.028) with a
+    spread of 0.03 in Y. The twin's backgrounds are near-neutral whites (a twin with wood, blue and
+    green tables measured a V median of 0.058 and a Y spread of 0.12)."""
     bg = cal.background_statistics(load_dataset(ci_twin))
     assert len(bg) >= 2
     assert bg.Y.min() > 0.6 and 0.72 < bg.Y.median() < 0.92 and bg.Y.std(ddof=0) < 0.08
@@ -303,11 +316,11 @@ def test_ci_twin_table_is_white_as_cornells_is(ci_twin):
 
 
 def test_ci_twin_surfaces_face_the_camera_as_cornells_do(ci_twin):
-    """Generator 3 (docs/twin.md): the twin's objects are lower and flatter, so the surface normals
-    inside the depth masks face the camera about as squarely as the real sample's. Measured (paper
-    features, positives): the real sample's Nz mean 0.735, median 0.83, 13% of the entries below 0.4;
-    generator 2's 150-image twin 0.55, 0.49, 46%; generator 3's about 0.65, 0.80, 32% (33% on this CI
-    twin). The calibration table's tolerance on the mean is 0.735 - 0.5 * 0.265 = 0.60."""
+    """The surface normals inside the depth masks face the camera about as squarely as the real
+    sample's. Measured (paper features, positives): the real sample's Nz mean 0.735, median 0.83, 13%
+    of the entries below 0.4; a 150-image twin with taller, rounder objects 0.55, 0.49, 46%; the twin's
+    low, flat objects about 0.65, 0.80, 32% (33% on this CI twin). The calibration table's tolerance
+    on the mean is 0.735 - 0.5 * 0.265 = 0.60."""
     prof = config.profile("ci")
     fs = cal.study_of(ci_twin, prof).features
     st = cal.feature_statistics(fs.x, fs.mask, fs.y, prof.features.mask_threshold).set_index(["channel", "label"])
@@ -316,32 +329,32 @@ def test_ci_twin_surfaces_face_the_camera_as_cornells_do(ci_twin):
     S = fs.x.shape[1] // 7
     pos = np.asarray(fs.y) == 1
     nz = np.asarray(fs.x)[pos, 6 * S:][np.asarray(fs.mask)[pos, 6 * S:] > prof.features.mask_threshold]
-    assert np.median(nz) > 0.7                                   # generator 2: 0.49
-    assert (nz < 0.4).mean() < 0.4                               # fewer steep walls: generator 2 had 0.46
+    assert np.median(nz) > 0.7                                   # taller, rounder objects: 0.49
+    assert (nz < 0.4).mean() < 0.4                               # fewer steep walls (taller objects: 0.46)
 
 
 def test_size_matched_recognition_averages_seeded_samples(synth_root):
     """The twin's recognition rows at the reference's size: one sample equals the recognition
     statistics of that seeded sample; two samples average them and report their spread."""
     prof = config.profile("ci")
-    one = cal.size_matched_recognition(synth_root, prof, 8, networks=(), samples=1).set_index("statistic")
+    one = cal.size_matched_recognition(synth_root, prof, 8, networks=(), samples=1).set_index("id")
     ref = cal.recognition_statistics(cal.study_of(synth_root, prof, 8, seed=0), (), 5, 0, 0.01).set_index("method")
     for m in ("chance", "shape", "logreg"):
-        assert one.loc[f"accuracy {m} (%)", "value"] == pytest.approx(ref.loc[m, "accuracy_%"])
-        assert one.loc[f"accuracy {m} (%)", "sample_spread"] == 0
-    two = cal.size_matched_recognition(synth_root, prof, 8, networks=(), samples=2).set_index("statistic")
+        assert one.loc[f"accuracy_{m}", "value"] == pytest.approx(ref.loc[m, "accuracy_%"])
+        assert one.loc[f"accuracy_{m}", "sample_spread"] == 0
+    two = cal.size_matched_recognition(synth_root, prof, 8, networks=(), samples=2).set_index("id")
     other = cal.recognition_statistics(cal.study_of(synth_root, prof, 8, seed=1), (), 5, 1, 0.01).set_index("method")
     for m in ("shape", "logreg"):
         a, b = ref.loc[m, "accuracy_%"], other.loc[m, "accuracy_%"]
-        assert two.loc[f"accuracy {m} (%)", "value"] == pytest.approx((a + b) / 2)
-        assert two.loc[f"accuracy {m} (%)", "sample_spread"] == pytest.approx(abs(a - b) / 2)
+        assert two.loc[f"accuracy_{m}", "value"] == pytest.approx((a + b) / 2)
+        assert two.loc[f"accuracy_{m}", "sample_spread"] == pytest.approx(abs(a - b) / 2)
 
 
 def test_calibration_table_measures_a_larger_twin_at_the_reference_size(synth_root, root):
     """A 16-image twin against the 6-image constructed root: recognition rows from samples of 6."""
     prof = config.profile("ci")
-    t = cal.calibration_table(synth_root, root, prof, networks=()).set_index("statistic")
-    assert "twin sample spread" in t.columns
+    t = cal.calibration_table(synth_root, root, prof, networks=()).set_index("id")
+    assert "twin sample spread" in t.columns and t.index.is_unique
     assert t.attrs["twin"]["recognition"].endswith("samples of 6 images, averaged")
     assert t.attrs["twin"]["images"] == 16          # the other rows: all the twin's images
 
@@ -387,13 +400,13 @@ def test_a_roots_recognition_rows_average_fold_assignments(root, monkeypatch):
     with the spread over seeds beside them; compare() carries both sides' sample spreads."""
     prof = config.profile("ci")
     monkeypatch.setitem(config.CALIBRATION, "ci", dataclasses.replace(config.calibration(prof), fold_seeds=2))
-    st = cal.statistics(root, prof, recognition=True, networks=()).set_index("statistic")
+    st = cal.statistics(root, prof, recognition=True, networks=()).set_index("id")
     study = cal.study_of(root, prof)
     per = [cal.recognition_statistics(study, (), 5, s, 0.01).set_index("method") for s in (0, 1)]
     for m in ("chance", "logreg"):
         a, b = (p.loc[m, "accuracy_%"] for p in per)
-        assert st.loc[f"accuracy {m} (%)", "value"] == pytest.approx((a + b) / 2)
-        assert st.loc[f"accuracy {m} (%)", "sample_spread"] == pytest.approx(abs(a - b) / 2)
+        assert st.loc[f"accuracy_{m}", "value"] == pytest.approx((a + b) / 2)
+        assert st.loc[f"accuracy_{m}", "sample_spread"] == pytest.approx(abs(a - b) / 2)
     t = cal.compare(st.reset_index(), st.reset_index())
     assert {"twin sample spread", "real sample spread"} <= set(t.columns)
 
@@ -490,21 +503,34 @@ def test_plates_on_by_object_counts_named_images_and_compare_adds_the_matched_ro
                        "pos_n": [4.0, 6.0, 5.0, 3.0, np.nan], "pos_plates_on": [1.0, 3.0, 5.0, 0.0, np.nan]})
     assert cal.plates_on_by_object(im) == {"Box": [10.0, 4.0], "Shoe": [3.0, 0.0]}   # unnamed and NaN left out
     assert cal.plates_on_by_object(pd.DataFrame()) == {}
-    raw = "positives with their plates on the object (fraction, background object)"
-    a = _stats([("rectangles", raw, 0.05, {}), ("rectangles", "positives per image", 4.0, {})])
-    b = _stats([("rectangles", raw, 0.25, {}), ("rectangles", "positives per image", 4.5, {})])
-    assert cal.PLATES_ON_MIX not in set(cal.compare(a, b).statistic)            # no counts: no row
+    a = _stats([("pos_plates_on", 0.05, {}), ("pos_per_image", 4.0, {})])
+    b = _stats([("pos_plates_on", 0.25, {}), ("pos_per_image", 4.5, {})])
+    assert "pos_plates_on_mix" not in set(cal.compare(a, b)["id"])             # no counts: no row
     a.attrs["plates_on_by_object"] = {"Box": [40.0, 20.0], "Mug": [100.0, 0.0]}
     b.attrs["plates_on_by_object"] = {"Box": [30.0, 12.0], "Tape": [30.0, 0.0]}
     t = cal.compare(a, b)
-    assert list(t.statistic[:2]) == [raw, cal.PLATES_ON_MIX]                    # right after the plain row
-    r = t.set_index("statistic").loc[cal.PLATES_ON_MIX]
+    assert list(t["id"][:2]) == ["pos_plates_on", "pos_plates_on_mix"]          # right after the plain row
+    r = t.set_index("id").loc["pos_plates_on_mix"]
     assert r.twin == pytest.approx(0.5) and r.real == pytest.approx(0.4) and r.tolerance == "±0.05"
-    assert not r["pass"] and not t.set_index("statistic").loc[raw, "pass"]
+    assert r.statistic.startswith("positives with their plates on the object at the reference's object mix")
+    assert not r["pass"] and not t.set_index("id").loc["pos_plates_on", "pass"]
     # the plain row is shown beside the matched one and not judged; every other row is
-    assert t.set_index("statistic").judged.to_dict() == {raw: False, cal.PLATES_ON_MIX: True,
-                                                          "positives per image": True}
-    assert cal.compare(_stats([("rectangles", raw, 0.05, {})]), b).set_index("statistic").judged[raw]
+    assert t.set_index("id").judged.to_dict() == {"pos_plates_on": False, "pos_plates_on_mix": True,
+                                                  "pos_per_image": True}
+    assert cal.compare(_stats([("pos_plates_on", 0.05, {})]), b).set_index("id").judged["pos_plates_on"]
     b.attrs["plates_on_by_object"] = {"Box": [10.0, 4.0]}                      # under 20 positives: NaN
-    t = cal.compare(a, b).set_index("statistic")
-    assert np.isnan(t.loc[cal.PLATES_ON_MIX, "real"]) and t.judged[raw] and t.judged[cal.PLATES_ON_MIX]
+    t = cal.compare(a, b).set_index("id")
+    assert np.isnan(t.loc["pos_plates_on_mix", "real"]) and t.judged["pos_plates_on"] and t.judged["pos_plates_on_mix"]
+
+
+def test_print_table_prints_every_row_by_id(synth_root, root):
+    """``print_table``: one line per row of the table it returns, led by the row's id, and the
+    judged count."""
+    import io
+    buf = io.StringIO()
+    t = cal.print_table(synth_root, root, recognition=False, profile="ci", file=buf)
+    lines = buf.getvalue().splitlines()
+    assert len(lines) == len(t) + 3 and not (t.group == "recognition").any()
+    assert [ln.split()[0] for ln in lines[2:-1]] == list(t["id"])
+    judged = t[t["judged"]]
+    assert lines[-1] == f"{int(judged['pass'].sum())} of {len(judged)} judged rows within tolerance"

@@ -1,8 +1,12 @@
 """Calibration of a Cornell-format root against another: the synthetic twin beside the real sample.
 
 The same statistics are measured on both roots and set side by side, one row
-per statistic, with the gap, a tolerance and a pass/fail (issue 12;
-docs/twin.md records the design, the tolerances and the measured table):
+per statistic, with the gap, a tolerance and a pass/fail (docs/twin.md records
+the design and the measured table). Each row is keyed by a short identifier
+(column ``id``, e.g. ``pos_plates_on``, ``hole_fraction``, ``feature_D_pos_std``,
+``accuracy_sae+bnsae``); :data:`ROWS` gives each fixed row's group, the sentence shown
+for it (column ``statistic``) and its tolerance, :func:`row` every row's.
+:func:`print_table` prints the table of two roots:
 
 * **rectangles** (docs/method.md s.2 conventions, :func:`bnsae.data.cornell.rect_params`):
   positives and negatives per image; medians of the opening ``w = |p1 p2|``,
@@ -61,6 +65,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -108,26 +114,90 @@ POINTS3 = Tolerance("absolute", 3.0)
 CENTRE_PX = Tolerance("absolute", 20.0)      # where rectangles lie in the image: within 20 px (a plate's length)
 
 
-def _tolerance(name: str) -> Tolerance:
-    """The tolerance of a statistic (issue 12: recognition within 3 points, size and aspect
-    medians within 15%; the rest are this module's choices, docs/twin.md)."""
-    if name.startswith("accuracy"):
-        return POINTS3
-    if name.startswith("rectangle centre"):
-        return CENTRE_PX
-    if name.endswith("median"):
-        return REL15
-    if "per image" in name:
-        return REL20
-    if "angle concentration" in name or "overlap" in name:
-        return Tolerance("absolute", 0.15)
-    if name.startswith("feature") and "mean gap" in name:
-        return Tolerance("absolute", 0.5)
-    if name.startswith("feature"):
-        return REL30
-    if "fraction" in name or name.startswith("table colour"):
-        return Tolerance("absolute", 0.05)
-    return REL50
+ABS05, ABS015 = Tolerance("absolute", 0.05), Tolerance("absolute", 0.15)
+FEATURE_MEAN_GAP = Tolerance("absolute", 0.5)   # a feature mean within half the reference's std of it
+NEAR_PX = 10.0          # two positives' centres closer than this count as the same grasp drawn twice
+
+
+@dataclass(frozen=True)
+class Row:
+    """One calibration row: its group, the sentence shown for it and its tolerance
+    (recognition within 3 points and size and aspect medians within 15%, as the calibration's
+    brief asks; the rest are this module's choices, docs/twin.md)."""
+    group: str
+    statistic: str
+    tolerance: Tolerance
+
+
+def _rows(group: str, tolerance: Tolerance, **sentences) -> dict:
+    return {k: Row(group, v, tolerance) for k, v in sentences.items()}
+
+
+ROWS: dict[str, Row] = {          # the fixed rows by id, in the table's order within a group
+    **_rows("rectangles", REL20, pos_per_image="positives per image", neg_per_image="negatives per image"),
+    **{f"{who}_{k}": Row("rectangles", f"{name} {text}", tol)
+       for who, name in (("pos", "positive"), ("neg", "negative"))
+       for k, text, tol in (("width", "width (opening, px) median", REL15),
+                            ("height", "height (plates, px) median", REL15),
+                            ("aspect", "aspect w/h median", REL15),
+                            ("angle_conc", "angle concentration", ABS015))},
+    **_rows("rectangles", ABS015, aspect_overlap="aspect overlap of positives and negatives"),
+    **_rows("rectangles", REL15, pos_spacing="positive spacing (px, to the nearest other positive) median"),
+    **_rows("rectangles", ABS05, pos_near=f"positives within {NEAR_PX:g} px of another (fraction)"),
+    **_rows("rectangles", CENTRE_PX, centre_row="rectangle centre row (px) median",
+            centre_col="rectangle centre column (px) median"),
+    **_rows("rectangles", ABS05,
+            pos_plates_on="positives with their plates on the object (fraction, background object)",
+            pos_plates_on_mix="positives with their plates on the object at the reference's object mix "
+                              "(fraction, background object)",
+            neg_middle_off="negatives with the middle off the object (fraction, background object)"),
+    **_rows("depth", REL15, object_px_depth="object size from depth (px, mask on the object) median",
+            object_px_background="object size from the background (px) median"),
+    **_rows("depth", ABS05, depth_mask_off="depth object mask off the object (fraction of images)"),
+    **_rows("depth", REL50, table_rms="table residual rms (mm)"),
+    **_rows("depth", REL15, table_gradient="table range gradient at the positives (mm per px) median"),
+    **_rows("depth", REL50, pixel_noise="pixel noise on the table (mm)"),
+    **_rows("depth", ABS05, linear_fraction="linear-run (inpainted) fraction",
+            jump_fraction="depth jump (> 2 cm) fraction", hole_fraction="hole (no depth) fraction"),
+    **_rows("colour", ABS05, **{f"table_{c}": f"table colour {c} (backgrounds)" for c in "YUV"}),
+    **_rows("colour", REL15,
+            chroma_distance="object-table chroma distance (UV, object against the background under it) median",
+            edge_fringe="colour fringe at the object's edges (opponent colour off the 5x5 median, strongest "
+                        "tenth of Y edges) median"),
+}
+_WHO = {"pos": "positive", "neg": "negative"}
+
+
+def feature_id(channel: str, label: int, kind: str) -> str:
+    """The id of a per-channel feature row: ``feature_<channel>_<pos|neg>_<mean|std|mean_gap>``
+    (``mean_gap``: :func:`compare`'s row for a mean, in units of the reference's std)."""
+    return f"feature_{channel}_{'pos' if label == 1 else 'neg'}_{kind}"
+
+
+def accuracy_id(method: str) -> str:
+    """The id of a recognition row: ``accuracy_<method>`` (the method's own name, e.g. ``accuracy_sae+bnsae``)."""
+    return f"accuracy_{method}"
+
+
+def row(id_: str) -> Row:
+    """The :class:`Row` of a row id: a :data:`ROWS` entry, a feature row (:func:`feature_id`) or
+    a recognition row (:func:`accuracy_id`). An unknown id raises ``KeyError`` naming it."""
+    if id_ in ROWS:
+        return ROWS[id_]
+    m = re.fullmatch(r"feature_(\w+?)_(pos|neg)_(mean|std|mean_gap)", id_)
+    if m and m.group(1) in CHANNELS:
+        c, who, kind = m.groups()
+        text = {"mean": "mean", "std": "std", "mean_gap": "mean gap (std)"}[kind]
+        return Row("features", f"feature {c} {_WHO[who]} {text}", REL30 if kind == "std" else FEATURE_MEAN_GAP)
+    if id_.startswith("accuracy_") and len(id_) > len("accuracy_"):
+        return Row("recognition", f"accuracy {id_[len('accuracy_'):]} (%)", POINTS3)
+    raise KeyError(f"unknown calibration row id {id_!r} (the fixed ones: {', '.join(ROWS)}; "
+                   f"feature_<channel>_<pos|neg>_<mean|std>; accuracy_<method>)")
+
+
+def tolerance(id_: str) -> Tolerance:
+    """The tolerance of row ``id_`` (:func:`row`)."""
+    return row(id_).tolerance
 
 
 # --------------------------------------------------------------------------- per-rectangle and per-image
@@ -140,9 +210,6 @@ def rectangle_statistics(ds: CornellDataset) -> pd.DataFrame:
     return pd.DataFrame({"image_id": t.image_id.to_numpy(), "label": t.label.to_numpy(), "cx": cx, "cy": cy,
                          "width": w, "height": h, "aspect": w / np.maximum(h, 1e-9),
                          "angle_deg": np.degrees(theta) % 180.0})
-
-
-NEAR_PX = 10.0          # two positives' centres closer than this count as the same grasp drawn twice
 
 
 def nearest_distances(centres, groups) -> np.ndarray:
@@ -219,8 +286,7 @@ def _table_gradient(surface: np.ndarray, pos) -> float:
     """The fitted table's range gradient (mm per px, magnitude; central differences of
     :func:`bnsae.detection.table_surface`) at the mean centre of an image's finite positives
     (NaN without one): how fast the table's range changes under the rectangles, which the
-    camera's tilt and where the object lies both set (docs/twin.md, "Generator 11: objects where
-    the real ones lie, warmer colours")."""
+    camera's tilt and where the object lies both set."""
     P = _finite(pos) if pos is not None else np.zeros((0, 4, 2))
     if not len(P):
         return np.nan
@@ -298,8 +364,7 @@ def part_coverage(mask: np.ndarray, rects) -> np.ndarray:
     """(n, 3): the share of each rectangle's three parts along the opening p1->p2 (first plate
     third, middle third, second plate third) that lies inside ``mask``, sampled on a 12 x 6 grid
     (:func:`bnsae.rectangles.rect_points`; 4 x 6 points a part, nearest pixel; points outside the
-    image count as off the mask). ``rects``: (n, 4, 2) finite corners in Cornell's order
-    (docs/twin.md, "Generator 11 trials: where the annotators put the plates")."""
+    image count as off the mask). ``rects``: (n, 4, 2) finite corners in Cornell's order."""
     m = np.asarray(mask, dtype=bool)
     P = rect_points(rects, _COVER_U, _COVER_V)                                  # (n, 12, 6, 2)
     x, y = np.round(P[..., 0]).astype(int), np.round(P[..., 1]).astype(int)
@@ -324,8 +389,6 @@ def _coverage_counts(mask: np.ndarray, pos, neg) -> dict:
 
 
 MIX_MIN_POSITIVES = 20     # an object name enters the mix-matched plates-on row with this many positives on both roots
-PLATES_ON_ROW = "positives with their plates on the object (fraction, background object)"
-PLATES_ON_MIX = "positives with their plates on the object at the reference's object mix (fraction, background object)"
 
 
 def plates_on_by_object(im: pd.DataFrame) -> dict:
@@ -366,7 +429,7 @@ def edge_fringe(rgb: np.ndarray, mask: np.ndarray) -> float:
     its neighbourhood's, in the opponent axes ``(R - G, B - (R + G) / 2) / 255`` (zero for every grey,
     which Lenz's U and V are not: his U of grey g is -0.0559 g / 128). A demosaiced colour camera (the
     Kinect's is a Bayer sensor) puts false colour on luminance edges: 0 for a grey object on a grey
-    table, and for any image tinted uniformly (docs/twin.md, "Generator 14"). NaN with fewer than
+    table, and for any image tinted uniformly. NaN with fewer than
     ``FRINGE_MIN`` edge pixels."""
     mask = np.asarray(mask, bool)
     rgb = np.asarray(rgb)[..., :3].astype(np.float32)
@@ -497,7 +560,7 @@ def recognition_statistics(study: Study, networks=(), k: int = 5, seed: int = 0,
 # --------------------------------------------------------------------------- all statistics of a root
 def statistics(root, prof: config.Profile | None = None, recognition: bool = True, networks=None,
                images: int | None = None, progress: bool = False) -> pd.DataFrame:
-    """Every calibration statistic of ``root``: rows ``group, statistic, value``.
+    """Every calibration statistic of ``root``: rows ``group, id, statistic, value`` (:func:`row`).
 
     ``images``: a seeded sample of the root's images for every statistic (None: all);
     the depth statistics use at most ``config.calibration(prof).depth_images`` of them.
@@ -512,53 +575,47 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
     ds = study.ds
     rows = []
 
-    def add(group, name, value):
-        rows.append({"group": group, "statistic": name, "value": float(value)})
+    def add(id_, value, **extra):
+        r = row(id_)
+        rows.append({"group": r.group, "id": id_, "statistic": r.statistic, "value": float(value), **extra})
 
     rs = rectangle_statistics(ds)
     n_img = len(ds)
-    add("rectangles", "positives per image", rs.label.sum() / n_img)
-    add("rectangles", "negatives per image", (rs.label == 0).sum() / n_img)
-    for lab, who in ((1, "positive"), (0, "negative")):
+    add("pos_per_image", rs.label.sum() / n_img)
+    add("neg_per_image", (rs.label == 0).sum() / n_img)
+    for lab, who in ((1, "pos"), (0, "neg")):
         g = rs[rs.label == lab]
-        add("rectangles", f"{who} width (opening, px) median", g.width.median())
-        add("rectangles", f"{who} height (plates, px) median", g.height.median())
-        add("rectangles", f"{who} aspect w/h median", g.aspect.median())
-        add("rectangles", f"{who} angle concentration", angle_concentration(g.angle_deg))
-    add("rectangles", "aspect overlap of positives and negatives",
-        distribution_overlap(rs.aspect[rs.label == 1], rs.aspect[rs.label == 0]))
+        add(f"{who}_width", g.width.median())
+        add(f"{who}_height", g.height.median())
+        add(f"{who}_aspect", g.aspect.median())
+        add(f"{who}_angle_conc", angle_concentration(g.angle_deg))
+    add("aspect_overlap", distribution_overlap(rs.aspect[rs.label == 1], rs.aspect[rs.label == 0]))
     sp = positive_spacing(rs).nearest.dropna()
-    add("rectangles", "positive spacing (px, to the nearest other positive) median", sp.median())
-    add("rectangles", f"positives within {NEAR_PX:g} px of another (fraction)", (sp < NEAR_PX).mean())
-    add("rectangles", "rectangle centre row (px) median", rs.cy.median())
-    add("rectangles", "rectangle centre column (px) median", rs.cx.median())
+    add("pos_spacing", sp.median())
+    add("pos_near", (sp < NEAR_PX).mean())
+    add("centre_row", rs.cy.median())
+    add("centre_col", rs.cx.median())
     im = image_statistics(ds, cal.depth_images, cal.seed)
-    add("rectangles", PLATES_ON_ROW,
-        im.pos_plates_on.sum() / im.pos_n.sum() if im.pos_n.sum() > 0 else np.nan)
-    add("rectangles", "negatives with the middle off the object (fraction, background object)",
-        im.neg_middle_off.sum() / im.neg_n.sum() if im.neg_n.sum() > 0 else np.nan)
-    add("depth", "object size from depth (px, mask on the object) median", depth_object_size(im))
-    add("depth", "object size from the background (px) median", im.object_bg_px.median())
-    add("depth", "depth object mask off the object (fraction of images)", im.depth_mask_off.mean())
-    add("depth", "table residual rms (mm)", im.table_rms_mm.median())
-    add("depth", "table range gradient at the positives (mm per px) median", im.table_gradient_mm_px.median())
-    add("depth", "pixel noise on the table (mm)", im.pixel_noise_mm.median())
-    add("depth", "linear-run (inpainted) fraction", im.linear_fraction.mean())
-    add("depth", "depth jump (> 2 cm) fraction", im.jump_fraction.mean())
-    add("depth", "hole (no depth) fraction", im.hole_fraction.mean())
+    add("pos_plates_on", im.pos_plates_on.sum() / im.pos_n.sum() if im.pos_n.sum() > 0 else np.nan)
+    add("neg_middle_off", im.neg_middle_off.sum() / im.neg_n.sum() if im.neg_n.sum() > 0 else np.nan)
+    add("object_px_depth", depth_object_size(im))
+    add("object_px_background", im.object_bg_px.median())
+    add("depth_mask_off", im.depth_mask_off.mean())
+    add("table_rms", im.table_rms_mm.median())
+    add("table_gradient", im.table_gradient_mm_px.median())
+    add("pixel_noise", im.pixel_noise_mm.median())
+    add("linear_fraction", im.linear_fraction.mean())
+    add("jump_fraction", im.jump_fraction.mean())
+    add("hole_fraction", im.hole_fraction.mean())
     bg = background_statistics(ds)
     for c in "YUV":
-        add("colour", f"table colour {c} (backgrounds)", bg[c].median() if len(bg) else np.nan)
-    add("colour", "object-table chroma distance (UV, object against the background under it) median",
-        im.chroma_contrast.median())
-    add("colour", "colour fringe at the object's edges (opponent colour off the 5x5 median, strongest tenth of Y edges) median",
-        im.edge_fringe.median())
+        add(f"table_{c}", bg[c].median() if len(bg) else np.nan)
+    add("chroma_distance", im.chroma_contrast.median())
+    add("edge_fringe", im.edge_fringe.median())
     fst = feature_statistics(study.features.x, study.features.mask, study.y, prof.features.mask_threshold)
     for r in fst.itertuples():
-        who = "positive" if r.label == 1 else "negative"
-        rows.append({"group": "features", "statistic": f"feature {r.channel} {who} mean", "value": float(r.mean),
-                     "scale": float(r.std)})
-        add("features", f"feature {r.channel} {who} std", r.std)
+        add(feature_id(r.channel, r.label, "mean"), r.mean, scale=float(r.std))
+        add(feature_id(r.channel, r.label, "std"), r.std)
     out = pd.DataFrame(rows)
     if recognition:
         seeds = range(cal.seed, cal.seed + cal.fold_seeds)
@@ -570,58 +627,56 @@ def statistics(root, prof: config.Profile | None = None, recognition: bool = Tru
 
 
 def compare(a: pd.DataFrame, b: pd.DataFrame, names=("twin", "real")) -> pd.DataFrame:
-    """Two :func:`statistics` tables side by side: ``group, statistic, <a>, <b>, gap, tolerance, pass,
-    judged``.
+    """Two :func:`statistics` tables side by side, matched on ``id``: ``group, id, statistic, <a>,
+    <b>, gap, tolerance, pass, judged``.
 
-    ``gap = a - b`` (for a feature mean: ``(a - b) / std_b``, the row renamed
-    "... mean gap (std)"); a statistic missing on one side has a NaN there and fails.
-    Recognition rows also give each side's spread over folds. ``judged`` is True on every row but
-    one: where both tables carry per-object plates-on counts and the share at ``b``'s object mix
-    (:func:`mix_matched_share`) is finite on both sides, the plain plates-on row
-    (``PLATES_ON_ROW``) is shown with its ``pass`` but not judged; the matched row after it is. The
-    plain share also measures which objects the images happen to show (on the real sample boxes and
-    shoes hold 44% of the positives; docs/twin.md, "Generator 17: plates on the object, object by
-    object").
+    ``gap = a - b`` (for a feature mean: ``(a - b) / std_b``, the row's id ``..._mean_gap``); a
+    statistic missing on one side has a NaN there and fails. Recognition rows also give each
+    side's spread over folds. ``judged`` is True on every row but one: where both tables carry
+    per-object plates-on counts and the share at ``b``'s object mix (:func:`mix_matched_share`,
+    row ``pos_plates_on_mix``) is finite on both sides, the plain ``pos_plates_on`` row is shown
+    with its ``pass`` but not judged; the matched row after it is. The plain share also measures
+    which objects the images happen to show (on the real sample boxes and shoes hold 44% of the
+    positives, against 4% of Cornell's images by ``z.txt``).
     """
     na, nb = names
-    A = a.set_index("statistic")
-    B = b.set_index("statistic")
-    order = list(dict.fromkeys(list(b.statistic) + list(a.statistic)))
+    A = a.set_index("id")
+    B = b.set_index("id")
+    order = list(dict.fromkeys(list(b["id"]) + list(a["id"])))
     rows = []
     for s in order:
         va = float(A.value.get(s, np.nan))
         vb = float(B.value.get(s, np.nan))
-        group = (B.group.get(s) if s in B.index else A.group.get(s))
-        name, gap = s, va - vb
-        if group == "features" and s.endswith(" mean"):
+        id_, gap = s, va - vb
+        if row(s).group == "features" and s.endswith("_mean"):
             scale = float(B["scale"].get(s, np.nan)) if "scale" in B else np.nan
-            name = s + " gap (std)"
+            id_ = s + "_gap"
             gap = (va - vb) / scale if scale and np.isfinite(scale) else np.nan
-            tol = _tolerance(name)
-            ok = tol.passes(gap, 0.0)
+            ok = tolerance(id_).passes(gap, 0.0)
         else:
-            tol = _tolerance(name)
-            ok = tol.passes(va, vb)
-        row = {"group": group, "statistic": name, na: va, nb: vb, "gap": gap, "tolerance": str(tol), "pass": ok}
-        if group == "recognition":
-            row[f"{na} spread"] = float(A["spread"].get(s, np.nan)) if "spread" in A else np.nan
-            row[f"{nb} spread"] = float(B["spread"].get(s, np.nan)) if "spread" in B else np.nan
+            ok = tolerance(id_).passes(va, vb)
+        r = row(id_)
+        out_row = {"group": r.group, "id": id_, "statistic": r.statistic, na: va, nb: vb, "gap": gap,
+                   "tolerance": str(r.tolerance), "pass": ok}
+        if r.group == "recognition":
+            out_row[f"{na} spread"] = float(A["spread"].get(s, np.nan)) if "spread" in A else np.nan
+            out_row[f"{nb} spread"] = float(B["spread"].get(s, np.nan)) if "spread" in B else np.nan
             for who, T in ((na, A), (nb, B)):
                 if "sample_spread" in T:
-                    row[f"{who} sample spread"] = float(T["sample_spread"].get(s, np.nan))
-        rows.append(row)
+                    out_row[f"{who} sample spread"] = float(T["sample_spread"].get(s, np.nan))
+        rows.append(out_row)
     fa, fb = a.attrs.get("plates_on_by_object"), b.attrs.get("plates_on_by_object")
     if fa is not None and fb is not None:            # after the plain row: the same at b's object mix
         va, vb, _ = mix_matched_share(fa, fb)
-        tol = _tolerance(PLATES_ON_MIX)
-        plain = next((i for i, r in enumerate(rows) if r["statistic"] == PLATES_ON_ROW), None)
+        r = row("pos_plates_on_mix")
+        plain = next((i for i, x in enumerate(rows) if x["id"] == "pos_plates_on"), None)
         rows.insert(len(rows) if plain is None else plain + 1,
-                    {"group": "rectangles", "statistic": PLATES_ON_MIX, na: va, nb: vb, "gap": va - vb,
-                     "tolerance": str(tol), "pass": tol.passes(va, vb)})
+                    {"group": r.group, "id": "pos_plates_on_mix", "statistic": r.statistic, na: va, nb: vb,
+                     "gap": va - vb, "tolerance": str(r.tolerance), "pass": r.tolerance.passes(va, vb)})
         if plain is not None and np.isfinite(va) and np.isfinite(vb):
             rows[plain]["judged"] = False           # shown beside it; the matched row is the one judged
-    for r in rows:
-        r.setdefault("judged", True)
+    for x in rows:
+        x.setdefault("judged", True)
     out = pd.DataFrame(rows)
     out.attrs.update({na: a.attrs, nb: b.attrs})
     return out
@@ -631,7 +686,7 @@ def size_matched_recognition(root, prof: config.Profile, images: int, networks=N
                              progress: bool = False) -> pd.DataFrame:
     """Recognition rows of ``root`` measured on ``samples`` seeded samples of ``images`` of its
     images (seeds ``cal.seed``, ``cal.seed + 1``, ...; each with its own image-wise folds),
-    averaged: rows ``group, statistic, value, spread`` (spread: the mean over samples of the
+    averaged: rows ``group, id, statistic, value, spread`` (spread: the mean over samples of the
     std over folds) plus ``sample_spread`` (the std of the samples' means, ddof 0)."""
     cal = config.calibration(prof)
     networks = cal.networks if networks is None else tuple(networks)
@@ -643,16 +698,17 @@ def size_matched_recognition(root, prof: config.Profile, images: int, networks=N
 
 def _averaged_recognition(runs, networks, cal: config.CalibrationConfig, progress: bool) -> pd.DataFrame:
     """:func:`recognition_statistics` of each ``(study, fold seed)`` in ``runs`` (samples of a
-    root, or one root under several fold assignments), averaged: rows ``group, statistic, value,
-    spread`` (the mean over runs of the std over folds) and ``sample_spread`` (the std of the
+    root, or one root under several fold assignments), averaged: rows ``group, id, statistic,
+    value, spread`` (the mean over runs of the std over folds) and ``sample_spread`` (the std of the
     runs' means, ddof 0)."""
     rec = pd.concat([recognition_statistics(st, networks, cal.folds, s, cal.logreg_C, progress, cal.baselines)
                      for st, s in runs],
                     ignore_index=True)
     agg = rec.groupby("method", sort=False).agg(value=("accuracy_%", "mean"), spread=("std_%", "mean"),
                                                 sample_spread=("accuracy_%", lambda v: float(np.std(v))))
-    return pd.DataFrame([{"group": "recognition", "statistic": f"accuracy {m} (%)", "value": float(r.value),
-                          "spread": float(r.spread), "sample_spread": float(r.sample_spread)}
+    return pd.DataFrame([{"group": "recognition", "id": accuracy_id(m), "statistic": row(accuracy_id(m)).statistic,
+                          "value": float(r.value), "spread": float(r.spread),
+                          "sample_spread": float(r.sample_spread)}
                          for m, r in agg.iterrows()])
 
 
@@ -676,3 +732,27 @@ def calibration_table(twin_root, real_root, prof: config.Profile | None = None, 
     else:
         a = statistics(twin_root, prof, recognition, networks, images, progress)
     return compare(a, b, ("twin", "real"))
+
+
+def print_table(twin_root, real_root, recognition: bool = False, profile=None, networks=None,
+                file=None) -> pd.DataFrame:
+    """Print :func:`calibration_table` of ``twin_root`` against ``real_root`` (one line per row: id,
+    twin, real, gap, tolerance, pass; ``*`` marks a judged row outside tolerance, ``-`` the row shown
+    and not judged) and the count of judged rows within tolerance; returns the table.
+
+    ``recognition`` False (the default) leaves out the recognition rows, which train networks on
+    many folds and samples (minutes); ``profile``: a profile or its name (default the active one);
+    ``networks``: the network rows (default the profile's)."""
+    prof = config.profile(profile)
+    t = calibration_table(twin_root, real_root, prof, recognition=recognition, networks=networks)
+    out = file or sys.stdout
+    w = max(len(i) for i in t["id"])
+    print(f"calibration ({prof.name} profile): twin {twin_root} against real {real_root}", file=out)
+    print(f"{'id':<{w}}  {'twin':>10}  {'real':>10}  {'gap':>10}  {'tolerance':>9}  pass", file=out)
+    for d in t.to_dict("records"):
+        mark = "-" if not d["judged"] else " " if d["pass"] else "*"
+        print(f"{d['id']:<{w}}  {d['twin']:>10.4g}  {d['real']:>10.4g}  {d['gap']:>+10.3g}  {d['tolerance']:>9}  "
+              f"{'yes' if d['pass'] else 'no'} {mark}", file=out)
+    judged = t[t["judged"]]
+    print(f"{int(judged['pass'].sum())} of {len(judged)} judged rows within tolerance", file=out)
+    return t
