@@ -113,12 +113,52 @@ def cmd_features(a) -> int:
 
 
 # --------------------------------------------------------------------------- models
+def _check_repeats(a) -> None:
+    if a.repeats is None:
+        return
+    if a.repeats < 1:
+        raise CLIError(f"--repeats must be at least 1, not {a.repeats}")
+    if not a.folds or a.test:
+        raise CLIError("--repeats needs --folds (repeated cross-validation) and no --test")
+
+
+def _print_repeated(res: dict) -> None:
+    """The text form of :func:`_repeated_result`: per-method figures, then paired differences."""
+    from .experiments import noise_floor as nf
+    import pandas as pd
+    print(res["protocol"])
+    print(nf.format_summary(pd.DataFrame(res["methods"])))
+    if res["differences"]:
+        print(nf.format_differences(pd.DataFrame(res["differences"])))
+
+
+def _repeated_result(per_image, methods) -> dict:
+    """Summary and paired differences (every later method minus each earlier one) as JSON-able."""
+    from .experiments import noise_floor as nf
+    names = list(dict.fromkeys(per_image.method))
+    pairs = [(names[j], names[i]) for i in range(len(names)) for j in range(i + 1, len(names))]
+    summary = nf.method_summary(per_image)
+    diffs = nf.differences(per_image, pairs) if pairs else None
+    return {"protocol": per_image.attrs["protocol"], "methods": summary.to_dict(orient="records"),
+            "differences": [] if diffs is None else diffs.to_dict(orient="records")}
+
+
 def cmd_evaluate(a) -> int:
     from . import config
     from .experiments.recognition import evaluate_methods
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
     if a.folds and a.test:
         raise CLIError("--folds and --test exclude each other")
+    _check_repeats(a)
+    if a.repeats is not None:
+        from .experiments.noise_floor import repeated_recognition
+        from .experiments.recognition import load_study
+        prof = _with_features(config.profile(a.profile), a)
+        study = load_study(_existing_dir(a.train), prof, progress=not a.quiet)
+        per_image = repeated_recognition(study, methods, a.folds, a.split, a.repeats, progress=not a.quiet)
+        res = _repeated_result(per_image, methods)
+        print(json.dumps(res)) if a.json else _print_repeated(res)
+        return 0
     res = evaluate_methods(_existing_dir(a.train), methods,
                            test_root=_existing_dir(a.test) if a.test else None,
                            seeds=a.seeds, profile=_with_features(config.profile(a.profile), a),
@@ -134,6 +174,17 @@ def cmd_evaluate(a) -> int:
 
 
 def cmd_detect(a) -> int:
+    _check_repeats(a)
+    if a.repeats is not None:
+        from . import config
+        from .data.cornell import load_dataset
+        from .experiments.noise_floor import repeated_detection
+        methods = [m.strip() for m in a.method.split(",") if m.strip()]
+        per_image = repeated_detection(load_dataset(_existing_dir(a.train)), methods, a.folds, a.split, a.repeats,
+                                       config.profile(a.profile), progress=not a.quiet, detector=a.detector)
+        res = _repeated_result(per_image, methods)
+        print(json.dumps(res)) if a.json else _print_repeated(res)
+        return 0
     from .experiments.detection import detect_command
     res = detect_command(_existing_dir(a.train), test_root=_existing_dir(a.test) if a.test else None,
                          method=a.method, folds=a.folds, profile=a.profile, progress=not a.quiet,
@@ -156,6 +207,11 @@ def _feature_options(p) -> None:
                    help="feature preset (docs/features.md; default: the profile's)")
     p.add_argument("--table-plane", dest="table_plane", action=argparse.BooleanOptionalAction, default=None,
                    help="subtract the fitted table surface before cropping (default: the preset's)")
+
+
+_REPEATS_HELP = ("repeat the --folds cross-validation R times, each with another grouping (fold seeds 0..R-1), "
+                 "and print each method's figures with their spread and the paired bootstrap intervals "
+                 "over images of the differences (bnsae.experiments.noise_floor)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -204,6 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--folds", type=int, default=None,
                     help="k-fold cross-validation instead of the paper's 80/20 split")
     ev.add_argument("--split", choices=("image", "object"), default="image", help="fold grouping (with --folds)")
+    ev.add_argument("--repeats", type=int, default=None, help=_REPEATS_HELP)
     ev.add_argument("--json", action="store_true")
     _feature_options(ev)
     ev.set_defaults(func=cmd_evaluate)
@@ -211,9 +268,10 @@ def build_parser() -> argparse.ArgumentParser:
     de = sub.add_parser("detect", help="grasp detection accuracy (Lenz search)")
     de.add_argument("--train", required=True)
     de.add_argument("--test")
-    de.add_argument("--method", default="sae+bnsae")
+    de.add_argument("--method", default="sae+bnsae", help="a network variant; with --repeats, comma-separated")
     de.add_argument("--folds", type=int, default=None)
     de.add_argument("--split", choices=("image", "object"), default="image", help="fold grouping")
+    de.add_argument("--repeats", type=int, default=None, help=_REPEATS_HELP)
     de.add_argument("--detector", choices=("mined", "paper"), default=None,
                     help="mined: trained for the search (hard-negative mining, default); paper: labelled rectangles only")
     de.add_argument("--profile", default=None)

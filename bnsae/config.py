@@ -175,6 +175,17 @@ class TrainConfig:
     adam_finetune_epochs: int = 10      # epochs of joint fine-tuning with Adam
     adam_finetune_lr: float = 3e-4      # Adam learning rate of fine-tuning (chosen by validation, docs/decisions.md)
     seed: int = 0
+    # The patch's symmetries (bnsae.features.PATCH_SYMMETRIES; docs/features.md, section 1): a grasp
+    # reflected across the gripper's closing axis or along the plates is a grasp of the mirrored
+    # object, the half turn the same rectangle from the opposite corner. One mechanism
+    # (bnsae.features.symmetries): with symmetry_train every set Algorithm 1 trains on (labelled
+    # rectangles, mined windows, positives and negatives, the autoencoders' pretraining) gets each
+    # row's transforms with its label, the whitener fitted on them too; with symmetry_test a network
+    # scores a rectangle by its mean logit margin over the patch and its transforms, as the search's
+    # rerank does. Decided on repeated object-wise folds (docs/decisions.md, "Patch symmetries").
+    symmetries: tuple = ("mirror-cols", "mirror-rows", "half-turn")
+    symmetry_train: bool = True
+    symmetry_test: bool = True
 
 
 # --------------------------------------------------------------------------- detection
@@ -227,7 +238,6 @@ class MiningConfig:
     jitter_px: float = 3.0           # centre shift (px, uniform in +-)
     jitter_deg: float = 7.5          # angle change (degrees, uniform in +-)
     jitter_scale: float = 0.1        # width and height scale (uniform in 1 +- this)
-    flips: bool = True               # every positive also mirrored (left-right, top-bottom) and half-turned
     max_images: int | None = 60      # training images searched for windows (a seeded choice; None = all):
                                      # the real sample's folds have ~49, the synthetic paper set ~700
 
@@ -286,7 +296,7 @@ class CalibrationConfig:
     seed: int = 0                       # fold assignment and image samples
     # Images whose depth statistics are measured (a seeded sample; None = all). All in the paper
     # profile: on the 885-image twin, 60-image samples (seeds 0-4) put the object-size median
-    # anywhere from 2573 to 3380 px, against 2924 px over all images (docs/twin.md, generator 4).
+    # anywhere from 2573 to 3380 px, against 2924 px over all images (docs/twin.md).
     depth_images: int | None = None
     logreg_C: float = 0.01              # logistic regression on the 4032 features (as benchmarks/features.py)
     networks: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")   # network rows of the recognition table
@@ -299,10 +309,10 @@ class CalibrationConfig:
     # reference root has (the real sample: 61), ``size_samples`` of them, averaged: accuracy
     # grows with training images, so the full 885-image twin (about 700 training images a
     # fold against 49) would look easier than its images are. False: the twin's own images.
-    # Ten samples (generator 8; five from generator 5, three before), against five fold
-    # assignments below: bnsae+bnsae's samples of the generator-8 twin spread 3.0 points (20
-    # samples, 77.6% to 90.6%), its fold assignments of the real sample 1.3, so ten samples give the
-    # twin's mean about the real mean's standard error (0.7 against 0.6; docs/twin.md, "Ten samples").
+    # Ten samples, against five fold assignments below: bnsae+bnsae's samples of the twin spread
+    # 3.0 points (20 samples, 77.6% to 90.6%), its fold assignments of the real sample 1.3, so ten
+    # samples give the twin's mean about the real mean's standard error (0.7 against 0.6;
+    # docs/twin.md, "Ten samples").
     match_size: bool = True
     size_samples: int = 10
     # A root's own recognition rows (the real sample's) are the mean over this many fold

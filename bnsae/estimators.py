@@ -10,12 +10,19 @@ patches and their masks, before training-set whitening):
   builds the network inputs (step 9), both by
   :func:`bnsae.features.prepare_inputs`, then trains the network by Algorithm 1
   (:func:`bnsae.training.algorithm1_cached`, cached per data, configs, seed and
-  ``key``; docs/method.md s.4-s.6);
+  ``key``; docs/method.md s.4-s.6). With ``TrainConfig.symmetry_train`` the
+  whitener is fitted on ``X`` and its mirrors and half turn
+  (:func:`bnsae.features.symmetries.symmetric_copies`), so that it is invariant
+  under them and the copies Algorithm 1 adds (:func:`bnsae.training.with_symmetries`)
+  are exactly the network inputs of the transformed patches;
 * ``transform(X)`` gives the network inputs of new rectangles with the fitted
   whitener, ``decision_function(X)`` the logit margin ``z1 - z0`` (the log-odds
   the search ranks on), ``predict_proba(X)`` ``[1 - P, P]`` with
   ``P = P(y = 1 | X)`` (eq. 3), ``predict(X)``, and ``hidden(X)`` the top hidden
-  layer ``h2``.
+  layer ``h2``. With ``TrainConfig.symmetry_test`` the margin is the mean over
+  the patch and its transforms ``TrainConfig.symmetries``
+  (:func:`bnsae.features.symmetries.symmetric_mean`), ``P`` its logistic and the
+  label its sign, as the search's rerank scores windows.
 
 :class:`HiddenLayerSVM` is Table I's second scorer of each network: a linear
 SVM (:func:`bnsae.baselines.linear_svm`) on the top hidden layer of an already
@@ -35,7 +42,8 @@ from sklearn.utils.validation import check_is_fitted
 
 from . import config
 from .baselines import linear_svm
-from .features import prepare_inputs, to_network_input
+from .features import FeatureWhitener, prepare_inputs, scaled_mask, to_network_input
+from .features.symmetries import check_symmetries, symmetric_copies, symmetric_mean
 from .training import TrainData, algorithm1, algorithm1_cached
 
 
@@ -74,8 +82,10 @@ class NetworkEstimator(ClassifierMixin, BaseEstimator):
         """Whitener and network inputs from ``X`` (a FeatureSet; ``y`` default ``X.y``), then Algorithm 1."""
         prof = self.prof or config.profile()
         y = X.y if y is None else y
-        x_tr, m_tr, x_te, m_te, whitener = prepare_inputs(X, self.test, prof.features)
+        x_tr, m_tr, x_te, m_te, whitener = self._prepare(X, prof)
         self.whitener_, self.feature_cfg_ = whitener, prof.features
+        tc = prof.train
+        self.test_symmetries_ = check_symmetries(tc.symmetries) if tc.symmetry_test else ()
         y_te = None if self.test is None else self.test.y
         x_va = None if self.validation is None else self.transform(self.validation)
         y_va = None if self.validation is None else self.validation.y
@@ -89,6 +99,18 @@ class NetworkEstimator(ClassifierMixin, BaseEstimator):
         self.classes_ = np.array([0, 1])
         return self
 
+    def _prepare(self, X, prof):
+        """:func:`bnsae.features.prepare_inputs`, the whitener fitted on ``X``'s symmetric copies
+        where ``prof.train.symmetry_train`` (module doc)."""
+        tc, cfg = prof.train, prof.features
+        kinds = check_symmetries(tc.symmetries)
+        if not tc.symmetry_train or not kinds:
+            return prepare_inputs(X, self.test, cfg)
+        w = FeatureWhitener(mask_threshold=cfg.mask_threshold).fit(*symmetric_copies(X.x, X.mask, kinds, cfg))
+        build = lambda fs: (to_network_input(fs.x, fs.mask, w, cfg), scaled_mask(fs.mask, cfg))
+        (x_tr, m_tr), (x_te, m_te) = build(X), (build(self.test) if self.test is not None else (None, None))
+        return x_tr, m_tr, x_te, m_te, w
+
     def transform(self, X) -> np.ndarray:
         """Network inputs ``(N, 4032)`` float32 of the rectangles ``X`` (``.x``, ``.mask``):
         training-set whitening with the fitted whitener (Lenz step 7) times the scaled mask
@@ -100,21 +122,36 @@ class NetworkEstimator(ClassifierMixin, BaseEstimator):
         check_is_fitted(self, "model_")
         return torch.as_tensor(self.transform(X), dtype=torch.float32)
 
+    def _margin_of(self, x, mask) -> np.ndarray:
+        """The network's logit margin on features ``x`` with masks ``mask`` (one orientation)."""
+        xi = torch.as_tensor(to_network_input(x, mask, self.whitener_, self.feature_cfg_), dtype=torch.float32)
+        return self.model_.decision_function(xi).cpu().numpy()
+
+    def _symmetric(self) -> tuple:
+        return getattr(self, "test_symmetries_", ())
+
     def decision_function(self, X) -> np.ndarray:
-        """Logit margin ``z1 - z0`` ``(N,)`` float64: the log-odds of graspable (no saturation)."""
-        x = self._inputs(X)
-        return self.model_.decision_function(x).cpu().numpy()
+        """Logit margin ``z1 - z0`` ``(N,)`` float64: the log-odds of graspable (no saturation);
+        the mean over the patch and its transforms with ``symmetry_test`` (module doc)."""
+        check_is_fitted(self, "model_")
+        if self._symmetric():
+            return symmetric_mean(self._margin_of, X.x, X.mask, self._symmetric(), self.feature_cfg_)
+        return self.model_.decision_function(self._inputs(X)).cpu().numpy()
 
     def predict_proba(self, X) -> np.ndarray:
-        """``(N, 2)``: ``[1 - P, P]`` with ``P = P(y = 1 | X(G))`` (eq. 3) from the softmax."""
-        x = self._inputs(X)
-        p = self.model_.predict_proba(x).cpu().numpy()
+        """``(N, 2)``: ``[1 - P, P]`` with ``P = P(y = 1 | X(G))`` (eq. 3) from the softmax
+        (with ``symmetry_test``: the logistic of the mean margin)."""
+        if self._symmetric():
+            p = 1.0 / (1.0 + np.exp(-self.decision_function(X)))
+        else:
+            p = self.model_.predict_proba(self._inputs(X)).cpu().numpy()
         return np.stack([1 - p, p], axis=1)
 
     def predict(self, X) -> np.ndarray:
-        """Labels ``(N,)``: 1 = graspable."""
-        x = self._inputs(X)
-        return self.model_.predict(x).cpu().numpy()
+        """Labels ``(N,)``: 1 = graspable (with ``symmetry_test``: the mean margin is positive)."""
+        if self._symmetric():
+            return (self.decision_function(X) > 0).astype(np.int64)
+        return self.model_.predict(self._inputs(X)).cpu().numpy()
 
     def hidden(self, X) -> np.ndarray:
         """The top hidden layer ``h2 (N, H2)`` of the rectangles ``X``."""

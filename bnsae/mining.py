@@ -14,16 +14,20 @@ mining in rounds as Dalal & Triggs (2005) and Felzenszwalb et al.'s DPM do:
    fails it against *every* positive is a negative; a window that passes it
    with IoU above ``MiningConfig.search_positive_iou`` may join the positives.
 2. **initial set**: the labelled rectangles; each positive of a searched image
-   (``MiningConfig.max_images`` of them, all on the real sample's folds) also mirrored
-   left-right, top-bottom and half-turned (:func:`bnsae.features.transform_patch`: the
-   half turn is the same rectangle from the opposite corner, a mirror the patch of the
-   mirror-image scene) and in ``jitter`` small random
-   perturbations that still pass the metric, the best-matching search windows
-   as positives, and ``random_negatives`` random failing windows per image.
+   (``MiningConfig.max_images`` of them, all on the real sample's folds) also in
+   ``jitter`` small random perturbations that still pass the metric, the
+   best-matching search windows as positives, and ``random_negatives`` random
+   failing windows per image.
 3. **rounds**: the model scores every training image's candidates (logit
    margin); the ``hard_negatives`` highest-scoring failing windows per image not
    yet in the set are added; Algorithm 1 is run again on the enlarged set,
    with a whitener refitted on it. ``rounds`` times.
+
+Every row of the set, positive or negative, labelled or mined, is also trained on
+mirrored left-right, top-bottom and half-turned (``TrainConfig.symmetry_train``: the
+half turn is the same rectangle from the opposite corner, a mirror the patch of the
+mirror-image scene), by the one mechanism every training path shares
+(:func:`bnsae.training.with_symmetries`, inside the :class:`NetworkEstimator` fit).
 
 Only training images are searched: the images of a held-out fold never feed
 the mining (the caller passes the training image ids). The whole detector
@@ -45,8 +49,7 @@ from . import cache, config
 from .data.cornell import root_fingerprint
 from .detection import Evaluator, object_mask, search_windows
 from .estimators import NetworkEstimator
-from .features import (PATCH_SYMMETRIES, FeatureSet, FeatureWhitener, dataset_features, rectangles_features,
-                       transform_patch)
+from .features import FeatureSet, FeatureWhitener, dataset_features, rectangles_features
 from .metrics import paired_rectangle_metric, rectangle_metric
 from .models import model_from_payload, model_payload
 from .rectangles import rect_params, rects_from_params
@@ -171,8 +174,9 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
                            progress: bool = False, key=None) -> tuple[Evaluator, dict]:
     """Steps 1-3 on the training images ``train_ids`` of ``ds``: ``(evaluator, stats)``.
 
-    ``stats``: rows added per source (``labelled``, ``flips``, ``jitter``,
-    ``search-positive``, ``random-negative``, ``hard-negative-r``), the images
+    ``stats``: rows added per source (``labelled``, ``jitter``,
+    ``search-positive``, ``random-negative``, ``hard-negative-r``; each trained on
+    with its symmetric copies where ``TrainConfig.symmetry_train``), the images
     mined, the training and mining seconds of each round.
     """
     prof = prof or config.profile()
@@ -189,14 +193,8 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
     lab_ids = list(ids)
     if mcfg.max_images is not None and len(ids) > mcfg.max_images:
         ids = sorted(rng.choice(ids, mcfg.max_images, replace=False).tolist())
-    # every augmentation (flips, jitter, search windows) is drawn from the searched images only,
-    # so that a cap on them bounds the training set (on the synthetic paper set, flips of all
-    # ~700 images' positives would triple its size and its training time)
-    aug = (lab.y == 1) & np.isin(lab.image_ids, np.asarray(ids, dtype=np.int64))
-    if mcfg.flips:
-        for kind in PATCH_SYMMETRIES:
-            fx, fm = transform_patch(lab.x[aug], lab.mask[aug], kind, prof.features)
-            pool.add(fx, fm, 1, lab.image_ids[aug], "flips")
+    # every augmentation drawn here (jitter, search windows) comes from the searched images only,
+    # so that a cap on them bounds the training set
     t0 = time.perf_counter()
     it = ids
     if progress:

@@ -42,6 +42,13 @@ set (the CI profile, the 61-image real sample) still gets as many parameter
 updates per epoch as Cornell does. Losses are sums over the batch with
 weight penalties scaled by the batch size (Lenz's ``N`` factors).
 
+Every stage trains on the rows of :func:`with_symmetries`: with
+``TrainConfig.symmetry_train`` each training row followed by its mirrors and half turn
+(``TrainConfig.symmetries``, :func:`bnsae.features.symmetries.symmetric_copies`) with the
+same label, so the patch's symmetries reach the autoencoders' pretraining, the softmax and
+fine-tuning alike, whoever calls Algorithm 1 (the recognition networks, the search-trained
+evaluator of :mod:`bnsae.mining`). Held-out sets are not augmented.
+
 The history has one row per iteration (L-BFGS) or epoch (Adam): ``stage``,
 ``iteration`` (global), ``loss``, ``train_acc``, ``test_acc``, ``val_acc``
 (accuracies NaN during pretraining, or where the set is absent) - the data of
@@ -74,7 +81,8 @@ from tqdm.auto import tqdm
 
 from . import cache as _cache
 from . import config as _config
-from .config import BNSAEConfig, PlainSAEConfig, Profile, SAEConfig, TrainConfig
+from .config import BNSAEConfig, FeatureConfig, PlainSAEConfig, Profile, SAEConfig, TrainConfig
+from .features.symmetries import check_symmetries, symmetric_copies
 from .models import (VARIANT_SPEC, EvaluationModel, PlainSAELayer, SAELayer, build_model, canonical_method,
                      layer_readings, model_from_payload, model_payload, parse_method)
 from .penalties import weight_l1, weight_penalty
@@ -587,7 +595,7 @@ def _layer1_key(variant, model: EvaluationModel, seed, sae, bnsae, tc, x, mask) 
     kind1, reg1, _ = VARIANT_SPEC[parse_method(variant)[0]]
     r1, _ = layer_readings(variant, model.meta["in_features"], model.meta["hidden"][0])
     return _cache.make_key("train", kind=kind1, group_reg=reg1, reading=r1, seed=seed, sae=asdict(sae),
-                           bnsae=asdict(bnsae) if kind1 == "bnsae" else None, train=asdict(tc),
+                           bnsae=asdict(bnsae) if kind1 == "bnsae" else None, train=train_key(tc),
                            hidden=model.meta["hidden"], data=data_fingerprint(x, mask))
 
 
@@ -641,6 +649,30 @@ def _history(logs: list[StageLog]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=HISTORY_COLUMNS)
 
 
+def with_symmetries(data: TrainData, tc: TrainConfig, cfg: FeatureConfig | None = None) -> TrainData:
+    """``data`` with its training rows followed by their transforms ``tc.symmetries`` (labels
+    repeated; held-out sets unchanged) where ``tc.symmetry_train``, else ``data`` itself.
+
+    ``data.x`` are network inputs: the copies are exactly the network inputs of the transformed
+    features when the whitener is invariant under the transforms, as
+    :class:`bnsae.estimators.NetworkEstimator` fits it (on the same copies)."""
+    kinds = check_symmetries(tc.symmetries)
+    if not tc.symmetry_train or not kinds:
+        return data
+    x, mask = symmetric_copies(data.x, data.mask, kinds, cfg)
+    reps = 1 + len(kinds)
+    y = data.y.repeat(reps) if torch.is_tensor(data.y) else np.tile(np.asarray(data.y), reps)
+    return dataclasses.replace(data, x=x, mask=mask, y=y)
+
+
+def train_key(tc: TrainConfig) -> dict:
+    """The training config as it enters model cache keys: all of it but ``symmetry_test``,
+    which changes how a trained network scores, not what training computes."""
+    d = asdict(tc)
+    d.pop("symmetry_test", None)
+    return d
+
+
 def algorithm1(variant: str, data: TrainData, prof: Profile | None = None, seed: int | None = None, device=None,
                progress: bool = True, layer1_cache: bool = False) -> TrainResult:
     """Train ``variant`` (a name of :data:`bnsae.models.VARIANTS`, optionally ``:reading``) by
@@ -649,12 +681,14 @@ def algorithm1(variant: str, data: TrainData, prof: Profile | None = None, seed:
 
     ``seed`` (default ``prof.train.seed``) fixes initialisation and mini-batch order.
     ``layer1_cache``: take layer 1 from (or put it into) the layer-1 cache (module doc).
+    The training rows are those of :func:`with_symmetries` (``prof.train.symmetry_train``).
     """
     prof = prof or _config.profile()
     tc = prof.train
     variant = canonical_method(variant)
     seed = tc.seed if seed is None else seed
     device = torch.device(device) if device is not None else _config.device()
+    data = with_symmetries(data, tc, prof.features)
     n, d = np.shape(data.x)[0], np.shape(data.x)[1]
     with _Threads(_train_threads(tc, n, d, prof.sae.hidden, device)):
         t0 = time.perf_counter()
@@ -727,7 +761,7 @@ def algorithm1_cached(variant: str, data: TrainData, prof: Profile | None = None
     variant = canonical_method(variant)
     full_key = _cache.make_key("train", variant=variant, seed=seed, sae=asdict(prof.sae),
                                bnsae=asdict(prof.bnsae), plain_sae=asdict(prof.plain_sae),
-                               train=asdict(prof.train), data=data.fingerprint(), extra=key)
+                               train=train_key(prof.train), data=data.fingerprint(), extra=key)
     build = _Build(partial(algorithm1, variant, data, prof, seed, device, progress, layer1_cache=True))
     res = _cache.cached("models", full_key, "pt", build, _save_result, _load_result, refresh=refresh)
     res.from_cache = not build.ran

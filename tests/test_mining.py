@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from bnsae import config, mining
+from bnsae import config, mining, training
 from bnsae.data.cornell import load_dataset, rects_from_params
+from bnsae.features.symmetries import transform_patch
 from bnsae.metrics import rectangle_metric
 
 
@@ -47,14 +48,26 @@ def test_search_evaluator_mines_only_training_images(synth_root, monkeypatch):
     prof = dataclasses.replace(ci, mining=dataclasses.replace(ci.mining, max_images=None))
     usable = [r.image_id for r in ds.records if len(r.pos) and r.has_depth]
     train_ids, test_ids = usable[:-4], usable[-4:]
-    seen = []
+    seen, trained = [], []
     real = mining.search_labels
     monkeypatch.setattr(mining, "search_labels", lambda d, rec, p: seen.append(rec.image_id) or real(d, rec, p))
+    real_sym = training.with_symmetries
+    monkeypatch.setattr(training, "with_symmetries", lambda *a: trained.append((a[0], real_sym(*a))) or trained[-1][1])
     ev, stats = mining.train_search_evaluator(ds, train_ids, "sae-reg", prof, seed=0, device="cpu")
     assert set(seen) == set(train_ids) and not set(seen) & set(test_ids)
     rows = stats["rows"]
-    n_pos = sum(len(ds.record(i).pos) for i in train_ids)
-    assert rows["flips"] == 3 * n_pos
+    assert "flips" not in rows                       # the symmetries are the training's, for every row
+    # the last round trained on the whole pool and its mirrors and half turn, negatives included (label 0)
+    pool, sym = trained[-1]
+    n = len(pool.y)
+    assert n == stats["n_train"] and len(sym.y) == 4 * n
+    y = np.asarray(sym.y)
+    neg = np.flatnonzero(np.asarray(pool.y) == 0)
+    assert len(neg) > 0 and (y == 0).sum() == 4 * len(neg)
+    np.testing.assert_array_equal(y[n + neg], 0)
+    np.testing.assert_allclose(np.asarray(sym.x)[n + neg],
+                               transform_patch(np.asarray(pool.x)[neg], np.asarray(pool.mask)[neg],
+                                               "mirror-cols", prof.features)[0])
     assert rows["labelled"] == sum(len(ds.record(i).pos) + len(ds.record(i).neg) for i in train_ids)
     assert 0 < rows["random-negative"] <= prof.mining.random_negatives * len(train_ids)
     assert 0 < rows["hard-negative-1"] <= prof.mining.hard_negatives * len(train_ids)
@@ -77,8 +90,6 @@ def test_search_evaluator_mines_only_training_images(synth_root, monkeypatch):
     _, st = mining.train_search_evaluator(ds, train_ids, "sae-reg", capped, seed=0, device="cpu")
     assert len(seen) == 3 and set(seen) <= set(train_ids) and st["images_mined"] == 3
     assert "hard-negative-1" not in st["rows"]
-    # ... and the augmentations: flips only of the searched images' positives
-    assert st["rows"]["flips"] == 3 * sum(len(ds.record(i).pos) for i in set(seen))
     assert st["rows"]["labelled"] == rows["labelled"]
 
 

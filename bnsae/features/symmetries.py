@@ -2,8 +2,14 @@
 
 :data:`VERTEX_ORDERS` and :func:`flip_features`: the same rectangle listed in another vertex
 order; :data:`PATCH_SYMMETRIES` and :func:`transform_patch`: the patch mirrored or half-turned
-(docs/features.md, section 1). Used to augment positives (``bnsae.mining``) and by the search's
-rerank (:func:`bnsae.features.image_symmetric_inputs`).
+(docs/features.md, section 1); :func:`symmetric_copies` and :func:`symmetric_mean`: the one
+mechanism every training path and every recognition score goes through
+(``TrainConfig.symmetries``, ``symmetry_train``, ``symmetry_test``): Algorithm 1 trains on each
+row and its transforms (:func:`bnsae.training.with_symmetries`, labelled rectangles and mined
+windows alike, pretraining included), a network scores a rectangle by the mean logit margin over
+them (:class:`bnsae.estimators.NetworkEstimator`), as the search's rerank does
+(:func:`bnsae.features.image_symmetric_inputs`). Lenz's crop stays exact; the transformed copies
+are explicit rows.
 """
 from __future__ import annotations
 
@@ -13,13 +19,13 @@ import torch
 from ..config import CHANNELS, FeatureConfig
 from ._common import default_cfg
 
-__all__ = ["VERTEX_ORDERS", "HALF_TURN", "flip_features", "PATCH_SYMMETRIES", "transform_patch"]
+__all__ = ["VERTEX_ORDERS", "HALF_TURN", "flip_features", "PATCH_SYMMETRIES", "transform_patch",
+           "check_symmetries", "symmetric_copies", "symmetric_mean"]
 
 # Vertex orders of one physical rectangle and what each does to the patch in the crop
 # frame of geometry.rect_frames (a proper rotation, columns along p2->p1): swapping p1<->p2 (and
 # p3<->p4) reverses ex and ey, a half turn; reversing the list keeps ex, ey and the
-# origin, the same patch; both together: the half turn. (Before feature code version 4 the
-# frame followed the winding and these orders gave mirror images.)
+# origin, the same patch; both together: the half turn.
 VERTEX_ORDERS = {"cols": (1, 0, 3, 2), "rows": (3, 2, 1, 0), "both": (2, 3, 0, 1)}
 HALF_TURN = {"cols": True, "rows": False, "both": True}
 
@@ -75,3 +81,47 @@ def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
     fx = np.flip(xb, axes) * sign
     fm = np.flip(np.asarray(mask, dtype=np.float32).reshape(xb.shape), axes)
     return np.ascontiguousarray(fx).reshape(n, -1), np.ascontiguousarray(fm).reshape(n, -1)
+
+
+def check_symmetries(kinds) -> tuple:
+    """``kinds`` as a tuple of distinct names of :data:`PATCH_SYMMETRIES` (a clear error otherwise)."""
+    kinds = tuple(kinds or ())
+    bad = [k for k in kinds if k not in PATCH_SYMMETRIES]
+    if bad or len(set(kinds)) != len(kinds):
+        raise ValueError(f"symmetries must be distinct names of {PATCH_SYMMETRIES}, not {kinds!r}")
+    return kinds
+
+
+def symmetric_copies(x, mask, kinds=PATCH_SYMMETRIES, cfg: FeatureConfig | None = None):
+    """``(x, mask)`` of ``N`` rectangles followed by each transform of ``kinds``
+    (:func:`transform_patch`), as ``((1 + len(kinds)) N, 4032)`` rows: block 0 the rows
+    themselves, block ``j`` their ``kinds[j - 1]`` transform, in the same row order (so
+    labels repeat with ``np.tile`` / ``Tensor.repeat``). Numpy or torch in, the same kind out.
+
+    Applied to network inputs (whitened features times the scaled mask) it equals the
+    network inputs of the transformed features exactly when the training-set whitener is
+    invariant under ``kinds`` (its mean mirrored with the normals' sign flipped, e.g. fitted
+    on these copies): whitening is per entry and the scaled mask per channel block."""
+    kinds = check_symmetries(kinds)
+    xs, ms = [x], [mask]
+    for k in kinds:
+        fx, fm = transform_patch(x, mask, k, cfg)
+        xs.append(fx)
+        ms.append(fm)
+    if torch.is_tensor(x):
+        return torch.cat([a.reshape(a.shape[0], -1) for a in xs]), \
+            torch.cat([torch.as_tensor(m, device=x.device).reshape(x.shape[0], -1) for m in ms])
+    cat = lambda parts: np.concatenate([np.asarray(a, np.float32).reshape(len(a), -1) for a in parts])
+    return cat(xs), cat(ms)
+
+
+def symmetric_mean(score, x, mask, kinds=PATCH_SYMMETRIES, cfg: FeatureConfig | None = None):
+    """The mean of ``score(x', mask')`` over the rectangles' patches and each transform of
+    ``kinds`` (:func:`transform_patch`): the test-time use of the symmetries. ``score``
+    maps features ``(N, 4032)`` and masks to ``(N,)`` scores (a logit margin: the mean margin is
+    what the search's rerank ranks on). With no ``kinds``, ``score(x, mask)`` itself."""
+    kinds = check_symmetries(kinds)
+    total = score(x, mask)
+    for k in kinds:
+        total = total + score(*transform_patch(x, mask, k, cfg))
+    return total / (1 + len(kinds)) if kinds else total
