@@ -42,7 +42,7 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
     root = Path(a.root)
     if not root.exists():
-        from bnsae.data.synth import write_synthetic_dataset
+        from bnsae.data.twin import write_synthetic_dataset
         write_synthetic_dataset(root, images=a.images, seed=0, pointclouds=10)
     files = sum(1 for p in root.rglob("pcd*") if p.suffix in (".png", ".tiff", ".txt"))
     full = _timed(["data", "check", str(root), "--json"], a.repeat)

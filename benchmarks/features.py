@@ -14,7 +14,7 @@ Measures, in one run and on the same inputs:
   ``cv2.resize`` INTER_AREA/INTER_CUBIC keeping the aspect ratio), and how
   closely the two agree (correlation per channel);
 * (a) writing the synthetic paper-profile set (885 images) with
-  ``bnsae.data.synth.write_synthetic_dataset`` (or reusing one: ``--synth-root``) and
+  ``bnsae.data.twin.write_synthetic_dataset`` (or reusing one: ``--synth-root``) and
   (b) :func:`bnsae.features.dataset_features` on it: the first call (computed) and the
   cached load time (second call).
 
@@ -234,10 +234,10 @@ def compare_versions(ds, cfg, root: Path, repeats=15, n_rects=3000, n_symmetric=
 
 def bench_synth(cfg, synth_root: Path | None = None):
     try:
-        from bnsae.data.synth import write_synthetic_dataset
+        from bnsae.data.twin import write_synthetic_dataset
         from bnsae.data.cornell import load_dataset
     except ImportError as e:
-        print(f"synthetic part skipped: bnsae.data.synth not importable ({e})")
+        print(f"synthetic part skipped: bnsae.data.twin not importable ({e})")
         return None, None, None
     with tempfile.TemporaryDirectory(prefix="bnsae-bench-") as tmp:
         os.environ["BNSAE_HOME"] = str(Path(tmp) / "home")

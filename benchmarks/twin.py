@@ -7,7 +7,7 @@ extrapolates to, beside the issue's 120 s target, as a ratio), then
 logistic regression; network rows with ``--networks sae+bnsae,...``). ``--folds`` adds, per
 row, the range of the real value over the training images of the real sample's image-wise
 5-fold split (``kfold_indices`` over image ids, the calibration seed) and on how many of those
-training sets the twin's row is within tolerance: the targets generator 3 was fitted to.
+training sets the twin's row is within tolerance: the targets the twin's settings were fitted to.
 
     PYTHONPATH=. .venv/bin/python benchmarks/twin.py --images 150 --folds
 """
@@ -26,10 +26,10 @@ from bnsae import config
 from bnsae.data.cornell import load_dataset
 from bnsae.data.default import real_sample_root
 from bnsae.data.splits import kfold_indices
-from bnsae.data.synth import write_synthetic_dataset
+from bnsae.data.twin import write_synthetic_dataset
 from bnsae.experiments import calibration
 
-TARGET_S = 120.0          # issue 12: the 885-image paper-profile twin in under 2 minutes
+TARGET_S = 120.0          # the 885-image paper-profile twin in under 2 minutes on 2 cores
 
 
 def fold_columns(table: pd.DataFrame, twin_root, real_root, prof) -> pd.DataFrame:

@@ -66,7 +66,7 @@ def rect_points(rects, u, v) -> np.ndarray:
 
     ``rects`` ``(N, 4, 2)``; ``u`` and ``v`` broadcast to one grid shape ``G``; returns
     ``(N, *G, 2)``. Where a rectangle's parts lie (the twin's labelling,
-    :func:`bnsae.data.synth.grasp_rectangles`; the calibration's
+    :func:`bnsae.data.twin.rects.grasp_rectangles`; the calibration's
     :func:`bnsae.experiments.calibration.part_coverage`) is read at these points.
     """
     r = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)

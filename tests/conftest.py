@@ -52,7 +52,7 @@ def real_ds(real_root):
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory) -> Path:
     """A small synthetic Cornell-format dataset (16 images, 2 point clouds)."""
-    from bnsae.data.synth import write_synthetic_dataset
+    from bnsae.data.twin import write_synthetic_dataset
     out = tmp_path_factory.mktemp("synth") / "cornell"
     write_synthetic_dataset(out, images=16, seed=3, pointclouds=2, backgrounds=3, progress=False)
     return out

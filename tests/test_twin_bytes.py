@@ -27,14 +27,15 @@ def _hashes(root: Path) -> dict[str, str]:
 def small_twin(tmp: Path) -> dict[str, str]:
     """Every file of a 12-image default twin (images, depth, rectangles, point clouds, backgrounds,
     z.txt, the marker)."""
-    from bnsae.data.synth import write_synthetic_dataset
+    from bnsae.data.twin import write_synthetic_dataset
     return _hashes(write_synthetic_dataset(tmp / "small", progress=False, **SMALL))
 
 
 def paper_first_images(tmp: Path) -> dict[str, str]:
     """The files of the first images of the default 885-image twin (seed 0, 40 point clouds, 11
     backgrounds), rendered from its plan without writing the other 882."""
-    from bnsae.data.synth import make_plan, write_image
+    from bnsae.data.twin.files import write_image
+    from bnsae.data.twin.plan import make_plan
     out = tmp / "paper"
     (out / "01").mkdir(parents=True)
     for p in make_plan(885, 0, 40, 11)[:PAPER_FIRST]:

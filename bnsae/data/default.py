@@ -3,7 +3,7 @@ the synthetic twin, generated once and cached under ``data/``.
 
 Resolution order: ``$BNSAE_DATA`` (any Cornell-format root), then
 ``data/cornell/`` in the checkout, then ``data/synthetic-<N>img-seed<S>/``
-written by :mod:`bnsae.data.synth` with the active profile's
+written by :mod:`bnsae.data.twin` with the active profile's
 :class:`~bnsae.config.SynthConfig` (generated on first use, atomically).
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .. import config
 from ..cache import file_lock
-from . import synth
+from . import twin
 
 
 def default_root(prof: config.Profile | None = None, generate: bool = True) -> Path:
@@ -22,9 +22,9 @@ def default_root(prof: config.Profile | None = None, generate: bool = True) -> P
         return real
     prof = prof or config.profile()
     root = config.synthetic_root(prof)
-    if generate and not synth.is_complete(root, prof.synth):   # absent, or from another config or generator
+    if generate and not twin.is_complete(root, prof.synth):   # absent, or another config or twin version
         with file_lock(root):              # parallel notebooks generate it once
-            synth.ensure_synthetic(root, prof.synth)
+            twin.ensure_synthetic(root, prof.synth)
     return root
 
 
