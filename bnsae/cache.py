@@ -27,16 +27,11 @@ CACHE_VERSION = 1
 # The code version of each stage whose results are cached. Bump a stage's number when its code
 # changes what it computes; every key that names the stage then moves (:func:`make_key`).
 CODE_VERSIONS = {
-    # Lenz steps 1-7 (bnsae.features). 2: fast batched path; 3: table fit by normal equations
-    # (rounding-level); 4: crop frame a proper rotation (no mirrored crops), presets
-    "features": 4,
-    # Algorithm 1 (bnsae.training). 3: L-BFGS softmax, layer-2 rescale, fused Adam
-    "train": 3,
-    # the search-trained evaluator (bnsae.mining). 2: patch symmetries
-    "mining": 2,
-    # the detection experiment (bnsae.experiments.detection). 2: margin ranking, band candidate
-    # rule, top-5/oracle columns, detectors; 3: vertex-order rerank
-    "detection": 3,
+    "features": 4,       # Lenz steps 1-7 (bnsae.features)
+    "train": 3,          # Algorithm 1 (bnsae.training)
+    "mining": 2,         # the search-trained evaluator (bnsae.mining)
+    "detection": 3,      # the detection experiment (bnsae.experiments.detection)
+    "calibration": 1,    # a reference root's calibration statistics (bnsae.experiments.calibration)
 }
 
 

@@ -534,3 +534,24 @@ def test_print_table_prints_every_row_by_id(synth_root, root):
     assert [ln.split()[0] for ln in lines[2:-1]] == list(t["id"])
     judged = t[t["judged"]]
     assert lines[-1] == f"{int(judged['pass'].sum())} of {len(judged)} judged rows within tolerance"
+
+
+def test_reference_statistics_are_cached_by_content(root, tmp_path, monkeypatch):
+    """``reference_statistics``: the second call, and a call on a copy of the root elsewhere (new
+    path, new modification times), read the first one's entry back exactly, without measuring;
+    a changed byte changes the content hash."""
+    import shutil
+    prof = config.profile("ci")
+    first = cal.reference_statistics(root, prof, recognition=True, networks=())
+    copy = shutil.copytree(root, tmp_path / "copy")
+    assert cal.content_hash(copy) == cal.content_hash(root)
+
+    def refuse(*a, **k):
+        raise AssertionError("measured again")
+    monkeypatch.setattr(cal, "statistics", refuse)
+    again = cal.reference_statistics(copy, prof, recognition=True, networks=())
+    pd.testing.assert_frame_equal(again, first)
+    assert again.attrs["root"] == str(copy) and again.attrs["plates_on_by_object"] == first.attrs["plates_on_by_object"]
+    z = next(copy.rglob("*cpos.txt"))
+    z.write_text(z.read_text() + "\n")
+    assert cal.content_hash(copy) != cal.content_hash(root)

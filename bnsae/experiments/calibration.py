@@ -64,6 +64,8 @@ its preset: calibration never fixes its own.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import re
 import sys
@@ -75,7 +77,7 @@ import numpy as np
 import pandas as pd
 from sklearn.linear_model import LogisticRegression
 
-from .. import config
+from .. import cache, config
 from ..config import CHANNELS
 from ..data.cornell import CornellDataset, load_dataset, rect_params
 from ..data.splits import group_column, kfold_indices
@@ -712,6 +714,50 @@ def _averaged_recognition(runs, networks, cal: config.CalibrationConfig, progres
                          for m, r in agg.iterrows()])
 
 
+def content_hash(root) -> str:
+    """SHA-256 of every file under ``root``: its path relative to ``root`` and its bytes (the
+    real sample's 262 files, 102 MB, in well under a second): the same data anywhere on disk,
+    under any modification time, has the same hash."""
+    root = Path(root)
+    h = hashlib.sha256()
+    for p in sorted(q for q in root.rglob("*") if q.is_file()):
+        h.update(f"{p.relative_to(root).as_posix()}\0{p.stat().st_size}\0".encode())
+        with open(p, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def reference_statistics(root, prof: config.Profile | None = None, recognition: bool = True, networks=None,
+                         progress: bool = False) -> pd.DataFrame:
+    """:func:`statistics` of a reference root (the real sample) on all its images, cached (kind
+    ``calibration``) by the root's :func:`content_hash`, the profile's recognition settings
+    (:func:`bnsae.config.recognition_key`), its :class:`~bnsae.config.CalibrationConfig` and the
+    networks: its recognition rows train every network on every fold of every fold seed (75
+    trainings in the paper profile), and they are the same for every twin compared with it.
+    The values round-trip exactly (floats as JSON's shortest repr); ``attrs["root"]`` is ``root``."""
+    prof = prof or config.profile()
+    cal = config.calibration(prof)
+    networks = cal.networks if networks is None else tuple(networks)
+    key = cache.make_key(("features", "train", "calibration"), content=content_hash(root),
+                         profile=config.recognition_key(prof), calibration=dataclasses.asdict(cal),
+                         networks=list(networks), recognition=bool(recognition))
+
+    def save(t, tmp):
+        Path(tmp).write_text(json.dumps({"table": t.to_dict(orient="split"), "attrs": t.attrs}, default=str))
+
+    def load(path):
+        d = json.loads(Path(path).read_text())
+        t = pd.DataFrame(d["table"]["data"], columns=d["table"]["columns"])
+        t.attrs.update(d["attrs"])
+        return t
+
+    t = cache.cached("calibration", key, "json", lambda: statistics(root, prof, recognition, networks, None, progress),
+                     save, load)
+    t.attrs["root"] = str(Path(root))
+    return t
+
+
 def calibration_table(twin_root, real_root, prof: config.Profile | None = None, recognition: bool = True,
                       networks=None, images: int | None = None, progress: bool = False) -> pd.DataFrame:
     """:func:`compare` of the twin at ``twin_root`` against the real sample at ``real_root``.
@@ -721,7 +767,7 @@ def calibration_table(twin_root, real_root, prof: config.Profile | None = None, 
     other rows from all its images; ``images`` samples the twin for every row instead."""
     prof = prof or config.profile()
     cal = config.calibration(prof)
-    b = statistics(real_root, prof, recognition, networks, None, progress)
+    b = reference_statistics(real_root, prof, recognition, networks, progress)
     n_real = int(b.attrs["images"])
     if recognition and cal.match_size and images is None and len(load_dataset(twin_root)) > n_real:
         a = statistics(twin_root, prof, False, networks, None, progress)
