@@ -55,7 +55,7 @@ def cmd_data_check(a) -> int:
 
 
 def cmd_data_synth(a) -> int:
-    from .data.synth import write_synthetic_dataset
+    from .data.twin import write_synthetic_dataset
     out = Path(a.out).expanduser()
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise CLIError(f"{out}: already exists and is not empty")
@@ -71,6 +71,12 @@ def cmd_data_fetch(a) -> int:
     urls = a.url or (None if a.archive else default_urls(a.mirror))
     report = fetch(a.out, urls=urls, archives=[Path(p) for p in a.archive or []])
     print(json.dumps(report.as_dict()))
+    return 0
+
+
+def cmd_data_calibrate(a) -> int:
+    from .experiments.calibration import print_table
+    print_table(_existing_dir(a.twin), _existing_dir(a.real), recognition=a.recognition, profile=a.profile)
     return 0
 
 
@@ -219,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    d = sub.add_parser("data", help="inspect, generate or fetch Cornell-format data")
+    d = sub.add_parser("data", help="inspect, generate, fetch or calibrate Cornell-format data")
     dsub = d.add_subparsers(dest="data_command", required=True, parser_class=_Parser)
     c = dsub.add_parser("check", help="the load report of a Cornell root")
     c.add_argument("root")
@@ -239,6 +245,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--archive", action="append", help="a local archive (e.g. downloaded by hand)")
     f.add_argument("--mirror", choices=("original", "webarchive"), default="original")
     f.set_defaults(func=cmd_data_fetch)
+    ca = dsub.add_parser("calibrate", help="the calibration table of a twin root against a real root")
+    ca.add_argument("--twin", required=True, help="the synthetic root")
+    ca.add_argument("--real", required=True, help="the real Cornell root (e.g. the 61-image sample)")
+    ca.add_argument("--recognition", action="store_true",
+                    help="add the network rows (trains networks on many folds: minutes)")
+    ca.add_argument("--profile", default=None)
+    ca.set_defaults(func=cmd_data_calibrate)
 
     fe = sub.add_parser("features", help="Lenz features of every usable rectangle of ROOT")
     fe.add_argument("root")

@@ -97,7 +97,7 @@ def with_feature_preset(prof: "Profile", preset: str | None = None, **overrides)
 # --------------------------------------------------------------------------- synthetic data
 @dataclass(frozen=True)
 class SynthConfig:
-    """The synthetic Cornell twin written by :mod:`bnsae.data.synth`."""
+    """The synthetic Cornell twin written by :mod:`bnsae.data.twin`."""
     images: int = 885                   # Cornell's size (885 images, ~8000 rectangles)
     pointclouds: int = 20               # how many images also get a pcdNNNN.txt point cloud (~10 MB each; FPFH ~2.5 s each)
     backgrounds: int = 11

@@ -91,7 +91,7 @@ def test_reproduce_on_a_tiff_only_root_killed_and_rerun(real_root, tmp_path, mon
 def test_reproduce_on_a_clouds_only_root_without_backgrounds(tmp_path):
     import shutil
 
-    from bnsae.data.synth import write_synthetic_dataset
+    from bnsae.data.twin import write_synthetic_dataset
     root = write_synthetic_dataset(tmp_path / "clouds", images=N_IMAGES, seed=11, pointclouds=N_IMAGES,
                                    backgrounds=3, progress=False)
     for p in root.rglob("pcd*d.tiff"):

@@ -124,7 +124,7 @@ def test_default_twin_from_an_older_generator_is_regenerated(tmp_path, monkeypat
     version (or config), and used as it is when it matches."""
     import json
     from bnsae import config
-    from bnsae.data import default, synth
+    from bnsae.data import default, twin
     monkeypatch.delenv("BNSAE_DATA", raising=False)
     monkeypatch.setenv("BNSAE_HOME", str(tmp_path))
     prof = config.profile("ci")
@@ -132,12 +132,12 @@ def test_default_twin_from_an_older_generator_is_regenerated(tmp_path, monkeypat
     root.mkdir(parents=True)
     s = prof.synth
     marker = {"config": dict(images=s.images, seed=s.seed, pointclouds=s.pointclouds, backgrounds=s.backgrounds),
-              "generator": "bnsae.data.synth", "generator_version": synth.GENERATOR_VERSION - 1}
-    (root / synth.MARKER).write_text(json.dumps(marker))
+              "generator": twin.dataset.TWIN_NAME, "generator_version": twin.TWIN_VERSION - 1}
+    (root / twin.MARKER).write_text(json.dumps(marker))
     calls = []
-    monkeypatch.setattr(synth, "ensure_synthetic", lambda r, c: calls.append((r, c)))
+    monkeypatch.setattr(twin, "ensure_synthetic", lambda r, c: calls.append((r, c)))
     assert default.default_root(prof) == root and calls == [(root, s)]
-    marker["generator_version"] = synth.GENERATOR_VERSION
-    (root / synth.MARKER).write_text(json.dumps(marker))
+    marker["generator_version"] = twin.TWIN_VERSION
+    (root / twin.MARKER).write_text(json.dumps(marker))
     calls.clear()
     assert default.default_root(prof) == root and calls == []
