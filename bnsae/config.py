@@ -300,10 +300,8 @@ class CalibrationConfig:
     depth_images: int | None = None
     logreg_C: float = 0.01              # logistic regression on the 4032 features (as benchmarks/features.py)
     networks: tuple = ("sae-reg", "sae+bnsae", "bnsae+bnsae")   # network rows of the recognition table
-    # Hand-crafted baselines of the recognition table (image-wise folds, like every row): the
-    # Jiang-style features put the real sample 3.9 points below sae-reg (Table I's protocol)
-    # where 61-image twin samples put them level with it (docs/twin.md, "REPORT's protocol at
-    # the sample's size"). A few seconds a sample.
+    # Hand-crafted baseline of the recognition table (image-wise folds, like every row): the
+    # Jiang-style features with a linear SVM (docs/twin.md, "The rows"). A few seconds a sample.
     baselines: tuple = ("jiang",)
     # The twin's recognition rows are measured on seeded samples of as many images as the
     # reference root has (the real sample: 61), ``size_samples`` of them, averaged: accuracy
@@ -312,7 +310,7 @@ class CalibrationConfig:
     # Ten samples, against five fold assignments below: bnsae+bnsae's samples of the twin spread
     # 3.0 points (20 samples, 77.6% to 90.6%), its fold assignments of the real sample 1.3, so ten
     # samples give the twin's mean about the real mean's standard error (0.7 against 0.6;
-    # docs/twin.md, "Ten samples").
+    # docs/twin.md, "Ten samples, five fold assignments").
     match_size: bool = True
     size_samples: int = 10
     # A root's own recognition rows (the real sample's) are the mean over this many fold

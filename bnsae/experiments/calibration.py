@@ -305,7 +305,7 @@ def _sample_records(ds: CornellDataset, n: int | None, seed: int, whole_objects:
     objects drawn in a seeded order until the count is nearest ``n``. The real sample is 16 whole
     objects (3.8 images each), so image-wise folds find the object of 97% of its test images among
     the training images; a sample of single images of the 150-image twin has 2 images per object
-    and finds 75-82% (docs/twin.md, "Samples of whole objects"). Networks that learn an object's
+    and finds 75-82% (docs/twin.md, "Whole objects"). Networks that learn an object's
     look gain from the first, so a size-matched sample keeps objects whole.
     """
     recs = [r for r in ds.records if r.has_depth]
