@@ -199,6 +199,28 @@ def _closing_note(score: dict) -> str:
     return "\n".join(lines)
 
 
+REFERENCE_PEAK_GFLOPS = 344.0      # float32 matmul peak of the reference machine (2 cores) the time targets name
+
+
+def _reference_scale(peak: dict | None) -> float | None:
+    """Seconds here -> seconds on the reference machine: the mean of the run's start and end
+    peaks over :data:`REFERENCE_PEAK_GFLOPS` (None without a measurement)."""
+    vals = [v for v in ((peak or {}).get("start"), (peak or {}).get("end")) if v]
+    return float(np.mean(vals)) / REFERENCE_PEAK_GFLOPS if vals else None
+
+
+def _scaled(seconds: float, ref: float | None) -> str:
+    return f"{seconds * ref:.1f}" if ref is not None else "n/a"
+
+
+def _peak_line(peak: dict | None) -> str:
+    if not peak:
+        return "Matmul peak: not measured in this run."
+    return (f"Matmul peak (float32, {peak['n']}x{peak['n']}, `reproduce.matmul_peak_gflops`): {peak['start']:.0f} "
+            f"GFLOP/s at the start, {peak['end']:.0f} at the end; the last column scales each step's seconds by "
+            f"their mean over {REFERENCE_PEAK_GFLOPS:g} (a shared machine's peak varies with its load).")
+
+
 def write_report(out: Path, facts: dict) -> Path:
     out = Path(out)
     t1 = _table(out, "table1_recognition")
@@ -206,7 +228,9 @@ def write_report(out: Path, facts: dict) -> Path:
     t2 = _table(out, "table2_iou")
     t4 = _table(out, "table4_iou")
     det = _facts(out, "detection")
-    steps = "\n".join(f"| {s['step']} | {s['seconds']:.1f} |" for s in facts["steps"])
+    peak = facts.get("matmul_peak_gflops")
+    ref = _reference_scale(peak)
+    steps = "\n".join(f"| {s['step']} | {s['seconds']:.1f} | {_scaled(s['seconds'], ref)} |" for s in facts["steps"])
     lr = facts["load_report"]
     det_line = _detection_text(det)
     text = f"""# bnsae reproduction report
@@ -224,10 +248,11 @@ run (or read from its cache); the paper's numbers are in their own columns.
 - Versions: {', '.join(f'{k} {v}' for k, v in facts['versions'].items())}; bnsae {facts['bnsae']};
   {_lock_line(facts.get('lock'))}
 - Device: {facts['device']}, {facts['threads']} threads ({facts['cpu']}).
-- Wall time: {facts['wall_seconds']:.1f} s in all.
+- Wall time: {facts['wall_seconds']:.1f} s in all ({_scaled(facts['wall_seconds'], ref)} s at the reference
+  peak). {_peak_line(peak)}
 
-| step | seconds |
-|---|---|
+| step | seconds | seconds at {REFERENCE_PEAK_GFLOPS:g} GFLOP/s |
+|---|---|---|
 {steps}
 
 ## The paper's claims, per reading of the BN mask

@@ -8,7 +8,8 @@ CSV/Markdown tables into ``DIR``. It then writes ``DIR/REPORT.md``: each of
 the paper's Tables I-IV and Figs. 3, 5-9 with ours beside the paper's, a
 verdict in words computed from the numbers, and the run's facts (data and its
 load report, split and seeds, profile, versions and the lock's hash, device,
-wall time per step), ``DIR/REPORT.html`` (the same page, figures embedded) and an
+wall time per step and the machine's float32 matmul peak measured at the start and the end of the
+run, :func:`matmul_peak_gflops`), ``DIR/REPORT.html`` (the same page, figures embedded) and an
 HTML rendering beside each executed notebook (:mod:`bnsae.html`). While a
 notebook runs, the progress bars its long cells print in the kernel (features,
 training, cross-validation, detection) are shown in the terminal, and a cell
@@ -186,10 +187,37 @@ def _execute(path: Path, out_path: Path, env: dict, timeout: int, progress: bool
     return time.perf_counter() - t0
 
 
+PEAK_N = 2048               # matmul side of the peak measurement (float32)
+PEAK_SECONDS = 2.0          # how long each peak measurement multiplies
+
+
+def matmul_peak_gflops(n: int = PEAK_N, seconds: float = PEAK_SECONDS, device=None) -> float:
+    """The machine's float32 matrix-multiply rate (GFLOP/s): ``n x n`` products on ``device``
+    (default :func:`bnsae.config.device`) with torch's threads, repeated for about ``seconds``
+    after one warm-up, the best of the timed batches (``2 n^3`` flops a product). The run's
+    seconds scale by it: on a machine of peak ``P`` they stand for ``seconds * P / 344`` on one of
+    344 GFLOP/s (two cores of the project's reference machine)."""
+    dev = torch.device(device) if device is not None else config.device()
+    g = torch.Generator().manual_seed(0)
+    a, b = (torch.rand(n, n, generator=g).to(dev) for _ in range(2))
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    torch.mm(a, b)
+    sync()
+    best, t_end = 0.0, time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        t = time.perf_counter()
+        for _ in range(2):
+            torch.mm(a, b)
+        sync()
+        best = max(best, 2 * 2 * n ** 3 / (time.perf_counter() - t) / 1e9)
+    return float(best)
+
+
 def reproduce(data=None, profile: str | None = None, out=None, progress: bool = True,
               notebooks: list[Path] | None = None, timeout: int = 3600) -> Path:
     """Run the suite and write the report; returns the output folder."""
     t_start = time.perf_counter()
+    peak_start = matmul_peak_gflops()
     prof = config.profile(profile)
     if data is not None:
         root = Path(data).expanduser().resolve()
@@ -221,7 +249,8 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
         steps.append({"step": p.stem, "seconds": round(secs, 1)})
         if progress:
             print(f"[{k}/{len(paths)}] {p.stem} done in {secs:.1f} s", flush=True)
-    facts = run_facts(prof, root, ds, steps, time.perf_counter() - t_start)
+    peak = {"start": round(peak_start, 1), "end": round(matmul_peak_gflops(), 1), "n": PEAK_N, "dtype": "float32"}
+    facts = run_facts(prof, root, ds, steps, time.perf_counter() - t_start, peak)
     cache.atomic_write_text(out / "facts" / "run.json", json.dumps(facts, indent=1, default=str))
     write_report(out, facts)
     write_report_html(out)
@@ -249,7 +278,7 @@ def lock_facts(lock: Path = LOCK_FILE) -> dict:
             "differ": differ}
 
 
-def run_facts(prof: config.Profile, root: Path, ds, steps: list, wall: float) -> dict:
+def run_facts(prof: config.Profile, root: Path, ds, steps: list, wall: float, peak: dict | None = None) -> dict:
     try:
         import open3d
         o3d = open3d.__version__
@@ -266,5 +295,5 @@ def run_facts(prof: config.Profile, root: Path, ds, steps: list, wall: float) ->
         "lock": lock_facts(),
         "device": str(dev) + ("" if dev.type == "cpu" else f" ({torch.cuda.get_device_name(dev)})"),
         "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-        "steps": steps, "wall_seconds": round(wall, 1), "argv": sys.argv,
+        "steps": steps, "wall_seconds": round(wall, 1), "matmul_peak_gflops": peak, "argv": sys.argv,
     }

@@ -41,6 +41,9 @@ fig, ax = plt.subplots(); ax.plot([0, 1]); artifacts.save_figure(fig, "fig8_lear
     assert executed.cells[0].outputs[0]["text"].strip() == "second notebook"
     facts = json.loads((out / "facts" / "run.json").read_text())
     assert facts["profile"] == "ci" and [s["step"] for s in facts["steps"]] == ["01_a", "02_b"]
+    peak = facts["matmul_peak_gflops"]
+    assert peak["n"] == 2048 and peak["start"] > 0 and peak["end"] > 0
+    assert f"GFLOP/s at the start, {peak['end']:.0f} at the end" in report
 
 
 @pytest.mark.real_data
@@ -54,3 +57,19 @@ def test_reproduce_stops_on_a_failing_notebook(tmp_path, real_root):
                   notebooks=sorted(nbdir.glob("*.ipynb")))
     assert (tmp_path / "out" / "notebooks" / "01_bad.ipynb").exists()      # the failure is inspectable
     assert not (tmp_path / "out" / "REPORT.md").exists()
+
+
+def test_report_scales_each_steps_seconds_by_the_measured_peak():
+    """The steps table's last column is seconds x (mean of the start and end peaks) / 344: a
+    machine twice the reference's peak takes half the reference's time."""
+    from bnsae import report
+    ref = report._reference_scale({"start": 600.0, "end": 776.0, "n": 2048})
+    assert ref == pytest.approx(688.0 / 344.0)
+    assert report._scaled(10.0, ref) == "20.0"
+    assert report._reference_scale(None) is None and report._scaled(10.0, None) == "n/a"
+    assert "not measured" in report._peak_line(None)
+
+
+def test_matmul_peak_is_a_positive_rate():
+    from bnsae.reproduce import matmul_peak_gflops
+    assert 0.1 < matmul_peak_gflops(n=256, seconds=0.2, device="cpu") < 1e6
