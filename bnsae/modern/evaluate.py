@@ -1,0 +1,181 @@
+"""GR-ConvNet and GG-CNN on BN-SAE's protocol: the same images, folds and rectangle metric.
+
+:func:`modern_detection` is :func:`bnsae.experiments.detection.detection_accuracy` for the
+modern detectors: k-fold cross-validation over images, image-wise or object-wise
+(:func:`bnsae.data.splits.kfold_indices`, grouped by image or object id, the same seeded
+assignment as the BN-SAE detection experiment), a network trained per fold on the training
+images (:func:`bnsae.modern.train.train_net`), then on every held-out image one crop
+(protocol ``crop``: :data:`bnsae.modern.pipeline.CROPS`), one forward pass and the grasps
+at the quality map's local maxima (:func:`bnsae.modern.decode.decode_grasps`) judged by
+:func:`bnsae.metrics.rectangle_metric` (IoU above 0.25, angle within 30 degrees): ``correct``
+for the best grasp (top-1), ``top5`` for the five best, ``oracle`` for any of the
+``max_grasps`` maxima kept (the decoding's ceiling). The result is cached
+(:func:`bnsae.cache.cached`, kind ``"modern"``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+from .. import cache, config
+from ..data.cornell import root_fingerprint
+from ..experiments.detection import _image_folds
+from ..metrics import rectangle_metric
+from ..paper import LENZ_DETECTION_RECALLED
+from ..rectangles import rects_from_params
+from .decode import decode_grasps
+from .nets import check_method
+from .pipeline import batch_tensor, check_crop, crop_affine, crop_sample, prepare_image, rects_to_image
+from .settings import ModernConfig, modern_config
+from .train import train_net
+
+# What this module computes, in the cache key beside the "detection" stage's code version:
+# change it when the computation changes (cache.CODE_VERSIONS has no "modern" stage).
+MODERN_CODE = 1
+
+
+def fold_of_images(ds, image_ids, folds: int, split: str, seed: int) -> np.ndarray:
+    """Fold index of each image id: the fold function of BN-SAE's detection experiment
+    (groups are image ids for ``split="image"``, object ids for ``"object"``, dealt by
+    :func:`bnsae.data.splits.kfold_indices` under ``seed``), so both meet the same folds."""
+    return _image_folds(ds, np.asarray(image_ids, dtype=np.int64), folds, split, seed)
+
+
+def detect_grasps(net, method: str, p, cfg: ModernConfig, crop: str, device=None, num: int | None = None):
+    """The grasps of prepared image ``p``: ``(rects (K, 4, 2) image px best first, quality (K,))``
+    from one crop under protocol ``crop``, one forward pass and :func:`decode_grasps`."""
+    device = device or next(net.parameters()).device
+    out, size = cfg.input_px(method), cfg.crop(method)
+    M = crop_affine(p.centres[check_crop(crop)], size, out, p.depth.shape)
+    x, _ = crop_sample(p, M, out, rgb=method == "grconvnet")
+    with torch.no_grad():
+        maps = net(batch_tensor([x], device))[0]
+    px = out / size                                           # network px per image px
+    g = decode_grasps(maps, cfg.width_scale * px, cfg.quality_sigma * px, cfg.angle_sigma * px, cfg.width_sigma * px,
+                      max(1, int(round(cfg.min_distance * px))), cfg.threshold, num or cfg.max_grasps,
+                      cfg.height_ratio)
+    rects = rects_from_params(g["cx"], g["cy"], g["theta"], g["width"], g["height"])
+    return rects_to_image(M, rects), g["quality"]
+
+
+def judge(rects, pos, top_k: int = 5) -> dict:
+    """Per-image figures of ranked grasps against the positives (as the BN-SAE experiment's)."""
+    if len(rects) == 0:
+        return {"correct": False, "top5": False, "oracle": False, "best_iou": 0.0, "first_correct_rank": -1}
+    ok, iou = rectangle_metric(rects, pos)
+    ok = np.asarray(ok, bool)
+    return {"correct": bool(ok[0]), "top5": bool(ok[:top_k].any()), "oracle": bool(ok.any()),
+            "best_iou": float(iou[0]), "first_correct_rank": int(np.argmax(ok)) if ok.any() else -1}
+
+
+def _usable(ds) -> list:
+    return [r for r in ds.records if r.has_depth and len(r.pos)]
+
+
+def modern_detection_uncached(ds, method: str = "grconvnet", folds: int | None = None, split: str = "image",
+                              crop: str = "object", prof=None, seed: int = 0, progress: bool = True,
+                              device=None, cfg: ModernConfig | None = None):
+    """:func:`modern_detection` without its cache."""
+    method, crop = check_method(method), check_crop(crop)
+    prof = config.profile(prof)
+    cfg = cfg or modern_config(prof)
+    device = device or config.device()
+    folds = int(folds or prof.experiment.folds)
+    recs = _usable(ds)
+    if len(recs) < folds:
+        raise ValueError(f"{ds.root}: {len(recs)} images with depth and positives cannot fill {folds} folds")
+    ids = np.array([r.image_id for r in recs], dtype=np.int64)
+    fold = fold_of_images(ds, ids, folds, split, seed)
+    preps = {r.image_id: prepare_image(ds, r, prof.search, prof.features.depth_source)
+             for r in tqdm(recs, desc="prepare images", unit="img", disable=not progress)}
+    rows, curves, train_secs = [], [], []
+    for f in range(folds):
+        train_ids = ids[fold != f]
+        rng = np.random.default_rng([seed, f])
+        n_val = max(1, int(round(cfg.val_fraction * len(train_ids)))) if len(train_ids) > 1 else 0
+        val_ids = set(rng.choice(train_ids, n_val, replace=False).tolist()) if n_val else set()
+        train = [preps[int(i)] for i in train_ids if int(i) not in val_ids]
+        val = [preps[int(i)] for i in sorted(val_ids)]
+        t = time.perf_counter()
+        net, hist = train_net(method, train, val, cfg, crop, seed=seed * 1000 + f, device=device,
+                              progress=progress, desc=f"train {method} fold {f + 1}/{folds}")
+        train_secs.append(time.perf_counter() - t)
+        curves.append(hist)
+        for iid in ids[fold == f]:
+            rec, p = ds.record(int(iid)), preps[int(iid)]
+            t = time.perf_counter()
+            rects, quality = detect_grasps(net, method, p, cfg, crop, device)
+            secs = time.perf_counter() - t + (p.centre_seconds if crop == "object" else 0.0)
+            rows.append({"image_id": int(iid), "object_id": rec.object_id, "object_name": rec.object_name,
+                         "fold": f, **judge(rects, rec.pos), "score": float(quality[0]),
+                         "n_candidates": int(len(rects)), "seconds": secs, "top": rects[0].tolist()})
+    per_image = pd.DataFrame(rows)
+    per_image.insert(0, "method", method)
+    per_image.insert(1, "detector", f"{crop}-crop")
+    by_fold = per_image.groupby("fold")
+    acc, top5, oracle = (by_fold[c].mean() for c in ("correct", "top5", "oracle"))
+    summary = {"method": method, "detector": f"{crop}-crop", "crop": crop, "split": split, "folds": folds,
+               "seed": seed, "profile": prof.name, "images": len(per_image),
+               "skipped": len(ds.records) - len(recs), "images_per_fold_cap": None,
+               "held_out_images": len(recs),
+               "train_images_per_fold": float(np.mean([(fold != f).sum() for f in range(folds)])),
+               "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std(ddof=0)),
+               "per_fold": acc.tolist(), "mean_best_iou": float(per_image["best_iou"].mean()),
+               "top5_mean": float(top5.mean()), "top5_std": float(top5.std(ddof=0)),
+               "oracle_mean": float(oracle.mean()), "oracle_std": float(oracle.std(ddof=0)),
+               "seconds_per_image": float(per_image["seconds"].mean()),
+               "train_seconds": train_secs, "train_crops": cfg.crops(method), "release_ratio": cfg.release_ratio(method),
+               "val_curve": curves, "config": dataclasses.asdict(cfg), "device": str(device),
+               "lenz_recalled": LENZ_DETECTION_RECALLED[split]}
+    return per_image, summary
+
+
+def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, split: str = "image",
+                     crop: str = "object", prof=None, seed: int = 0, progress: bool = True, device=None,
+                     cfg: ModernConfig | None = None, refresh: bool = False):
+    """Cross-validated detection (module docstring) of ``method`` (``"grconvnet"`` or
+    ``"ggcnn"``) under crop protocol ``crop`` (``"object"``, the fair headline, or ``"gt"``,
+    the release's), cached per (data, method, protocol, settings).
+
+    Returns ``(per_image, summary)`` in the shape of
+    :func:`bnsae.experiments.detection.detection_accuracy`'s: ``per_image`` one row per
+    held-out image (``method, detector`` (``"<crop>-crop"``), ``image_id, object_id,
+    object_name, fold, correct`` (top-1), ``top5, oracle, best_iou, first_correct_rank,
+    score`` (the top grasp's quality), ``n_candidates`` (grasps decoded), ``seconds``
+    (crop, forward pass and decoding, plus finding the object's centre under ``"object"``, as
+    BN-SAE's search counts its object mask), ``top`` (the top-1 rectangle)); ``summary`` a dict with
+    ``accuracy_mean/std`` (top-1 over folds), ``top5_mean/std``, ``oracle_mean/std``,
+    ``per_fold``, ``mean_best_iou``, the protocol, and the training's ``train_seconds`` per fold,
+    ``train_crops``, ``release_ratio`` and ``val_curve`` (per fold, one row per epoch).
+    ``cfg``: the :class:`~bnsae.modern.settings.ModernConfig` (default: the profile's).
+    """
+    method, crop = check_method(method), check_crop(crop)
+    prof = config.profile(prof)
+    cfg = cfg or modern_config(prof)
+    folds = int(folds or prof.experiment.folds)
+    key = cache.make_key("detection", modern=MODERN_CODE, method=method, folds=folds, split=split, crop=crop,
+                         seed=seed, modern_config=dataclasses.asdict(cfg), search=config.as_dict(prof.search),
+                         depth_source=prof.features.depth_source,
+                         data={"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)})
+
+    def build():
+        return modern_detection_uncached(ds, method, folds, split, crop, prof, seed, progress, device, cfg)
+
+    def save(obj, tmp):
+        per_image, summary = obj
+        Path(tmp).write_text(json.dumps({"per_image": per_image.to_json(orient="split", index=False),
+                                         "summary": summary}))
+
+    def load(path):
+        d = json.loads(Path(path).read_text())
+        return pd.read_json(io.StringIO(d["per_image"]), orient="split"), d["summary"]
+
+    return cache.cached("modern", key, "json", build, save, load, refresh=refresh)

@@ -1,0 +1,97 @@
+"""The modern detectors' settings: the papers' numbers, the training budget that fits this
+project's CPU, and the CI profile's shrink.
+
+Sources (gathered in ``../shared/MODERN.md``): GR-ConvNet, Kumra, Joshi and Sahin (IROS 2020)
+and its release; GG-CNN, Morrison, Corke and Leitner (RSS 2018) and its release.
+
+* input crops: 224 x 224 (GR-ConvNet, RGB-D), 300 x 300 (GG-CNN, depth);
+* targets: each positive's centre third along the gripper axis, width = opening / 150 px;
+* decoding: Gaussian smoothing sigma 2 (quality, angle) and 1 (width), local maxima at
+  least 20 px apart above quality 0.2, plate length = half the opening;
+* training: Adam at its default learning rate (1e-3), batches of 8, 10% of the training
+  images held out for validation, random rotations and zooms. The releases draw rotations
+  from the four right angles and zooms uniformly in [0.5, 1] (the crop covers that share of
+  its side, magnified back): recalled from the releases, not in MODERN.md.
+
+The releases train 50 epochs of 1000 batches of 8 (400,000 crops). This project's budget
+is what a fold affords on its 2 shared CPU cores (:meth:`ModernConfig.crops`; with
+``input_scale`` 0.5 each crop is resampled to half the papers' resolution before the
+network, the field of view staying the papers' 224 / 300 image pixels): GR-ConvNet 160
+crops a fold (the release's / 2500), GG-CNN 480 (/ 833). Measured on the real sample with
+the machine shared by other jobs (one torch thread getting about a fifth of a core), a
+batch of 8 took about 35 s for GR-ConvNet and 10 s for GG-CNN; on an idle core about 12 s
+and 1.4 s. ``input_scale = 1.0`` and the release's epochs give the papers' setting
+(a GPU's job: :func:`bnsae.config.device` is used when present).
+
+:func:`modern_config` picks the profile's settings by its name (``ci``: tiny epochs and
+crops, for the test suite). Kept here rather than in :mod:`bnsae.config` so that adding it
+moves no cache key of the BN-SAE pipeline.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from .. import config
+
+RELEASE_EPOCHS = 50          # both releases: 50 epochs ...
+RELEASE_BATCHES = 1000       # ... of 1000 batches ...
+RELEASE_BATCH = 8            # ... of 8 crops
+
+
+@dataclass(frozen=True)
+class ModernConfig:
+    """GR-ConvNet / GG-CNN settings (module docstring gives each number's source)."""
+    grconvnet_crop: int = 224            # image pixels the crop covers (Kumra et al.)
+    ggcnn_crop: int = 300                # (Morrison et al., Cornell experiments)
+    input_scale: float = 0.5             # network input = crop * input_scale px (1.0: the papers')
+    width_scale: float = 150.0           # width map = opening (crop px at the papers' scale) / 150
+    centre_fraction: float = 1 / 3       # quality drawn on the centre third of the opening
+    # training
+    batch: int = RELEASE_BATCH
+    epochs: int = 5
+    grconvnet_batches_per_epoch: int = 4     # 160 crops a fold: the release's / 2500
+    ggcnn_batches_per_epoch: int = 12        # 480 crops a fold: the release's / 833
+    lr: float = 1e-3                     # Adam's default (the releases)
+    val_fraction: float = 0.1            # the releases' 90/10 split of the training images
+    rotations: str = "right"             # "right": 0/90/180/270 degrees; "none"
+    zoom_min: float = 0.5                # zoom uniform in [zoom_min, 1] (1: no zoom)
+    # decoding
+    quality_sigma: float = 2.0
+    angle_sigma: float = 2.0
+    width_sigma: float = 1.0
+    min_distance: int = 20               # px between local maxima (at the papers' scale)
+    threshold: float = 0.2               # quality above which a local maximum is a grasp
+    height_ratio: float = 0.5            # plate length = 0.5 * opening (GR-ConvNet's evaluation)
+    max_grasps: int = 20                 # local maxima kept per image (top-1, top-5, the ceiling)
+
+    def crop(self, method: str) -> int:
+        return {"grconvnet": self.grconvnet_crop, "ggcnn": self.ggcnn_crop}[method]
+
+    def input_px(self, method: str) -> int:
+        """Network input side in pixels: the crop times ``input_scale``, rounded to the net's
+        stride (4 for GR-ConvNet, 12 for GG-CNN)."""
+        step = {"grconvnet": 4, "ggcnn": 12}[method]
+        return max(step, int(round(self.crop(method) * self.input_scale / step)) * step)
+
+    def batches_per_epoch(self, method: str) -> int:
+        return {"grconvnet": self.grconvnet_batches_per_epoch, "ggcnn": self.ggcnn_batches_per_epoch}[method]
+
+    def crops(self, method: str) -> int:
+        """Training crops per fold."""
+        return self.epochs * self.batches_per_epoch(method) * self.batch
+
+    def release_ratio(self, method: str) -> float:
+        """How many times more crops the releases train on (400,000 / :meth:`crops`)."""
+        return RELEASE_EPOCHS * RELEASE_BATCHES * RELEASE_BATCH / self.crops(method)
+
+
+PAPER = ModernConfig()
+CI = dataclasses.replace(PAPER, input_scale=0.25, batch=2, epochs=2, grconvnet_batches_per_epoch=2,
+                         ggcnn_batches_per_epoch=2, max_grasps=5)
+MODERN = {"paper": PAPER, "ci": CI}
+
+
+def modern_config(prof=None) -> ModernConfig:
+    """The settings of a profile, by its name (unknown names get the paper profile's)."""
+    return MODERN.get(config.profile(prof).name, PAPER)

@@ -1,0 +1,212 @@
+"""bnsae.modern: GR-ConvNet and GG-CNN (shapes, targets, decoding, training, crops, errors)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bnsae.metrics import angle_difference
+from bnsae.modern import (GGCNN, GRConvNet, build_net, decode_angle, decode_grasps, encode_angle, grasp_maps,
+                          map_loss, modern_config, modern_detection)
+from bnsae.modern.evaluate import judge
+from bnsae.modern.pipeline import Prepared, apply_affine, crop_affine, fill_depth, rects_to_image
+from bnsae.modern.settings import CI, PAPER
+from bnsae.modern.train import train_net, training_sample
+from bnsae.rectangles import rect_params, rects_from_params
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+# --------------------------------------------------------------------------- networks
+@pytest.mark.parametrize("net, c, size", [(GRConvNet, 4, 224), (GGCNN, 1, 300)], ids=["grconvnet", "ggcnn"])
+def test_networks_give_four_maps_of_the_input_size(net, c, size):
+    torch.manual_seed(0)
+    m = net().eval()
+    with torch.no_grad():
+        y = m(torch.randn(2, c, size, size))
+    assert y.shape == (2, 4, size, size) and torch.isfinite(y).all()
+
+
+def test_ggcnn_has_the_papers_parameter_count():
+    # Morrison et al.: about 62k parameters; the layer sizes here give 62,420
+    assert sum(p.numel() for p in GGCNN().parameters()) == 62420
+    # GR-ConvNet: five residual blocks of two 3x3 convs at 128 channels
+    g = GRConvNet()
+    assert len(g.residual) == 5 and g.residual[0].c1.weight.shape == (128, 128, 3, 3)
+
+
+def test_unknown_method_is_an_error():
+    with pytest.raises(ValueError, match="unknown modern method 'resnet'"):
+        build_net("resnet")
+
+
+# --------------------------------------------------------------------------- targets
+def test_target_maps_light_the_centre_third_only():
+    # opening 30 px along x, plates 12 px along y, centred at (20, 15): the centre third
+    # spans |x - 20| <= 5, |y - 15| <= 6
+    rect = rects_from_params(20.0, 15.0, 0.0, 30.0, 12.0)
+    m = grasp_maps(rect, 40, width_scale=150.0).numpy()
+    ys, xs = np.mgrid[0:40, 0:40]
+    lit = (np.abs(xs - 20) <= 5) & (np.abs(ys - 15) <= 6)
+    assert lit.sum() == 11 * 13
+    np.testing.assert_array_equal(m[0], lit.astype(np.float32))
+    np.testing.assert_allclose(m[1][lit], 1.0)                   # cos 2*0
+    np.testing.assert_allclose(m[2][lit], 0.0, atol=1e-7)        # sin 2*0
+    np.testing.assert_allclose(m[3][lit], 0.2)                   # 30 / 150
+    assert (m[:, ~lit] == 0).all()
+
+
+def test_target_maps_of_a_turned_rectangle_and_the_later_one_wins():
+    # the same rectangle turned by 90 degrees: the third now spans |y - 20| <= 5, |x - 20| <= 6
+    a = rects_from_params(20.0, 20.0, math.pi / 2, 30.0, 12.0)
+    m = grasp_maps(a, 40).numpy()
+    assert m[0, 20, 26] == 1 and m[0, 20, 27] == 0 and m[0, 25, 20] == 1 and m[0, 26, 20] == 0
+    np.testing.assert_allclose(m[1][m[0] > 0], -1.0, atol=1e-6)  # cos(pi) = -1
+    b = rects_from_params(20.0, 20.0, 0.0, 60.0, 4.0)           # overlaps a; drawn after it
+    m2 = grasp_maps(np.concatenate([a, b]), 40).numpy()
+    np.testing.assert_allclose(m2[3, 20, 20], 60 / 150)
+    np.testing.assert_allclose(m2[3, 24, 20], 30 / 150)         # only a covers (x=20, y=24)
+
+
+def test_angle_encoding_round_trip_modulo_pi():
+    theta = torch.linspace(-3.1, 3.1, 41)
+    back = decode_angle(*encode_angle(theta))
+    assert np.all(angle_difference(back.numpy(), theta.numpy()) < 1e-5)
+    assert (back > -math.pi / 2 - 1e-6).all() and (back <= math.pi / 2 + 1e-6).all()
+
+
+# --------------------------------------------------------------------------- decoding
+def _two_peak_maps(size=48):
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+    q = 0.9 * np.exp(-((xs - 12) ** 2 + (ys - 14) ** 2) / 8) + 0.6 * np.exp(-((xs - 34) ** 2 + (ys - 30) ** 2) / 8)
+    theta = np.where(xs < size / 2, math.pi / 6, -math.pi / 4)
+    width = np.where(xs < size / 2, 0.2, 0.1)
+    return torch.from_numpy(np.stack([q, np.cos(2 * theta), np.sin(2 * theta), width]).astype(np.float32))
+
+
+def test_grasps_decoded_at_the_two_peaks_best_first():
+    g = decode_grasps(_two_peak_maps(), width_scale=150.0, quality_sigma=1.0, angle_sigma=1.0, width_sigma=1.0,
+                      min_distance=5, threshold=0.2, num=5)
+    assert len(g["cx"]) == 2
+    np.testing.assert_allclose(np.c_[g["cx"], g["cy"]], [[12, 14], [34, 30]])
+    np.testing.assert_allclose(g["theta"], [math.pi / 6, -math.pi / 4], atol=1e-5)
+    np.testing.assert_allclose(g["width"], [30, 15], rtol=1e-4)
+    np.testing.assert_allclose(g["height"], g["width"] / 2)
+    assert g["quality"][0] > g["quality"][1] > 0.2
+    rects = rects_from_params(g["cx"], g["cy"], g["theta"], g["width"], g["height"])
+    cx, cy, th, w, h = rect_params(rects)
+    np.testing.assert_allclose(th, [math.pi / 6, -math.pi / 4], atol=1e-5)
+
+
+def test_the_threshold_drops_weak_peaks_but_keeps_one():
+    maps = _two_peak_maps()
+    g = decode_grasps(maps, min_distance=5, threshold=0.7, quality_sigma=0, angle_sigma=0, width_sigma=0)
+    np.testing.assert_allclose(np.c_[g["cx"], g["cy"]], [[12, 14]])
+    maps[0] *= 0.1                                              # nothing above 0.7: the best one alone
+    g = decode_grasps(maps, min_distance=5, threshold=0.7, quality_sigma=0, angle_sigma=0, width_sigma=0)
+    np.testing.assert_allclose(np.c_[g["cx"], g["cy"]], [[12, 14]])
+
+
+def test_judge_ranks_top1_top5_and_ceiling():
+    pos = rects_from_params(50.0, 50.0, 0.0, 40.0, 20.0)
+    far = rects_from_params(200.0, 200.0, 0.0, 40.0, 20.0)
+    j = judge(np.concatenate([far, pos]), pos)
+    assert not j["correct"] and j["top5"] and j["oracle"] and j["first_correct_rank"] == 1
+
+
+# --------------------------------------------------------------------------- crops and targets
+def _fake_image(seed=0):
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    depth = (0.7 + 0.01 * rng.random((480, 640))).astype(np.float32)
+    pos = rects_from_params([300.0, 330.0], [240.0, 250.0], [0.3, -1.0], [50.0, 40.0], [20.0, 20.0])
+    return Prepared(1, rgb, depth, pos, {"object": (310.0, 245.0), "gt": tuple(pos.reshape(-1, 2).mean(0))})
+
+
+def test_crop_affine_round_trip_and_clipping():
+    M = crop_affine((300, 200), 224, 112, (480, 640), rot=math.pi / 2, zoom=0.7)
+    r = rects_from_params(310.0, 190.0, 0.4, 40.0, 20.0)
+    np.testing.assert_allclose(rects_to_image(M, apply_affine(M, r)), r, atol=1e-9)
+    # the centre is kept 112 px from the edges: a crop asked at (5, 5) is centred at (112, 112)
+    M = crop_affine((5, 5), 224, 224, (480, 640))
+    np.testing.assert_allclose(apply_affine(M, np.array([112.0, 112.0])), [111.5, 111.5])
+
+
+def test_targets_of_an_augmented_crop_decode_back_to_the_positives():
+    """The pipeline end to end without a network: the target maps as predictions pass the metric."""
+    p = _fake_image()
+    cfg = PAPER
+    rng = np.random.default_rng(3)
+    for method in ("grconvnet", "ggcnn"):
+        for r in (None, rng, rng):
+            x, y, M = training_sample(p, method, cfg, "gt", r)
+            assert x.shape == ((4 if method == "grconvnet" else 1), cfg.input_px(method), cfg.input_px(method))
+            px = cfg.input_px(method) / cfg.crop(method)
+            g = decode_grasps(y, cfg.width_scale * px, 2 * px, 2 * px, px, max(1, round(20 * px)), 0.2, 5)
+            rects = rects_to_image(M, rects_from_params(g["cx"], g["cy"], g["theta"], g["width"], g["height"]))
+            assert judge(rects, p.pos)["correct"]
+
+
+def test_fill_depth_fills_holes_and_rejects_an_empty_image():
+    d = np.full((20, 20), 0.8, np.float32)
+    d[5:8, 5:8] = 0
+    f = fill_depth(d)
+    np.testing.assert_allclose(f, 0.8, atol=1e-5)
+    with pytest.raises(ValueError, match="no valid pixel"):
+        fill_depth(np.zeros((4, 4), np.float32))
+
+
+# --------------------------------------------------------------------------- training
+@pytest.mark.parametrize("method, size", [("grconvnet", 16), ("ggcnn", 36)])
+def test_a_few_adam_steps_lower_the_loss(method, size):
+    torch.manual_seed(0)
+    net = build_net(method)
+    c = 4 if method == "grconvnet" else 1
+    x = torch.randn(2, c, size, size)
+    y = torch.stack([grasp_maps(rects_from_params(size / 2, size / 2, 0.5, size / 2, size / 4), size),
+                     grasp_maps(rects_from_params(size / 3, size / 2, -0.5, size / 3, size / 4), size)])
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(10):       # (GR-ConvNet's first Adam step overshoots: batch norm on 2 crops)
+        loss = map_loss(method, net(x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert max(losses[-3:]) < 0.9 * losses[0]
+
+
+def test_train_net_records_a_validation_curve_and_is_deterministic():
+    imgs = [_fake_image(s) for s in range(3)]
+    a, hist = train_net("ggcnn", imgs[:2], imgs[2:], CI, "object", seed=1, device="cpu")
+    b, _ = train_net("ggcnn", imgs[:2], imgs[2:], CI, "object", seed=1, device="cpu")
+    assert [h["epoch"] for h in hist] == list(range(1, CI.epochs + 1))
+    assert all(np.isfinite(h["val_loss"]) and np.isfinite(h["train_loss"]) for h in hist)
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb)
+
+
+def test_ci_profile_shrinks_the_budget():
+    assert modern_config().crops("ggcnn") < PAPER.crops("ggcnn")
+    assert PAPER.release_ratio("grconvnet") == 2500 and round(PAPER.release_ratio("ggcnn")) == 833
+    assert PAPER.input_px("grconvnet") == 112 and PAPER.input_px("ggcnn") == 144
+
+
+# --------------------------------------------------------------------------- the experiment
+def test_unknown_crop_protocol_is_an_error(synth_root):
+    from bnsae.data.cornell import load_dataset
+    with pytest.raises(ValueError, match="unknown crop protocol 'centre'"):
+        modern_detection(load_dataset(synth_root), "ggcnn", crop="centre")
+
+
+@pytest.mark.real_data
+def test_modern_detection_on_the_real_sample_in_the_ci_profile(real_ds):
+    per_image, summary = modern_detection(real_ds, "ggcnn", folds=2, crop="object", progress=False)
+    assert len(per_image) == summary["images"] == 61 and set(per_image["fold"]) == {0, 1}
+    for col in ("method", "detector", "image_id", "object_id", "object_name", "fold", "correct", "top5", "oracle",
+                "best_iou", "score", "n_candidates", "seconds", "top"):
+        assert col in per_image.columns
+    assert summary["detector"] == "object-crop" and len(summary["val_curve"]) == 2
+    assert 0 <= summary["accuracy_mean"] <= summary["top5_mean"] <= summary["oracle_mean"] <= 1
+    again, _ = modern_detection(real_ds, "ggcnn", folds=2, crop="object", progress=False)    # from the cache
+    assert again["correct"].tolist() == per_image["correct"].tolist()
