@@ -13,9 +13,9 @@ import tifffile
 from PIL import Image
 
 from bnsae import config
-from bnsae.data import synth
 from bnsae.data.cornell import load_dataset, rects_from_params
-from bnsae.data.synth import format_rectangles
+from bnsae.data.twin import CameraConfig, RectConfig, format_rectangles, write_synthetic_dataset
+from bnsae.data.twin.sensor import colour_camera
 from bnsae.experiments import calibration as cal
 
 N_IMAGES = 6
@@ -237,7 +237,6 @@ def test_compare_gaps_tolerances_and_missing_rows():
 
 @pytest.fixture(scope="module")
 def ci_twin(tmp_path_factory) -> Path:
-    from bnsae.data.synth import write_synthetic_dataset
     s = config.profile("ci").synth
     return write_synthetic_dataset(tmp_path_factory.mktemp("twin") / "cornell", images=s.images, seed=s.seed,
                                    pointclouds=0, backgrounds=s.backgrounds, progress=False)
@@ -276,8 +275,8 @@ def test_ci_twin_rectangles_are_drawn_in_proportion_as_cornells_are(ci_twin):
     pos, neg = rs[rs.label == 1], rs[rs.label == 0]
     assert np.corrcoef(np.log(pos.width), np.log(pos.height))[0, 1] > 0.25
     assert np.corrcoef(np.log(neg.width), np.log(neg.height))[0, 1] > 0.0
-    assert neg.height.max() <= synth.RECT_FIT["neg_plate_max"] + 0.01          # the files round vertices
-    assert np.percentile(pos.height, 5) >= 0.9 * synth.RECT_FIT["pos_plate_min"]
+    assert neg.height.max() <= RectConfig().neg_plate_max + 0.01          # the files round vertices
+    assert np.percentile(pos.height, 5) >= 0.9 * RectConfig().pos_plate_min
 
 
 def test_ci_twin_positives_are_spaced_as_cornells_are(ci_twin):
@@ -286,7 +285,7 @@ def test_ci_twin_positives_are_spaced_as_cornells_are(ci_twin):
     minimum separation measured 62% within 10 px of another (median 7.5 px)."""
     sp = cal.positive_spacing(cal.rectangle_statistics(load_dataset(ci_twin))).nearest.dropna()
     assert len(sp) > 20
-    assert sp.min() >= synth.RECT_FIT["pos_min_sep"] - 0.01                  # the files round vertices
+    assert sp.min() >= RectConfig().pos_min_sep - 0.01                  # the files round vertices
     assert (sp < cal.NEAR_PX).mean() < 0.05 and sp.median() > 12
 
 
@@ -464,11 +463,10 @@ def test_depth_object_size_leaves_out_the_images_whose_mask_is_off_the_object():
     assert np.isnan(cal.depth_object_size(im.iloc[[2, 4]]))     # every mask off the object: no size
 
 
-def test_edge_fringe_is_zero_without_false_colour_and_sees_a_mosaic(monkeypatch):
+def test_edge_fringe_is_zero_without_false_colour_and_sees_a_mosaic():
     """``edge_fringe``: a grey square on a grey table has no colour off the local median (0), and
     neither has the same scene tinted uniformly; the scene through the twin's Bayer camera
-    (``synth._camera``) has false colour on the square's edges; no object: NaN."""
-    from bnsae.data import synth
+    (``twin.sensor.colour_camera``) has false colour on the square's edges; no object: NaN."""
     bg = np.full((480, 640, 3), 200, np.uint8)
     rgb = bg.copy()
     rgb[OBJ] = 60
@@ -477,8 +475,8 @@ def test_edge_fringe_is_zero_without_false_colour_and_sees_a_mosaic(monkeypatch)
     assert cal.edge_fringe(rgb, mask) == 0.0
     tint = np.clip(rgb.astype(int) + (12, -5, 20), 0, 255).astype(np.uint8)
     assert cal.edge_fringe(tint, mask) == 0.0
-    monkeypatch.setattr(synth, "CAMERA_FIT", dict(bayer=True, noise=0.0, blur=0.0))
-    seen = synth._camera(rgb.astype(np.float32), np.zeros(rgb.shape, np.float32))
+    seen = colour_camera(rgb.astype(np.float32), np.zeros(rgb.shape, np.float32),
+                         CameraConfig(bayer=True, noise=0.0, blur=0.0))
     assert cal.edge_fringe(seen, mask) > 0.05
     assert np.isnan(cal.edge_fringe(rgb, np.zeros_like(mask)))
     assert cal.background_object(seen, bg, mask)["edge_fringe"] > 0.05      # about the background object
