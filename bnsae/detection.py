@@ -16,6 +16,8 @@ from Lenz et al.'s exhaustive search:
    corners have valid data.
 3. *scoring* (:class:`Evaluator`, :func:`detect`): every candidate's Lenz
    features go through the network; the argmax (eq. 3) is the detection.
+   :func:`detect_many` searches one image with several evaluators (methods, detectors) at once,
+   extracting the candidates' features up to the case-wise whitening once for all of them.
 4. *cascade* (:func:`detect_cascade`): a small network (~50 units a layer)
    ranks all candidates, the full network rescores only its top ``keep``
    (Lenz's two-pass system).
@@ -41,7 +43,8 @@ from scipy.special import expit
 
 from . import config
 from .config import SearchConfig, profile
-from .features import CHANNELS, image_rectangle_features, image_symmetric_inputs
+from .features import (CHANNELS, casewise_depth_whiten, image_raw_features, image_rectangle_features,
+                       image_symmetric_inputs, to_network_input)
 from .rectangles import rects_from_params
 
 
@@ -497,9 +500,7 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
     centroid, never by candidate order alone. ``rects``: score these candidates
     instead of generating them (no smoothing: they have no search grid).
     """
-    cfg = cfg or profile().search
-    if cfg.smooth not in ("position", "plates", "none"):
-        raise ValueError(f"SearchConfig.smooth must be 'position', 'plates' or 'none', not {cfg.smooth!r}")
+    cfg = _check_smooth(cfg or profile().search)
     cand = None
     if rects is None:
         mask, region, cand, secs = _prepare(rgb, depth, cfg, background)
@@ -510,6 +511,18 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
     t = time.perf_counter()
     vals, scores = _ranked_scores(evaluator, rgb, depth, rects)
     secs["score"] = time.perf_counter() - t
+    return _ranked_detection(evaluator, rgb, depth, cfg, cand, rects, mask, region, vals, scores, secs)
+
+
+def _check_smooth(cfg: SearchConfig) -> SearchConfig:
+    if cfg.smooth not in ("position", "plates", "none"):
+        raise ValueError(f"SearchConfig.smooth must be 'position', 'plates' or 'none', not {cfg.smooth!r}")
+    return cfg
+
+
+def _ranked_detection(evaluator, rgb, depth, cfg, cand, rects, mask, region, vals, scores, secs) -> Detection:
+    """:func:`detect`'s ranking of scored candidates: smoothing over positions, the
+    centre-distance tie-break, the rerank by symmetries."""
     key = vals
     if cand is not None and cfg.smooth != "none":
         key = smooth_over_positions(cand, vals, cfg.stride, "both" if cfg.smooth == "position" else "plates")
@@ -523,6 +536,72 @@ def detect(rgb: np.ndarray, depth: np.ndarray | None, evaluator, cfg: SearchConf
     return Detection(top=rects[order[0]] if len(rects) else None, rects=rects[order], scores=scores[order],
                      region=region, mask=mask, n_candidates=len(rects), seconds=secs, margins=vals[order],
                      ranked_on=key[order])
+
+
+def _shares_features(evaluators) -> bool:
+    """Whether ``evaluators`` are :class:`Evaluator` s with one feature setting, device and batch
+    (then their margins can come from one feature extraction)."""
+    if not all(isinstance(e, Evaluator) for e in evaluators):
+        return False
+    first = evaluators[0]
+    return all((e.feature_cfg or profile().features) == (first.feature_cfg or profile().features)
+               and str(e.device) == str(first.device) and e.batch == first.batch for e in evaluators)
+
+
+def shared_margins(evaluators, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray) -> list[np.ndarray]:
+    """Each :class:`Evaluator`'s logit margins of ``rects`` on one image (what
+    :meth:`Evaluator.margin` returns, bit for bit), from one feature extraction: Lenz steps 1-7
+    (the raw features and the case-wise depth whitening, which depend on the image and the
+    feature settings only) once per batch of ``batch`` rectangles, then each evaluator's own
+    training-set whitening (steps 8-9) and network. The evaluators must share their feature
+    settings, device and batch (:func:`detect_many` checks)."""
+    first = evaluators[0]
+    fcfg = first.feature_cfg or profile().features
+    dev = first.device or config.device()
+    batch = int(first.batch or profile().search.batch)
+    rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+    outs = [np.zeros(len(rects), dtype=np.float64) for _ in evaluators]
+    for e in evaluators:
+        if hasattr(e.model, "eval"):
+            e.model.eval()
+    buf = None
+    with torch.no_grad():
+        for s in range(0, len(rects), batch):
+            raw = image_raw_features(rgb, depth, rects[s:s + batch], fcfg, dev)
+            x, m = raw.flat()
+            casewise_depth_whiten(x, m, fcfg, out=x)                       # step 7, in place
+            mv = raw.mask.reshape(len(x), len(CHANNELS), -1)
+            pair = (mv[:, 0], mv[:, 1])                                     # depth mask, colour mask
+            if buf is None:
+                buf = torch.empty((len(x), x.shape[1]), device=dev)
+            for e, o in zip(evaluators, outs):
+                inp = to_network_input(x, pair, e.whitener, fcfg, out=buf[:len(x)])
+                o[s:s + len(x)] = e.model.decision_function(inp).cpu().numpy()
+    return outs
+
+
+def detect_many(rgb: np.ndarray, depth: np.ndarray | None, evaluators, cfg: SearchConfig | None = None,
+                background: np.ndarray | None = None) -> list[Detection]:
+    """:func:`detect` of one image by each of ``evaluators``: the same detections as
+    ``[detect(rgb, depth, e, cfg, background) for e in evaluators]``, with the object mask, the
+    candidates and their features through the case-wise whitening computed once
+    (:func:`shared_margins`) where the evaluators share feature settings, device and batch
+    (else each searches alone). Each detection's ``seconds["score"]`` is the shared scoring time
+    divided among them."""
+    evaluators = list(evaluators)
+    if not evaluators:
+        return []
+    cfg = _check_smooth(cfg or profile().search)
+    if len(evaluators) == 1 or not _shares_features(evaluators):
+        return [detect(rgb, depth, e, cfg, background=background) for e in evaluators]
+    mask, region, cand, secs = _prepare(rgb, depth, cfg, background)
+    rects = cand.rects
+    t = time.perf_counter()
+    margins = shared_margins(evaluators, rgb, depth, rects) if len(rects) else [np.zeros(0)] * len(evaluators)
+    share = (time.perf_counter() - t) / len(evaluators)
+    return [_ranked_detection(e, rgb, depth, cfg, cand, rects, mask, region, v, expit(v),
+                              {**secs, "score": share})
+            for e, v in zip(evaluators, margins)]
 
 
 def detect_cascade(rgb: np.ndarray, depth: np.ndarray | None, small_evaluator, full_evaluator,

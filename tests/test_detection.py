@@ -474,3 +474,37 @@ def test_symmetric_margin_is_the_same_for_every_vertex_order_and_the_mirrored_sc
     np.testing.assert_allclose(ev.symmetric_margin(np.ascontiguousarray(rgb[:, ::-1]),
                                                    np.ascontiguousarray(depth[:, ::-1]), mirrored),
                                sym, atol=1e-3 * spread)
+
+
+def test_detect_many_equals_one_search_per_evaluator():
+    """:func:`detect_many` with two networks sharing feature settings gives, bit for bit, the
+    detections of two separate :func:`detect` calls (one feature extraction for both); an
+    evaluator of other feature settings falls back to its own search."""
+    import dataclasses
+
+    import torch
+    from bnsae.detection import detect_many, shared_margins
+    from bnsae.features import FeatureWhitener
+    from bnsae.models import build_model
+    rng = np.random.default_rng(6)
+    rgb, bg, mask = _scene(rng)
+    depth = (np.full((H, W), 1.0) - 0.03 * mask + rng.normal(0, 0.002, (H, W))).astype(np.float32)
+    cfg = profile("ci").search
+    w = FeatureWhitener()
+    w.mean_, w.scale_ = rng.normal(0, 0.1, 4032).astype(np.float32), np.full(7, 1.5, np.float32)
+    evs = [Evaluator(w, build_model("sae+bnsae", hidden=(16, 8), generator=torch.Generator().manual_seed(s)).eval(),
+                     batch=97, device="cpu") for s in (0, 1)]
+    rects = generate_candidates(mask, depth > 0, cfg)
+    for m, e in zip(shared_margins(evs, rgb, depth, rects), evs):
+        np.testing.assert_array_equal(m, e.margin(rgb, depth, rects))
+    many = detect_many(rgb, depth, evs, cfg, background=bg)
+    for d, e in zip(many, evs):
+        one = detect(rgb, depth, e, cfg, background=bg)
+        np.testing.assert_array_equal(d.rects, one.rects)
+        np.testing.assert_array_equal(d.ranked_on, one.ranked_on)
+    assert not np.array_equal(many[0].ranked_on, many[1].ranked_on)       # two networks, two rankings
+    other = Evaluator(w, evs[1].model, dataclasses.replace(profile("ci").features, oversample=2), batch=97,
+                      device="cpu")
+    mixed = detect_many(rgb, depth, [evs[0], other], cfg, background=bg)
+    np.testing.assert_array_equal(mixed[1].ranked_on, detect(rgb, depth, other, cfg, background=bg).ranked_on)
+    assert detect_many(rgb, depth, [], cfg) == []
