@@ -89,6 +89,27 @@ def test_evaluate_folds_on_real_sample(real_root, tmp_path):
     assert d["accuracy_mean"] > 0.7          # shape alone is a strong cue on real Cornell (docs/method.md s.2)
     r = run("evaluate", "--train", str(real_root), "--test", str(real_root), "--methods", "shape", "--folds", "2")
     assert r.returncode == 2 and "exclude each other" in r.stderr
+    # --repeats: the same folds repeated with other object groupings, figures with intervals
+    r = run("evaluate", "--train", str(real_root), "--methods", "chance,shape", "--folds", "5", "--split", "object",
+            "--repeats", "2", "--profile", "ci", "--json", env={"BNSAE_HOME": str(tmp_path)})
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["protocol"].startswith("2 x 5-fold object-wise")
+    rows = {m["method"]: m for m in d["methods"]}
+    assert set(rows) == {"chance", "shape"} and rows["shape"]["repeats"] == 2 and rows["shape"]["images"] == 61
+    assert rows["shape"]["low"] <= rows["shape"]["mean"] <= rows["shape"]["high"]
+    (diff,) = d["differences"]
+    assert (diff["a"], diff["b"]) == ("shape", "chance") and diff["units"] == 61
+    assert diff["estimate"] == pytest.approx(rows["shape"]["mean"] - rows["chance"]["mean"])
+    r = run("evaluate", "--train", str(real_root), "--methods", "chance,shape", "--folds", "5", "--split", "object",
+            "--repeats", "2", "--profile", "ci", env={"BNSAE_HOME": str(tmp_path)})
+    assert r.returncode == 0 and "shape - chance accuracy:" in r.stdout and "paired bootstrap over 61 images" in r.stdout
+    for args, msg in ((("--repeats", "2"), "--repeats needs --folds"), (("--folds", "5", "--repeats", "0"),
+                                                                        "--repeats must be at least 1")):
+        r = run("evaluate", "--train", str(real_root), "--methods", "shape", *args)
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = run("detect", "--train", str(real_root), "--repeats", "2")
+    assert r.returncode == 2 and "--repeats needs --folds" in r.stderr
 
 
 def test_evaluate_train_on_one_root_test_on_another(real_root, synth_root, tmp_path):
