@@ -100,3 +100,55 @@ def test_repeats_use_different_object_groupings():
         assert sorted(held) == sorted(objects)
     with pytest.raises(ValueError, match="repeats must be"):
         nf.repeated_recognition(None, ["sae-reg"], repeats=0)
+
+
+def test_benchmark_compares_with_a_previous_json_image_by_image():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "real_sample.py"
+    spec = importlib.util.spec_from_file_location("bench_real_sample", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    t = _table([1, 1, 0, 1], [1, 0, 0, 1], repeats=2)
+    before = {"recognition": {"metrics": ["accuracy"], "per_image": t.to_dict(orient="records")}}
+    same = mod.compare(before, before)
+    assert [(r["a"], r["estimate"], r["low"], r["high"]) for r in same] == [("a [this]", 0.0, 0.0, 0.0),
+                                                                              ("b [this]", 0.0, 0.0, 0.0)]
+    better = t.assign(accuracy=np.where(t.method == "b", 1, t.accuracy))     # b now right on every image
+    after = {"recognition": {"metrics": ["accuracy"], "per_image": better.to_dict(orient="records")}}
+    d = {r["a"]: r for r in mod.compare(after, before)}
+    assert d["b [this]"]["estimate"] == pytest.approx(50.0) and d["a [this]"]["estimate"] == 0.0
+
+
+def test_symmetry_profiles_switch_only_the_symmetries():
+    import dataclasses
+
+    from bnsae import config
+    prof = config.profile("ci")
+    ps = nf.symmetry_profiles(prof, {"+shift": ("shift+", "shift-")})
+    assert list(ps) == ["off", "train", "train+test", "train+test+shift"]
+    got = {n: (p.train.symmetry_train, p.train.symmetry_test) for n, p in ps.items()}
+    assert got == {"off": (False, False), "train": (True, False), "train+test": (True, True),
+                   "train+test+shift": (True, True)}
+    assert ps["train+test+shift"].train.symmetries == tuple(prof.train.symmetries) + ("shift+", "shift-")
+    for p in ps.values():                       # everything else is the profile's
+        assert p.features == prof.features and p.sae == prof.sae
+        assert dataclasses.replace(p.train, symmetries=prof.train.symmetries,
+                                   symmetry_train=prof.train.symmetry_train,
+                                   symmetry_test=prof.train.symmetry_test) == prof.train
+    study = type("S", (), {"prof": prof})()
+    other = dataclasses.replace(prof, features=dataclasses.replace(prof.features, size=12))
+    with pytest.raises(ValueError, match="changes the features"):
+        nf.configurations_recognition(study, ["sae-reg"], {"small": other})
+
+
+def test_benchmark_ablation_pairs_each_change_with_its_reference():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "real_sample.py"
+    spec = importlib.util.spec_from_file_location("bench_real_sample", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.ablation_pairs(["m"], ["+zoom"]) == [("m [train]", "m [off]"), ("m [train+test]", "m [off]"),
+                                                    ("m [train+test]", "m [train]"),
+                                                    ("m [train+test+zoom]", "m [train+test]")]

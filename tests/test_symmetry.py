@@ -160,3 +160,68 @@ def test_estimator_with_the_switch_off_is_the_plain_network():
     none = dataclasses.replace(_tiny(True, True), train=dataclasses.replace(_tiny(True, True).train, symmetries=()))
     other = NetworkEstimator("sae-reg", none, seed=0, device="cpu", cache=False).fit(fs)
     np.testing.assert_array_equal(other.decision_function(test), plain)
+
+
+def _ramp(n=2):
+    """Features whose every block is ``col + 10 row`` (+ 100 per rectangle), mask all ones."""
+    r, c = np.meshgrid(np.arange(S), np.arange(S), indexing="ij")
+    block = (c + 10 * r).astype(np.float32)
+    x = np.stack([np.tile(block, (len(CHANNELS), 1, 1)) + 100 * i for i in range(n)]).reshape(n, D)
+    return x, np.ones_like(x)
+
+
+def test_shift_moves_columns_along_the_closing_axis_and_masks_what_enters():
+    x, m = _ramp()
+    for kind, px in (("shift+", 1), ("shift-", -1)):
+        fx, fm = transform_patch(x, m, kind)
+        xb, mb = fx.reshape(2, len(CHANNELS), S, S), fm.reshape(2, len(CHANNELS), S, S)
+        if px > 0:
+            np.testing.assert_array_equal(xb[1, 3, 5, 1:], 100 + 50 + np.arange(S - 1))    # column j holds j - 1
+            assert (mb[..., 0] == 0).all() and (xb[..., 0] == 0).all() and (mb[..., 1:] == 1).all()
+        else:
+            np.testing.assert_array_equal(xb[0, 0, 2, :-1], 20 + np.arange(1, S))          # column j holds j + 1
+            assert (mb[..., -1] == 0).all() and (mb[..., :-1] == 1).all()
+    back, bm = transform_patch(*transform_patch(x, m, "shift+"), "shift-")
+    keep = np.zeros((len(CHANNELS), S, S), bool)
+    keep[..., :-1] = True                                  # the last column is lost, the rest is back
+    np.testing.assert_array_equal(back.reshape(2, -1)[:, keep.ravel()], x[:, keep.ravel()])
+    assert (bm.reshape(2, -1)[:, ~keep.ravel()] == 0).all()
+    xt, mt = transform_patch(torch.as_tensor(x), torch.as_tensor(m), "shift+")
+    assert torch.is_tensor(xt)
+    np.testing.assert_array_equal(xt.numpy(), transform_patch(x, m, "shift+")[0])
+    from bnsae.features.symmetries import shift_patch
+    np.testing.assert_array_equal(shift_patch(x, m, 0)[0], x)
+    with pytest.raises(ValueError, match="leaves nothing"):
+        shift_patch(x, m, S)
+
+
+def test_zoom_magnifies_about_the_centre_and_masks_the_border_it_lacks():
+    from bnsae.features.symmetries import ZOOM, zoom_patch
+    x, m = _ramp(1)
+    same, sm = zoom_patch(x, m, 1.0)
+    np.testing.assert_allclose(same, x, atol=1e-4)
+    np.testing.assert_allclose(sm, m, atol=1e-6)
+    zin, min_ = transform_patch(x, m, "zoom-in")
+    zout, mout = transform_patch(x, m, "zoom-out")
+    zi, zo = zin.reshape(len(CHANNELS), S, S)[0], zout.reshape(len(CHANNELS), S, S)[0]
+    # a linear ramp stays linear: its slope along the columns is multiplied by the factor
+    np.testing.assert_allclose(zi[12, 8:16] - zi[12, 7:15], 1 / ZOOM, rtol=1e-4)
+    np.testing.assert_allclose(zo[12, 8:16] - zo[12, 7:15], ZOOM, rtol=1e-4)
+    # the centre (between pixels 11 and 12) is fixed
+    np.testing.assert_allclose((zi[11, 11] + zi[12, 12]) / 2, (x[0, 11 * S + 11] + x[0, 12 * S + 12]) / 2, atol=1e-3)
+    # zooming in keeps the mask whole; zooming out samples outside the patch at the border: masked
+    assert (min_ > 0.999).all()
+    mo = mout.reshape(len(CHANNELS), S, S)[0]
+    assert mo[0, 0] < 0.75 and mo[12, 0] < 0.75 and (mo[2:-2, 2:-2] > 0.999).all()
+    with pytest.raises(ValueError, match="positive"):
+        zoom_patch(x, m, 0.0)
+
+
+def test_invariances_go_through_the_one_mechanism():
+    assert check_symmetries(("mirror-cols", "shift+", "shift-", "zoom-in")) == ("mirror-cols", "shift+", "shift-",
+                                                                                "zoom-in")
+    x, m = _features(3)
+    xs, ms = symmetric_copies(x, m, ("shift+", "zoom-out"))
+    assert xs.shape == (9, D)
+    np.testing.assert_array_equal(xs[3:6], transform_patch(x, m, "shift+")[0])
+    np.testing.assert_array_equal(ms[6:], transform_patch(x, m, "zoom-out")[1])

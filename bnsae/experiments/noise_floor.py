@@ -16,8 +16,14 @@ averages over repeats; the interval is the resamples' central ``level`` quantile
 Two identical configurations give a zero-width interval at zero. :func:`decide` is the
 rule: adopt a change when its interval lies above zero, reject it when below, and where
 it straddles zero keep the simpler of the two (docs/decisions.md, "Noise floor").
+
+:func:`symmetry_profiles` and :func:`configurations_recognition` are the ablation of the
+patch's symmetries (docs/decisions.md, "Patch symmetries"): the same study under several
+training configurations, each tagged, in one per-image table to pair.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pandas as pd
@@ -83,6 +89,38 @@ def _check(k: int, repeats: int) -> None:
         raise ValueError(f"repeats must be at least 1, got {repeats}")
     if k < 2:
         raise ValueError(f"k must be at least 2, got {k}")
+
+
+# --------------------------------------------------------------------------- configurations
+def symmetry_profiles(prof, extra=None) -> dict:
+    """The ablation's profiles, by name: ``"off"`` (no copies, one orientation at test time),
+    ``"train"`` (``prof``'s symmetries in training only), ``"train+test"`` (in training and as
+    the test-time mean), and for each ``name: kinds`` of ``extra`` (e.g.
+    ``{"+shift": ("shift+", "shift-")}``, :data:`bnsae.features.symmetries.INVARIANCES`)
+    ``"train+test" + name``: those kinds added to the symmetries, in training and at test time."""
+    tc = prof.train
+    with_train = lambda **kw: dataclasses.replace(prof, train=dataclasses.replace(tc, **kw))
+    out = {"off": with_train(symmetry_train=False, symmetry_test=False),
+           "train": with_train(symmetry_train=True, symmetry_test=False),
+           "train+test": with_train(symmetry_train=True, symmetry_test=True)}
+    for name, kinds in (extra or {}).items():
+        out[f"train+test{name}"] = with_train(symmetries=tuple(tc.symmetries) + tuple(kinds),
+                                              symmetry_train=True, symmetry_test=True)
+    return out
+
+
+def configurations_recognition(study: Study, methods, profiles: dict, k: int = 5, split: str = "object",
+                               repeats: int = 3, seed: int = 0, progress: bool = False) -> pd.DataFrame:
+    """:func:`repeated_recognition` of ``study`` under each profile of ``profiles`` (name ->
+    :class:`bnsae.config.Profile`, same features), methods tagged ``method [name]``
+    (:func:`tagged`), combined: pair two with :func:`paired_difference`."""
+    tables = []
+    for name, prof in profiles.items():
+        if prof.features != study.prof.features:
+            raise ValueError(f"profile {name!r} changes the features; configurations share the study's features")
+        sub = dataclasses.replace(study, prof=prof, _cache={})
+        tables.append(tagged(repeated_recognition(sub, methods, k, split, repeats, seed, progress), name))
+    return combine(*tables)
 
 
 # --------------------------------------------------------------------------- bootstrap

@@ -10,17 +10,26 @@ windows alike, pretraining included), a network scores a rectangle by the mean l
 them (:class:`bnsae.estimators.NetworkEstimator`), as the search's rerank does
 (:func:`bnsae.features.image_symmetric_inputs`). Lenz's crop stays exact; the transformed copies
 are explicit rows.
+
+:data:`INVARIANCES`: cheaper, approximate invariances of a grasp patch that the same mechanism
+takes by name in ``TrainConfig.symmetries``: the rectangle shifted along the gripper's closing
+axis by :data:`SHIFT_PX` patch pixels (``"shift+"``, ``"shift-"``) and scaled by
+:data:`ZOOM` (``"zoom-in"``, ``"zoom-out"``), computed from the patch
+(:func:`shift_patch`, :func:`zoom_patch`); what the patch does not hold is masked out. Whether they
+are used is decided on repeated object-wise folds (docs/decisions.md, "Patch symmetries").
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..config import CHANNELS, FeatureConfig
 from ._common import default_cfg
 
-__all__ = ["VERTEX_ORDERS", "HALF_TURN", "flip_features", "PATCH_SYMMETRIES", "transform_patch",
-           "check_symmetries", "symmetric_copies", "symmetric_mean"]
+__all__ = ["VERTEX_ORDERS", "HALF_TURN", "flip_features", "PATCH_SYMMETRIES", "INVARIANCES", "SHIFT_PX", "ZOOM",
+           "transform_patch", "shift_patch", "zoom_patch", "check_symmetries", "symmetric_copies",
+           "symmetric_mean"]
 
 # Vertex orders of one physical rectangle and what each does to the patch in the crop
 # frame of geometry.rect_frames (a proper rotation, columns along p2->p1): swapping p1<->p2 (and
@@ -53,6 +62,18 @@ _SYMMETRY_AXES = {"mirror-cols": (-1,), "mirror-rows": (-2,), "half-turn": (-2, 
 _SYMMETRY_NEGATES = {"mirror-cols": ("Nx",), "mirror-rows": ("Ny",), "half-turn": ("Nx", "Ny")}
 
 
+# Approximate invariances (module doc): patch pixels of shift along the crop's columns (ex, the
+# gripper's closing direction p1 -> p2), and the zoom factor of the patch's content. One patch
+# pixel is the rectangle's longer side / 24: 1 to 4 image pixels on Cornell's 10-90 px
+# rectangles, within the 3 px centre jitter of the mined positives (MiningConfig.jitter_px);
+# 1.1 is their width and height jitter (MiningConfig.jitter_scale 0.1).
+SHIFT_PX = 1
+ZOOM = 1.1
+INVARIANCES = ("shift+", "shift-", "zoom-in", "zoom-out")
+_SHIFTS = {"shift+": SHIFT_PX, "shift-": -SHIFT_PX}
+_ZOOMS = {"zoom-in": ZOOM, "zoom-out": 1.0 / ZOOM}
+
+
 def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
     """Features ``(N, 4032)`` of the rectangles' patches mirrored or turned, computed from
     the features: ``"mirror-cols"`` mirrors the 24x24 blocks left-right and negates Nx,
@@ -62,9 +83,14 @@ def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
     is a rotation), but the grasp is as good there. Numpy or torch in, the same kind out;
     commutes with case-wise depth whitening. ``mask`` is transformed alike. Used to augment
     positives (``bnsae.mining``) and to average the search's margins
-    (:meth:`bnsae.detection.Evaluator.symmetric_margin`)."""
+    (:meth:`bnsae.detection.Evaluator.symmetric_margin`). The names of :data:`INVARIANCES`
+    go to :func:`shift_patch` and :func:`zoom_patch`."""
+    if kind in _SHIFTS:
+        return shift_patch(x, mask, _SHIFTS[kind], cfg)
+    if kind in _ZOOMS:
+        return zoom_patch(x, mask, _ZOOMS[kind], cfg)
     if kind not in PATCH_SYMMETRIES:
-        raise ValueError(f"kind must be one of {PATCH_SYMMETRIES}, not {kind!r}")
+        raise ValueError(f"kind must be one of {PATCH_SYMMETRIES + INVARIANCES}, not {kind!r}")
     S = default_cfg(cfg).size
     axes, neg = _SYMMETRY_AXES[kind], _SYMMETRY_NEGATES[kind]
     sign = np.ones((len(CHANNELS), 1, 1), np.float32)
@@ -83,12 +109,65 @@ def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
     return np.ascontiguousarray(fx).reshape(n, -1), np.ascontiguousarray(fm).reshape(n, -1)
 
 
+def _blocks(x, mask, cfg):
+    """``(xb, mb, back)``: float32 tensors ``(N, 7, S, S)`` and the map to ``x``'s kind and shape."""
+    S = default_cfg(cfg).size
+    is_t = torch.is_tensor(x)
+    xt = x if is_t else torch.as_tensor(np.asarray(x, dtype=np.float32))
+    mt = torch.as_tensor(mask if torch.is_tensor(mask) else np.asarray(mask, dtype=np.float32), device=xt.device)
+    n = xt.shape[0]
+    shape = (n, len(CHANNELS), S, S)
+
+    def back(t):
+        t = t.reshape(n, -1)
+        return t if is_t else t.numpy()
+    return xt.reshape(shape).float(), mt.reshape(shape).float(), back
+
+
+def shift_patch(x, mask, px: int, cfg: FeatureConfig | None = None):
+    """The patches moved by ``px`` pixels along the crop's columns (``ex``, the gripper's
+    closing axis): column ``j`` of the result is column ``j - px`` of the patch, the ``|px|``
+    columns it did not hold are 0 and masked out. The patch of the rectangle shifted by
+    ``-px`` patch pixels along ``p1 -> p2``, up to those columns (and, for raw features, the
+    case-wise depth whitening's mean and std over the moved window). Numpy or torch in, the
+    same kind out; ``px = 0`` is the identity."""
+    xb, mb, back = _blocks(x, mask, cfg)
+    fx, fm = torch.zeros_like(xb), torch.zeros_like(mb)
+    S = xb.shape[-1]
+    if abs(px) >= S:
+        raise ValueError(f"shift of {px} px leaves nothing of a {S}-pixel patch")
+    src = slice(0, S - px) if px >= 0 else slice(-px, S)
+    dst = slice(px, S) if px >= 0 else slice(0, S + px)
+    fx[..., dst] = xb[..., src]
+    fm[..., dst] = mb[..., src]
+    return back(fx), back(fm)
+
+
+def zoom_patch(x, mask, factor: float, cfg: FeatureConfig | None = None):
+    """The patches' content magnified by ``factor`` about the patch centre (bilinear, as
+    ``torch.nn.functional.grid_sample`` with ``align_corners=False``): ``factor > 1`` is the
+    patch of the rectangle shrunk by ``1 / factor`` about its centre, ``factor < 1`` of the
+    rectangle grown by ``1 / factor``, whose border the patch did not hold: sampled there the
+    values and the mask are 0 (masked out). The mask is resampled alike (soft at the edges;
+    whitening binarises it). Numpy or torch in, the same kind out; ``factor = 1`` is the identity."""
+    if not factor > 0:
+        raise ValueError(f"zoom factor must be positive, got {factor}")
+    xb, mb, back = _blocks(x, mask, cfg)
+    n, c, S, _ = xb.shape
+    theta = torch.tensor([[1.0 / factor, 0.0, 0.0], [0.0, 1.0 / factor, 0.0]], device=xb.device)
+    grid = F.affine_grid(theta.expand(n * c, 2, 3), [n * c, 1, S, S], align_corners=False)
+    res = lambda t: F.grid_sample(t.reshape(n * c, 1, S, S), grid, mode="bilinear", padding_mode="zeros",
+                                  align_corners=False).reshape(n, c, S, S)
+    return back(res(xb)), back(res(mb))
+
+
 def check_symmetries(kinds) -> tuple:
-    """``kinds`` as a tuple of distinct names of :data:`PATCH_SYMMETRIES` (a clear error otherwise)."""
+    """``kinds`` as a tuple of distinct names of :data:`PATCH_SYMMETRIES` and :data:`INVARIANCES`
+    (a clear error otherwise)."""
     kinds = tuple(kinds or ())
-    bad = [k for k in kinds if k not in PATCH_SYMMETRIES]
+    bad = [k for k in kinds if k not in PATCH_SYMMETRIES + INVARIANCES]
     if bad or len(set(kinds)) != len(kinds):
-        raise ValueError(f"symmetries must be distinct names of {PATCH_SYMMETRIES}, not {kinds!r}")
+        raise ValueError(f"symmetries must be distinct names of {PATCH_SYMMETRIES + INVARIANCES}, not {kinds!r}")
     return kinds
 
 
