@@ -210,3 +210,76 @@ def test_modern_detection_on_the_real_sample_in_the_ci_profile(real_ds):
     assert 0 <= summary["accuracy_mean"] <= summary["top5_mean"] <= summary["oracle_mean"] <= 1
     again, _ = modern_detection(real_ds, "ggcnn", folds=2, crop="object", progress=False)    # from the cache
     assert again["correct"].tolist() == per_image["correct"].tolist()
+
+
+# --------------------------------------------------------------------------- the comparison and its report
+def test_training_subset_is_seeded_nested_in_the_fold_and_shared_by_methods():
+    from bnsae.modern.evaluate import run_folds, training_subset
+    ids = np.arange(100, 149)
+    a = training_subset(ids, 15, seed=0, fold=2)
+    assert len(a) == 15 and set(a) <= set(ids) and np.all(np.diff(a) > 0)
+    np.testing.assert_array_equal(a, training_subset(ids[::-1], 15, seed=0, fold=2))   # order of ids irrelevant
+    assert not np.array_equal(a, training_subset(ids, 15, seed=0, fold=3))
+    np.testing.assert_array_equal(training_subset(ids, None, 0, 0), ids)
+    np.testing.assert_array_equal(training_subset(ids, 80, 0, 0), ids)
+    with pytest.raises(ValueError, match="at least 1"):
+        training_subset(ids, 0, 0, 0)
+    assert run_folds(5, [3, 1, 3]) == [1, 3] and run_folds(3) == [0, 1, 2]
+    with pytest.raises(ValueError, match="range\\(5\\)"):
+        run_folds(5, [5])
+
+
+def _row(method, crop, correct, folds, n=None, trained=40.0):
+    import pandas as pd
+    from bnsae.modern.compare import fold_summary
+    per = pd.DataFrame({"image_id": np.arange(len(correct)), "fold": folds, "correct": correct,
+                        "top5": np.ones(len(correct), bool), "oracle": np.ones(len(correct), bool),
+                        "seconds": np.full(len(correct), 0.5)})
+    return {"method": method, "split": "object", "of_folds": 5, "crop": crop, "train_images_asked": n,
+            "trained_images_per_fold": trained, **fold_summary(per), "fold_ids": sorted(set(folds)),
+            "per_image": per[["image_id", "fold", "correct", "top5", "oracle"]].astype(int).to_dict("records")}
+
+
+def test_fold_summary_and_the_paired_gap_by_hand():
+    folds = [0] * 4 + [1] * 4
+    a = _row("grconvnet", "object", [1, 1, 1, 1, 1, 1, 0, 0], folds)      # folds: 100%, 50%
+    b = _row("sae+bnsae", "search", [0, 0, 1, 1, 0, 0, 0, 0], folds)      # folds: 50%, 0%
+    assert a["accuracy_mean"] == 0.75 and a["accuracy_std"] == 0.25 and a["per_fold"] == [1.0, 0.5]
+    assert a["seconds_per_image"] == 0.5 and a["folds"] == 2
+    from bnsae.modern.compare import paired_gap
+    g = paired_gap([a, b], "grconvnet/object", "sae+bnsae/search", n_boot=500)
+    assert g["estimate"] == pytest.approx(50.0) and g["units"] == 8
+    assert g["low"] > 0 and g["verdict"] == "reproduces"                  # a wins on 4 images, loses on none
+    with pytest.raises(ValueError, match="labelled 'ggcnn/object'"):
+        paired_gap([a, b], "ggcnn/object", "sae+bnsae/search")
+
+
+def test_turn_sentence_reads_the_intervals():
+    from bnsae.modern.compare import turn_sentence
+    g = lambda n, lo, hi: {"train_images": n, "low": lo, "high": hi}             # noqa: E731
+    assert "ahead of sae+bnsae at every size" in turn_sentence([g(15, 1, 5), g(30, 2, 9)])
+    assert "sae+bnsae is ahead of grconvnet at every size" in turn_sentence([g(15, -9, -1), g(30, -5, -2)])
+    assert "ahead of sae+bnsae at 30 training" in turn_sentence([g(15, -9, 3), g(30, 2, 9)])
+    assert "not ahead" in turn_sentence([g(15, -9, 3)]) and "not computed" in turn_sentence([])
+
+
+def test_report_section_from_the_saved_facts(tmp_path):
+    import json
+    from bnsae.modern.compare import comparison_facts
+    from bnsae.modern.report import report_section
+    assert "was not run" in report_section(tmp_path)
+    folds = [0] * 4 + [1] * 4
+    rows = [_row("grconvnet", "object", [1, 1, 1, 1, 1, 1, 0, 0], folds),
+            _row("sae+bnsae", "search", [0, 0, 1, 1, 0, 0, 0, 0], folds)]
+    curve = [_row("grconvnet", "object", [0] * 8, folds, n=15, trained=15.0),
+             _row("sae+bnsae", "search", [1] * 8, folds, n=15, trained=15.0)]
+    facts = comparison_facts(rows, curve, {"start": 100.0, "end": 300.0}, data="real sample", budget="160 crops")
+    assert len(facts["gaps"]) == 1 and facts["curve_gaps"][0]["estimate"] == pytest.approx(-100.0)
+    assert "sae+bnsae is ahead of grconvnet at every size measured (15 training" in facts["turn"]
+    (tmp_path / "facts").mkdir()
+    (tmp_path / "facts" / "modern.json").write_text(json.dumps(facts))
+    md = report_section(tmp_path, reference_peak=400.0)
+    assert "| 75.0 ± 25.0 |" in md and "| 25.0 ± 25.0 |" in md          # grconvnet and sae+bnsae top-1
+    assert "| 0.500 | 0.250 |" in md                                    # 0.5 s x (200 / 400)
+    assert "| 96.6 |" in md                                             # GR-ConvNet's object-wise figure
+    assert "+50.0 | [+" in md and facts["turn"] in md and "160 crops" in md

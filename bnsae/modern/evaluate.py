@@ -80,9 +80,60 @@ def _usable(ds) -> list:
     return [r for r in ds.records if r.has_depth and len(r.pos)]
 
 
+def training_subset(train_ids, n: int | None, seed: int, fold: int) -> np.ndarray:
+    """``n`` of a fold's training image ids (sorted; a seeded choice, the same for every method
+    at the same ``(n, seed, fold)``: the learning curve's subsets); all of them when ``n`` is
+    None or not smaller."""
+    train_ids = np.sort(np.asarray(train_ids, dtype=np.int64))
+    if n is None or n >= len(train_ids):
+        return train_ids
+    if n < 1:
+        raise ValueError(f"train_images must be at least 1, not {n}")
+    return np.sort(np.random.default_rng([seed, fold, n]).choice(train_ids, n, replace=False))
+
+
+def run_folds(folds: int, fold_ids=None) -> list:
+    """The folds to run: ``fold_ids`` (sorted, each in ``range(folds)``), or all."""
+    if fold_ids is None:
+        return list(range(folds))
+    ids = sorted({int(f) for f in fold_ids})
+    if not ids or ids[0] < 0 or ids[-1] >= folds:
+        raise ValueError(f"fold_ids {fold_ids} must be a non-empty choice of range({folds})")
+    return ids
+
+
+def _train_val(train_ids, cfg: ModernConfig, seed: int, fold: int):
+    """The fold's training ids split 90/10 into (train, validation) as the releases split theirs."""
+    rng = np.random.default_rng([seed, fold])
+    n_val = max(1, int(round(cfg.val_fraction * len(train_ids)))) if len(train_ids) > 1 else 0
+    val = set(rng.choice(train_ids, n_val, replace=False).tolist()) if n_val else set()
+    return [int(i) for i in train_ids if int(i) not in val], sorted(val)
+
+
+def _summary(per_image, method, crop, split, folds, seed, prof, cfg, device, ds, recs, fold, train_n,
+             train_secs, curves) -> dict:
+    by_fold = per_image.groupby("fold")
+    acc, top5, oracle = (by_fold[c].mean() for c in ("correct", "top5", "oracle"))
+    return {"method": method, "detector": f"{crop}-crop", "crop": crop, "split": split, "folds": folds,
+            "seed": seed, "profile": prof.name, "images": len(per_image),
+            "skipped": len(ds.records) - len(recs), "images_per_fold_cap": None, "held_out_images": len(recs),
+            "fold_ids": sorted(per_image["fold"].unique().tolist()),
+            "train_images_per_fold": float(np.mean([(fold != f).sum() for f in range(folds)])),
+            "trained_images_per_fold": float(np.mean(train_n)),
+            "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std(ddof=0)),
+            "per_fold": acc.tolist(), "mean_best_iou": float(per_image["best_iou"].mean()),
+            "top5_mean": float(top5.mean()), "top5_std": float(top5.std(ddof=0)),
+            "oracle_mean": float(oracle.mean()), "oracle_std": float(oracle.std(ddof=0)),
+            "seconds_per_image": float(per_image["seconds"].mean()),
+            "train_seconds": train_secs, "train_crops": cfg.crops(method), "release_ratio": cfg.release_ratio(method),
+            "val_curve": curves, "config": dataclasses.asdict(cfg), "device": str(device),
+            "lenz_recalled": LENZ_DETECTION_RECALLED[split]}
+
+
 def modern_detection_uncached(ds, method: str = "grconvnet", folds: int | None = None, split: str = "image",
                               crop: str = "object", prof=None, seed: int = 0, progress: bool = True,
-                              device=None, cfg: ModernConfig | None = None):
+                              device=None, cfg: ModernConfig | None = None, train_images: int | None = None,
+                              fold_ids=None):
     """:func:`modern_detection` without its cache."""
     method, crop = check_method(method), check_crop(crop)
     prof = config.profile(prof)
@@ -96,17 +147,15 @@ def modern_detection_uncached(ds, method: str = "grconvnet", folds: int | None =
     fold = fold_of_images(ds, ids, folds, split, seed)
     preps = {r.image_id: prepare_image(ds, r, prof.search, prof.features.depth_source)
              for r in tqdm(recs, desc="prepare images", unit="img", disable=not progress)}
-    rows, curves, train_secs = [], [], []
-    for f in range(folds):
-        train_ids = ids[fold != f]
-        rng = np.random.default_rng([seed, f])
-        n_val = max(1, int(round(cfg.val_fraction * len(train_ids)))) if len(train_ids) > 1 else 0
-        val_ids = set(rng.choice(train_ids, n_val, replace=False).tolist()) if n_val else set()
-        train = [preps[int(i)] for i in train_ids if int(i) not in val_ids]
-        val = [preps[int(i)] for i in sorted(val_ids)]
+    rows, curves, train_secs, train_n = [], [], [], []
+    for f in run_folds(folds, fold_ids):
+        subset = training_subset(ids[fold != f], train_images, seed, f)
+        train_ids, val_ids = _train_val(subset, cfg, seed, f)
+        train_n.append(len(subset))
         t = time.perf_counter()
-        net, hist = train_net(method, train, val, cfg, crop, seed=seed * 1000 + f, device=device,
-                              progress=progress, desc=f"train {method} fold {f + 1}/{folds}")
+        net, hist = train_net(method, [preps[i] for i in train_ids], [preps[i] for i in val_ids], cfg, crop,
+                              seed=seed * 1000 + f, device=device, progress=progress,
+                              desc=f"train {method} fold {f + 1}/{folds}")
         train_secs.append(time.perf_counter() - t)
         curves.append(hist)
         for iid in ids[fold == f]:
@@ -120,27 +169,14 @@ def modern_detection_uncached(ds, method: str = "grconvnet", folds: int | None =
     per_image = pd.DataFrame(rows)
     per_image.insert(0, "method", method)
     per_image.insert(1, "detector", f"{crop}-crop")
-    by_fold = per_image.groupby("fold")
-    acc, top5, oracle = (by_fold[c].mean() for c in ("correct", "top5", "oracle"))
-    summary = {"method": method, "detector": f"{crop}-crop", "crop": crop, "split": split, "folds": folds,
-               "seed": seed, "profile": prof.name, "images": len(per_image),
-               "skipped": len(ds.records) - len(recs), "images_per_fold_cap": None,
-               "held_out_images": len(recs),
-               "train_images_per_fold": float(np.mean([(fold != f).sum() for f in range(folds)])),
-               "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std(ddof=0)),
-               "per_fold": acc.tolist(), "mean_best_iou": float(per_image["best_iou"].mean()),
-               "top5_mean": float(top5.mean()), "top5_std": float(top5.std(ddof=0)),
-               "oracle_mean": float(oracle.mean()), "oracle_std": float(oracle.std(ddof=0)),
-               "seconds_per_image": float(per_image["seconds"].mean()),
-               "train_seconds": train_secs, "train_crops": cfg.crops(method), "release_ratio": cfg.release_ratio(method),
-               "val_curve": curves, "config": dataclasses.asdict(cfg), "device": str(device),
-               "lenz_recalled": LENZ_DETECTION_RECALLED[split]}
-    return per_image, summary
+    return per_image, _summary(per_image, method, crop, split, folds, seed, prof, cfg, device, ds, recs, fold,
+                               train_n, train_secs, curves)
 
 
 def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, split: str = "image",
                      crop: str = "object", prof=None, seed: int = 0, progress: bool = True, device=None,
-                     cfg: ModernConfig | None = None, refresh: bool = False):
+                     cfg: ModernConfig | None = None, refresh: bool = False, train_images: int | None = None,
+                     fold_ids=None):
     """Cross-validated detection (module docstring) of ``method`` (``"grconvnet"`` or
     ``"ggcnn"``) under crop protocol ``crop`` (``"object"``, the fair headline, or ``"gt"``,
     the release's), cached per (data, method, protocol, settings).
@@ -156,6 +192,11 @@ def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, sp
     ``per_fold``, ``mean_best_iou``, the protocol, and the training's ``train_seconds`` per fold,
     ``train_crops``, ``release_ratio`` and ``val_curve`` (per fold, one row per epoch).
     ``cfg``: the :class:`~bnsae.modern.settings.ModernConfig` (default: the profile's).
+    ``train_images``: train each fold on that many of its training images
+    (:func:`training_subset`, the learning curve; ``trained_images_per_fold`` in the summary);
+    None: all of them. 10% of those trained on are held out for the validation curve.
+    ``fold_ids``: run only these of the ``folds`` folds (the assignment stays that of
+    ``folds``; each fold's training and result are the same as in the full run); None: all.
     """
     method, crop = check_method(method), check_crop(crop)
     prof = config.profile(prof)
@@ -164,10 +205,13 @@ def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, sp
     key = cache.make_key("detection", modern=MODERN_CODE, method=method, folds=folds, split=split, crop=crop,
                          seed=seed, modern_config=dataclasses.asdict(cfg), search=config.as_dict(prof.search),
                          depth_source=prof.features.depth_source,
-                         data={"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)})
+                         data={"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)},
+                         **({} if train_images is None else {"train_images": int(train_images)}),
+                         **({} if fold_ids is None else {"fold_ids": run_folds(folds, fold_ids)}))
 
     def build():
-        return modern_detection_uncached(ds, method, folds, split, crop, prof, seed, progress, device, cfg)
+        return modern_detection_uncached(ds, method, folds, split, crop, prof, seed, progress, device, cfg,
+                                         train_images, fold_ids)
 
     def save(obj, tmp):
         per_image, summary = obj

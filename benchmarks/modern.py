@@ -1,0 +1,117 @@
+"""BN-SAE against GR-ConvNet and GG-CNN on the real sample (issue 42; bnsae.modern.compare).
+
+Runs a plan of steps, each ``METHOD/CROP/FOLDS[/N]``:
+
+* ``METHOD``: ``grconvnet``, ``ggcnn`` or a BN-SAE variant (``sae+bnsae``, ``sae-reg``);
+* ``CROP``: the modern networks' crop protocol, ``object`` (background subtraction, no
+  ground truth at test time: the headline) or ``gt`` (the release's crop on the ground
+  truth); ``search`` for BN-SAE (Lenz's search in its object mask);
+* ``FOLDS``: ``all`` or the fold ids to run joined by ``+`` (``0+1``) of the ``--folds``
+  ``--split``-wise folds; a fold gives the same result alone as inside the full run;
+* ``N``: train each fold on N of its training images (the learning curve; the same subset
+  for every method), default all.
+
+Each step prints top-1, top-5 and the ceiling (mean ± std over folds), seconds per image and,
+for the networks, the training's seconds, crops and the validation curve. The float32 matmul
+peak (``bnsae.reproduce.matmul_peak_gflops``) is measured before and after every step, so that
+each step's seconds have the peak of the same run beside them. Results go to ``--out``
+(default ``benchmarks/modern.json``), merged by step with what the file holds, each step with
+the command line that produced it. Every result is cached (bnsae.cache): a rerun takes seconds.
+
+    .venv/bin/python benchmarks/modern.py                                   # the default plan
+    .venv/bin/python benchmarks/modern.py --steps ggcnn/object/all,grconvnet/object/0+1
+    .venv/bin/python benchmarks/modern.py --steps grconvnet/object/0+1/15,sae+bnsae/search/0+1/15
+
+Paper profile by default (``--profile``). On the 2-core development machine shared with other
+jobs a GG-CNN fold took minutes and a GR-ConvNet fold about ten: see the stored seconds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from bnsae import config
+from bnsae.cache import atomic_write_text
+from bnsae.data.cornell import load_dataset
+from bnsae.data.default import real_sample_root
+from bnsae.modern.compare import comparison_table, is_modern, method_detection
+from bnsae.reproduce import matmul_peak_gflops
+
+DEFAULT_STEPS = ("ggcnn/object/all,grconvnet/object/all,sae+bnsae/search/all,sae-reg/search/all,"
+                 "ggcnn/gt/all,grconvnet/gt/all,"
+                 "grconvnet/object/all/15,sae+bnsae/search/all/15,grconvnet/object/all/30,sae+bnsae/search/all/30")
+
+
+def parse_step(step: str) -> dict:
+    parts = step.strip().split("/")
+    if len(parts) not in (3, 4):
+        raise SystemExit(f"step {step!r}: expected METHOD/CROP/FOLDS[/N]")
+    method, crop, folds = parts[:3]
+    if is_modern(method) == (crop == "search"):
+        raise SystemExit(f"step {step!r}: crop 'search' is BN-SAE's; the networks take 'object' or 'gt'")
+    fold_ids = None if folds == "all" else [int(f) for f in folds.split("+")]
+    return {"step": step.strip(), "method": method, "crop": "object" if crop == "search" else crop,
+            "fold_ids": fold_ids, "train_images": int(parts[3]) if len(parts) == 4 else None}
+
+
+def run_step(ds, s: dict, args) -> dict:
+    peak0 = matmul_peak_gflops()
+    t = time.perf_counter()
+    r = method_detection(ds, s["method"], s["crop"], args.folds, args.split, args.profile, args.seed,
+                         s["train_images"], progress=True, fold_ids=s["fold_ids"])
+    wall = time.perf_counter() - t
+    peak = {"before": round(peak0, 1), "after": round(matmul_peak_gflops(), 1)}
+    return {**r, "step": s["step"], "wall_seconds": round(wall, 1),
+            "matmul_peak_gflops": peak, "command": " ".join(["benchmarks/modern.py"] + sys.argv[1:]),
+            "threads": torch.get_num_threads(), "device": str(config.device())}
+
+
+def print_row(r: dict) -> None:
+    line = (f"{r['step']}: top-1 {100 * r['accuracy_mean']:.1f} ± {100 * r['accuracy_std']:.1f}%, "
+            f"top-5 {100 * r['top5_mean']:.1f} ± {100 * r['top5_std']:.1f}%, "
+            f"ceiling {100 * r['oracle_mean']:.1f} ± {100 * r['oracle_std']:.1f}% over folds {r['fold_ids']} "
+            f"of {r['of_folds']} ({r['images']} images, {r['trained_images_per_fold']:.1f} trained on a fold); "
+            f"{r['seconds_per_image']:.3f} s/image at a matmul peak of {r['matmul_peak_gflops']['before']} GFLOP/s; "
+            f"wall {r['wall_seconds']} s")
+    print(line, flush=True)
+    for f, curve in zip(r["fold_ids"], r.get("val_curve") or []):
+        print(f"  fold {f} validation loss by epoch: " + ", ".join(f"{h['val_loss']:.4f}" for h in curve)
+              + f" (train {r['train_seconds'][r['fold_ids'].index(f)]:.0f} s)")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--root", default=None, help="Cornell root (default: the real sample beside the checkout)")
+    ap.add_argument("--steps", default=DEFAULT_STEPS)
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--split", default="object", choices=("object", "image"))
+    ap.add_argument("--profile", default="paper")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(Path(__file__).with_name("modern.json")))
+    args = ap.parse_args(argv)
+    root = args.root or real_sample_root()
+    if root is None:
+        raise SystemExit("no real Cornell sample at hand: pass --root")
+    ds = load_dataset(root)
+    out = Path(args.out)
+    stored = json.loads(out.read_text()) if out.exists() else {"rows": {}}
+    stored.update({"root": str(root), "split": args.split, "folds": args.folds, "profile": args.profile,
+                   "seed": args.seed})
+    for step in args.steps.split(","):
+        s = parse_step(step)
+        r = run_step(ds, s, args)
+        key = f"{args.split}/{args.folds}/{s['step']}"
+        stored["rows"][key] = r
+        atomic_write_text(out, json.dumps(stored, indent=1, default=str))
+        print_row(r)
+    rows = [r for r in stored["rows"].values() if r["split"] == args.split and r["train_images_asked"] is None]
+    print(comparison_table(rows).to_string(index=False))
+
+
+if __name__ == "__main__":
+    main()

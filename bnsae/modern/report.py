@@ -1,0 +1,108 @@
+"""REPORT.md's section "Against a modern detector": BN-SAE beside GR-ConvNet and GG-CNN.
+
+Reads the facts notebook 09 saves (``facts/modern.json``, :func:`bnsae.artifacts.save_facts`
+of :func:`bnsae.modern.compare.comparison_facts`) and writes the section's Markdown: the
+four methods side by side under both crop protocols, the paired top-1 gaps against
+``sae+bnsae`` with their intervals, the learning curve and where it turns, seconds per image
+as measured and at a reference matmul peak, and the published full-Cornell figures as the
+reference column. Every number comes from the facts; a missing file gives one line saying so.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+CROP_NAMES = {"object": "object crop (background subtraction; no ground truth)",
+              "gt": "ground-truth crop (the release's; told where the object is)",
+              "search": "Lenz's search in the object mask"}
+
+
+def _pct(mean, std) -> str:
+    return f"{100 * mean:.1f} ± {100 * std:.1f}"
+
+
+def _scale(peak: dict | None, reference_peak: float | None) -> float | None:
+    vals = [v for v in ((peak or {}).get("start"), (peak or {}).get("end")) if v]
+    if not vals or not reference_peak:
+        return None
+    return sum(vals) / len(vals) / reference_peak
+
+
+def _table(facts: dict, scale: float | None) -> str:
+    pub = facts.get("published", {})
+    head = ("| method | crop | folds | train images / fold | top-1 % | top-5 % | ceiling % | s / image | "
+            "s / image at the reference peak | published, full Cornell % |\n|---|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for r in facts["rows"]:
+        p = (pub.get(r["method"]) or {}).get(r["split"])
+        scaled = "n/a" if scale is None else f"{r['seconds_per_image'] * scale:.3f}"
+        published = "" if p is None else f"{100 * p:.1f}"
+        lines.append(f"| `{r['method']}` | {CROP_NAMES.get(r['crop'], r['crop'])} | {r['folds']} of {r['of_folds']} | "
+                     f"{r['trained_images_per_fold']:.1f} | {_pct(r['accuracy_mean'], r['accuracy_std'])} | "
+                     f"{_pct(r['top5_mean'], r['top5_std'])} | {_pct(r['oracle_mean'], r['oracle_std'])} | "
+                     f"{r['seconds_per_image']:.3f} | "
+                     f"{scaled} | {published} |")
+    return "\n".join(lines)
+
+
+def _gaps(gaps) -> str:
+    if not gaps:
+        return "*(no paired gap: `sae+bnsae` or the networks were not run)*"
+    lines = ["| top-1 gap (points) | estimate | 95% paired interval over images | images | reading: a above b |",
+             "|---|---|---|---|---|"]
+    for g in gaps:
+        lines.append(f"| `{g['a']}` - `{g['b']}` | {g['estimate']:+.1f} | [{g['low']:+.1f}, {g['high']:+.1f}] | "
+                     f"{g['units']} | {g['verdict']} |")
+    return "\n".join(lines)
+
+
+def _curve(facts: dict) -> str:
+    rows = facts.get("curve_rows") or []
+    if not rows:
+        return "The learning curve was not computed in this run."
+    lines = ["| method | train images / fold | top-1 % | folds |", "|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (r["method"], r["trained_images_per_fold"])):
+        lines.append(f"| `{r['method']}` | {r['trained_images_per_fold']:.1f} | "
+                     f"{_pct(r['accuracy_mean'], r['accuracy_std'])} | {r['folds']} of {r['of_folds']} |")
+    return "\n".join(lines) + "\n\n" + _gaps(facts.get("curve_gaps"))
+
+
+def report_section(out, reference_peak: float | None = None) -> str:
+    """The Markdown of the section from ``out/facts/modern.json`` (module docstring).
+    ``reference_peak``: GFLOP/s of the reference machine (``bnsae.report.REFERENCE_PEAK_GFLOPS``);
+    with the run's peak it gives the scaled seconds column."""
+    path = Path(out) / "facts" / "modern.json"
+    if not path.exists():
+        return "## Against a modern detector\n\n*(notebook 09's comparison with GR-ConvNet and GG-CNN was not run)*"
+    facts = json.loads(path.read_text())
+    peak = facts.get("matmul_peak_gflops") or {}
+    scale = _scale(peak, reference_peak)
+    peak_line = (f"Matmul peak of the run: {peak['start']:.0f} GFLOP/s at the start of the comparison, "
+                 f"{peak['end']:.0f} at its end" if peak.get("start") else "Matmul peak: not measured")
+    return f"""## Against a modern detector
+
+GR-ConvNet (Kumra et al., IROS 2020) and GG-CNN (Morrison et al., RSS 2018), implemented in
+`bnsae.modern` from their papers, on the same images, folds and rectangle metric as BN-SAE
+(data: {facts.get('data', 'n/a')}). Headline: the object crop, found by background subtraction
+as BN-SAE's search finds its region; the ground-truth crop is what the GR-ConvNet release does
+at test time too, given to compare with the published figures (measured on all 885 images).
+Training budget: {facts.get('budget', 'n/a')}. Top-1, top-5 and ceiling (some grasp kept passes
+the metric): mean ± std over folds.
+
+{_table(facts, scale)}
+
+{peak_line}; scaled seconds = seconds x the mean peak / {reference_peak or 'n/a'} GFLOP/s.
+
+Paired top-1 gaps against `sae+bnsae` (bootstrap over the images both were tested on):
+
+{_gaps(facts.get('gaps'))}
+
+### Learning curve: top-1 against training images
+
+Each fold's training images subsampled to the same subset for every method, tested on the
+fold's held-out images.
+
+{_curve(facts)}
+
+{facts.get('turn', '')}
+"""
