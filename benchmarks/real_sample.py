@@ -116,6 +116,7 @@ def _names(text: str) -> list:
 def _part(per_image: pd.DataFrame, pairs) -> dict:
     """A part of the JSON: protocol, metrics, per-method summary, paired differences, rows."""
     return {"protocol": per_image.attrs["protocol"], "metrics": list(per_image.attrs["metrics"]),
+            "train_seconds": per_image.attrs.get("train_seconds"),
             "summary": _records(nf.method_summary(per_image)),
             "differences": _records(nf.differences(per_image, pairs)) if pairs else [],
             "per_image": _records(per_image)}

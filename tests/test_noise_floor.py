@@ -152,3 +152,22 @@ def test_benchmark_ablation_pairs_each_change_with_its_reference():
     assert mod.ablation_pairs(["m"], ["+zoom"]) == [("m [train]", "m [off]"), ("m [train+test]", "m [off]"),
                                                     ("m [train+test]", "m [train]"),
                                                     ("m [train+test+zoom]", "m [train+test]")]
+
+
+def test_repeated_recognition_counts_per_image_and_sums_training_seconds(monkeypatch):
+    def fake(study, methods, k, split, seed, progress):
+        # two images (of objects 0 and 1), three rectangles each; fold = image; 10 s a fold in repeat 0
+        rows = []
+        for m in methods:
+            for img, scores in ((0, (0.9, 0.2, 0.7)), (1, (0.4, 0.6, 0.1))):
+                for j, s in enumerate(scores):
+                    rows.append({"method": m, "image_id": img, "object_id": img, "rect_index": j, "label": 1,
+                                 "score": s if seed == 0 else 1.0, "seed": img, "train_seconds": 10.0 + seed})
+            rows.append({**rows[-1], "method": f"{m}/svm"})             # another score name: not counted
+        return pd.DataFrame(rows)
+    monkeypatch.setattr(nf, "cross_validation_predictions", fake)
+    t = nf.repeated_recognition(None, ["sae-reg"], k=2, repeats=2)
+    r0 = t[t.repeat == 0].set_index("image_id")
+    assert list(r0.n) == [3, 3] and list(r0.accuracy) == [2, 1] and list(r0.fold) == [0, 1]
+    assert list(t[t.repeat == 1].accuracy) == [3, 3]
+    assert t.attrs["train_seconds"] == 2 * 10.0 + 2 * 11.0          # one network a (fold, repeat)

@@ -45,20 +45,23 @@ def repeated_recognition(study: Study, methods, k: int = 5, split: str = "object
     (``P > 0.5`` against the label), over ``repeats`` k-fold cross-validations whose fold
     assignments use seeds ``seed, seed + 1, ...``
     (:func:`bnsae.experiments.recognition.cross_validation_predictions`, cached per fold).
-    Column ``fold`` holds the image's fold in that repeat."""
+    Column ``fold`` holds the image's fold in that repeat; ``attrs["train_seconds"]`` is the
+    networks' training time summed over methods, repeats and folds, as measured when each was
+    trained (from the prediction cache where it came from there)."""
     _check(k, repeats)
     wanted = list(dict.fromkeys(_base_method(m) for m in methods))
-    frames = []
+    frames, train_s = [], 0.0
     for r in range(repeats):
         pred = cross_validation_predictions(study, wanted, k, split, seed + r, progress)
         pred = pred[pred.method.isin(wanted) & np.isfinite(pred.score)]
+        train_s += float(pred.groupby(["method", "seed"]).train_seconds.first().sum())
         pred = pred.assign(correct=((pred.score > 0.5).astype(int) == pred.label).astype(int))
         g = pred.groupby(["method", "image_id", "object_id"], sort=False)
         frames.append(g.agg(n=("correct", "size"), accuracy=("correct", "sum"), fold=("seed", "first"))
                       .reset_index().assign(repeat=r))
     out = pd.concat(frames, ignore_index=True)
     out.attrs.update(protocol=f"{repeats} x {k}-fold {split}-wise cross-validation (seeds {seed}..{seed + repeats - 1})",
-                     metrics=("accuracy",), kind="recognition")
+                     metrics=("accuracy",), kind="recognition", train_seconds=train_s)
     return out[KEYS + ["fold", "n", "accuracy"]]
 
 
@@ -120,7 +123,9 @@ def configurations_recognition(study: Study, methods, profiles: dict, k: int = 5
             raise ValueError(f"profile {name!r} changes the features; configurations share the study's features")
         sub = dataclasses.replace(study, prof=prof, _cache={})
         tables.append(tagged(repeated_recognition(sub, methods, k, split, repeats, seed, progress), name))
-    return combine(*tables)
+    out = combine(*tables)
+    out.attrs["train_seconds"] = sum(t.attrs["train_seconds"] for t in tables)
+    return out
 
 
 # --------------------------------------------------------------------------- bootstrap
