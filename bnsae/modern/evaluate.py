@@ -15,7 +15,6 @@ for the best grasp (top-1), ``top5`` for the five best, ``oracle`` for any of th
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import time
 from pathlib import Path
@@ -130,11 +129,63 @@ def _summary(per_image, method, crop, split, folds, seed, prof, cfg, device, ds,
             "lenz_recalled": LENZ_DETECTION_RECALLED[split]}
 
 
-def modern_detection_uncached(ds, method: str = "grconvnet", folds: int | None = None, split: str = "image",
-                              crop: str = "object", prof=None, seed: int = 0, progress: bool = True,
-                              device=None, cfg: ModernConfig | None = None, train_images: int | None = None,
-                              fold_ids=None):
-    """:func:`modern_detection` without its cache."""
+def _train_and_detect(ds, preps, ids, fold, f, method, crop, cfg, seed, device, progress, train_images):
+    """One fold: train on (a subset of) its training images, detect on its held-out ones.
+    ``(rows, {"fold", "train_seconds", "curve", "trained"})``."""
+    subset = training_subset(ids[fold != f], train_images, seed, f)
+    train_ids, val_ids = _train_val(subset, cfg, seed, f)
+    t = time.perf_counter()
+    net, hist = train_net(method, [preps[i] for i in train_ids], [preps[i] for i in val_ids], cfg, crop,
+                          seed=seed * 1000 + f, device=device, progress=progress,
+                          desc=f"train {method} fold {f + 1}/{len(set(fold.tolist()))}")
+    info = {"fold": f, "train_seconds": time.perf_counter() - t, "curve": hist, "trained": len(subset)}
+    rows = []
+    for iid in ids[fold == f]:
+        rec, p = ds.record(int(iid)), preps[int(iid)]
+        t = time.perf_counter()
+        rects, quality = detect_grasps(net, method, p, cfg, crop, device)
+        secs = time.perf_counter() - t + (p.centre_seconds if crop == "object" else 0.0)
+        rows.append({"image_id": int(iid), "object_id": rec.object_id, "object_name": rec.object_name,
+                     "fold": f, **judge(rects, rec.pos), "score": float(quality[0]),
+                     "n_candidates": int(len(rects)), "seconds": secs, "top": rects[0].tolist()})
+    return rows, info
+
+
+def _save(obj, tmp):
+    Path(tmp).write_text(json.dumps({"rows": obj[0], "info": obj[1]}))
+
+
+def _load(path):
+    d = json.loads(Path(path).read_text())
+    return d["rows"], d["info"]
+
+
+def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, split: str = "image",
+                     crop: str = "object", prof=None, seed: int = 0, progress: bool = True, device=None,
+                     cfg: ModernConfig | None = None, refresh: bool = False, train_images: int | None = None,
+                     fold_ids=None):
+    """Cross-validated detection (module docstring) of ``method`` (``"grconvnet"`` or
+    ``"ggcnn"``) under crop protocol ``crop`` (``"object"``, the fair headline, or ``"gt"``,
+    the release's), each fold cached on its own per (data, method, protocol, settings, fold),
+    so that an interrupted run resumes at its first missing fold.
+
+    Returns ``(per_image, summary)`` in the shape of
+    :func:`bnsae.experiments.detection.detection_accuracy`'s: ``per_image`` one row per
+    held-out image (``method, detector`` (``"<crop>-crop"``), ``image_id, object_id,
+    object_name, fold, correct`` (top-1), ``top5, oracle, best_iou, first_correct_rank,
+    score`` (the top grasp's quality), ``n_candidates`` (grasps decoded), ``seconds``
+    (crop, forward pass and decoding, plus finding the object's centre under ``"object"``, as
+    BN-SAE's search counts its object mask), ``top`` (the top-1 rectangle)); ``summary`` a dict with
+    ``accuracy_mean/std`` (top-1 over folds), ``top5_mean/std``, ``oracle_mean/std``,
+    ``per_fold``, ``mean_best_iou``, ``seconds_per_image``, the protocol, and the training's
+    ``train_seconds`` per fold, ``train_crops``, ``release_ratio`` and ``val_curve`` (per fold,
+    one row per epoch). ``cfg``: the :class:`~bnsae.modern.settings.ModernConfig` (default:
+    the profile's). ``train_images``: train each fold on that many of its training images
+    (:func:`training_subset`, the learning curve; ``trained_images_per_fold`` in the summary);
+    None: all of them. 10% of those trained on are held out for the validation curve.
+    ``fold_ids``: run only these of the ``folds`` folds (the assignment stays that of
+    ``folds``; a fold's result is the same as in the full run, the same cache entry); None: all.
+    """
     method, crop = check_method(method), check_crop(crop)
     prof = config.profile(prof)
     cfg = cfg or modern_config(prof)
@@ -145,81 +196,26 @@ def modern_detection_uncached(ds, method: str = "grconvnet", folds: int | None =
         raise ValueError(f"{ds.root}: {len(recs)} images with depth and positives cannot fill {folds} folds")
     ids = np.array([r.image_id for r in recs], dtype=np.int64)
     fold = fold_of_images(ds, ids, folds, split, seed)
-    preps = {r.image_id: prepare_image(ds, r, prof.search, prof.features.depth_source)
-             for r in tqdm(recs, desc="prepare images", unit="img", disable=not progress)}
-    rows, curves, train_secs, train_n = [], [], [], []
+    preps = {}
+
+    def build(f):
+        if not preps:
+            preps.update({r.image_id: prepare_image(ds, r, prof.search, prof.features.depth_source)
+                          for r in tqdm(recs, desc="prepare images", unit="img", disable=not progress)})
+        return _train_and_detect(ds, preps, ids, fold, f, method, crop, cfg, seed, device, progress, train_images)
+
+    results = []
     for f in run_folds(folds, fold_ids):
-        subset = training_subset(ids[fold != f], train_images, seed, f)
-        train_ids, val_ids = _train_val(subset, cfg, seed, f)
-        train_n.append(len(subset))
-        t = time.perf_counter()
-        net, hist = train_net(method, [preps[i] for i in train_ids], [preps[i] for i in val_ids], cfg, crop,
-                              seed=seed * 1000 + f, device=device, progress=progress,
-                              desc=f"train {method} fold {f + 1}/{folds}")
-        train_secs.append(time.perf_counter() - t)
-        curves.append(hist)
-        for iid in ids[fold == f]:
-            rec, p = ds.record(int(iid)), preps[int(iid)]
-            t = time.perf_counter()
-            rects, quality = detect_grasps(net, method, p, cfg, crop, device)
-            secs = time.perf_counter() - t + (p.centre_seconds if crop == "object" else 0.0)
-            rows.append({"image_id": int(iid), "object_id": rec.object_id, "object_name": rec.object_name,
-                         "fold": f, **judge(rects, rec.pos), "score": float(quality[0]),
-                         "n_candidates": int(len(rects)), "seconds": secs, "top": rects[0].tolist()})
-    per_image = pd.DataFrame(rows)
+        key = cache.make_key("detection", modern=MODERN_CODE, method=method, folds=folds, split=split, crop=crop,
+                             seed=seed, fold=f, modern_config=dataclasses.asdict(cfg),
+                             search=config.as_dict(prof.search), depth_source=prof.features.depth_source,
+                             data={"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)},
+                             **({} if train_images is None else {"train_images": int(train_images)}))
+        results.append(cache.cached("modern", key, "json", lambda f=f: build(f), _save, _load, refresh=refresh))
+    per_image = pd.DataFrame([row for rows, _ in results for row in rows])
     per_image.insert(0, "method", method)
     per_image.insert(1, "detector", f"{crop}-crop")
+    infos = [info for _, info in results]
     return per_image, _summary(per_image, method, crop, split, folds, seed, prof, cfg, device, ds, recs, fold,
-                               train_n, train_secs, curves)
-
-
-def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, split: str = "image",
-                     crop: str = "object", prof=None, seed: int = 0, progress: bool = True, device=None,
-                     cfg: ModernConfig | None = None, refresh: bool = False, train_images: int | None = None,
-                     fold_ids=None):
-    """Cross-validated detection (module docstring) of ``method`` (``"grconvnet"`` or
-    ``"ggcnn"``) under crop protocol ``crop`` (``"object"``, the fair headline, or ``"gt"``,
-    the release's), cached per (data, method, protocol, settings).
-
-    Returns ``(per_image, summary)`` in the shape of
-    :func:`bnsae.experiments.detection.detection_accuracy`'s: ``per_image`` one row per
-    held-out image (``method, detector`` (``"<crop>-crop"``), ``image_id, object_id,
-    object_name, fold, correct`` (top-1), ``top5, oracle, best_iou, first_correct_rank,
-    score`` (the top grasp's quality), ``n_candidates`` (grasps decoded), ``seconds``
-    (crop, forward pass and decoding, plus finding the object's centre under ``"object"``, as
-    BN-SAE's search counts its object mask), ``top`` (the top-1 rectangle)); ``summary`` a dict with
-    ``accuracy_mean/std`` (top-1 over folds), ``top5_mean/std``, ``oracle_mean/std``,
-    ``per_fold``, ``mean_best_iou``, the protocol, and the training's ``train_seconds`` per fold,
-    ``train_crops``, ``release_ratio`` and ``val_curve`` (per fold, one row per epoch).
-    ``cfg``: the :class:`~bnsae.modern.settings.ModernConfig` (default: the profile's).
-    ``train_images``: train each fold on that many of its training images
-    (:func:`training_subset`, the learning curve; ``trained_images_per_fold`` in the summary);
-    None: all of them. 10% of those trained on are held out for the validation curve.
-    ``fold_ids``: run only these of the ``folds`` folds (the assignment stays that of
-    ``folds``; each fold's training and result are the same as in the full run); None: all.
-    """
-    method, crop = check_method(method), check_crop(crop)
-    prof = config.profile(prof)
-    cfg = cfg or modern_config(prof)
-    folds = int(folds or prof.experiment.folds)
-    key = cache.make_key("detection", modern=MODERN_CODE, method=method, folds=folds, split=split, crop=crop,
-                         seed=seed, modern_config=dataclasses.asdict(cfg), search=config.as_dict(prof.search),
-                         depth_source=prof.features.depth_source,
-                         data={"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)},
-                         **({} if train_images is None else {"train_images": int(train_images)}),
-                         **({} if fold_ids is None else {"fold_ids": run_folds(folds, fold_ids)}))
-
-    def build():
-        return modern_detection_uncached(ds, method, folds, split, crop, prof, seed, progress, device, cfg,
-                                         train_images, fold_ids)
-
-    def save(obj, tmp):
-        per_image, summary = obj
-        Path(tmp).write_text(json.dumps({"per_image": per_image.to_json(orient="split", index=False),
-                                         "summary": summary}))
-
-    def load(path):
-        d = json.loads(Path(path).read_text())
-        return pd.read_json(io.StringIO(d["per_image"]), orient="split"), d["summary"]
-
-    return cache.cached("modern", key, "json", build, save, load, refresh=refresh)
+                               [i["trained"] for i in infos], [i["train_seconds"] for i in infos],
+                               [i["curve"] for i in infos])
