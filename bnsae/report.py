@@ -202,23 +202,45 @@ def _closing_note(score: dict) -> str:
 REFERENCE_PEAK_GFLOPS = 344.0      # float32 matmul peak of the reference machine (2 cores) the time targets name
 
 
-def _reference_scale(peak: dict | None) -> float | None:
-    """Seconds here -> seconds on the reference machine: the mean of the run's start and end
-    peaks over :data:`REFERENCE_PEAK_GFLOPS` (None without a measurement)."""
-    vals = [v for v in ((peak or {}).get("start"), (peak or {}).get("end")) if v]
-    return float(np.mean(vals)) / REFERENCE_PEAK_GFLOPS if vals else None
+def _reference_scale(peak: float | None) -> float | None:
+    """Seconds here -> seconds on the reference machine: ``peak`` (GFLOP/s, measured here) over
+    :data:`REFERENCE_PEAK_GFLOPS` (None without a measurement)."""
+    return float(peak) / REFERENCE_PEAK_GFLOPS if peak else None
 
 
 def _scaled(seconds: float, ref: float | None) -> str:
     return f"{seconds * ref:.1f}" if ref is not None else "n/a"
 
 
+def reference_seconds(facts: dict) -> tuple[list, float | None]:
+    """Each step's seconds at the reference peak (its seconds times the mean of the peaks measured
+    just before and just after it, over :data:`REFERENCE_PEAK_GFLOPS`; None where not measured), and
+    the run's: the steps' sum plus the time outside them scaled by the first peak."""
+    steps = facts["steps"]
+    per = [s["seconds"] * r if (r := _reference_scale(s.get("peak_gflops"))) is not None else None for s in steps]
+    first = _reference_scale((facts.get("matmul_peak_gflops") or {}).get("start"))
+    if any(v is None for v in per) or first is None:
+        return per, None
+    outside = max(facts["wall_seconds"] - sum(s["seconds"] for s in steps), 0.0)
+    return per, float(sum(per) + outside * first)
+
+
 def _peak_line(peak: dict | None) -> str:
     if not peak:
         return "Matmul peak: not measured in this run."
-    return (f"Matmul peak (float32, {peak['n']}x{peak['n']}, `reproduce.matmul_peak_gflops`): {peak['start']:.0f} "
-            f"GFLOP/s at the start, {peak['end']:.0f} at the end; the last column scales each step's seconds by "
-            f"their mean over {REFERENCE_PEAK_GFLOPS:g} (a shared machine's peak varies with its load).")
+    return (f"Matmul peak (float32, {peak['n']}x{peak['n']}, `reproduce.matmul_peak_gflops`), measured before the "
+            f"first step and after each: {peak['start']:.0f} GFLOP/s at the start, {peak['end']:.0f} at the end; "
+            f"each step's seconds scale by the mean of the two around it over {REFERENCE_PEAK_GFLOPS:g} (a shared "
+            f"machine's peak follows its load).")
+
+
+def _steps_table(facts: dict) -> str:
+    per, _ = reference_seconds(facts)
+    rows = [f"| {s['step']} | {s['seconds']:.1f} | "
+            + (f"{s['peak_gflops']:.0f}" if s.get("peak_gflops") else "n/a")
+            + f" | {'n/a' if v is None else f'{v:.1f}'} |" for s, v in zip(facts["steps"], per)]
+    return "\n".join([f"| step | seconds | peak GFLOP/s | seconds at {REFERENCE_PEAK_GFLOPS:g} GFLOP/s |",
+                      "|---|---|---|---|", *rows])
 
 
 def write_report(out: Path, facts: dict) -> Path:
@@ -229,8 +251,7 @@ def write_report(out: Path, facts: dict) -> Path:
     t4 = _table(out, "table4_iou")
     det = _facts(out, "detection")
     peak = facts.get("matmul_peak_gflops")
-    ref = _reference_scale(peak)
-    steps = "\n".join(f"| {s['step']} | {s['seconds']:.1f} | {_scaled(s['seconds'], ref)} |" for s in facts["steps"])
+    _, wall_ref = reference_seconds(facts)
     lr = facts["load_report"]
     det_line = _detection_text(det)
     text = f"""# bnsae reproduction report
@@ -248,12 +269,10 @@ run (or read from its cache); the paper's numbers are in their own columns.
 - Versions: {', '.join(f'{k} {v}' for k, v in facts['versions'].items())}; bnsae {facts['bnsae']};
   {_lock_line(facts.get('lock'))}
 - Device: {facts['device']}, {facts['threads']} threads ({facts['cpu']}).
-- Wall time: {facts['wall_seconds']:.1f} s in all ({_scaled(facts['wall_seconds'], ref)} s at the reference
-  peak). {_peak_line(peak)}
+- Wall time: {facts['wall_seconds']:.1f} s in all ({'n/a' if wall_ref is None else f'{wall_ref:.1f}'} s at the
+  reference peak). {_peak_line(peak)}
 
-| step | seconds | seconds at {REFERENCE_PEAK_GFLOPS:g} GFLOP/s |
-|---|---|---|
-{steps}
+{_steps_table(facts)}
 
 ## The paper's claims, per reading of the BN mask
 

@@ -8,8 +8,8 @@ CSV/Markdown tables into ``DIR``. It then writes ``DIR/REPORT.md``: each of
 the paper's Tables I-IV and Figs. 3, 5-9 with ours beside the paper's, a
 verdict in words computed from the numbers, and the run's facts (data and its
 load report, split and seeds, profile, versions and the lock's hash, device,
-wall time per step and the machine's float32 matmul peak measured at the start and the end of the
-run, :func:`matmul_peak_gflops`), ``DIR/REPORT.html`` (the same page, figures embedded) and an
+wall time per step and the machine's float32 matmul peak measured before the first notebook and
+after each, :func:`matmul_peak_gflops`), ``DIR/REPORT.html`` (the same page, figures embedded) and an
 HTML rendering beside each executed notebook (:mod:`bnsae.html`). While a
 notebook runs, the progress bars its long cells print in the kernel (features,
 training, cross-validation, detection) are shown in the terminal, and a cell
@@ -188,7 +188,7 @@ def _execute(path: Path, out_path: Path, env: dict, timeout: int, progress: bool
 
 
 PEAK_N = 2048               # matmul side of the peak measurement (float32)
-PEAK_SECONDS = 2.0          # how long each peak measurement multiplies
+PEAK_SECONDS = 1.0          # how long each peak measurement multiplies (one before the first notebook and one after each)
 
 
 def matmul_peak_gflops(n: int = PEAK_N, seconds: float = PEAK_SECONDS, device=None) -> float:
@@ -217,7 +217,7 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
               notebooks: list[Path] | None = None, timeout: int = 3600) -> Path:
     """Run the suite and write the report; returns the output folder."""
     t_start = time.perf_counter()
-    peak_start = matmul_peak_gflops()
+    peaks = [matmul_peak_gflops()]
     prof = config.profile(profile)
     if data is not None:
         root = Path(data).expanduser().resolve()
@@ -246,10 +246,12 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
                 raise
             raise NotebookFailed(f"{p.name} failed ({getattr(e, 'ename', '')}: {getattr(e, 'evalue', e)}); "
                                  f"executed copy: {out / 'notebooks' / p.name}") from e
-        steps.append({"step": p.stem, "seconds": round(secs, 1)})
+        peaks.append(matmul_peak_gflops())
+        steps.append({"step": p.stem, "seconds": round(secs, 1), "peak_gflops": round((peaks[-2] + peaks[-1]) / 2, 1)})
         if progress:
-            print(f"[{k}/{len(paths)}] {p.stem} done in {secs:.1f} s", flush=True)
-    peak = {"start": round(peak_start, 1), "end": round(matmul_peak_gflops(), 1), "n": PEAK_N, "dtype": "float32"}
+            print(f"[{k}/{len(paths)}] {p.stem} done in {secs:.1f} s (matmul peak {peaks[-2]:.0f} before, "
+                  f"{peaks[-1]:.0f} GFLOP/s after)", flush=True)
+    peak = {"start": round(peaks[0], 1), "end": round(peaks[-1], 1), "n": PEAK_N, "dtype": "float32"}
     facts = run_facts(prof, root, ds, steps, time.perf_counter() - t_start, peak)
     cache.atomic_write_text(out / "facts" / "run.json", json.dumps(facts, indent=1, default=str))
     write_report(out, facts)

@@ -43,6 +43,7 @@ fig, ax = plt.subplots(); ax.plot([0, 1]); artifacts.save_figure(fig, "fig8_lear
     assert facts["profile"] == "ci" and [s["step"] for s in facts["steps"]] == ["01_a", "02_b"]
     peak = facts["matmul_peak_gflops"]
     assert peak["n"] == 2048 and peak["start"] > 0 and peak["end"] > 0
+    assert all(s["peak_gflops"] > 0 for s in facts["steps"])
     assert f"GFLOP/s at the start, {peak['end']:.0f} at the end" in report
 
 
@@ -59,14 +60,24 @@ def test_reproduce_stops_on_a_failing_notebook(tmp_path, real_root):
     assert not (tmp_path / "out" / "REPORT.md").exists()
 
 
-def test_report_scales_each_steps_seconds_by_the_measured_peak():
-    """The steps table's last column is seconds x (mean of the start and end peaks) / 344: a
-    machine twice the reference's peak takes half the reference's time."""
+def test_report_scales_each_steps_seconds_by_the_peak_measured_around_it():
+    """A step's reference seconds are its seconds x (mean of the peaks before and after it) / 344:
+    a machine twice the reference's peak takes half the reference's time; the time outside the steps
+    scales by the first peak."""
     from bnsae import report
-    ref = report._reference_scale({"start": 600.0, "end": 776.0, "n": 2048})
-    assert ref == pytest.approx(688.0 / 344.0)
-    assert report._scaled(10.0, ref) == "20.0"
+    assert report._reference_scale(688.0) == pytest.approx(2.0)
+    assert report._scaled(10.0, 2.0) == "20.0"
     assert report._reference_scale(None) is None and report._scaled(10.0, None) == "n/a"
+    facts = {"steps": [{"step": "01_a", "seconds": 10.0, "peak_gflops": 172.0},
+                       {"step": "02_b", "seconds": 4.0, "peak_gflops": 688.0}],
+             "wall_seconds": 20.0, "matmul_peak_gflops": {"start": 344.0, "end": 600.0, "n": 2048}}
+    per, wall = report.reference_seconds(facts)
+    assert per == pytest.approx([5.0, 8.0]) and wall == pytest.approx(5.0 + 8.0 + 6.0)
+    table = report._steps_table(facts)
+    assert "| 01_a | 10.0 | 172 | 5.0 |" in table and "| 02_b | 4.0 | 688 | 8.0 |" in table
+    facts["steps"][1].pop("peak_gflops")
+    per, wall = report.reference_seconds(facts)
+    assert per[1] is None and wall is None and "| 02_b | 4.0 | n/a | n/a |" in report._steps_table(facts)
     assert "not measured" in report._peak_line(None)
 
 
