@@ -7,13 +7,14 @@ figures/widgets. See ``docs/architecture.md``.
 ``from bnsae import Detector``: the trained grasp detector as a tool (:mod:`bnsae.detector`;
 imported on first use, so that ``import bnsae`` loads no torch).
 """
+import importlib
+
 __version__ = "0.1.0"
 
 __all__ = ["Detector", "Grasps", "__version__"]
 
 
 def __getattr__(name):
-    if name in ("Detector", "Grasps"):
-        from . import detector
-        return getattr(detector, name)
+    if name in ("Detector", "Grasps"):            # lazily: `python -m bnsae --help` loads no torch
+        return getattr(importlib.import_module(".detector", __name__), name)
     raise AttributeError(f"module 'bnsae' has no attribute {name!r}")

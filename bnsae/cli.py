@@ -1,4 +1,4 @@
-"""Command line: ``python -m bnsae {data,features,evaluate,detect,reproduce} ...``.
+"""Command line: ``python -m bnsae {data,features,evaluate,detect,train,predict,reproduce} ...``.
 
 Every command prints its result (``--json``: one JSON object on stdout) and
 exits non-zero with one readable line on stderr, without a traceback, for
@@ -179,24 +179,114 @@ def cmd_evaluate(a) -> int:
     return 0
 
 
+MODERN_METHODS = ("grconvnet", "ggcnn")
+
+
+def _check_detect_flags(a) -> None:
+    """``detect``'s metric and output options: in range, and only where they apply."""
+    if not 0.0 <= a.iou_threshold < 1.0:
+        raise CLIError(f"--iou-threshold must be in [0, 1), not {a.iou_threshold}")
+    if not 0.0 <= a.angle_threshold <= 90.0:
+        raise CLIError(f"--angle-threshold must be in [0, 90] degrees, not {a.angle_threshold}")
+    if a.n_grasps < 1:
+        raise CLIError(f"--n-grasps must be at least 1, not {a.n_grasps}")
+    if a.vis is not None and Path(a.vis).expanduser().is_file():
+        raise CLIError(f"{a.vis}: --vis is a folder (one PNG per test image), not a file")
+    custom = [f for f, on in (("--model", a.model), ("--vis", a.vis), ("--n-grasps", a.n_grasps != 5),
+                              ("--iou-threshold", a.iou_threshold != 0.25),
+                              ("--angle-threshold", a.angle_threshold != 30.0)) if on]
+    if custom and a.repeats is not None:
+        raise CLIError(f"{custom[0]} does not go with --repeats")
+    if custom and any(m.strip() in MODERN_METHODS for m in a.method.split(",")):
+        raise CLIError(f"{custom[0]} applies to the BN-SAE search, not to --method {a.method}")
+    if a.model and a.folds:
+        raise CLIError("--model evaluates a saved detector on --test (or --train) as it is: no --folds")
+
+
+def _print_detection(res: dict) -> None:
+    """The text form of ``detect``'s result: each figure with its spread, then the rest."""
+    print(f"{res['method']} ({res['detector']}, {res['protocol']}): {res['images']} images; "
+          f"spread: {res['spread']}")
+    for name in ("top1", "topk", "oracle", "mean_best_iou"):
+        if name in res:
+            label = f"top-{res['n_grasps']}" if name == "topk" else name
+            per = res.get(f"{name}_per_fold")
+            print(f"  {label:>13}: {res[name]:.3f} +- {res[name + '_std']:.3f}" + (f"  per fold {per}" if per else ""))
+    for k in ("per_object", "vis", "model", "images_also_trained_on"):
+        if res.get(k):
+            print(f"  {k}: {res[k]}")
+
+
+def _detect_modern(a, prof, ds) -> dict:
+    from .detector import summarise
+    from .modern.evaluate import modern_detection
+    if a.test:
+        raise CLIError(f"--test: --method {a.method} runs cross-validated on --train only")
+    per_image, summary = modern_detection(ds, a.method, a.folds, a.split, prof=prof, progress=not a.quiet)
+    return {"method": a.method, "detector": summary["detector"], "n_grasps": 5,
+            "protocol": f"{summary['folds']}-fold {a.split}-wise", **summarise(per_image.rename(columns={"top5": "topk"})),
+            "per_object": per_image.groupby("object_name").best_iou.mean().round(4).to_dict()}
+
+
 def cmd_detect(a) -> int:
     _check_repeats(a)
+    _check_detect_flags(a)
+    from . import config
+    from .data.cornell import load_dataset
+    prof = config.profile(a.profile)
     if a.repeats is not None:
-        from . import config
-        from .data.cornell import load_dataset
         from .experiments.noise_floor import repeated_detection
         methods = [m.strip() for m in a.method.split(",") if m.strip()]
         per_image = repeated_detection(load_dataset(_existing_dir(a.train)), methods, a.folds, a.split, a.repeats,
-                                       config.profile(a.profile), progress=not a.quiet, detector=a.detector)
+                                       prof, progress=not a.quiet, detector=a.detector)
         res = _repeated_result(per_image, methods)
         print(json.dumps(res)) if a.json else _print_repeated(res)
         return 0
-    from .experiments.detection import detect_command
-    res = detect_command(_existing_dir(a.train), test_root=_existing_dir(a.test) if a.test else None,
-                         method=a.method, folds=a.folds, profile=a.profile, progress=not a.quiet,
-                         detector=a.detector, split=a.split)
-    print(json.dumps(res) if a.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
+    ds = load_dataset(_existing_dir(a.train))
+    if a.method in MODERN_METHODS:
+        res = _detect_modern(a, prof, ds)
+    else:
+        res = _detect_bnsae(a, prof, ds)
+    print(json.dumps(res)) if a.json else _print_detection(res)
     return 0
+
+
+def _detect_bnsae(a, prof, ds) -> dict:
+    """``detect`` of a BN-SAE variant: a saved model (``--model``), train/test (``--test``) or
+    cross-validation (the cached runs of :func:`bnsae.experiments.detection.detection_results`
+    at the default metric, else :func:`bnsae.detector.evaluate_folds`)."""
+    from .detector import Detector, evaluate_folds, evaluate_model, summarise
+    vis, draw = None, None
+    if a.vis is not None:
+        from .detector_cli import draw_grasps
+        vis = Path(a.vis).expanduser()
+        vis.mkdir(parents=True, exist_ok=True)
+
+        def draw(rec, rgb, grasps, title):
+            draw_grasps(vis / f"pcd{rec.image_id:04d}.grasps.png", rgb, grasps, title=title, gt=rec.pos)
+    kw = dict(n_grasps=a.n_grasps, iou_threshold=a.iou_threshold, angle_threshold=a.angle_threshold, draw=draw)
+    detector = a.detector or prof.experiment.detector
+    if a.model or a.test:
+        test = _existing_dir(a.test) if a.test else ds.root
+        model = a.model or Detector.train(ds, a.method, prof, progress=not a.quiet, detector=detector)
+        per_image, s = evaluate_model(model, test, progress=not a.quiet, **kw)
+        res = {**s, "protocol": "saved model" if a.model else "train/test", "test_root": str(test)}
+        res.update(method=s["method"], detector=s["detector"])
+    elif vis is not None or (a.n_grasps, a.iou_threshold, a.angle_threshold) != (5, 0.25, 30.0):
+        per_image = evaluate_folds(ds, a.method, a.folds, a.split, prof, detector=detector, progress=not a.quiet, **kw)
+        res = {"method": a.method, "detector": detector, **summarise(per_image)}
+    else:
+        from .experiments.detection import detection_results
+        per_image, _ = detection_results(ds, [a.method], a.folds, a.split, prof, progress=not a.quiet,
+                                         detector=detector)
+        per_image = per_image.rename(columns={"top5": "topk"})
+        res = {"method": a.method, "detector": detector, **summarise(per_image)}
+    if "protocol" not in res:
+        res["protocol"] = f"{int(a.folds or prof.experiment.folds)}-fold {a.split}-wise"
+    res.update(n_grasps=a.n_grasps, iou_threshold=a.iou_threshold, angle_threshold=a.angle_threshold,
+               vis=None if vis is None else str(vis),
+               per_object=per_image.groupby("object_name").best_iou.mean().round(4).to_dict() if len(per_image) else {})
+    return res
 
 
 def cmd_reproduce(a) -> int:
@@ -281,15 +371,28 @@ def build_parser() -> argparse.ArgumentParser:
     de = sub.add_parser("detect", help="grasp detection accuracy (Lenz search)")
     de.add_argument("--train", required=True)
     de.add_argument("--test")
-    de.add_argument("--method", default="sae+bnsae", help="a network variant; with --repeats, comma-separated")
+    de.add_argument("--method", default="sae+bnsae", help="a network variant (sae+bnsae, ...), or grconvnet / "
+                    "ggcnn (bnsae.modern, cross-validated on the same folds); with --repeats, comma-separated")
     de.add_argument("--folds", type=int, default=None)
     de.add_argument("--split", choices=("image", "object"), default="image", help="fold grouping")
     de.add_argument("--repeats", type=int, default=None, help=_REPEATS_HELP)
     de.add_argument("--detector", choices=("mined", "paper"), default=None,
                     help="mined: trained for the search (hard-negative mining, default); paper: labelled rectangles only")
+    de.add_argument("--iou-threshold", dest="iou_threshold", type=float, default=0.25,
+                    help="rectangle metric: IoU with a labelled positive above this (default 0.25)")
+    de.add_argument("--angle-threshold", dest="angle_threshold", type=float, default=30.0,
+                    help="rectangle metric: angle within this many degrees (default 30)")
+    de.add_argument("--n-grasps", dest="n_grasps", type=int, default=5,
+                    help="top-k: an image counts when one of its k best grasps is correct (default 5)")
+    de.add_argument("--vis", default=None, metavar="DIR",
+                    help="draw every test image's top grasps beside its labelled positives into DIR")
+    de.add_argument("--model", default=None, metavar="FILE",
+                    help="evaluate a detector saved by `train` on --test (or --train) without retraining")
     de.add_argument("--profile", default=None)
     de.add_argument("--json", action="store_true")
     de.set_defaults(func=cmd_detect)
+
+    _detector_parsers(sub)
 
     r = sub.add_parser("reproduce", help="run the notebook suite and write REPORT.md")
     r.add_argument("--data", default=None, help="Cornell root (default: $BNSAE_DATA, data/cornell, synthetic)")
@@ -297,6 +400,46 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default=None)
     r.set_defaults(func=cmd_reproduce)
     return p
+
+
+def cmd_train(a) -> int:
+    from .detector_cli import cmd_train
+    return cmd_train(a)
+
+
+def cmd_predict(a) -> int:
+    from .detector_cli import cmd_predict
+    return cmd_predict(a)
+
+
+def _detector_parsers(sub) -> None:
+    """``train`` and ``predict`` (:mod:`bnsae.detector_cli`)."""
+    t = sub.add_parser("train", help="train a grasp detector on a Cornell-format root and save it to one file")
+    t.add_argument("--data", required=True, help="Cornell-format root (e.g. ../shared/cornell)")
+    t.add_argument("--out", required=True, help="model file to write (e.g. model.bnsae)")
+    t.add_argument("--method", default="sae+bnsae")
+    t.add_argument("--detector", choices=("mined", "paper"), default="mined",
+                   help="mined: trained for the search (hard-negative mining, default); paper: labelled "
+                        "rectangles only")
+    t.add_argument("--exclude-objects", dest="exclude_objects", default=None, metavar="NAMES",
+                   help="comma-separated z.txt object names (or ids) whose images are left out of training")
+    t.add_argument("--profile", default=None)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--json", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("predict", help="the ranked grasps of RGB-D images from a saved detector")
+    p.add_argument("--model", required=True, help="a file written by `train`")
+    p.add_argument("--rgb", required=True, help="RGB image (PNG, JPEG), a folder or a glob")
+    p.add_argument("--depth", required=True,
+                   help="depth: float TIFF (m, Cornell), 16-bit PNG (mm, RealSense/Kinect) or .npy; a folder or a glob")
+    p.add_argument("--depth-unit", dest="depth_unit", choices=("m", "mm"), default=None,
+                   help="default: integer pixels mm, float pixels mm if their median exceeds 20, else m")
+    p.add_argument("--background", default=None, help="the same scene without the object (object region)")
+    p.add_argument("--top", type=int, default=5, help="grasps per image (default 5)")
+    p.add_argument("--vis", default=None, help="PNG with the grasps drawn (a folder for several images)")
+    p.add_argument("--json", action="store_true", help="one JSON object per image, one line each")
+    p.set_defaults(func=cmd_predict)
 
 
 def main(argv=None) -> int:

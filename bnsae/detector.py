@@ -64,8 +64,9 @@ from .data.cornell import CornellDataset, load_dataset, root_fingerprint
 from .data.rgbd import Frame, read_frame, to_metres, to_search_frame
 from .detection import Detection, Evaluator, detect
 from .estimators import NetworkEstimator
-from .experiments.detection import DETECTORS, judge
+from .experiments.detection import DETECTORS, fold_evaluator
 from .features import FeatureWhitener, dataset_features
+from .metrics import ANGLE_TOL_DEG, IOU_THRESH, rectangle_metric
 from .mining import search_evaluator_cached
 from .models import model_from_payload, model_payload
 from .rectangles import rect_params
@@ -177,6 +178,19 @@ def profile_from_dict(d: dict) -> Profile:
     return Profile(name=d["name"], **kw)
 
 
+def _held_back(ds: CornellDataset, objects) -> set:
+    """Ids of the images of ``objects`` (z.txt names, case-insensitive, or object ids); an
+    object the root does not have is an error naming it."""
+    names = {str(o).strip().lower() for o in objects if str(o).strip()}
+    found = {r.image_id for r in ds.records
+             if str(r.object_name).lower() in names or str(r.object_id) in names}
+    known = {str(r.object_name).lower() for r in ds.records} | {str(r.object_id) for r in ds.records}
+    missing = sorted(names - known)
+    if missing:
+        raise ValueError(f"{ds.root}: no object named {missing[0]!r} in z.txt (held back from training)")
+    return found
+
+
 def _as_dataset(root_or_ds) -> CornellDataset:
     return root_or_ds if isinstance(root_or_ds, CornellDataset) else load_dataset(Path(root_or_ds).expanduser())
 
@@ -207,17 +221,24 @@ class Detector:
     # ---------------------------------------------------------------- training
     @classmethod
     def train(cls, root_or_ds, method: str = "sae+bnsae", prof=None, seed: int = 0, progress: bool = True,
-              detector: str = "mined", device=None) -> "Detector":
+              detector: str = "mined", device=None, exclude_objects=()) -> "Detector":
         """Train on every usable image (depth and a positive rectangle) of a Cornell-format root
         or :class:`~bnsae.data.cornell.CornellDataset`, exactly as
-        :func:`bnsae.experiments.detection.detect_on` does (and through the same caches)."""
+        :func:`bnsae.experiments.detection.detect_on` does (and through the same caches), but
+        for the images of ``exclude_objects`` (z.txt object names or ids), held back e.g. to
+        ask the detector about an object it never saw."""
         prof = config.profile(prof)
         if detector not in DETECTORS:
             raise ValueError(f"detector must be one of {DETECTORS}, not {detector!r}")
         ds = _as_dataset(root_or_ds)
         fs = dataset_features(ds, prof.features, progress=progress)
+        held = _held_back(ds, exclude_objects)
+        keep = np.flatnonzero(~np.isin(fs.image_ids, sorted(held)))
+        if len(keep) == 0:
+            raise ValueError(f"{ds.root}: no usable image left to train on once {list(exclude_objects)} are held back")
+        fs = fs.subset(keep) if held else fs
         ids = sorted({int(i) for i in fs.image_ids})
-        key = {"experiment": "detection", "split": "train-all"}
+        key = {"experiment": "detection", "split": "train-all", **({"held_back": sorted(held)} if held else {})}
         if detector == "mined":
             ev, stats = search_evaluator_cached(ds, ids, method, prof, seed, device=device, progress=progress,
                                                 key=key)
@@ -229,6 +250,7 @@ class Detector:
             tqdm.write(f"hashing the training data of {ds.root}")
         data = {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root), "content_sha256": content_hash(ds.root),
                 "images": len(ds.records), "images_trained": len(ids), "image_ids": ids,
+                "held_back_objects": sorted({ds.record(i).object_name for i in held}), "held_back_images": sorted(held),
                 "rgb_sha256": [file_hash(ds.record(i).rgb_path) for i in ids], "rectangles": int(len(fs.y))}
         return cls(ev, prof, method, detector, seed, data, stats)
 
@@ -359,44 +381,120 @@ def read_payload(path) -> dict:
 
 
 # --------------------------------------------------------------------------- evaluation
-def evaluate_model(model_path, test_root, prof=None, progress: bool = True, top_k: int = 5):
-    """A saved detector on every usable image of a Cornell-format ``test_root``, no retraining.
+FIGURES = {"correct": "top1", "topk": "topk", "oracle": "oracle", "best_iou": "mean_best_iou"}
+"""Per-image columns of :func:`judge_ranked` -> the names of the figures :func:`summarise` gives."""
+
+
+def judge_ranked(rects, pos, n_grasps: int = 5, iou_threshold: float = IOU_THRESH,
+                 angle_threshold: float = ANGLE_TOL_DEG) -> dict:
+    """One image's figures of ranked grasps ``rects (K, 4, 2)`` against its positives, by the
+    rectangle metric (docs/method.md s.8: IoU above ``iou_threshold``, angle within
+    ``angle_threshold`` degrees): ``correct`` (top-1), ``topk`` (some of the best ``n_grasps``),
+    ``oracle`` (some of all ``K``), ``best_iou`` (top-1's, Tables II/IV), ``first_correct_rank``."""
+    if len(rects) == 0:
+        return {"correct": False, "topk": False, "oracle": False, "best_iou": 0.0, "first_correct_rank": -1}
+    ok, iou = rectangle_metric(np.asarray(rects), pos, angle_tol_deg=angle_threshold, iou_thresh=iou_threshold)
+    ok = np.asarray(ok, bool)
+    return {"correct": bool(ok[0]), "topk": bool(ok[:n_grasps].any()), "oracle": bool(ok.any()),
+            "best_iou": float(iou[0]), "first_correct_rank": int(np.argmax(ok)) if ok.any() else -1}
+
+
+def summarise(per_image: pd.DataFrame) -> dict:
+    """Each figure of :data:`FIGURES` with its spread: over folds (mean of the per-fold means,
+    their standard deviation, ``spread: "std over K folds"``) when ``per_image`` has a ``fold``
+    column with several folds, else over images (the mean and its standard error)."""
+    folds = per_image["fold"].nunique() if "fold" in per_image and len(per_image) else 1
+    out = {"images": int(len(per_image))}
+    for col, name in FIGURES.items():
+        if col not in per_image or not len(per_image):
+            continue
+        v = per_image[col].astype(float)
+        if folds > 1:
+            by = v.groupby(per_image["fold"]).mean()
+            out[name], out[f"{name}_std"] = float(by.mean()), float(by.std(ddof=0))
+            out[f"{name}_per_fold"] = [round(float(x), 4) for x in by]
+        else:
+            out[name] = float(v.mean())
+            out[f"{name}_std"] = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+    out["spread"] = f"std over {folds} folds" if folds > 1 else f"standard error over {len(per_image)} images"
+    return out
+
+
+def _judged_row(det: Detection, rec, rgb, n_grasps, iou_threshold, angle_threshold, draw, title) -> dict:
+    """One searched image's row; ``draw(rec, rgb, grasps, title)`` (if given) gets its top
+    ``n_grasps`` as :class:`Grasps` (e.g. to draw them beside ``rec.pos``)."""
+    if draw is not None:
+        k = min(n_grasps, len(det.rects))
+        draw(rec, rgb, Grasps(det.rects[:k], expit(np.asarray(det.ranked_on[:k], np.float64)),
+                              np.asarray(det.scores[:k], np.float64), int(det.n_candidates), rgb.shape[1::-1]), title)
+    return {"image_id": int(rec.image_id), "object_id": rec.object_id, "object_name": rec.object_name,
+            **judge_ranked(det.rects, rec.pos, n_grasps, iou_threshold, angle_threshold),
+            "score": float(expit(det.ranked_on[0])) if len(det.rects) else np.nan,
+            "n_candidates": int(det.n_candidates), "top": None if det.top is None else det.top.tolist()}
+
+
+def evaluate_model(model, test_root, prof=None, progress: bool = True, n_grasps: int = 5,
+                   iou_threshold: float = IOU_THRESH, angle_threshold: float = ANGLE_TOL_DEG, draw=None):
+    """A saved detector (``model``: its file, or a :class:`Detector`) on every usable image of
+    a Cornell-format ``test_root``, no retraining.
 
     Each image (depth and a positive rectangle) is searched with the file's search settings
-    (``prof``: search with ``prof.search`` instead) and judged by
-    :func:`bnsae.experiments.detection.judge`: the top-1 rectangle against the image's
-    positives by the rectangle metric, ``top5`` any of the best ``top_k``, ``oracle`` any
-    candidate. Returns ``(per_image, summary)``: a DataFrame with one row per image and a dict
-    (``accuracy`` = top-1 share, ``top5``, ``oracle``, ``mean_best_iou``, ``images``, what the
-    model was trained on, and ``images_also_trained_on``: the ids of test images whose RGB file
-    has the same bytes as one the model was trained on)."""
-    det = Detector.load(model_path)
+    (``prof``: search with ``prof.search`` instead) and judged by :func:`judge_ranked`; ``draw``
+    as in :func:`_judged_row` (``python -m bnsae detect --vis`` draws each image).
+    Returns ``(per_image, summary)``: a DataFrame with one row per image and a dict
+    (:func:`summarise`'s figures and spreads, what the model was trained on, and
+    ``images_also_trained_on``: the ids of test images whose RGB file has the same bytes as one
+    the model was trained on)."""
+    det = model if isinstance(model, Detector) else Detector.load(model)
+    name = "the detector" if isinstance(model, Detector) else Path(model).name
     search = det.search if prof is None else config.profile(prof).search
     ds = load_dataset(Path(test_root).expanduser())
     recs = [r for r in ds.records if r.has_depth and len(r.pos)]
-    if progress:
-        recs = tqdm(recs, desc=f"detect with {Path(model_path).name}", unit="img")
     rows = []
     src = det.profile.features.depth_source
-    for rec in recs:
+    for rec in tqdm(recs, desc=f"detect with {name}", unit="img", disable=not progress):
+        rgb = ds.load_rgb(rec)
         t = time.perf_counter()
-        d = detect(ds.load_rgb(rec), ds.load_depth(rec, source=src), det.evaluator, search,
-                   background=ds.load_background(rec))
-        rows.append({"method": det.method, "detector": det.detector, "image_id": rec.image_id,
-                     "object_name": rec.object_name, **judge(d, rec.pos, top_k),
-                     "score": float(expit(d.ranked_on[0])) if len(d.rects) else np.nan,
-                     "n_candidates": d.n_candidates, "seconds": time.perf_counter() - t,
-                     "top": None if d.top is None else d.top.tolist()})
+        d = detect(rgb, ds.load_depth(rec, source=src), det.evaluator, search, background=ds.load_background(rec))
+        secs = time.perf_counter() - t
+        rows.append({"method": det.method, "detector": det.detector,
+                     **_judged_row(d, rec, rgb, n_grasps, iou_threshold, angle_threshold, draw,
+                                   f"pcd{rec.image_id:04d}: {det.method}, top {n_grasps}"), "seconds": secs})
     per_image = pd.DataFrame(rows)
     td = det.training_data
     seen = set(td.get("rgb_sha256", []))
     overlap = [int(i) for i in per_image.get("image_id", []) if file_hash(ds.record(int(i)).rgb_path) in seen]
-    n = len(per_image)
-    mean = (lambda c: float(per_image[c].mean())) if n else (lambda c: float("nan"))
-    summary = {"model": str(model_path), "method": det.method, "detector": det.detector,
-               "profile": det.profile.name, "test_root": str(ds.root), "images": n,
-               "skipped": len(ds.records) - n, "accuracy": mean("correct"), "top5": mean("top5"),
-               "oracle": mean("oracle"), "mean_best_iou": mean("best_iou"),
+    summary = {"model": None if isinstance(model, Detector) else str(model), "method": det.method, "detector": det.detector,
+               "profile": det.profile.name, "test_root": str(ds.root), **summarise(per_image),
+               "skipped": len(ds.records) - len(per_image),
                "trained_on": {k: td.get(k) for k in ("root", "images_trained", "content_sha256")},
                "images_also_trained_on": overlap}
     return per_image, summary
+
+
+def evaluate_folds(ds, method: str = "sae+bnsae", folds: int | None = None, split: str = "image", prof=None,
+                   seed: int = 0, detector: str | None = None, n_grasps: int = 5,
+                   iou_threshold: float = IOU_THRESH, angle_threshold: float = ANGLE_TOL_DEG, draw=None,
+                   progress: bool = True) -> pd.DataFrame:
+    """:func:`bnsae.experiments.detection.detection_accuracy`'s cross-validation (the same
+    folds, cached evaluators and held-out images, the profile's cap included) judged by
+    :func:`judge_ranked` at the given thresholds (``draw`` as in :func:`_judged_row`) -> one row per
+    held-out image (``fold`` column; :func:`summarise` gives the figures)."""
+    prof = config.profile(prof)
+    detector = detector or prof.experiment.detector
+    folds = int(folds or prof.experiment.folds)
+    cap = prof.experiment.detection_images_per_fold
+    rows = []
+    for f in range(folds):
+        ev, held_out = fold_evaluator(ds, method, f, folds, split, prof, seed, detector=detector)
+        if cap is not None and len(held_out) > cap:
+            held_out = np.sort(np.random.default_rng([seed, f]).choice(held_out, cap, replace=False))
+        for iid in tqdm(held_out, desc=f"detect {method} fold {f + 1}/{folds}", unit="img", disable=not progress):
+            rec = ds.record(int(iid))
+            rgb = ds.load_rgb(rec)
+            d = detect(rgb, ds.load_depth(rec, source=prof.features.depth_source), ev, prof.search,
+                       background=ds.load_background(rec))
+            rows.append({"method": method, "detector": detector, "fold": f,
+                         **_judged_row(d, rec, rgb, n_grasps, iou_threshold, angle_threshold, draw,
+                                       f"pcd{rec.image_id:04d} (fold {f + 1}): {method}, top {n_grasps}")})
+    return pd.DataFrame(rows)

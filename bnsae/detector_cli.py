@@ -1,7 +1,8 @@
-"""Command line of the grasp detector: ``python -m bnsae train ...`` and ``python -m bnsae predict ...``.
+"""The grasp detector's commands: ``python -m bnsae train ...`` and ``python -m bnsae predict ...``.
 
-:func:`add_parsers` adds both subcommands to ``python -m bnsae``'s subparsers (:mod:`bnsae.cli`);
-``python -m bnsae.detector_cli {train,predict} ...`` runs them on their own. Every bad input
+:mod:`bnsae.cli` defines their options and calls :func:`cmd_train` / :func:`cmd_predict`, importing
+this module only when one of them runs (so ``python -m bnsae --help`` loads no torch);
+``python -m bnsae.detector_cli {train,predict} ...`` runs them through :func:`bnsae.cli.main`. Every bad input
 (a missing or unreadable file, a depth of the wrong shape or unit, an all-zero or all-NaN depth,
 a model file of another format version or a damaged one) raises a ``ValueError`` subclass naming
 the file and the problem, which the command line prints as one line before exiting with status 2;
@@ -13,18 +14,25 @@ names where every name is one (``pcdNNNNr.png`` with ``pcdNNNNd.tiff``/``.png``/
 number), else in sorted order (equal counts needed). A folder stands for its Cornell RGB (or
 depth) files if it has any, else for all its files with an image (depth) suffix.
 
-Like the rest of :mod:`bnsae.cli`, each command imports what it needs when it runs, so that
-``python -m bnsae --help`` loads no torch.
+:func:`draw_grasps` draws an image's grasps (``predict --vis``, ``detect --vis``).
 """
 from __future__ import annotations
 
-import argparse
 import glob
 import json
 import re
 import sys
 import time
 from pathlib import Path
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from . import cli
+from .cache import atomic_path
+from .data.rgbd import DEPTH_SUFFIXES, RGB_SUFFIXES, read_frame, read_rgb
+from .detector import Detector, ModelFileError
+from .figures import draw_rectangles
 
 CORNELL_RGB = re.compile(r"^pcd(\d{4})r\.png$")
 CORNELL_DEPTH = re.compile(r"^pcd(\d{4})d\.(tiff|tif|png|npy)$")
@@ -55,7 +63,6 @@ def _expand(spec: str, suffixes, cornell: re.Pattern, what: str) -> list[Path]:
 
 def pair_inputs(rgb: str, depth: str) -> list[tuple[Path, Path]]:
     """``(rgb file, depth file)`` pairs of ``--rgb`` and ``--depth`` (module docstring)."""
-    from .data.rgbd import DEPTH_SUFFIXES, RGB_SUFFIXES
     rgbs = _expand(rgb, RGB_SUFFIXES, CORNELL_RGB, "RGB")
     depths = _expand(depth, DEPTH_SUFFIXES, CORNELL_DEPTH, "depth")
     if len(rgbs) == 1 and len(depths) == 1:
@@ -79,15 +86,11 @@ def pair_inputs(rgb: str, depth: str) -> list[tuple[Path, Path]]:
 
 
 # --------------------------------------------------------------------------- drawing
-def draw_grasps(path, rgb, grasps, title: str | None = None) -> Path:
+def draw_grasps(path, rgb, grasps, title: str | None = None, gt=None) -> Path:
     """Write ``rgb`` (the file's own pixels) with ``grasps`` drawn to ``path`` (PNG, atomically):
     the top-1 thick in the ``top-1`` colour of :data:`bnsae.figures.COLORS`, the others thinner
-    in the ``top-5`` colour, the closing edge ``p1->p2`` thicker (:func:`bnsae.figures.draw_rectangles`)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from .cache import atomic_path
-    from .figures import draw_rectangles
+    in the ``top-5`` colour, the closing edge ``p1->p2`` thicker (:func:`bnsae.figures.draw_rectangles`);
+    ``gt`` (K, 4, 2), e.g. the image's labelled positives, thin in the ``pos`` colour beneath them."""
     H, W = rgb.shape[:2]
     fig = Figure(figsize=(W / 100, H / 100), dpi=100)
     FigureCanvasAgg(fig)
@@ -97,11 +100,14 @@ def draw_grasps(path, rgb, grasps, title: str | None = None) -> Path:
     ax.set_ylim(H - 0.5, -0.5)
     ax.axis("off")
     lw = max(1.0, W / 640)
+    if gt is not None and len(gt):
+        draw_rectangles(ax, gt, "pos", lw=0.7 * lw, label=f"labelled positives ({len(gt)})")
     if len(grasps) > 1:
         draw_rectangles(ax, grasps.rects[1:], "top-5", lw=lw, label=f"grasps 2-{len(grasps)}")
     if len(grasps):
         draw_rectangles(ax, grasps.rects[:1], "top-1", lw=2 * lw,
                         label=f"top-1 (score {grasps.score[0]:.3f})")
+    if len(grasps) or (gt is not None and len(gt)):
         ax.legend(loc="lower left", fontsize=8 * lw, framealpha=0.85)
     if title:
         ax.text(0.01, 0.99, title, transform=ax.transAxes, va="top", fontsize=8 * lw,
@@ -114,7 +120,6 @@ def draw_grasps(path, rgb, grasps, title: str | None = None) -> Path:
 
 # --------------------------------------------------------------------------- commands
 def cmd_train(a) -> int:
-    from .detector import Detector, ModelFileError
     data = Path(a.data).expanduser()
     if not data.is_dir():
         raise InputError(f"{data}: {'is a file, not' if data.exists() else 'no such folder, expected'} a "
@@ -123,21 +128,21 @@ def cmd_train(a) -> int:
     if out.is_dir():
         raise ModelFileError(f"{out}: is a folder, expected a model file name")
     t = time.perf_counter()
+    held = [o for o in (a.exclude_objects or "").split(",") if o.strip()]
     det = Detector.train(data, method=a.method, prof=a.profile, seed=a.seed, progress=not a.quiet,
-                         detector=a.detector)
+                         detector=a.detector, exclude_objects=held)
     det.save(out)
     td = det.training_data
     res = {"out": str(out), "bytes": out.stat().st_size, "method": det.method, "detector": det.detector,
            "profile": det.profile.name, "seed": det.seed, "images_trained": td["images_trained"],
-           "rectangles": td["rectangles"], "training_rows": det.stats.get("n_train"),
+           "rectangles": td["rectangles"],
+           "held_back_images": td["held_back_images"], "training_rows": det.stats.get("n_train"),
            "content_sha256": td["content_sha256"], "seconds": round(time.perf_counter() - t, 2)}
     print(json.dumps(res) if a.json else "\n".join(f"{k}: {v}" for k, v in res.items()))
     return 0
 
 
 def cmd_predict(a) -> int:
-    from .data.rgbd import read_frame, read_rgb
-    from .detector import Detector
     if a.top < 1:
         raise InputError(f"--top {a.top}: must be at least 1")
     det = Detector.load(a.model)
@@ -171,48 +176,9 @@ def cmd_predict(a) -> int:
     return 0
 
 
-# --------------------------------------------------------------------------- parsers
-def add_parsers(sub) -> None:
-    """Add ``train`` and ``predict`` to the subparsers ``sub`` of ``python -m bnsae``."""
-    t = sub.add_parser("train", help="train a grasp detector on a Cornell-format root and save it to one file")
-    t.add_argument("--data", required=True, help="Cornell-format root (e.g. ../shared/cornell)")
-    t.add_argument("--out", required=True, help="model file to write (e.g. model.bnsae)")
-    t.add_argument("--method", default="sae+bnsae")
-    t.add_argument("--detector", choices=("mined", "paper"), default="mined",
-                   help="mined: trained for the search (hard-negative mining, default); paper: labelled "
-                        "rectangles only")
-    t.add_argument("--profile", default=None)
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--json", action="store_true")
-    t.set_defaults(func=cmd_train)
-
-    p = sub.add_parser("predict", help="the ranked grasps of RGB-D images from a saved detector")
-    p.add_argument("--model", required=True, help="a file written by `train`")
-    p.add_argument("--rgb", required=True, help="RGB image (PNG, JPEG), a folder or a glob")
-    p.add_argument("--depth", required=True,
-                   help="depth: float TIFF (m, Cornell), 16-bit PNG (mm, RealSense/Kinect) or .npy; a folder or a glob")
-    p.add_argument("--depth-unit", dest="depth_unit", choices=("m", "mm"), default=None,
-                   help="default: integer pixels mm, float pixels mm if their median exceeds 20, else m")
-    p.add_argument("--background", default=None, help="the same scene without the object (object region)")
-    p.add_argument("--top", type=int, default=5, help="grasps per image (default 5)")
-    p.add_argument("--vis", default=None, help="PNG with the grasps drawn (a folder for several images)")
-    p.add_argument("--json", action="store_true", help="one JSON object per image, one line each")
-    p.set_defaults(func=cmd_predict)
-
-
 def main(argv=None) -> int:
-    """``python -m bnsae.detector_cli``: the two commands on their own, with ``python -m bnsae``'s
-    error handling (one line on stderr, exit status 2)."""
-    from .cli import CLIError, _Parser
-    try:
-        parser = _Parser(prog="python -m bnsae.detector_cli", description=__doc__.splitlines()[0])
-        parser.add_argument("--quiet", action="store_true", help="no progress bars")
-        add_parsers(parser.add_subparsers(dest="command", required=True, parser_class=_Parser))
-        a = parser.parse_args(argv)
-        return a.func(a)
-    except (CLIError, ValueError, FileNotFoundError, NotADirectoryError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    """``python -m bnsae.detector_cli {train,predict} ...``: :func:`bnsae.cli.main`."""
+    return cli.main(argv)
 
 
 if __name__ == "__main__":

@@ -157,3 +157,28 @@ def test_features_raw_writes_unwhitened_blocks_masks_and_rects(synth_root, tmp_p
     np.testing.assert_allclose(z["masks"][sel].reshape(-1, 7, 24, 24), raw.mask.numpy(), atol=1e-3)
     d = z["X"][sel][:, :576]
     assert np.abs(d).max() < 0.5          # metres, mean removed, not divided by the patch std
+
+
+def test_detect_figures_with_spreads_thresholds_and_vis(synth_root, tmp_path):
+    """detect: every figure with its spread over folds; --iou-threshold 0 / --angle-threshold 90
+    accept at least what the defaults do; --vis draws every held-out image."""
+    env = {"BNSAE_HOME": str(tmp_path / "home")}
+    base = ("detect", "--train", str(synth_root), "--folds", "2", "--profile", "ci", "--detector", "paper", "--json")
+    r = run(*base, env=env)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    for k in ("top1", "topk", "oracle", "mean_best_iou"):
+        assert f"{k}_std" in d and len(d[f"{k}_per_fold"]) == 2
+        assert d[k] == pytest.approx(np.mean(d[f"{k}_per_fold"]), abs=1e-4)
+        assert d[f"{k}_std"] == pytest.approx(np.std(d[f"{k}_per_fold"]), abs=1e-4)
+    assert d["spread"] == "std over 2 folds" and 0 <= d["top1"] <= d["topk"] <= d["oracle"] <= 1
+    vis = tmp_path / "vis"
+    r = run(*base, "--iou-threshold", "0", "--angle-threshold", "90", "--n-grasps", "1", "--vis", str(vis), env=env)
+    assert r.returncode == 0, r.stderr
+    loose = json.loads(r.stdout)
+    assert loose["images"] == d["images"] and loose["top1"] >= d["top1"] and loose["topk"] == loose["top1"]
+    assert len(list(vis.glob("pcd*.grasps.png"))) == d["images"]
+    r = run(*base[:-1], env=env)                                       # the text form: figure +- spread
+    assert r.returncode == 0 and "top1: " in r.stdout and " +- " in r.stdout and "std over 2 folds" in r.stdout
+    r = run("detect", "--train", str(synth_root), "--angle-threshold", "120")
+    assert r.returncode == 2 and "--angle-threshold must be in [0, 90]" in r.stderr

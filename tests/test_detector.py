@@ -310,7 +310,7 @@ def test_folders_and_globs_one_json_line_per_image(model, synth_root, capsys, tm
     assert rc == 2 and "no RGB file matches" in err
 
 
-def test_evaluate_model_reproduces_detect_on(model, synth_root, tmp_path):
+def test_evaluate_model_reproduces_detect_on(model, synth_root, tmp_path, capsys):
     from bnsae.experiments.detection import detect_on
     _, path = model
     test_root = tmp_path / "test"                                        # 3 of the training images
@@ -327,8 +327,41 @@ def test_evaluate_model_reproduces_detect_on(model, synth_root, tmp_path):
     assert per_image["image_id"].tolist() == ref["image_id"].tolist()
     assert per_image["correct"].tolist() == ref["correct"].tolist()
     np.testing.assert_array_equal(per_image["best_iou"].to_numpy(), ref["best_iou"].to_numpy())
-    assert summary["accuracy"] == pytest.approx(float(ref["correct"].mean()))
+    assert summary["top1"] == pytest.approx(float(ref["correct"].mean()))
     assert summary["images"] == 3 and summary["images_also_trained_on"] == [100, 101, 102]   # seen in training
+    sd = per_image["correct"].astype(float).std(ddof=1) / np.sqrt(3)
+    assert summary["top1_std"] == pytest.approx(sd, nan_ok=True) and summary["spread"].startswith("standard error")
+    # the rectangle metric's thresholds: IoU above 0 and any angle accept at least what the defaults do
+    drawn = []
+    loose, _ = evaluate_model(path, test_root, progress=False, iou_threshold=0.0, angle_threshold=90.0,
+                              n_grasps=1, draw=lambda rec, rgb, g, title: drawn.append((rec.image_id, len(g))))
+    assert (loose["correct"] >= per_image["correct"]).all() and (loose["topk"] == loose["correct"]).all()
+    assert drawn == [(100, 1), (101, 1), (102, 1)]
+    # the command line: detect --model reproduces it, draws every test image beside its positives
+    vis = tmp_path / "vis"
+    rc, out, err = _cli(capsys, "detect", "--train", test_root, "--model", path, "--vis", vis, "--n-grasps", 3, "--json")
+    assert rc == 0, err
+    res = json.loads(out)
+    assert res["top1"] == summary["top1"] and res["protocol"] == "saved model" and res["n_grasps"] == 3
+    assert sorted(p.name for p in vis.iterdir()) == [f"pcd010{i}.grasps.png" for i in range(3)]
+    for args, msg in ((("--iou-threshold", 1.5), "--iou-threshold must be in [0, 1)"),
+                      (("--n-grasps", 0), "--n-grasps must be at least 1"),
+                      (("--folds", 2), "no --folds"), (("--method", "ggcnn"), "applies to the BN-SAE search")):
+        rc, _, err = _cli(capsys, "detect", "--train", test_root, "--model", path, *args)
+        assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1
+
+
+def test_summarise_spreads_over_folds_and_images():
+    import pandas as pd
+    from bnsae.detector import summarise
+    df = pd.DataFrame({"fold": [0, 0, 1, 1], "correct": [1, 1, 0, 1], "topk": [1, 1, 1, 1],
+                       "oracle": [1, 1, 1, 1], "best_iou": [0.5, 0.7, 0.1, 0.3]})
+    s = summarise(df)
+    assert s["top1"] == pytest.approx(0.75) and s["top1_std"] == pytest.approx(0.25)     # folds 1.0 and 0.5
+    assert s["mean_best_iou"] == pytest.approx(0.4) and s["mean_best_iou_std"] == pytest.approx(0.2)
+    assert s["top1_per_fold"] == [1.0, 0.5] and s["spread"] == "std over 2 folds"
+    one = summarise(df.assign(fold=0))
+    assert one["top1"] == pytest.approx(0.75) and one["top1_std"] == pytest.approx(0.5 / 2)   # std 0.5 / sqrt 4
 
 
 def test_train_command_in_a_fresh_process(synth_root, tmp_path):
