@@ -36,9 +36,12 @@ alternately with this one, ``--repeats`` times each, and reports the ratio of th
 of each image's fastest one-pass search and the geometric mean of the per-image ratios (other / this:
 above 1, this checkout is faster), and whether both picked the same rectangle on every image.
 
+The matmul peak is measured before and after the searches (the best of ``--repeats``), and
+the per-image seconds are normalised to a 344 GFLOP/s peak: ``seconds x peak / 344``.
+
 The last line is one JSON object: candidates, seconds_per_image,
 candidates_per_s, cascade_seconds_per_image, matmul_peak_gflops,
-scoring_gflops, and with mining mining_seconds (total), mining_train_seconds
+scoring_gflops, normalised_seconds_per_image, and with mining mining_seconds (total), mining_train_seconds
 (per round), mining_search_seconds (per round), mining_rows.
 """
 from __future__ import annotations
@@ -54,6 +57,28 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+REFERENCE_PEAK_GFLOPS = 344.0
+"""The matmul peak the per-image seconds are normalised to: seconds x (peak measured in the run) / 344."""
+
+
+def matmul_peak(dev, repeats: int = 3) -> float:
+    """The float32 matmul rate (GFLOP/s) of the network's first-layer shape, (8192 x 4032) @
+    (4032 x 200): the best of ``repeats`` timings of 5 products (the fastest, as for the searches)."""
+    import torch
+    n = 8192
+    a, b = torch.randn(n, 4032, device=dev), torch.randn(4032, 200, device=dev)
+    for _ in range(2):
+        a @ b
+    best = 0.0
+    for _ in range(max(repeats, 1)):
+        t = time.perf_counter()
+        for _ in range(5):
+            a @ b
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        best = max(best, 5 * 2 * n * 4032 * 200 / (time.perf_counter() - t) / 1e9)
+    return best
 
 
 def compare_versions(root, ds, recs, whitener, model, prof, dev, repeats: int) -> dict:
@@ -138,6 +163,7 @@ def main(argv=None) -> dict:
     print(f"device {dev}, torch threads {torch.get_num_threads()}, {len(recs)} images, paper search "
           f"({len(cfg.angles_deg)} angles, {sum(w >= h for h in cfg.heights for w in cfg.widths)} sizes, "
           f"stride {cfg.stride}), random weights (speed does not depend on them)")
+    peak_before = matmul_peak(dev, args.repeats)
     # warm-up (first-call allocations)
     r0 = recs[0]
     detect(ds.load_rgb(r0), ds.load_depth(r0), ev_full, cfg, background=ds.load_background(r0))
@@ -172,23 +198,20 @@ def main(argv=None) -> dict:
     search_s = float(np.median([s["mask"] + s["candidates"] for s in stages]))
     print(f"median: {out['candidates']} candidates, one-pass {med:.2f} s/image "
           f"(of which region + candidate generation {search_s:.3f} s), cascade "
-          f"{out['cascade_seconds_per_image']:.2f} s/image; Lenz's two-pass system ~13.5 s/image (recalled); "
-          f"target < 0.5 s/image on this CPU")
+          f"{out['cascade_seconds_per_image']:.2f} s/image; Lenz's two-pass system ~13.5 s/image (recalled)")
     # speed ratio in this run: network FLOPs while scoring vs the measured matmul peak
-    n = 8192
-    a, b = torch.randn(n, 4032, device=dev), torch.randn(4032, 200, device=dev)
-    for _ in range(2):
-        a @ b
-    t = time.perf_counter()
-    for _ in range(5):
-        a @ b
-    peak = 5 * 2 * n * 4032 * 200 / (time.perf_counter() - t) / 1e9
+    peak = max(peak_before, matmul_peak(dev, args.repeats))
     flops_per_cand = 2 * (4032 * 200 + 200 * 200 + 200 * 2)
     scoring = [c / s["score"] for c, s in zip(ncand, stages) if s["score"] > 0]
     out["matmul_peak_gflops"] = round(peak, 1)
     out["scoring_gflops"] = round(float(np.median(scoring)) * flops_per_cand / 1e9, 2)
+    out["normalised_seconds_per_image"] = round(med * peak / REFERENCE_PEAK_GFLOPS, 4)
+    floor = float(np.median(ncand)) * 2 * 4032 * 200 / (REFERENCE_PEAK_GFLOPS * 1e9)
     print(f"matmul peak {peak:.1f} GFLOP/s; network while scoring {out['scoring_gflops']:.2f} GFLOP/s "
-          f"({out['scoring_gflops'] / peak:.1%} of peak: the features, not the network, dominate)")
+          f"({out['scoring_gflops'] / peak:.1%} of peak)")
+    print(f"one-pass {med:.3f} s/image here = {out['normalised_seconds_per_image']:.3f} s normalised to a "
+          f"{REFERENCE_PEAK_GFLOPS:g} GFLOP/s matmul peak (x {peak:.1f} / {REFERENCE_PEAK_GFLOPS:g}); the first "
+          f"layer's products alone on the median image's windows take {floor:.3f} s at that peak")
 
     if args.compare_with:
         out["compare"] = compare_versions(args.compare_with, ds, recs, whitener, full, prof, dev, args.repeats)

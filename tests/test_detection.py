@@ -508,3 +508,23 @@ def test_detect_many_equals_one_search_per_evaluator():
     mixed = detect_many(rgb, depth, [evs[0], other], cfg, background=bg)
     np.testing.assert_array_equal(mixed[1].ranked_on, detect(rgb, depth, other, cfg, background=bg).ranked_on)
     assert detect_many(rgb, depth, [], cfg) == []
+
+
+def test_the_per_image_feature_cache_sees_an_edit_in_place():
+    """The search extracts one image's windows batch by batch from one per-image atlas; an image
+    edited in place between two calls (same array objects) gets its own features, the same
+    ones a fresh copy of it gets."""
+    from bnsae.features import FeatureWhitener, image_rectangle_features
+    rng = np.random.default_rng(2)
+    rgb, _, mask = _scene(rng)
+    depth = (np.full((H, W), 1.0) - 0.03 * mask).astype(np.float32)
+    w = FeatureWhitener()
+    w.mean_, w.scale_ = np.zeros(4032, np.float32), np.ones(7, np.float32)
+    rects = generate_candidates(mask, depth > 0, profile("ci").search)[:40]
+    before = image_rectangle_features(rgb, depth, rects, w, device="cpu").clone()
+    depth[mask] -= 0.02                                           # in place: same object, new content
+    rgb[..., 0] //= 2
+    after = image_rectangle_features(rgb, depth, rects, w, device="cpu")
+    fresh = image_rectangle_features(rgb.copy(), depth.copy(), rects, w, device="cpu")
+    assert not np.array_equal(before.numpy(), after.numpy())
+    np.testing.assert_array_equal(after.numpy(), fresh.numpy())

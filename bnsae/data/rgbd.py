@@ -27,8 +27,8 @@ Camera depth is usually *z* (distance along the optical axis); Cornell's TIFFs h
 (distance from the camera centre). At a Kinect v1's field of view (57 x 43 degrees) range exceeds
 z by up to 20 % in the image corners and not at all in the centre; the features subtract a fitted
 table surface and whiten each rectangle's depth by its own mean and spread (docs/method.md s.3),
-which removes most of that smooth difference. docs/detect.md says what it means for a model
-trained on Cornell.
+which takes out an offset and a scale within each rectangle but not the rest of that smooth
+difference; how a model trained on Cornell's range fares on a camera's z is not measured here.
 """
 from __future__ import annotations
 

@@ -14,8 +14,6 @@ docs/decisions.md, "Features: one path", says why).
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -25,7 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .. import config
 from ..config import CHANNELS, FeatureConfig
 from ._common import default_cfg, device_of
 from .geometry import give_buffer
@@ -198,28 +195,35 @@ _ATLAS_CACHE: dict = {}
 _ATLAS_LOCK = threading.Lock()
 
 
-def _digest(a) -> str:
-    if torch.is_tensor(a):
-        a = a.detach().cpu().numpy()
-    a = np.ascontiguousarray(a)
-    return f"{a.shape}{a.dtype}" + hashlib.sha1(memoryview(a).cast("B")).hexdigest()
+def _host_array(a) -> np.ndarray:
+    return a.detach().cpu().numpy() if torch.is_tensor(a) else np.asarray(a)
 
 
 def _image_atlas_cached(rgb, depth, cfg: FeatureConfig, points, device):
     """:func:`~bnsae.features.steps.image_channels` of one image, reusing the last result when
-    the image content (SHA-1 of the rgb and depth bytes), ``cfg`` and device are the same
-    (one entry; not used with point clouds)."""
+    the image content (the rgb and depth arrays, compared byte for byte with a copy kept of
+    the last ones: cheaper than hashing them), ``cfg`` and device are the same (one entry;
+    not used with point clouds)."""
     if points is not None:
         return image_channels(rgb, depth, cfg, [points], device)
-    key = (_digest(rgb), _digest(depth), json.dumps(config.as_dict(cfg), sort_keys=True, default=str), str(device))
+    r, d = _host_array(rgb), None if depth is None else _host_array(depth)
     with _ATLAS_LOCK:
         hit = _ATLAS_CACHE.get("last")
-        if hit is not None and hit[0] == key:
-            return hit[1]
+    if hit is not None and hit[2] == cfg and hit[3] == str(device) and _same(hit[0], r) and _same(hit[1], d):
+        return hit[4]
     res = image_channels(rgb, depth, cfg, None, device)
     with _ATLAS_LOCK:
-        _ATLAS_CACHE["last"] = (key, res)
+        _ATLAS_CACHE["last"] = (r.copy(), None if d is None else d.copy(), cfg, str(device), res)
     return res
+
+
+def _same(kept, a) -> bool:
+    """Whether array ``a`` has the shape, dtype and bytes of ``kept`` (both None counts)."""
+    if kept is None or a is None:
+        return kept is None and a is None
+    if kept.shape != a.shape or kept.dtype != a.dtype:
+        return False
+    return np.array_equal(kept.view(np.uint8), np.ascontiguousarray(a).view(np.uint8))
 
 
 def image_raw_features(rgb, depth, rects, cfg: FeatureConfig | None = None, device=None, points=None,
@@ -298,7 +302,8 @@ def image_symmetric_inputs(rgb, depth, rects, whitener: FeatureWhitener, cfg: Fe
     x, m = raw.flat()
     with torch.no_grad():
         xw = casewise_depth_whiten(x, m, cfg, out=x)            # in place; commutes with the flips
-        views = [(xw, m)] + [transform_patch(xw, m, kind, cfg) for kind in PATCH_SYMMETRIES]
-        xs = torch.cat([v[0] for v in views])
-        ms = torch.cat([v[1] for v in views]).view(4 * N, len(CHANNELS), S * S)
-        return to_network_input(xs, (ms[:, 0], ms[:, 1]), whitener, cfg, out=out)   # depth mask, colour mask
+        for k, kind in enumerate((None, *PATCH_SYMMETRIES)):     # each view straight into its rows of out
+            xv, mv = (xw, m) if kind is None else transform_patch(xw, m, kind, cfg)
+            mv = mv.view(N, len(CHANNELS), S * S)
+            to_network_input(xv, (mv[:, 0], mv[:, 1]), whitener, cfg, out=out[k * N:(k + 1) * N])
+        return out
