@@ -188,8 +188,8 @@ def test_train_net_records_a_validation_curve_and_is_deterministic():
 
 def test_ci_profile_shrinks_the_budget():
     assert modern_config().crops("ggcnn") < PAPER.crops("ggcnn")
-    assert PAPER.release_ratio("grconvnet") == 2500 and round(PAPER.release_ratio("ggcnn")) == 833
-    assert PAPER.input_px("grconvnet") == 112 and PAPER.input_px("ggcnn") == 144
+    assert PAPER.release_ratio("grconvnet") == 625 and round(PAPER.release_ratio("ggcnn")) == 208
+    assert PAPER.input_px("grconvnet") == 56 and PAPER.input_px("ggcnn") == 72      # 224 / 4; 300 / 4 to a 12 multiple
 
 
 # --------------------------------------------------------------------------- the experiment
@@ -283,3 +283,13 @@ def test_report_section_from_the_saved_facts(tmp_path):
     assert "| 0.500 | 0.250 |" in md                                    # 0.5 s x (200 / 400)
     assert "| 96.6 |" in md                                             # GR-ConvNet's object-wise figure
     assert "+50.0 | [+" in md and facts["turn"] in md and "160 crops" in md
+
+
+@pytest.mark.real_data
+def test_the_detect_command_prints_what_the_experiment_measured(real_ds):
+    from bnsae.modern import modern_detect_command
+    _, summary = modern_detection(real_ds, "ggcnn", folds=2, crop="object", progress=False)
+    out = modern_detect_command(real_ds.root, "ggcnn", folds=2, progress=False)
+    assert out["detection_accuracy"] == summary["accuracy_mean"] and out["top5_accuracy_std"] == summary["top5_std"]
+    assert out["oracle"] == summary["oracle_mean"] and out["seconds_per_image"] == summary["seconds_per_image"] > 0
+    assert out["images"] == 61 and out["fold_ids"] == [0, 1] and out["release_ratio"] > 1

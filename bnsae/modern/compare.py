@@ -51,18 +51,24 @@ def bnsae_subset_detection(ds, method: str, train_images: int | None, folds: int
                            seed: int = 0, progress: bool = False, fold_ids=None):
     """BN-SAE detection with each fold's evaluator trained on ``train_images`` of its training
     images (:func:`training_subset`; None: all), on the folds ``fold_ids`` of ``folds`` (None:
-    all), held-out images searched as :func:`bnsae.experiments.detection.detection_accuracy`
-    searches them. ``(per_image, summary)``."""
+    all), held-out images chosen and searched as
+    :func:`bnsae.experiments.detection.detection_accuracy` does (at most the profile's
+    ``detection_images_per_fold``; on all training images its cache entry is theirs).
+    ``(per_image, summary)``."""
     prof = config.profile(prof)
     _, usable, fold, _ = fold_setup(ds, folds, split, prof, seed)
     rows, n = [], []
     for f in run_folds(folds, fold_ids):
         subset = training_subset(usable[fold != f], train_images, seed, f)
         n.append(len(subset))
-        key = {"experiment": "modern-curve", "split": split, "folds": folds, "fold": f, "train_images": len(subset)}
+        key = {"experiment": "detection", "split": split, "folds": folds, "fold": f}   # detection_results' entry
+        if train_images is not None and len(subset) < int((fold != f).sum()):
+            key = {**key, "experiment": "modern-curve", "train_images": len(subset)}
         ev, _ = search_evaluator_cached(ds, subset, method, prof, seed, None, progress, key)
-        for iid in tqdm(usable[fold == f], desc=f"detect {method} fold {f + 1}/{folds}", unit="img",
-                        disable=not progress):
+        held_out, cap = usable[fold == f], prof.experiment.detection_images_per_fold
+        if cap is not None and len(held_out) > cap:       # the cap and choice of detection_accuracy
+            held_out = np.sort(np.random.default_rng([seed, f]).choice(held_out, cap, replace=False))
+        for iid in tqdm(held_out, desc=f"detect {method} fold {f + 1}/{folds}", unit="img", disable=not progress):
             rec = ds.record(int(iid))
             rgb, depth = ds.load_rgb(rec), ds.load_depth(rec, source=prof.features.depth_source)
             t = time.perf_counter()
@@ -198,7 +204,7 @@ def comparison_facts(rows, curve_rows=(), peak=None, data: str = "", budget: str
     base = [r for r in rows if r["method"] == "sae+bnsae"]
     gaps = [paired_gap(rows, r, base[0]) for r in rows if is_modern(r["method"])] if base else []
     curve_gaps = []
-    for n in sorted({r["train_images_asked"] for r in curve_rows}):
+    for n in sorted({r["train_images_asked"] for r in curve_rows}, key=lambda n: np.inf if n is None else n):
         at = {r["method"]: r for r in curve_rows if r["train_images_asked"] == n}
         if "grconvnet" in at and "sae+bnsae" in at:
             g = paired_gap(curve_rows, at["grconvnet"], at["sae+bnsae"])

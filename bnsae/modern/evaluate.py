@@ -25,7 +25,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .. import cache, config
-from ..data.cornell import root_fingerprint
+from ..data.cornell import load_dataset, root_fingerprint
 from ..experiments.detection import _image_folds
 from ..metrics import rectangle_metric
 from ..paper import LENZ_DETECTION_RECALLED
@@ -207,7 +207,7 @@ def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, sp
     results = []
     for f in run_folds(folds, fold_ids):
         key = cache.make_key("detection", modern=MODERN_CODE, method=method, folds=folds, split=split, crop=crop,
-                             seed=seed, fold=f, modern_config=dataclasses.asdict(cfg),
+                             seed=seed, fold=f, modern_config=cfg.fields(method),
                              search=config.as_dict(prof.search), depth_source=prof.features.depth_source,
                              data={"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)},
                              **({} if train_images is None else {"train_images": int(train_images)}))
@@ -219,3 +219,24 @@ def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, sp
     return per_image, _summary(per_image, method, crop, split, folds, seed, prof, cfg, device, ds, recs, fold,
                                [i["trained"] for i in infos], [i["train_seconds"] for i in infos],
                                [i["curve"] for i in infos])
+
+
+def modern_detect_command(train_root, method: str = "grconvnet", folds: int | None = None, split: str = "image",
+                          crop: str = "object", profile=None, progress: bool = True, fold_ids=None) -> dict:
+    """``python -m bnsae detect --method grconvnet|ggcnn``: the dict of
+    :func:`bnsae.experiments.detection.detect_command` (``detection_accuracy`` top-1,
+    ``top5_accuracy``, ``oracle`` the ceiling, each with its ``_std`` over folds, ``per_fold``,
+    ``mean_best_iou``, ``images``, ``per_object``) plus ``seconds_per_image``, ``crop``,
+    ``train_crops`` and ``release_ratio`` (how many times fewer crops than the release's)."""
+    prof = config.profile(profile)
+    ds = load_dataset(train_root)
+    per_image, s = modern_detection(ds, method, folds, split, crop, prof, progress=progress, fold_ids=fold_ids)
+    per_object = per_image.groupby("object_name").best_iou.mean()
+    return {"method": method, "detector": s["detector"], "crop": crop, "split": split, "folds": s["folds"],
+            "fold_ids": s["fold_ids"], "detection_accuracy": s["accuracy_mean"],
+            "detection_accuracy_std": s["accuracy_std"], "per_fold": s["per_fold"],
+            "top5_accuracy": s["top5_mean"], "top5_accuracy_std": s["top5_std"],
+            "oracle": s["oracle_mean"], "oracle_std": s["oracle_std"], "mean_best_iou": s["mean_best_iou"],
+            "images": int(len(per_image)), "per_object": {str(k): float(v) for k, v in per_object.items()},
+            "seconds_per_image": s["seconds_per_image"], "train_crops": s["train_crops"],
+            "release_ratio": s["release_ratio"]}

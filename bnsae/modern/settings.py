@@ -14,14 +14,16 @@ and its release; GG-CNN, Morrison, Corke and Leitner (RSS 2018) and its release.
   its side, magnified back): recalled from the releases, not in MODERN.md.
 
 The releases train 50 epochs of 1000 batches of 8 (400,000 crops). This project's budget
-is what a fold affords on its 2 shared CPU cores (:meth:`ModernConfig.crops`; with
-``input_scale`` 0.5 each crop is resampled to half the papers' resolution before the
-network, the field of view staying the papers' 224 / 300 image pixels): GR-ConvNet 160
-crops a fold (the release's / 2500), GG-CNN 480 (/ 833). Measured on the real sample with
-the machine shared by other jobs (one torch thread getting about a fifth of a core), a
-batch of 8 took about 35 s for GR-ConvNet and 10 s for GG-CNN; on an idle core about 12 s
-and 1.4 s. ``input_scale = 1.0`` and the release's epochs give the papers' setting
-(a GPU's job: :func:`bnsae.config.device` is used when present).
+is what a fold affords on its 2 shared CPU cores, at most about 10 minutes
+(:meth:`ModernConfig.crops`; with ``input_scale`` 0.25 each crop is resampled to a quarter
+of the papers' resolution before the network, the field of view staying the papers' 224 /
+300 image pixels): GR-ConvNet 640 crops a fold (the release's / 625), GG-CNN 1920 (/ 208).
+At half the resolution and a quarter of these crops neither network left the all-zero maps
+on the real sample (top-1, top-5 and ceiling 0% on two object-wise folds; the validation loss
+at the all-zero level), and GG-CNN's validation loss starts to fall only after about 1,300
+crops (``benchmarks/modern.json`` stores each fold's curve). ``input_scale = 1.0`` and the
+release's epochs give the papers' setting (a GPU's job: :func:`bnsae.config.device` is used
+when present).
 
 :func:`modern_config` picks the profile's settings by its name (``ci``: tiny epochs and
 crops, for the test suite). Kept here rather than in :mod:`bnsae.config` so that adding it
@@ -44,14 +46,14 @@ class ModernConfig:
     """GR-ConvNet / GG-CNN settings (module docstring gives each number's source)."""
     grconvnet_crop: int = 224            # image pixels the crop covers (Kumra et al.)
     ggcnn_crop: int = 300                # (Morrison et al., Cornell experiments)
-    input_scale: float = 0.5             # network input = crop * input_scale px (1.0: the papers')
+    input_scale: float = 0.25            # network input = crop * input_scale px (1.0: the papers')
     width_scale: float = 150.0           # width map = opening (crop px at the papers' scale) / 150
     centre_fraction: float = 1 / 3       # quality drawn on the centre third of the opening
     # training
     batch: int = RELEASE_BATCH
-    epochs: int = 5
-    grconvnet_batches_per_epoch: int = 4     # 160 crops a fold: the release's / 2500
-    ggcnn_batches_per_epoch: int = 12        # 480 crops a fold: the release's / 833
+    epochs: int = 10
+    grconvnet_batches_per_epoch: int = 8     # 640 crops a fold: the release's / 625
+    ggcnn_batches_per_epoch: int = 24        # 1920 crops a fold: the release's / 208
     lr: float = 1e-3                     # Adam's default (the releases)
     val_fraction: float = 0.1            # the releases' 90/10 split of the training images
     rotations: str = "right"             # "right": 0/90/180/270 degrees; "none"
@@ -80,6 +82,12 @@ class ModernConfig:
     def crops(self, method: str) -> int:
         """Training crops per fold."""
         return self.epochs * self.batches_per_epoch(method) * self.batch
+
+    def fields(self, method: str) -> dict:
+        """The settings ``method``'s results depend on (the other network's crop and batches
+        left out): what its cache entries are keyed by."""
+        other = {"grconvnet": "ggcnn_", "ggcnn": "grconvnet_"}[method]
+        return {k: v for k, v in dataclasses.asdict(self).items() if not k.startswith(other)}
 
     def release_ratio(self, method: str) -> float:
         """How many times more crops the releases train on (400,000 / :meth:`crops`)."""
