@@ -378,3 +378,19 @@ def test_train_command_in_a_fresh_process(synth_root, tmp_path):
                          capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
     assert bad.returncode == 2 and "no such folder" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "x.bnsae").exists()
+
+
+def test_held_back_objects_by_name_or_id(synth_root, capsys, tmp_path):
+    from bnsae.detector import _held_back
+    ds = load_dataset(synth_root)
+    rec = ds.records[0]
+    same = {r.image_id for r in ds.records if r.object_name == rec.object_name}
+    assert _held_back(ds, [rec.object_name.upper()]) == same                 # z.txt names, any case
+    assert _held_back(ds, [str(rec.object_id)]) == {r.image_id for r in ds.records if r.object_id == rec.object_id}
+    assert _held_back(ds, []) == set()
+    with pytest.raises(ValueError, match="no object named 'no_such_thing'"):
+        _held_back(ds, ["No_Such_Thing"])
+    out = tmp_path / "m.bnsae"
+    rc, _, err = _cli(capsys, "train", "--data", synth_root, "--out", out, "--exclude-objects", "No_Such_Thing",
+                      "--profile", "ci")
+    assert rc == 2 and "no object named" in err and len(err.strip().splitlines()) == 1 and not out.exists()
