@@ -30,7 +30,9 @@ mirror-image scene), by the one mechanism every training path shares
 (:func:`bnsae.training.with_symmetries`, inside the :class:`NetworkEstimator` fit).
 
 Only training images are searched: the images of a held-out fold never feed
-the mining (the caller passes the training image ids). The whole detector
+the mining (the caller passes the training image ids). Several methods' evaluators of
+one fold are trained together (:func:`train_search_evaluators`): the search labels, the
+initial windows' features and each round's window features are computed once for all of them. The whole detector
 (whitener, network, what each round added) is cached atomically.
 """
 from __future__ import annotations
@@ -47,7 +49,7 @@ from tqdm.auto import tqdm
 
 from . import cache, config
 from .data.cornell import root_fingerprint
-from .detection import Evaluator, object_mask, search_windows
+from .detection import Evaluator, object_mask, search_windows, shared_margins
 from .estimators import NetworkEstimator
 from .features import FeatureSet, FeatureWhitener, dataset_features, rectangles_features
 from .metrics import paired_rectangle_metric, rectangle_metric
@@ -115,14 +117,8 @@ def hard_negatives(ev, ds, labels: SearchLabels, k: int, taken: np.ndarray | Non
     """Step 3 for one image: indices into ``labels.rects`` of the ``k`` windows that fail the
     rectangle metric (and are not ``taken`` yet) with the highest logit margin under ``ev``,
     most confident first."""
-    prof = prof or config.profile()
-    free = ~labels.correct if taken is None else (~labels.correct & ~taken)
-    free = np.flatnonzero(free)
-    if len(free) == 0 or k <= 0:
-        return free[:0]
-    rec = ds.record(labels.image_id)
-    m = ev.margin(ds.load_rgb(rec), ds.load_depth(rec, source=prof.features.depth_source), labels.rects[free])
-    return free[np.argsort(-m, kind="stable")[:k]]
+    taken = np.zeros(len(labels.rects), bool) if taken is None else taken
+    return hard_negatives_all([ev], ds, labels, k, [taken], prof or config.profile())[0]
 
 
 def _training_rows(fs: FeatureSet, train_ids) -> np.ndarray:
@@ -179,31 +175,16 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
     with its symmetric copies where ``TrainConfig.symmetry_train``), the images
     mined, the training and mining seconds of each round.
     """
-    prof = prof or config.profile()
-    mcfg = prof.mining
-    rng = np.random.default_rng([seed, 8])
-    fs = dataset_features(ds, prof.features, device=device, progress=False)
-    rows = _training_rows(fs, train_ids)
-    lab = fs.subset(rows)
-    pool = _Pool()
-    pool.add(lab.x, lab.mask, lab.y, lab.image_ids, "labelled")
+    return train_search_evaluators(ds, train_ids, [method], prof, seed, device, progress, key)[0]
 
-    ids = sorted({int(i) for i in lab.image_ids})
-    ids = [i for i in ids if len(ds.record(i).pos)]
-    lab_ids = list(ids)
-    if mcfg.max_images is not None and len(ids) > mcfg.max_images:
-        ids = sorted(rng.choice(ids, mcfg.max_images, replace=False).tolist())
-    # every augmentation drawn here (jitter, search windows) comes from the searched images only,
-    # so that a cap on them bounds the training set
-    t0 = time.perf_counter()
-    it = ids
-    if progress:
-        it = tqdm(ids, desc=f"mining: search labels ({method})", unit="img", leave=False)
-    labels = {i: search_labels(ds, ds.record(i), prof) for i in it}
-    jit, spos, rneg = {}, {}, {}
-    taken = {i: np.zeros(len(labels[i].rects), bool) for i in ids}
+
+def _initial_windows(ds, labels: dict, ids, mcfg, rng) -> tuple[dict, dict, dict, dict]:
+    """Step 2's windows of each searched image: jittered positives, search positives, random
+    failing windows (drawn from ``rng`` in image order), and the ``taken`` flags they set."""
+    jit, spos, rneg, taken = {}, {}, {}, {}
     for i in ids:
         L = labels[i]
+        taken[i] = np.zeros(len(L.rects), bool)
         jit[i] = jitter_positives(ds.record(i).pos, mcfg.jitter, mcfg, rng)
         good = np.flatnonzero(L.correct & (L.iou > mcfg.search_positive_iou))
         good = good[np.argsort(-L.iou[good], kind="stable")][:mcfg.search_positives]
@@ -212,33 +193,95 @@ def train_search_evaluator(ds, train_ids, method: str = "sae+bnsae", prof=None, 
         pick = rng.choice(bad, min(mcfg.random_negatives, len(bad)), replace=False) if len(bad) else bad
         taken[i][pick] = True
         rneg[i] = L.rects[pick]
-    _add_windows(pool, ds, jit, 1, "jitter", prof.features, device)
-    _add_windows(pool, ds, spos, 1, "search-positive", prof.features, device)
-    _add_windows(pool, ds, rneg, 0, "random-negative", prof.features, device)
-    mine_s = [time.perf_counter() - t0]
+    return jit, spos, rneg, taken
+
+
+def hard_negatives_all(evs: list, ds, labels: SearchLabels, k: int, taken: list, prof) -> list:
+    """:func:`hard_negatives` of one image for each evaluator of ``evs`` (with its own ``taken``
+    flags), the windows' features through the case-wise whitening extracted once for all of
+    them (:func:`bnsae.detection.shared_margins`). Where every evaluator has the same free
+    windows (every first round) each scores exactly the windows it would score alone; else all
+    score the union of the free windows and each ranks its own."""
+    free = [np.flatnonzero(~labels.correct & ~t) for t in taken]
+    if k <= 0 or not any(len(f) for f in free):
+        return [f[:0] for f in free]
+    union = np.flatnonzero(np.any([~labels.correct & ~t for t in taken], axis=0))
+    rec = ds.record(labels.image_id)
+    rgb, depth = ds.load_rgb(rec), ds.load_depth(rec, source=prof.features.depth_source)
+    same = all(np.array_equal(f, union) for f in free)
+    # several: evaluators of one training set (:func:`_train`), so one feature setting, device and batch
+    margins = (shared_margins(evs, rgb, depth, labels.rects[union]) if len(evs) > 1
+               else [evs[0].margin(rgb, depth, labels.rects[union])])
+    out = []
+    for f, m in zip(free, margins):
+        m = m if same else m[np.searchsorted(union, f)]
+        out.append(f[np.argsort(-m, kind="stable")[:k]])
+    return out
+
+
+def train_search_evaluators(ds, train_ids, methods, prof=None, seed: int = 0, device=None,
+                            progress: bool = False, key=None) -> list[tuple[Evaluator, dict]]:
+    """:func:`train_search_evaluator` of each of ``methods`` on the same training images, the
+    work that depends on no model done once for all of them: the search labels, the initial
+    windows and their features (step 2: the same seeded draws for every method), and in each
+    round the failing windows' features, scored by every method's network
+    (:func:`hard_negatives_all`). Each method's evaluator and statistics are those it gets alone."""
+    prof = prof or config.profile()
+    methods = list(methods)
+    mcfg = prof.mining
+    rng = np.random.default_rng([seed, 8])
+    fs = dataset_features(ds, prof.features, device=device, progress=False)
+    lab = fs.subset(_training_rows(fs, train_ids))
+    base = _Pool()
+    base.add(lab.x, lab.mask, lab.y, lab.image_ids, "labelled")
+    ids = [i for i in sorted({int(i) for i in lab.image_ids}) if len(ds.record(i).pos)]
+    n_lab = len(ids)
+    if mcfg.max_images is not None and len(ids) > mcfg.max_images:
+        ids = sorted(rng.choice(ids, mcfg.max_images, replace=False).tolist())
+    # every augmentation drawn here (jitter, search windows) comes from the searched images only,
+    # so that a cap on them bounds the training set
+    t0 = time.perf_counter()
+    it = tqdm(ids, desc="mining: search labels", unit="img", leave=False) if progress else ids
+    labels = {i: search_labels(ds, ds.record(i), prof) for i in it}
+    jit, spos, rneg, taken0 = _initial_windows(ds, labels, ids, mcfg, rng)
+    _add_windows(base, ds, jit, 1, "jitter", prof.features, device)
+    _add_windows(base, ds, spos, 1, "search-positive", prof.features, device)
+    _add_windows(base, ds, rneg, 0, "random-negative", prof.features, device)
+    first_s = time.perf_counter() - t0
     mkey = dataclasses.asdict(mcfg)
-    if mcfg.max_images is not None and mcfg.max_images >= len(lab_ids):
+    if mcfg.max_images is not None and mcfg.max_images >= n_lab:
         mkey["max_images"] = None
     base_key = cache.make_key("mining", mining=mkey, extra=key)
-    ev, train_s = _train(method, pool, prof, seed, device, {**base_key, "round": 0})
-    train_s = [train_s]
+    pools, taken, evs, train_s, mine_s = [], [], [], [], []
+    for m in methods:
+        pool = _Pool()
+        for name in ("x", "m", "y", "img", "src"):
+            setattr(pool, name, list(getattr(base, name)))
+        pools.append(pool)
+        taken.append({i: t.copy() for i, t in taken0.items()})
+        ev, s = _train(m, pool, prof, seed, device, {**base_key, "round": 0})
+        evs.append(ev)
+        train_s.append([s])
+        mine_s.append([first_s])
     for r in range(1, mcfg.rounds + 1):
         t = time.perf_counter()
-        hard = {}
-        it = ids
-        if progress:
-            it = tqdm(ids, desc=f"mining: round {r} ({method})", unit="img", leave=False)
+        hard = [{} for _ in methods]
+        it = tqdm(ids, desc=f"mining: round {r}", unit="img", leave=False) if progress else ids
         for i in it:
-            pick = hard_negatives(ev, ds, labels[i], mcfg.hard_negatives, taken[i], prof)
-            taken[i][pick] = True
-            hard[i] = labels[i].rects[pick]
-        _add_windows(pool, ds, hard, 0, f"hard-negative-{r}", prof.features, device)
-        mine_s.append(time.perf_counter() - t)
-        ev, s = _train(method, pool, prof, seed, device, {**base_key, "round": r})
-        train_s.append(s)
-    stats = {"rows": pool.counts(), "images_mined": len(ids), "train_seconds": train_s,
-             "mining_seconds": mine_s, "n_train": int(sum(pool.counts().values()))}
-    return ev, stats
+            picks = hard_negatives_all(evs, ds, labels[i], mcfg.hard_negatives, [tk[i] for tk in taken], prof)
+            for h, tk, pick in zip(hard, taken, picks):
+                tk[i][pick] = True
+                h[i] = labels[i].rects[pick]
+        share = (time.perf_counter() - t) / len(methods)
+        for k, m in enumerate(methods):
+            t = time.perf_counter()
+            _add_windows(pools[k], ds, hard[k], 0, f"hard-negative-{r}", prof.features, device)
+            mine_s[k].append(share + time.perf_counter() - t)
+            evs[k], s = _train(m, pools[k], prof, seed, device, {**base_key, "round": r})
+            train_s[k].append(s)
+    return [(ev, {"rows": p.counts(), "images_mined": len(ids), "train_seconds": ts, "mining_seconds": ms,
+                  "n_train": int(sum(p.counts().values()))})
+            for ev, p, ts, ms in zip(evs, pools, train_s, mine_s)]
 
 
 # --------------------------------------------------------------------------- cache
@@ -262,11 +305,9 @@ def _loader(prof, device):
     return load
 
 
-def search_evaluator_cached(ds, train_ids, method: str = "sae+bnsae", prof=None, seed: int = 0, device=None,
-                            progress: bool = False, key=None) -> tuple[Evaluator, dict]:
-    """:func:`train_search_evaluator` through the atomic cache (kind ``detectors``), keyed by
-    the data, the training image ids, the method, seed, profile and code versions."""
-    prof = prof or config.profile()
+def _cache_key(ds, train_ids, method, prof, seed, key) -> dict:
+    """The ``detectors`` cache key: the data, the training image ids, the method, seed, the
+    profile's settings that change the detector and the code versions."""
     # only what changes the detector: not how the search ranks (smooth), its batch, the cascade,
     # the experiment settings or the synthetic twin's
     full_prof = config.as_dict(prof)
@@ -275,9 +316,31 @@ def search_evaluator_cached(ds, train_ids, method: str = "sae+bnsae", prof=None,
         pd_["search"].pop(k, None)
     if pd_["mining"]["max_images"] is not None and pd_["mining"]["max_images"] >= len(train_ids):
         pd_["mining"]["max_images"] = None     # a cap above the image count changes nothing
-    full = cache.make_key(("mining", "train", "features"), root=str(ds.root), fingerprint=root_fingerprint(ds.root),
+    return cache.make_key(("mining", "train", "features"), root=str(ds.root), fingerprint=root_fingerprint(ds.root),
                           train_ids=sorted(int(i) for i in train_ids), method=method, seed=seed,
                           profile=pd_, extra=key)
-    return cache.cached("detectors", full, "pt",
-                        lambda: train_search_evaluator(ds, train_ids, method, prof, seed, device, progress, key),
-                        _save, _loader(prof, device))
+
+
+def search_evaluator_cached(ds, train_ids, method: str = "sae+bnsae", prof=None, seed: int = 0, device=None,
+                            progress: bool = False, key=None) -> tuple[Evaluator, dict]:
+    """:func:`train_search_evaluator` through the atomic cache (kind ``detectors``), keyed by
+    the data, the training image ids, the method, seed, profile and code versions."""
+    return search_evaluators_cached(ds, train_ids, [method], prof, seed, device, progress, key)[0]
+
+
+def search_evaluators_cached(ds, train_ids, methods, prof=None, seed: int = 0, device=None,
+                             progress: bool = False, key=None) -> list[tuple[Evaluator, dict]]:
+    """:func:`search_evaluator_cached` of each of ``methods``: the ones not in the cache are
+    trained together (:func:`train_search_evaluators`), then each is read from its entry."""
+    prof = prof or config.profile()
+    methods = list(methods)
+    keys = [_cache_key(ds, train_ids, m, prof, seed, key) for m in methods]
+    missing = [m for m, k in zip(methods, keys) if not cache.entry_path("detectors", k, "pt").exists()]
+    built = {}
+    if len(missing) > 1:
+        built = dict(zip(missing, train_search_evaluators(ds, train_ids, missing, prof, seed, device, progress, key)))
+    return [cache.cached("detectors", k, "pt",
+                         lambda m=m: built.pop(m, None) or train_search_evaluator(ds, train_ids, m, prof, seed,
+                                                                                 device, progress, key),
+                         _save, _loader(prof, device))
+            for m, k in zip(methods, keys)]

@@ -85,7 +85,7 @@ from ..detection import object_mask, table_surface
 from ..features import dataset_features, prepare_inputs, rgb_to_yuv
 from ..rectangles import rect_points
 from ..training import data_fingerprint
-from .recognition import Study, cross_validation
+from .recognition import Study, cross_validation, fill_cross_validation
 
 JUMP_M = 0.02                  # a depth step above 2 cm between neighbours counts as an edge artefact
 LINEAR_TOL_M = 2e-6            # |second difference| below this: the pixel is on an exactly linear run
@@ -702,7 +702,10 @@ def _averaged_recognition(runs, networks, cal: config.CalibrationConfig, progres
     """:func:`recognition_statistics` of each ``(study, fold seed)`` in ``runs`` (samples of a
     root, or one root under several fold assignments), averaged: rows ``group, id, statistic,
     value, spread`` (the mean over runs of the std over folds) and ``sample_spread`` (the std of the
-    runs' means, ddof 0)."""
+    runs' means, ddof 0). The networks' folds of all runs are trained first, as many at once as
+    there are CPUs (:func:`~bnsae.experiments.recognition.fill_cross_validation`)."""
+    runs = list(runs)
+    fill_cross_validation([(st, m, cal.folds, "image", s) for st, s in runs for m in networks], progress=progress)
     rec = pd.concat([recognition_statistics(st, networks, cal.folds, s, cal.logreg_C, progress, cal.baselines)
                      for st, s in runs],
                     ignore_index=True)

@@ -33,14 +33,15 @@ from tqdm.auto import tqdm
 from .. import cache, config
 from ..data.cornell import PAPER_OBJECTS, load_dataset, root_fingerprint
 from ..data.splits import kfold_indices
-from ..detection import Evaluator, detect, object_mask, search_windows
+from ..detection import Evaluator, detect, detect_many, object_mask, search_windows
 from ..estimators import NetworkEstimator
 from ..features import dataset_features
 from ..metrics import rectangle_metric
-from ..mining import search_evaluator_cached
+from ..mining import search_evaluator_cached, search_evaluators_cached
 from ..paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_TABLE_II, PAPER_TABLE_IV,  # noqa: F401
                      PAPER_TABLES, detection_verdict)
 from ..training import with_configs
+from .recognition import cv_split_key
 
 PAPER_OBJECT_NAMES = PAPER_OBJECTS      # paper object -> z.txt names (bnsae.data.cornell)
 
@@ -108,21 +109,45 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
     """
     prof = prof or config.profile()
     detector = _check_detector(detector or prof.experiment.detector)
+    return detection_accuracies(ds, [(method, detector)], folds, split, prof, seed, progress, device,
+                                images_per_fold)[(method, detector)]
+
+
+def _fold_evaluators(ds, pairs, f, layout, split, folds, prof, seed, device, progress) -> list:
+    """Fold ``f``'s evaluator of each ``(method, detector)`` of ``pairs``, in order: the
+    search-trained ones of all methods trained together (:func:`bnsae.mining.search_evaluators_cached`)."""
+    fs, usable, fold_of_image, row_fold = layout
+    mined = [m for m, d in pairs if d == "mined"]
+    by_method = {}
+    if mined:
+        key = {"experiment": "detection", "split": split, "folds": folds, "fold": f}
+        got = search_evaluators_cached(ds, usable[fold_of_image != f], mined, prof, seed, device, progress, key)
+        by_method = {m: ev for m, (ev, _) in zip(mined, got)}
+    return [by_method[m] if d == "mined" else _fold_evaluator(fs, row_fold, f, m, split, folds, prof, seed, device)
+            for m, d in pairs]
+
+
+def detection_accuracies(ds, pairs, folds: int | None = None, split: str = "image", prof=None, seed: int = 0,
+                         progress: bool = False, device=None, images_per_fold: int | None | str = "profile") -> dict:
+    """:func:`detection_accuracy` of each ``(method, detector)`` of ``pairs`` -> ``{pair: (per_image,
+    summary)}``, each the same as alone: fold by fold, the fold's evaluators are built (the
+    search-trained ones together) and each held-out image is searched once for all of them
+    (:func:`bnsae.detection.detect_many`: one object mask, one set of candidates, one feature
+    extraction). A row's ``seconds`` is the image's search time divided among the evaluators."""
+    prof = prof or config.profile()
+    pairs = [(m, _check_detector(d)) for m, d in pairs]
     folds = int(folds or prof.experiment.folds)
     cap = prof.experiment.detection_images_per_fold if images_per_fold == "profile" else images_per_fold
-    fs, usable, fold_of_image, row_fold = fold_setup(ds, folds, split, prof, seed, progress, device)
-
-    rows = []
+    layout = fold_setup(ds, folds, split, prof, seed, progress, device)
+    _, usable, fold_of_image, _ = layout
+    rows = {p: [] for p in pairs}
     bar = None
     if progress:
         n_search = sum(min(int((fold_of_image == f).sum()), cap or 10**9) for f in range(folds))
-        bar = tqdm(total=n_search, desc=f"detect {method} ({split}-wise, {detector})", unit="img")
+        names = ", ".join(f"{m} ({d})" for m, d in pairs)
+        bar = tqdm(total=n_search, desc=f"detect {names}, {split}-wise", unit="img")
     for f in range(folds):
-        if detector == "mined":
-            ev, _ = _fold_search_evaluator(ds, usable[fold_of_image != f], f, method, split, folds, prof, seed,
-                                           device, progress)
-        else:
-            ev = _fold_evaluator(fs, row_fold, f, method, split, folds, prof, seed, device)
+        evs = _fold_evaluators(ds, pairs, f, layout, split, folds, prof, seed, device, progress)
         held_out = usable[fold_of_image == f]
         if cap is not None and len(held_out) > cap:
             held_out = np.sort(np.random.default_rng([seed, f]).choice(held_out, cap, replace=False))
@@ -130,18 +155,25 @@ def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, 
             rec = ds.record(int(iid))
             rgb, depth = ds.load_rgb(rec), ds.load_depth(rec, source=prof.features.depth_source)
             t = time.perf_counter()
-            det = detect(rgb, depth, ev, prof.search, background=ds.load_background(rec))
-            secs = time.perf_counter() - t
-            rows.append({"image_id": int(iid), "object_id": rec.object_id, "object_name": rec.object_name,
-                         "fold": f, **judge(det, rec.pos),
-                         "score": float(det.scores[0]) if len(det.scores) else np.nan,
-                         "n_candidates": det.n_candidates, "seconds": secs,
-                         "top": None if det.top is None else det.top.tolist()})
+            dets = detect_many(rgb, depth, evs, prof.search, background=ds.load_background(rec))
+            secs = (time.perf_counter() - t) / len(evs)
+            for p, det in zip(pairs, dets):
+                rows[p].append({"image_id": int(iid), "object_id": rec.object_id, "object_name": rec.object_name,
+                                "fold": f, **judge(det, rec.pos),
+                                "score": float(det.scores[0]) if len(det.scores) else np.nan,
+                                "n_candidates": det.n_candidates, "seconds": secs,
+                                "top": None if det.top is None else det.top.tolist()})
             if bar is not None:
                 bar.update(1)
     if bar is not None:
         bar.close()
-    per_image = pd.DataFrame(rows)
+    return {p: _summarise(pd.DataFrame(rows[p]), p, ds, layout, folds, split, seed, prof, cap) for p in pairs}
+
+
+def _summarise(per_image, pair, ds, layout, folds, split, seed, prof, cap):
+    """``(per_image, summary)`` of one ``(method, detector)``: :func:`detection_accuracy`'s."""
+    method, detector = pair
+    _, usable, fold_of_image, _ = layout
     per_image.insert(0, "method", method)
     per_image.insert(1, "detector", detector)
     acc = per_image.groupby("fold")["correct"].mean()
@@ -198,12 +230,21 @@ def _fold_search_evaluator(ds, train_ids, f, method, split, folds, prof, seed, d
 
 def _fold_evaluator(fs, row_fold, f, method, split, folds, prof, seed, device=None, sae=None, bnsae=None,
                     plain_sae=None, tag=None):
-    """The fitted evaluator (whitener + network, cached) of the rectangles of every fold but ``f``."""
+    """The fitted evaluator (whitener + network, cached) of the rectangles of every fold but ``f``.
+
+    Where every rectangle's image is in the folds (every image has a positive) and they are
+    image-wise with the profile's networks, they are the recognition cross-validation's folds
+    (:func:`bnsae.experiments.recognition.cross_validation_predictions`, the same groups, count
+    and seed): the network is that fold's, read from the same cache entry (its learning curve
+    watches the held-out rows, which never influence the fit)."""
     train = fs.subset(np.flatnonzero((row_fold != f) & (row_fold >= 0)))
+    test = None
     key = {"experiment": "detection", "split": split, "folds": folds, "fold": f}
     if tag:
         key["tag"] = tag
-    net = NetworkEstimator(method, with_configs(prof, sae, bnsae, plain_sae), seed, device=device, key=key)
+    elif split == "image" and (row_fold >= 0).all() and sae is bnsae is plain_sae is None:
+        key, test = cv_split_key(split, folds, f, seed), fs.subset(np.flatnonzero(row_fold == f))
+    net = NetworkEstimator(method, with_configs(prof, sae, bnsae, plain_sae), seed, device=device, key=key, test=test)
     return Evaluator.from_estimator(net.fit(train), batch=prof.search.batch)
 
 
@@ -348,37 +389,40 @@ def _dataset_key(ds) -> dict:
     return {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)}
 
 
+def _save_run(obj, tmp) -> None:
+    per_image, summary = obj
+    Path(tmp).write_text(json.dumps({"per_image": per_image.to_json(orient="split", index=False),
+                                     "summary": summary}))
+
+
+def _load_run(path):
+    d = json.loads(Path(path).read_text())
+    return pd.read_json(io.StringIO(d["per_image"]), orient="split"), d["summary"]
+
+
 def detection_results(ds, methods=None, folds: int | None = None, split: str = "image", prof=None,
-                      seed: int = 0, progress: bool = True, detector: str | None = None):
-    """:func:`detection_accuracy` for each method, cached per (data, method, detector, protocol,
-    profile).
+                      seed: int = 0, progress: bool = True, detector: str | None = None, detectors=None):
+    """:func:`detection_accuracy` for each method (and each of ``detectors``, default
+    ``[detector]``), cached per (data, method, detector, protocol, profile); the pairs not in
+    the cache are computed together (:func:`detection_accuracies`).
 
-    Returns ``(per_image, summary)``: all methods' per-image rows in one
-    DataFrame (columns ``method``, ``detector``) and one summary row per method.
+    Returns ``(per_image, summary)``: all pairs' per-image rows in one DataFrame (columns
+    ``method``, ``detector``) and one summary row per pair, detector by detector.
     """
-
     prof = prof or config.profile()
-    detector = _check_detector(detector or prof.experiment.detector)
+    detectors = [_check_detector(d) for d in (detectors or [detector or prof.experiment.detector])]
     methods = list(methods or prof.experiment.detection_methods)
+    pairs = [(m, d) for d in detectors for m in methods]
+    keys = {p: cache.make_key(("train", "features", "mining", "detection"), method=p[0],
+                              folds=folds or prof.experiment.folds, split=split, seed=seed, detector=p[1],
+                              data=_dataset_key(ds), profile=config.as_dict(prof)) for p in pairs}
+    missing = [p for p in pairs if not cache.entry_path("detection", keys[p], "json").exists()]
+    built = detection_accuracies(ds, missing, folds, split, prof, seed, progress) if len(missing) > 1 else {}
     frames, sums = [], []
-    for m in methods:
-        key = cache.make_key(("train", "features", "mining", "detection"), method=m,
-                             folds=folds or prof.experiment.folds, split=split, seed=seed, detector=detector,
-                             data=_dataset_key(ds), profile=config.as_dict(prof))
-
-        def build(m=m):
-            return detection_accuracy(ds, m, folds, split, prof, seed, progress, detector=detector)
-
-        def save(obj, tmp):
-            per_image, summary = obj
-            Path(tmp).write_text(json.dumps({"per_image": per_image.to_json(orient="split", index=False),
-                                             "summary": summary}))
-
-        def load(path):
-            d = json.loads(Path(path).read_text())
-            return pd.read_json(io.StringIO(d["per_image"]), orient="split"), d["summary"]
-
-        per_image, summary = cache.cached("detection", key, "json", build, save, load)
+    for p in pairs:
+        build = lambda p=p: built.pop(p, None) or detection_accuracy(ds, p[0], folds, split, prof, seed, progress,
+                                                                    detector=p[1])
+        per_image, summary = cache.cached("detection", keys[p], "json", build, _save_run, _load_run)
         frames.append(per_image)
         sums.append(summary)
     return pd.concat(frames, ignore_index=True), pd.DataFrame(sums)

@@ -24,7 +24,10 @@ trained models per configuration, prediction tables per (method, seed, split).
 from __future__ import annotations
 
 import io
+import multiprocessing
+import os
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +37,7 @@ import torch
 from sklearn.linear_model import LogisticRegression
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
+from tqdm.auto import tqdm
 
 from .. import cache, config
 from ..baselines import BASELINES, baseline_inputs, make_baseline
@@ -296,7 +300,6 @@ def _prediction_rows(target: Study, te, out: dict, seed: int) -> pd.DataFrame:
 
 
 def _cached_predictions(key: dict, build) -> pd.DataFrame:
-    key = cache.make_key(("train", "features"), **key)
     return cache.cached("predictions", key, "json", build,
                         lambda df, tmp: df.to_json(tmp, orient="split", index=False),
                         lambda p: pd.read_json(io.StringIO(Path(p).read_text()), orient="split"))
@@ -319,7 +322,7 @@ def _predictions_one(study: Study, method: str, seed: int, progress: bool, test:
         out = score_method(joined, method, tr, te, seed, progress, split_key={"split": split_name})
         return _prediction_rows(test, te - len(study.y), out, seed)
 
-    return _cached_predictions(key, build)
+    return _cached_predictions(cache.make_key(("train", "features"), **key), build)
 
 
 def _join(a: Study, b: Study) -> Study:
@@ -577,6 +580,19 @@ def cross_validation(study: Study, methods, k: int | None = None, split: str = "
     return out
 
 
+def cv_split_key(split: str, k: int, fold: int, seed: int) -> dict:
+    """The model-cache ``key`` of fold ``fold``'s networks in :func:`cross_validation_predictions`
+    (the detection experiment's labelled-rectangle evaluators use it where their folds are these)."""
+    return {"split": f"{split}-{k}fold", "fold": fold, "seed": seed}
+
+
+def _cv_key(study: Study, method: str, fold: int, k: int, split: str, seed: int) -> dict:
+    """The prediction-cache key of ``method`` on fold ``fold`` in :func:`cross_validation_predictions`."""
+    return cache.make_key(("train", "features"), method=method, fold=fold, k=k, split=split, seed=seed,
+                          train_root=str(study.root), train_data=study.fingerprint,
+                          profile=config.recognition_key(study.prof))
+
+
 def cross_validation_predictions(study: Study, methods, k: int | None = None, split: str = "image", seed: int = 0,
                                  progress: bool = True) -> pd.DataFrame:
     """The per-rectangle predictions behind :func:`cross_validation` (column ``seed`` holds the fold)."""
@@ -586,13 +602,40 @@ def cross_validation_predictions(study: Study, methods, k: int | None = None, sp
     frames = []
     for f, (tr, te) in enumerate(folds):
         for m in base:
-            key = {"method": m, "fold": f, "k": k, "split": split, "seed": seed, "train_root": str(study.root),
-                   "train_data": study.fingerprint, "profile": config.recognition_key(study.prof)}
-
             def build(m=m, tr=tr, te=te, f=f):
-                out = score_method(study, m, tr, te, seed, progress,
-                                   split_key={"split": f"{split}-{k}fold", "fold": f, "seed": seed})
+                out = score_method(study, m, tr, te, seed, progress, split_key=cv_split_key(split, k, f, seed))
                 return _prediction_rows(study, te, out, seed=f)     # 'seed' column holds the fold
 
-            frames.append(_cached_predictions(key, build))
+            frames.append(_cached_predictions(_cv_key(study, m, f, k, split, seed), build))
     return pd.concat(frames, ignore_index=True)
+
+
+def _cv_cached(study: Study, method: str, k: int, split: str, seed: int) -> bool:
+    return all(cache.entry_path("predictions", _cv_key(study, m, f, k, split, seed), "json").exists()
+               for m in (_base_method(method), "shape") for f in range(k))
+
+
+def _fill_one(study: Study, method: str, k: int, split: str, seed: int) -> None:
+    cross_validation_predictions(study, [method], k, split, seed, progress=False)
+
+
+def fill_cross_validation(tasks, workers: int | None = None, progress: bool = True) -> int:
+    """Compute the cache entries of :func:`cross_validation_predictions` for ``tasks``, tuples
+    ``(study, method, k, split, seed)``, in ``workers`` processes at once (default: the CPUs this
+    process may use), skipping those already cached; returns how many ran. A later
+    :func:`cross_validation_predictions` of the same reads them from the cache.
+
+    For many small trainings, each on one thread (:func:`bnsae.training.algorithm1` trains a
+    problem of the real sample's size on one): a 2-core machine then trains two at once. Each
+    entry is what the caller's own call would compute (the same code, seeds and thread count);
+    with one worker, or one task to run, nothing runs here."""
+    todo = [t for t in tasks if not _cv_cached(*t)]
+    workers = min(len(todo), workers or len(os.sched_getaffinity(0)))
+    if workers < 2:
+        return 0
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_fill_one, *t) for t in todo]
+        for fut in tqdm(as_completed(futures), total=len(futures), desc=f"cross-validation, {workers} processes",
+                        unit="run", disable=not progress, leave=False):
+            fut.result()
+    return len(todo)
