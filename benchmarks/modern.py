@@ -16,7 +16,10 @@ for the networks, the training's seconds, crops and the validation curve. The fl
 peak (``bnsae.reproduce.matmul_peak_gflops``) is measured before and after every step, so that
 each step's seconds have the peak of the same run beside them. Results go to ``--out``
 (default ``benchmarks/modern.json``), merged by step with what the file holds, each step with
-the command line that produced it. Every result is cached (bnsae.cache): a rerun takes seconds.
+the command line that produced it. A step's seconds per image are those of the run that computed
+its folds (cached); ``--speed-images`` then times every method alternately on the same held-out
+images in this run, beside the matmul peak measured around it (``speed`` in the JSON): the speed
+comparison. Every result is cached (bnsae.cache): a rerun takes seconds.
 
     .venv/bin/python benchmarks/modern.py                                   # the default plan
     .venv/bin/python benchmarks/modern.py --steps ggcnn/object/all,grconvnet/object/0+1
@@ -39,7 +42,7 @@ from bnsae import config
 from bnsae.cache import atomic_write_text
 from bnsae.data.cornell import load_dataset
 from bnsae.data.default import real_sample_root
-from bnsae.modern.compare import comparison_table, is_modern, method_detection
+from bnsae.modern.compare import comparison_table, is_modern, method_detection, speed
 from bnsae.reproduce import matmul_peak_gflops
 
 DEFAULT_STEPS = ("ggcnn/object/all,grconvnet/object/all,sae+bnsae/search/all,sae-reg/search/all,"
@@ -93,6 +96,9 @@ def main(argv=None) -> None:
     ap.add_argument("--profile", default="paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(Path(__file__).with_name("modern.json")))
+    ap.add_argument("--speed-images", type=int, default=8,
+                    help="time every method on this many held-out images of fold 0 in one run (0: skip)")
+    ap.add_argument("--speed-methods", default="grconvnet,ggcnn,sae+bnsae,sae-reg")
     args = ap.parse_args(argv)
     root = args.root or real_sample_root()
     if root is None:
@@ -109,6 +115,16 @@ def main(argv=None) -> None:
         stored["rows"][key] = r
         atomic_write_text(out, json.dumps(stored, indent=1, default=str))
         print_row(r)
+    if args.speed_images:
+        ids = sorted(r["image_id"] for r in next(iter(stored["rows"].values()))["per_image"] if r["fold"] == 0)
+        sp = speed(ds, args.speed_methods.split(","), ids[:args.speed_images], args.profile, args.seed, args.folds,
+                   args.split)
+        stored["speed"] = {**sp, "command": " ".join(["benchmarks/modern.py"] + sys.argv[1:])}
+        atomic_write_text(out, json.dumps(stored, indent=1, default=str))
+        peak = sp["matmul_peak_gflops"]
+        print(f"seconds per image in one run ({sp['images']} images, fastest of {sp['repeats']}, median), matmul peak "
+              f"{peak['start']:.0f} -> {peak['end']:.0f} GFLOP/s: "
+              + ", ".join(f"{m} {v:.3f} s" for m, v in sp["seconds_per_image"].items()))
     rows = [r for r in stored["rows"].values() if r["split"] == args.split and r["train_images_asked"] is None]
     print(comparison_table(rows).to_string(index=False))
 

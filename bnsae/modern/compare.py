@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 import pandas as pd
+import torch
 from tqdm.auto import tqdm
 
 from .. import config
@@ -33,8 +34,11 @@ from ..experiments.claims import verdict
 from ..experiments.detection import detection_results, fold_setup, judge as search_judge
 from ..experiments.noise_floor import paired_difference
 from ..mining import search_evaluator_cached
-from .evaluate import modern_detection, run_folds, training_subset
-from .nets import METHODS
+from ..reproduce import matmul_peak_gflops
+from .evaluate import detect_grasps, modern_detection, run_folds, training_subset
+from .nets import METHODS, build_net
+from .pipeline import prepare_image
+from .settings import modern_config
 
 # Published full-Cornell figures (885 images), the reference column; sources in ../shared/MODERN.md
 # (GR-ConvNet: Kumra et al., IROS 2020) and bnsae.paper (Lenz et al., recalled). GG-CNN's papers
@@ -213,3 +217,46 @@ def comparison_facts(rows, curve_rows=(), peak=None, data: str = "", budget: str
     return {"data": data, "budget": budget, "rows": strip[:len(rows)], "curve_rows": strip[len(rows):],
             "gaps": gaps, "curve_gaps": curve_gaps, "turn": turn_sentence(curve_gaps),
             "matmul_peak_gflops": peak, "published": PUBLISHED}
+
+
+def speed(ds, methods, image_ids, prof=None, seed: int = 0, folds: int = 5, split: str = "object",
+          repeats: int = 3, crop: str = "object", cfg=None) -> dict:
+    """Seconds per image of each method measured in one run, alternately on the same images
+    (each image's fastest of ``repeats``, the median over images: on a shared machine the least
+    disturbed run), with the float32 matmul peak measured before and after
+    (:func:`bnsae.reproduce.matmul_peak_gflops`). A network's speed does not depend on its
+    weights: GR-ConvNet and GG-CNN run freshly initialised; BN-SAE's search runs the evaluator
+    trained for it on fold 0 (:func:`bnsae.mining.search_evaluator_cached`, trained if missing).
+    Both count reading the image's files; then the networks' finding the object
+    (``crop="object"``), filling depth holes, the crop, the forward pass and the decoding; the
+    search's its object mask, candidates and scoring."""
+    prof = config.profile(prof)
+    cfg = cfg or modern_config(prof)
+    _, usable, fold, _ = fold_setup(ds, folds, split, prof, seed)
+    runners = {}
+    for m in methods:
+        if is_modern(m):
+            torch.manual_seed(seed)
+            net = build_net(m).to(config.device()).eval()
+            runners[m] = lambda rec, net=net, m=m: detect_grasps(
+                net, m, prepare_image(ds, rec, prof.search, prof.features.depth_source), cfg, crop)
+        else:
+            ev, _ = search_evaluator_cached(ds, usable[fold != 0], m, prof, seed, None, False,
+                                            {"experiment": "detection", "split": split, "folds": folds, "fold": 0})
+            runners[m] = lambda rec, ev=ev: detect(ds.load_rgb(rec), ds.load_depth(rec, source=prof.features.depth_source),
+                                                   ev, prof.search, background=ds.load_background(rec))
+    peak_start = matmul_peak_gflops()
+    best = {m: [] for m in methods}
+    for iid in image_ids:
+        rec = ds.record(int(iid))
+        times = {m: [] for m in methods}
+        for _ in range(repeats):
+            for m in methods:
+                t = time.perf_counter()
+                runners[m](rec)
+                times[m].append(time.perf_counter() - t)
+        for m in methods:
+            best[m].append(min(times[m]))
+    return {"seconds_per_image": {m: float(np.median(v)) for m, v in best.items()}, "images": len(image_ids),
+            "repeats": repeats, "matmul_peak_gflops": {"start": peak_start, "end": matmul_peak_gflops()},
+            "threads": torch.get_num_threads(), "device": str(config.device())}
