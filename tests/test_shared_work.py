@@ -117,3 +117,27 @@ def test_cross_validation_filled_in_two_processes_is_the_serial_one(synth_root, 
     parallel = calibration._averaged_recognition([(study, 0), (study, 1)], ("sae-reg",), cal, False)
     assert "sae-reg" not in trained                                          # read from the cache
     pd.testing.assert_frame_equal(parallel, serial)
+
+
+def test_twin_statistics_are_read_back_until_the_twin_changes(synth_root, tmp_path, monkeypatch):
+    """calibration.twin_statistics: a second run reads the twin's table back exactly, measuring
+    nothing; rewriting one of the twin's files (its fingerprint) measures again."""
+    import shutil
+    from bnsae.experiments import calibration
+    prof = config.profile("ci")
+    _fresh_home(monkeypatch, tmp_path, "twin")
+    twin = shutil.copytree(synth_root, tmp_path / "twin-root")
+    first = calibration.twin_statistics(twin, 6, prof, networks=())
+    assert first.attrs["recognition"].endswith("samples of 6 images, averaged") and first.attrs["images"] == 16
+    real = calibration.statistics
+    calls = []
+    monkeypatch.setattr(calibration, "statistics", lambda *a, **k: calls.append(a) or real(*a, **k))
+    again = calibration.twin_statistics(twin, 6, prof, networks=())
+    assert calls == []
+    pd.testing.assert_frame_equal(again, first)
+    assert again.attrs["plates_on_by_object"] == first.attrs["plates_on_by_object"]
+    assert len(calibration.twin_statistics(twin, 8, prof, networks=())) == len(first) and len(calls) == 1
+    z = next(twin.rglob("*cpos.txt"))
+    z.write_text(z.read_text() + "\n")
+    calibration.twin_statistics(twin, 6, prof, networks=())
+    assert len(calls) == 2

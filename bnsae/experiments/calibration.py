@@ -79,7 +79,7 @@ from sklearn.linear_model import LogisticRegression
 
 from .. import cache, config
 from ..config import CHANNELS
-from ..data.cornell import CornellDataset, load_dataset, rect_params
+from ..data.cornell import CornellDataset, load_dataset, rect_params, root_fingerprint
 from ..data.splits import group_column, kfold_indices
 from ..detection import object_mask, table_surface
 from ..features import dataset_features, prepare_inputs, rgb_to_yuv
@@ -731,6 +731,24 @@ def content_hash(root) -> str:
     return h.hexdigest()
 
 
+def _save_table(t: pd.DataFrame, tmp) -> None:
+    Path(tmp).write_text(json.dumps({"table": t.to_dict(orient="split"), "attrs": t.attrs}, default=str))
+
+
+def _load_table(path) -> pd.DataFrame:
+    d = json.loads(Path(path).read_text())
+    t = pd.DataFrame(d["table"]["data"], columns=d["table"]["columns"])
+    t.attrs.update(d["attrs"])
+    return t
+
+
+def _cached_table(build, **parts) -> pd.DataFrame:
+    """A statistics table through the cache (kind ``calibration``), keyed by ``parts``; the values
+    round-trip exactly (floats as JSON's shortest repr)."""
+    key = cache.make_key(("features", "train", "calibration"), **parts)
+    return cache.cached("calibration", key, "json", build, _save_table, _load_table)
+
+
 def reference_statistics(root, prof: config.Profile | None = None, recognition: bool = True, networks=None,
                          progress: bool = False) -> pd.DataFrame:
     """:func:`statistics` of a reference root (the real sample) on all its images, cached (kind
@@ -738,48 +756,55 @@ def reference_statistics(root, prof: config.Profile | None = None, recognition: 
     (:func:`bnsae.config.recognition_key`), its :class:`~bnsae.config.CalibrationConfig` and the
     networks: its recognition rows train every network on every fold of every fold seed (75
     trainings in the paper profile), and they are the same for every twin compared with it.
-    The values round-trip exactly (floats as JSON's shortest repr); ``attrs["root"]`` is ``root``."""
+    ``attrs["root"]`` is ``root``."""
     prof = prof or config.profile()
     cal = config.calibration(prof)
     networks = cal.networks if networks is None else tuple(networks)
-    key = cache.make_key(("features", "train", "calibration"), content=content_hash(root),
-                         profile=config.recognition_key(prof), calibration=dataclasses.asdict(cal),
-                         networks=list(networks), recognition=bool(recognition))
-
-    def save(t, tmp):
-        Path(tmp).write_text(json.dumps({"table": t.to_dict(orient="split"), "attrs": t.attrs}, default=str))
-
-    def load(path):
-        d = json.loads(Path(path).read_text())
-        t = pd.DataFrame(d["table"]["data"], columns=d["table"]["columns"])
-        t.attrs.update(d["attrs"])
-        return t
-
-    t = cache.cached("calibration", key, "json", lambda: statistics(root, prof, recognition, networks, None, progress),
-                     save, load)
+    t = _cached_table(lambda: statistics(root, prof, recognition, networks, None, progress),
+                      content=content_hash(root), profile=config.recognition_key(prof),
+                      calibration=dataclasses.asdict(cal), networks=list(networks), recognition=bool(recognition))
     t.attrs["root"] = str(Path(root))
     return t
 
 
-def calibration_table(twin_root, real_root, prof: config.Profile | None = None, recognition: bool = True,
-                      networks=None, images: int | None = None, progress: bool = False) -> pd.DataFrame:
-    """:func:`compare` of the twin at ``twin_root`` against the real sample at ``real_root``.
+def twin_statistics(twin_root, n_reference: int, prof: config.Profile | None = None, recognition: bool = True,
+                    networks=None, images: int | None = None, progress: bool = False) -> pd.DataFrame:
+    """The twin's side of :func:`calibration_table`, cached (kind ``calibration``) by the root and
+    its :func:`~bnsae.data.cornell.root_fingerprint` (names, sizes, times of its files, as its
+    features are) and the settings, so that a second run reads it: the depth statistics of every
+    image and the size-matched samples' recognition rows take minutes.
 
-    With ``CalibrationConfig.match_size`` (and ``images`` None) the twin's recognition rows
-    come from :func:`size_matched_recognition` on samples of the real sample's size, its
-    other rows from all its images; ``images`` samples the twin for every row instead."""
+    With ``CalibrationConfig.match_size`` (and ``images`` None) the recognition rows come from
+    :func:`size_matched_recognition` on samples of ``n_reference`` images (the reference's count),
+    the other rows from all the twin's images; ``images`` samples the twin for every row instead."""
     prof = prof or config.profile()
     cal = config.calibration(prof)
-    b = reference_statistics(real_root, prof, recognition, networks, progress)
-    n_real = int(b.attrs["images"])
-    if recognition and cal.match_size and images is None and len(load_dataset(twin_root)) > n_real:
+    networks = cal.networks if networks is None else tuple(networks)
+    matched = recognition and cal.match_size and images is None and len(load_dataset(twin_root)) > n_reference
+
+    def build():
+        if not matched:
+            return statistics(twin_root, prof, recognition, networks, images, progress)
         a = statistics(twin_root, prof, False, networks, None, progress)
-        rec = size_matched_recognition(twin_root, prof, n_real, networks, None, progress)
-        attrs = dict(a.attrs, recognition=f"{cal.size_samples} seeded samples of {n_real} images, averaged")
+        rec = size_matched_recognition(twin_root, prof, n_reference, networks, None, progress)
+        attrs = dict(a.attrs, recognition=f"{cal.size_samples} seeded samples of {n_reference} images, averaged")
         a = pd.concat([a, rec], ignore_index=True)
         a.attrs.update(attrs)
-    else:
-        a = statistics(twin_root, prof, recognition, networks, images, progress)
+        return a
+
+    root = Path(twin_root).resolve()
+    return _cached_table(build, root=str(root), fingerprint=root_fingerprint(root), profile=config.recognition_key(prof),
+                         calibration=dataclasses.asdict(cal), networks=list(networks), recognition=bool(recognition),
+                         images=images, reference_images=int(n_reference) if matched else None)
+
+
+def calibration_table(twin_root, real_root, prof: config.Profile | None = None, recognition: bool = True,
+                      networks=None, images: int | None = None, progress: bool = False) -> pd.DataFrame:
+    """:func:`compare` of the twin at ``twin_root`` (:func:`twin_statistics`) against the real
+    sample at ``real_root`` (:func:`reference_statistics`)."""
+    prof = prof or config.profile()
+    b = reference_statistics(real_root, prof, recognition, networks, progress)
+    a = twin_statistics(twin_root, int(b.attrs["images"]), prof, recognition, networks, images, progress)
     return compare(a, b, ("twin", "real"))
 
 
