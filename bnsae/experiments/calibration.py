@@ -705,7 +705,9 @@ def _averaged_recognition(runs, networks, cal: config.CalibrationConfig, progres
     runs' means, ddof 0). The networks' folds of all runs are trained first, as many at once as
     there are CPUs (:func:`~bnsae.experiments.recognition.fill_cross_validation`)."""
     runs = list(runs)
-    fill_cross_validation([(st, m, cal.folds, "image", s) for st, s in runs for m in networks], progress=progress)
+    # method by method: runs trained at once then have different data (sae-reg and sae+bnsae share
+    # a run's layer 1, which one of them trains while the other waits for its cache entry)
+    fill_cross_validation([(st, m, cal.folds, "image", s) for m in networks for st, s in runs], progress=progress)
     rec = pd.concat([recognition_statistics(st, networks, cal.folds, s, cal.logreg_C, progress, cal.baselines)
                      for st, s in runs],
                     ignore_index=True)

@@ -628,7 +628,9 @@ def fill_cross_validation(tasks, workers: int | None = None, progress: bool = Tr
     For many small trainings, each on one thread (:func:`bnsae.training.algorithm1` trains a
     problem of the real sample's size on one): a 2-core machine then trains two at once. Each
     entry is what the caller's own call would compute (the same code, seeds and thread count);
-    with one worker, or one task to run, nothing runs here."""
+    with one worker, or one task to run, nothing runs here. Tasks run in order, as many at once as
+    there are workers: tasks that share a cached part (a layer 1: one study, fold seed and the
+    first layer of ``sae-reg`` and ``sae+bnsae``) are best far apart, or one waits for the other."""
     todo = [t for t in tasks if not _cv_cached(*t)]
     workers = min(len(todo), workers or len(os.sched_getaffinity(0)))
     if workers < 2:
