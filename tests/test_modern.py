@@ -249,7 +249,7 @@ def test_fold_summary_and_the_paired_gap_by_hand():
     from bnsae.modern.compare import paired_gap
     g = paired_gap([a, b], "grconvnet/object", "sae+bnsae/search", n_boot=500)
     assert g["estimate"] == pytest.approx(50.0) and g["units"] == 8
-    assert g["low"] > 0 and g["verdict"] == "reproduces"                  # a wins on 4 images, loses on none
+    assert g["low"] > 0 and g["verdict"] == "a above b"                   # a wins on 4 images, loses on none
     with pytest.raises(ValueError, match="labelled 'ggcnn/object'"):
         paired_gap([a, b], "ggcnn/object", "sae+bnsae/search")
 

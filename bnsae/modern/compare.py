@@ -30,7 +30,6 @@ from tqdm.auto import tqdm
 
 from .. import config
 from ..detection import detect
-from ..experiments.claims import verdict
 from ..experiments.detection import detection_results, fold_setup, judge as search_judge
 from ..experiments.noise_floor import paired_difference
 from ..mining import search_evaluator_cached
@@ -126,14 +125,23 @@ def method_detection(ds, method: str, crop: str = "object", folds: int | None = 
 def paired_gap(rows, a: dict | str, b: dict | str, metric: str = "correct", n_boot: int = 2000, seed: int = 0) -> dict:
     """``a`` minus ``b`` (points of top-1 for ``metric="correct"``, or ``"top5"``) on the images
     both were tested on, with the paired bootstrap interval over images
-    (:func:`bnsae.experiments.noise_floor.paired_difference`) and its reading
-    (:func:`bnsae.experiments.claims.verdict`: "reproduces" reads "a is above b").
+    (:func:`bnsae.experiments.noise_floor.paired_difference`) and its :func:`reading`.
     ``a``, ``b``: rows of :func:`method_detection`, or labels ``"method/crop"`` found in ``rows``."""
     a, b = (_find(rows, x) if isinstance(x, str) else x for x in (a, b))
     la, lb = label(a), label(b)
     frames = [pd.DataFrame(r["per_image"]).assign(method=lab, repeat=0, n=1) for r, lab in ((a, la), (b, lb))]
     d = paired_difference(pd.concat(frames, ignore_index=True), la, lb, metric, n_boot, seed)
-    return {**d, "verdict": verdict(d["estimate"], d["low"], d["high"])}
+    return {**d, "verdict": reading(d)}
+
+
+def reading(gap: dict) -> str:
+    """The words for a paired gap: ``"a above b"`` when its 95% interval lies above zero,
+    ``"b above a"`` when below, else ``"inside the noise"``."""
+    if gap["low"] > 0:
+        return "a above b"
+    if gap["high"] < 0:
+        return "b above a"
+    return "inside the noise"
 
 
 def label(row: dict) -> str:

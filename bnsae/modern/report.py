@@ -48,7 +48,7 @@ def _table(facts: dict, scale: float | None) -> str:
 def _gaps(gaps) -> str:
     if not gaps:
         return "*(no paired gap: `sae+bnsae` or the networks were not run)*"
-    lines = ["| top-1 gap (points) | estimate | 95% paired interval over images | images | reading: a above b |",
+    lines = ["| top-1 gap a - b (points) | estimate | 95% paired interval over images | images | reading |",
              "|---|---|---|---|---|"]
     for g in gaps:
         lines.append(f"| `{g['a']}` - `{g['b']}` | {g['estimate']:+.1f} | [{g['low']:+.1f}, {g['high']:+.1f}] | "
