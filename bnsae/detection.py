@@ -102,8 +102,13 @@ def table_surface(depth: np.ndarray, border: int = 0, degree: int = 4, iters: in
         r = d - A @ coef
         sig = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep]))) + 1e-4
         keep = (d > 0) & (np.abs(r) < 2.5 * sig)
-    Y, X = np.mgrid[0:H, 0:W]
-    return (design(X.astype(np.float64), Y.astype(np.float64)) @ coef).astype(np.float32)
+    # the fitted polynomial on every pixel, separably: sum_j v^j sum_i c_ij u^i (the design's terms)
+    C = np.zeros((degree + 1, degree + 1))
+    C[[k - i for k in range(degree + 1) for i in range(k + 1)], [i for k in range(degree + 1) for i in range(k + 1)]] = coef
+    u = (np.arange(W, dtype=np.float64) - W / 2) / W
+    v = (np.arange(H, dtype=np.float64) - H / 2) / H
+    powers = np.arange(degree + 1)
+    return ((v[:, None] ** powers) @ C @ (u[:, None] ** powers).T).astype(np.float32)
 
 
 def object_mask(rgb: np.ndarray, background: np.ndarray | None = None, depth: np.ndarray | None = None,

@@ -528,3 +528,19 @@ def test_the_per_image_feature_cache_sees_an_edit_in_place():
     fresh = image_rectangle_features(rgb.copy(), depth.copy(), rects, w, device="cpu")
     assert not np.array_equal(before.numpy(), after.numpy())
     np.testing.assert_array_equal(after.numpy(), fresh.numpy())
+
+
+def test_table_surface_recovers_a_polynomial_table_under_an_object():
+    """A table that is exactly a degree-3 polynomial of the pixel coordinates, with a box
+    standing 5 cm above it and a patch of missing depth: the robust fit returns the table
+    everywhere, under the box and the hole included (to float32 rounding)."""
+    from bnsae.detection import table_surface
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    u, v = (xx - W / 2) / W, (yy - H / 2) / H
+    table = 0.9 + 0.08 * v - 0.03 * u + 0.02 * u * v + 0.05 * v ** 2 - 0.01 * u ** 3
+    depth = table.copy()
+    depth[200:280, 260:380] -= 0.05                                     # the object
+    depth[40:60, 500:560] = 0.0                                         # no data
+    got = table_surface(depth.astype(np.float32), border=10)
+    assert got.dtype == np.float32 and got.shape == (H, W)
+    np.testing.assert_allclose(got, table, atol=2e-6)
