@@ -46,6 +46,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import os
 import time
 import zipfile
 from dataclasses import dataclass
@@ -153,6 +154,14 @@ def content_hash(root) -> str:
                 for block in iter(lambda: fh.read(1 << 20), b""):
                     h.update(block)
     return h.hexdigest()
+
+
+def user_mode(path) -> None:
+    """Give a file written through a private temporary file the mode a plain ``open`` would
+    (0666 less the umask), so that a saved model or drawing is readable like any other file."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o666 & ~mask)
 
 
 def _from_dict(cls, d: dict):
@@ -276,6 +285,7 @@ class Detector:
         torch.save(self.payload(), buf)
         with atomic_path(path, clean_stale=True) as tmp:
             tmp.write_bytes(buf.getvalue())
+            user_mode(tmp)
         return path
 
     @classmethod

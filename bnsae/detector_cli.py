@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 from . import cli
 from .cache import atomic_path
 from .data.rgbd import DEPTH_SUFFIXES, RGB_SUFFIXES, read_frame, read_rgb
-from .detector import Detector, ModelFileError
+from .detector import Detector, ModelFileError, user_mode
 from .figures import draw_rectangles
 
 CORNELL_RGB = re.compile(r"^pcd(\d{4})r\.png$")
@@ -113,8 +113,10 @@ def draw_grasps(path, rgb, grasps, title: str | None = None, gt=None) -> Path:
         ax.text(0.01, 0.99, title, transform=ax.transAxes, va="top", fontsize=8 * lw,
                 bbox={"facecolor": "white", "alpha": 0.8, "linewidth": 0})
     path = Path(path)
-    with atomic_path(path, clean_stale=True) as tmp, open(tmp, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=100)
+    with atomic_path(path, clean_stale=True) as tmp:
+        with open(tmp, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=100)
+        user_mode(tmp)
     return path
 
 

@@ -133,6 +133,9 @@ def test_save_is_atomic_and_refuses_a_folder(model, tmp_path):
         det.save(tmp_path)
     out = det.save(tmp_path / "sub" / "m.bnsae")
     assert out.is_file() and not list(out.parent.glob(".*.tmp"))
+    mask = os.umask(0)
+    os.umask(mask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~mask          # as a plain open() would, not the temp's 0600
 
 
 # --------------------------------------------------------------------------- depth units, sizes
