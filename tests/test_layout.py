@@ -61,7 +61,7 @@ def test_every_cache_key_comes_from_make_key():
         tree = ast.parse(path.read_text())
         for node in tree.body:
             for t in getattr(node, "targets", []):
-                if isinstance(t, ast.Name) and t.id.endswith("_VERSION") and t.id != "GENERATOR_VERSION":
+                if isinstance(t, ast.Name) and t.id.endswith("_VERSION") and t.id != "TWIN_VERSION":  # the twin marker's identity
                     bad.append(f"bnsae/{rel}: defines {t.id}")
         calls = {getattr(n.func, "attr", getattr(n.func, "id", None))
                  for n in ast.walk(tree) if isinstance(n, ast.Call)}
