@@ -619,10 +619,19 @@ def _fill_one(study: Study, method: str, k: int, split: str, seed: int) -> None:
     cross_validation_predictions(study, [method], k, split, seed, progress=False)
 
 
+MAX_WORKERS = 8        # processes of fill_cross_validation at most (each holds torch and a study)
+
+
+def _cpus() -> int:
+    """The CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def fill_cross_validation(tasks, workers: int | None = None, progress: bool = True) -> int:
     """Compute the cache entries of :func:`cross_validation_predictions` for ``tasks``, tuples
     ``(study, method, k, split, seed)``, in ``workers`` processes at once (default: the CPUs this
-    process may use), skipping those already cached; returns how many ran. A later
+    process may use, at most :data:`MAX_WORKERS`; on a CPU device only: a GPU trains one at a
+    time), skipping those already cached; returns how many ran. A later
     :func:`cross_validation_predictions` of the same reads them from the cache.
 
     For many small trainings, each on one thread (:func:`bnsae.training.algorithm1` trains a
@@ -632,8 +641,8 @@ def fill_cross_validation(tasks, workers: int | None = None, progress: bool = Tr
     there are workers: tasks that share a cached part (a layer 1: one study, fold seed and the
     first layer of ``sae-reg`` and ``sae+bnsae``) are best far apart, or one waits for the other."""
     todo = [t for t in tasks if not _cv_cached(*t)]
-    workers = min(len(todo), workers or len(os.sched_getaffinity(0)))
-    if workers < 2:
+    workers = min(len(todo), workers or _cpus(), MAX_WORKERS)
+    if workers < 2 or config.device().type != "cpu":
         return 0
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(_fill_one, *t) for t in todo]
