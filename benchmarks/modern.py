@@ -26,7 +26,8 @@ comparison. Every result is cached (bnsae.cache): a rerun takes seconds.
     .venv/bin/python benchmarks/modern.py --steps grconvnet/object/0+1/15,sae+bnsae/search/0+1/15
 
 Paper profile by default (``--profile``). On the 2-core development machine shared with other
-jobs a GG-CNN fold took minutes and a GR-ConvNet fold about ten: see the stored seconds.
+jobs a fold's training took 7-17 minutes (GG-CNN), 1-12 (GR-ConvNet, with the load) and BN-SAE's
+evaluator for the search about 30: each row stores its seconds and the matmul peak.
 """
 from __future__ import annotations
 
