@@ -160,9 +160,10 @@ def _add_windows(pool: _Pool, ds, picks: dict, y: int, src: str, fcfg, device):
     pool.add(x, m, y, img, src)
 
 
-def _train(method, pool: _Pool, prof, seed, device, key):
-    """Algorithm 1 on the pool (whitener refitted on it): ``(evaluator, training seconds)``."""
-    net = NetworkEstimator(method, prof, seed, device=device, key=key).fit(pool.featureset())
+def _train(method, pool: _Pool, prof, seed, device, key, progress: bool = False):
+    """Algorithm 1 on the pool (whitener refitted on it): ``(evaluator, training seconds)``; ``progress``:
+    Algorithm 1's stage bars."""
+    net = NetworkEstimator(method, prof, seed, device=device, key=key, progress=progress).fit(pool.featureset())
     return Evaluator.from_estimator(net, batch=prof.search.batch), net.train_seconds_
 
 
@@ -259,7 +260,7 @@ def train_search_evaluators(ds, train_ids, methods, prof=None, seed: int = 0, de
             setattr(pool, name, list(getattr(base, name)))
         pools.append(pool)
         taken.append({i: t.copy() for i, t in taken0.items()})
-        ev, s = _train(m, pool, prof, seed, device, {**base_key, "round": 0})
+        ev, s = _train(m, pool, prof, seed, device, {**base_key, "round": 0}, progress)
         evs.append(ev)
         train_s.append([s])
         mine_s.append([first_s])
@@ -277,7 +278,7 @@ def train_search_evaluators(ds, train_ids, methods, prof=None, seed: int = 0, de
             t = time.perf_counter()
             _add_windows(pools[k], ds, hard[k], 0, f"hard-negative-{r}", prof.features, device)
             mine_s[k].append(share + time.perf_counter() - t)
-            evs[k], s = _train(m, pools[k], prof, seed, device, {**base_key, "round": r})
+            evs[k], s = _train(m, pools[k], prof, seed, device, {**base_key, "round": r}, progress)
             train_s[k].append(s)
     return [(ev, {"rows": p.counts(), "images_mined": len(ids), "train_seconds": ts, "mining_seconds": ms,
                   "n_train": int(sum(p.counts().values()))})

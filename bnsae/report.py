@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from .cache import atomic_write_text
+from .modern.report import report_section as modern_section
 from .experiments.claims import DOES_NOT, NOT_SIGNIFICANT, REPRODUCES, format_cell
 from .paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_ABLATION_DROP_PP,
                     PAPER_GAIN_PP, PAPER_TIME_RATIO, fig7_verdict, fig8_verdict, iou_counts, iou_verdict,
@@ -317,6 +318,8 @@ reproduce": the estimate is on the other side.
 {iou_verdict(t4, 'sae+bnsae', 'bnsae+bnsae', 'Table IV')}
 
 {_figs(out, 'fig9')}
+
+{modern_section(out, REFERENCE_PEAK_GFLOPS)}
 
 ## Fig. 3: the BN mask
 

@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 from . import __version__, cache, config
 from .data.cornell import load_dataset
 from .data.default import default_root, describe_source
+from .course import write_index
 from .html import write_notebook_html, write_report_html
 from .report import write_report
 
@@ -256,6 +257,7 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
     cache.atomic_write_text(out / "facts" / "run.json", json.dumps(facts, indent=1, default=str))
     write_report(out, facts)
     write_report_html(out)
+    write_index(out)
     return out
 
 
