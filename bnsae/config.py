@@ -182,10 +182,12 @@ class TrainConfig:
     # rectangles, mined windows, positives and negatives, the autoencoders' pretraining) gets each
     # row's transforms with its label, the whitener fitted on them too; with symmetry_test a network
     # scores a rectangle by its mean logit margin over the patch and its transforms, as the search's
-    # rerank does. Decided on repeated object-wise folds (docs/decisions.md, "Patch symmetries").
+    # rerank does. Off by default: on one grouping of the sample's objects the copies lift sae+bnsae
+    # by +2.98 [+0.42, +5.56] points and sae-reg inside the noise, for four times the training rows;
+    # the repeated folds decide (docs/decisions.md, "Patch symmetries").
     symmetries: tuple = ("mirror-cols", "mirror-rows", "half-turn")
-    symmetry_train: bool = True
-    symmetry_test: bool = True
+    symmetry_train: bool = False
+    symmetry_test: bool = False
 
 
 # --------------------------------------------------------------------------- detection

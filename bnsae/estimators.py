@@ -141,6 +141,7 @@ class NetworkEstimator(ClassifierMixin, BaseEstimator):
     def predict_proba(self, X) -> np.ndarray:
         """``(N, 2)``: ``[1 - P, P]`` with ``P = P(y = 1 | X(G))`` (eq. 3) from the softmax
         (with ``symmetry_test``: the logistic of the mean margin)."""
+        check_is_fitted(self, "model_")
         if self._symmetric():
             p = 1.0 / (1.0 + np.exp(-self.decision_function(X)))
         else:

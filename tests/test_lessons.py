@@ -19,7 +19,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((REPO / "notebooks").glob("[0-9][0-9]_*.ipynb"))
-SOURCES = ("paper", "lenz", "jiang", "shao")          # what a typed figure may be attributed to
+SOURCES = ("paper", "lenz", "jiang", "shao", "kumra", "morrison")   # what a typed figure may be attributed to
 MIN_WORDS = 600                                       # issue 14: 600-1,500 words of prose a notebook
 
 

@@ -70,7 +70,8 @@ def test_figures_match_the_papers_text():
 
 def test_old_homes_re_export_the_same_objects():
     from bnsae import report
-    from bnsae.data import cornell, synth
+    from bnsae.data import cornell
+    from bnsae.data.twin import dataset as synth
     from bnsae.experiments import detection, recognition
     for name in ("PAPER_TABLE1", "PAPER_TABLE3", "PAPER_GAIN_PP", "PAPER_ABLATION_DROP_PP", "PAPER_TIME_RATIO"):
         assert getattr(recognition, name) is getattr(P, name), name

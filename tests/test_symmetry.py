@@ -36,7 +36,7 @@ def _featureset(n=40, seed=0):
 def test_default_symmetries_are_the_patch_symmetries():
     tc = config.TrainConfig()
     assert check_symmetries(tc.symmetries) == PATCH_SYMMETRIES
-    assert tc.symmetry_train and tc.symmetry_test
+    assert not tc.symmetry_train and not tc.symmetry_test     # off until the repeated folds decide (decisions.md)
     with pytest.raises(ValueError, match="symmetries must be"):
         check_symmetries(("mirror-cols", "spin"))
     with pytest.raises(ValueError, match="symmetries must be"):
@@ -93,7 +93,7 @@ def test_with_symmetries_tiles_labels_and_leaves_held_out_sets():
     x, m = _features(4)
     y = np.array([1, 0, 0, 1])
     data = T.TrainData(x, m, y, x_test=x[:2], y_test=y[:2])
-    tc = config.TrainConfig()
+    tc = config.TrainConfig(symmetry_train=True, symmetry_test=True)
     out = T.with_symmetries(data, tc)
     assert out.x.shape == (16, D)
     np.testing.assert_array_equal(out.y, np.tile(y, 4))
@@ -108,7 +108,7 @@ def test_with_symmetries_tiles_labels_and_leaves_held_out_sets():
 
 
 def test_symmetry_test_is_not_part_of_the_model_key():
-    tc = config.TrainConfig()
+    tc = config.TrainConfig(symmetry_train=True, symmetry_test=True)
     assert T.train_key(tc) == T.train_key(dataclasses.replace(tc, symmetry_test=False))
     assert T.train_key(tc) != T.train_key(dataclasses.replace(tc, symmetry_train=False))
     assert "symmetry_test" in config.recognition_key(config.profile("ci"))["train"]     # predictions move

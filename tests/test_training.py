@@ -385,7 +385,7 @@ def test_cache_keys_hold_what_training_depends_on(tmp_path, monkeypatch):
     assert not {"softmax_epochs", "adam_softmax_epochs"} & set(mk["train"])
     lk = json.loads(layer1[0].with_suffix(".key.json").read_text())
     assert lk["code"] == {"train": CODE_VERSIONS["train"]} and lk["kind"] == "sae" and lk["hidden"] == [4, 3]
-    assert [models[0].name, layer1[0].name] == ["b7baa52b1b771ded.pt", "07580ed930882515.pt"]
+    assert [models[0].name, layer1[0].name] == ["921ff45f3299eb80.pt", "85875d1cae1909a0.pt"]
 
 
 def test_train_data_fingerprint_is_the_model_key_data(tiny):
