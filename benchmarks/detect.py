@@ -58,27 +58,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-REFERENCE_PEAK_GFLOPS = 344.0
-"""The matmul peak the per-image seconds are normalised to: seconds x (peak measured in the run) / 344."""
+from bnsae.timing import REFERENCE_PEAK_GFLOPS, matmul_peak_gflops  # noqa: E402
 
 
 def matmul_peak(dev, repeats: int = 3) -> float:
-    """The float32 matmul rate (GFLOP/s) of the network's first-layer shape, (8192 x 4032) @
-    (4032 x 200): the best of ``repeats`` timings of 5 products (the fastest, as for the searches)."""
-    import torch
-    n = 8192
-    a, b = torch.randn(n, 4032, device=dev), torch.randn(4032, 200, device=dev)
-    for _ in range(2):
-        a @ b
-    best = 0.0
-    for _ in range(max(repeats, 1)):
-        t = time.perf_counter()
-        for _ in range(5):
-            a @ b
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        best = max(best, 5 * 2 * n * 4032 * 200 / (time.perf_counter() - t) / 1e9)
-    return best
+    """The float32 matmul peak (GFLOP/s, :func:`bnsae.timing.matmul_peak_gflops`), the best of
+    ``repeats`` measurements (the fastest, as for the searches)."""
+    return max(matmul_peak_gflops(seconds=0.5, device=dev) for _ in range(max(repeats, 1)))
 
 
 def compare_versions(root, ds, recs, whitener, model, prof, dev, repeats: int) -> dict:

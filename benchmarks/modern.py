@@ -13,7 +13,7 @@ Runs a plan of steps, each ``METHOD/CROP/FOLDS[/N]``:
 
 Each step prints top-1, top-5 and the ceiling (mean ± std over folds), seconds per image and,
 for the networks, the training's seconds, crops and the validation curve. The float32 matmul
-peak (``bnsae.reproduce.matmul_peak_gflops``) is measured before and after every step, so that
+peak (``bnsae.timing.matmul_peak_gflops``) is measured before and after every step, so that
 each step's seconds have the peak of the same run beside them. Results go to ``--out``
 (default ``benchmarks/modern.json``), merged by step with what the file holds, each step with
 the command line that produced it. A step's seconds per image are those of the run that computed
@@ -44,7 +44,7 @@ from bnsae.cache import atomic_write_text
 from bnsae.data.cornell import load_dataset
 from bnsae.data.default import real_sample_root
 from bnsae.modern.compare import comparison_table, is_modern, method_detection, speed
-from bnsae.reproduce import matmul_peak_gflops
+from bnsae.timing import matmul_peak_gflops
 
 DEFAULT_STEPS = ("ggcnn/object/all,grconvnet/object/all,sae+bnsae/search/all,sae-reg/search/all,"
                  "ggcnn/gt/all,grconvnet/gt/all,"

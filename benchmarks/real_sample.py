@@ -47,7 +47,7 @@ from bnsae.data.cornell import load_dataset
 from bnsae.data.default import real_sample_root
 from bnsae.experiments import noise_floor as nf
 from bnsae.experiments.recognition import load_study
-from bnsae.reproduce import matmul_peak_gflops
+from bnsae.timing import matmul_peak_gflops
 
 HERE = Path(__file__).resolve().parent
 METHODS = ("sae-reg", "sae+bnsae", "sae+bnsae:gate")
@@ -201,7 +201,7 @@ def main(argv=None) -> dict:
     out["seconds"]["total"] = time.perf_counter() - t_all
     out["matmul_peak_gflops"] = [round(peak0, 1), round(peak1, 1)]
     print(f"total {out['seconds']['total']:.0f} s; float32 matmul peak {peak0:.1f} GFLOP/s at the start, "
-          f"{peak1:.1f} at the end ({torch.get_num_threads()} torch threads; bnsae.reproduce.matmul_peak_gflops)")
+          f"{peak1:.1f} at the end ({torch.get_num_threads()} torch threads; bnsae.timing.matmul_peak_gflops)")
     if a.compare_with:
         other = json.loads(Path(a.compare_with).read_text())
         out["compared_with"] = {"file": a.compare_with, "differences": compare(out, other)}

@@ -40,6 +40,7 @@ from dataclasses import replace
 import torch
 
 from bnsae import config, training
+from bnsae.timing import matmul_peak_gflops
 from bnsae.paper import PAPER_TABLE3
 from versions import alternate, load_other  # benchmarks/versions.py
 
@@ -70,18 +71,6 @@ def cornell_sized_problem(n_train=6326, n_test=1582, n_val=1582, d=4032, latent=
     s = slice(0, n_train), slice(n_train, n_train + n_test), slice(n_train + n_test, n)
     return {"x_train": x[s[0]], "mask_train": mask[s[0]], "y_train": y[s[0]],
             "x_test": x[s[1]], "y_test": y[s[1]], "x_val": x[s[2]], "y_val": y[s[2]]}
-
-
-def matmul_peak_gflops(n=4096, reps=5) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    out = torch.empty(n, n)
-    torch.mm(a, b, out=out)
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        torch.mm(a, b, out=out)
-        best = min(best, time.perf_counter() - t)
-    return 2 * n ** 3 / best / 1e9
 
 
 def training_flops(variant, res: training.TrainResult, n, d, h1, h2, n_test) -> float:

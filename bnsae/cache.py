@@ -32,6 +32,7 @@ CODE_VERSIONS = {
     "mining": 2,         # the search-trained evaluator (bnsae.mining)
     "detection": 3,      # the detection experiment (bnsae.experiments.detection)
     "calibration": 1,    # a reference root's calibration statistics (bnsae.experiments.calibration)
+    "modern": 1,         # GR-ConvNet and GG-CNN trained and evaluated on the folds (bnsae.modern)
 }
 
 

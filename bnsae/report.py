@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from .cache import atomic_write_text
+from .timing import REFERENCE_PEAK_GFLOPS
 from .modern.report import report_section as modern_section
 from .experiments.claims import DOES_NOT, NOT_SIGNIFICANT, REPRODUCES, format_cell
 from .paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_ABLATION_DROP_PP,
@@ -200,7 +201,6 @@ def _closing_note(score: dict) -> str:
     return "\n".join(lines)
 
 
-REFERENCE_PEAK_GFLOPS = 344.0      # float32 matmul peak of the reference machine (2 cores) the time targets name
 
 
 def _reference_scale(peak: float | None) -> float | None:
@@ -229,7 +229,7 @@ def reference_seconds(facts: dict) -> tuple[list, float | None]:
 def _peak_line(peak: dict | None) -> str:
     if not peak:
         return "Matmul peak: not measured in this run."
-    return (f"Matmul peak (float32, {peak['n']}x{peak['n']}, `reproduce.matmul_peak_gflops`), measured before the "
+    return (f"Matmul peak (float32, {peak['n']}x{peak['n']}, `timing.matmul_peak_gflops`), measured before the "
             f"first step and after each: {peak['start']:.0f} GFLOP/s at the start, {peak['end']:.0f} at the end; "
             f"each step's seconds scale by the mean of the two around it over {REFERENCE_PEAK_GFLOPS:g} (a shared "
             f"machine's peak follows its load).")

@@ -48,6 +48,7 @@ from .data.default import default_root, describe_source
 from .course import write_index
 from .html import write_notebook_html, write_report_html
 from .report import write_report
+from .timing import PEAK_N, matmul_peak_gflops
 
 NOTEBOOKS_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 
@@ -186,32 +187,6 @@ def _execute(path: Path, out_path: Path, env: dict, timeout: int, progress: bool
             else:
                 os.environ[k] = v
     return time.perf_counter() - t0
-
-
-PEAK_N = 2048               # matmul side of the peak measurement (float32)
-PEAK_SECONDS = 1.0          # how long each peak measurement multiplies (one before the first notebook and one after each)
-
-
-def matmul_peak_gflops(n: int = PEAK_N, seconds: float = PEAK_SECONDS, device=None) -> float:
-    """The machine's float32 matrix-multiply rate (GFLOP/s): ``n x n`` products on ``device``
-    (default :func:`bnsae.config.device`) with torch's threads, repeated for about ``seconds``
-    after one warm-up, the best of the timed batches (``2 n^3`` flops a product). The run's
-    seconds scale by it: on a machine of peak ``P`` they stand for ``seconds * P / 344`` on one of
-    344 GFLOP/s (two cores of the project's reference machine)."""
-    dev = torch.device(device) if device is not None else config.device()
-    g = torch.Generator().manual_seed(0)
-    a, b = (torch.rand(n, n, generator=g).to(dev) for _ in range(2))
-    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
-    torch.mm(a, b)
-    sync()
-    best, t_end = 0.0, time.perf_counter() + seconds
-    while time.perf_counter() < t_end:
-        t = time.perf_counter()
-        for _ in range(2):
-            torch.mm(a, b)
-        sync()
-        best = max(best, 2 * 2 * n ** 3 / (time.perf_counter() - t) / 1e9)
-    return float(best)
 
 
 def reproduce(data=None, profile: str | None = None, out=None, progress: bool = True,

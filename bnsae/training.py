@@ -539,7 +539,7 @@ def fit_softmax(classifier: nn.Module, h2: torch.Tensor, y: torch.Tensor, tc: Tr
     return log
 
 
-def _finetune_loss(model: EvaluationModel, x, y, tc: TrainConfig, group_reg: bool, groups, idx):
+def finetune_loss(model: EvaluationModel, x, y, tc: TrainConfig, group_reg: bool, groups, idx):
     """Cross-entropy + N l2 sum |W|^2 + N l1 |W1|, |W2| + N g L_W(W1) on the rows ``idx``."""
     xx, yy = _take(x, idx), _take(y, idx)
     n = yy.shape[0]
@@ -576,7 +576,7 @@ def finetune(model: EvaluationModel, data: TrainData, tc: TrainConfig, generator
         return StageLog()
     x, y = data.x, data.y
     model.train()
-    loss = partial(_finetune_loss, model, x, y, tc, group_reg, getattr(model.layer1, "groups", 7))
+    loss = partial(finetune_loss, model, x, y, tc, group_reg, getattr(model.layer1, "groups", 7))
     driver = _make_driver(tc, list(model.parameters()), loss, model, x.shape[0], generator, x.device,
                           tc.adam_finetune_lr)
     log = _run_stage("finetune", driver, model, n_iter, x.shape[0],

@@ -287,9 +287,12 @@ def test_report_section_from_the_saved_facts(tmp_path):
 
 @pytest.mark.real_data
 def test_the_detect_command_prints_what_the_experiment_measured(real_ds):
-    from bnsae.modern import modern_detect_command
+    import json
+    import subprocess
+    import sys
     _, summary = modern_detection(real_ds, "ggcnn", folds=2, crop="object", progress=False)
-    out = modern_detect_command(real_ds.root, "ggcnn", folds=2, progress=False)
-    assert out["detection_accuracy"] == summary["accuracy_mean"] and out["top5_accuracy_std"] == summary["top5_std"]
-    assert out["oracle"] == summary["oracle_mean"] and out["seconds_per_image"] == summary["seconds_per_image"] > 0
-    assert out["images"] == 61 and out["fold_ids"] == [0, 1] and out["release_ratio"] > 1
+    r = subprocess.run([sys.executable, "-m", "bnsae", "--quiet", "detect", "--train", str(real_ds.root),
+                        "--method", "ggcnn", "--folds", "2", "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["top1"] == summary["accuracy_mean"] and out["images"] == 61

@@ -82,5 +82,5 @@ def test_report_scales_each_steps_seconds_by_the_peak_measured_around_it():
 
 
 def test_matmul_peak_is_a_positive_rate():
-    from bnsae.reproduce import matmul_peak_gflops
+    from bnsae.timing import matmul_peak_gflops
     assert 0.1 < matmul_peak_gflops(n=256, seconds=0.2, device="cpu") < 1e6

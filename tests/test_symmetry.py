@@ -225,3 +225,11 @@ def test_invariances_go_through_the_one_mechanism():
     assert xs.shape == (9, D)
     np.testing.assert_array_equal(xs[3:6], transform_patch(x, m, "shift+")[0])
     np.testing.assert_array_equal(ms[6:], transform_patch(x, m, "zoom-out")[1])
+
+
+def test_a_non_patch_input_gets_an_error_naming_the_shapes():
+    from bnsae.features.symmetries import symmetric_copies
+    with pytest.raises(ValueError, match=r"shape \(N, 4032\).*\(3, 10\)"):
+        symmetric_copies(np.zeros((3, 10)), np.zeros((3, 10)))
+    with pytest.raises(ValueError, match="mask's shape"):
+        symmetric_copies(np.zeros((2, 4032)), np.zeros((2, 576)))

@@ -46,7 +46,7 @@ from .recognition import cv_split_key
 PAPER_OBJECT_NAMES = PAPER_OBJECTS      # paper object -> z.txt names (bnsae.data.cornell)
 
 
-def _image_folds(ds, image_ids: np.ndarray, folds: int, split: str, seed: int):
+def image_folds(ds, image_ids: np.ndarray, folds: int, split: str, seed: int):
     """Fold index of each image: groups are image ids (image-wise) or object ids (object-wise)."""
     if split == "image":
         groups = image_ids
@@ -257,7 +257,7 @@ def fold_setup(ds, folds: int | None = None, split: str = "image", prof=None, se
     fs = dataset_features(ds, prof.features, device=device, progress=progress)
     usable = sorted({int(i) for i in fs.image_ids})
     usable = np.array([i for i in usable if len(ds.record(i).pos)], dtype=np.int64)
-    fold_of_image = _image_folds(ds, usable, folds, split, seed)
+    fold_of_image = image_folds(ds, usable, folds, split, seed)
     fold_of = dict(zip(usable.tolist(), fold_of_image.tolist()))
     row_fold = np.array([fold_of.get(int(i), -1) for i in fs.image_ids])
     return fs, usable, fold_of_image, row_fold

@@ -74,6 +74,20 @@ _SHIFTS = {"shift+": SHIFT_PX, "shift-": -SHIFT_PX}
 _ZOOMS = {"zoom-in": ZOOM, "zoom-out": 1.0 / ZOOM}
 
 
+def check_patches(x, mask, cfg: FeatureConfig | None = None) -> None:
+    """Raise a ValueError naming the shapes unless ``x`` and ``mask`` are the same shape
+    ``(N, 7 * S * S)``: rectangle features (4032 columns at the paper's 24x24), the only input
+    a patch transform has a meaning for."""
+    S = default_cfg(cfg).size
+    d = len(CHANNELS) * S * S
+    xs, ms = tuple(np.shape(x)), tuple(np.shape(mask))
+    if len(xs) != 2 or xs[1] != d:
+        raise ValueError(f"patch symmetries act on rectangle features of shape (N, {d}) "
+                         f"({len(CHANNELS)} channels of {S}x{S}), not on an array of shape {xs}")
+    if ms != xs:
+        raise ValueError(f"patch symmetries: the mask's shape {ms} differs from the features' {xs}")
+
+
 def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
     """Features ``(N, 4032)`` of the rectangles' patches mirrored or turned, computed from
     the features: ``"mirror-cols"`` mirrors the 24x24 blocks left-right and negates Nx,
@@ -85,6 +99,7 @@ def transform_patch(x, mask, kind: str, cfg: FeatureConfig | None = None):
     positives (``bnsae.mining``) and to average the search's margins
     (:meth:`bnsae.detection.Evaluator.symmetric_margin`). The names of :data:`INVARIANCES`
     go to :func:`shift_patch` and :func:`zoom_patch`."""
+    check_patches(x, mask, cfg)
     if kind in _SHIFTS:
         return shift_patch(x, mask, _SHIFTS[kind], cfg)
     if kind in _ZOOMS:

@@ -8,7 +8,7 @@ Cornell positives) -> :mod:`.pipeline` (hole filling, the two crop protocols, in
 validation curve) -> :mod:`.evaluate` (k-fold detection with the rectangle metric, cached).
 """
 from .decode import decode_grasps, local_maxima
-from .evaluate import detect_grasps, modern_detect_command, modern_detection
+from .evaluate import detect_grasps, modern_detection
 from .nets import GGCNN, METHODS, GRConvNet, build_net, map_loss
 from .pipeline import CROPS, prepare_image
 from .settings import ModernConfig, modern_config
@@ -17,4 +17,4 @@ from .train import train_net
 
 __all__ = ["CROPS", "GGCNN", "GRConvNet", "METHODS", "ModernConfig", "build_net", "decode_angle",
            "decode_grasps", "detect_grasps", "encode_angle", "grasp_maps", "local_maxima", "map_loss",
-           "modern_config", "modern_detect_command", "modern_detection", "prepare_image", "train_net"]
+           "modern_config", "modern_detection", "prepare_image", "train_net"]

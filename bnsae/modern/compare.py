@@ -33,7 +33,7 @@ from ..detection import detect
 from ..experiments.detection import detection_results, fold_setup, judge as search_judge
 from ..experiments.noise_floor import paired_difference
 from ..mining import search_evaluator_cached
-from ..reproduce import matmul_peak_gflops
+from ..timing import matmul_peak_gflops
 from .evaluate import detect_grasps, modern_detection, run_folds, training_subset
 from .nets import METHODS, build_net
 from .pipeline import prepare_image
@@ -232,7 +232,7 @@ def speed(ds, methods, image_ids, prof=None, seed: int = 0, folds: int = 5, spli
     """Seconds per image of each method measured in one run, alternately on the same images
     (each image's fastest of ``repeats``, the median over images: on a shared machine the least
     disturbed run), with the float32 matmul peak measured before and after
-    (:func:`bnsae.reproduce.matmul_peak_gflops`). A network's speed does not depend on its
+    (:func:`bnsae.timing.matmul_peak_gflops`). A network's speed does not depend on its
     weights: GR-ConvNet and GG-CNN run freshly initialised; BN-SAE's search runs the evaluator
     trained for it on fold 0 (:func:`bnsae.mining.search_evaluator_cached`, trained if missing).
     Both count reading the image's files; then the networks' finding the object

@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from .. import cache, config
 from ..data.cornell import load_dataset, root_fingerprint
-from ..experiments.detection import _image_folds
+from ..experiments.detection import image_folds
 from ..metrics import rectangle_metric
 from ..paper import LENZ_DETECTION_RECALLED
 from ..rectangles import rects_from_params
@@ -36,16 +36,13 @@ from .pipeline import batch_tensor, check_crop, crop_affine, crop_sample, prepar
 from .settings import ModernConfig, modern_config
 from .train import train_net
 
-# What this module computes, in the cache key beside the "detection" stage's code version:
-# change it when the computation changes (cache.CODE_VERSIONS has no "modern" stage).
-MODERN_CODE = 1
 
 
 def fold_of_images(ds, image_ids, folds: int, split: str, seed: int) -> np.ndarray:
     """Fold index of each image id: the fold function of BN-SAE's detection experiment
     (groups are image ids for ``split="image"``, object ids for ``"object"``, dealt by
     :func:`bnsae.data.splits.kfold_indices` under ``seed``), so both meet the same folds."""
-    return _image_folds(ds, np.asarray(image_ids, dtype=np.int64), folds, split, seed)
+    return image_folds(ds, np.asarray(image_ids, dtype=np.int64), folds, split, seed)
 
 
 def detect_grasps(net, method: str, p, cfg: ModernConfig, crop: str, device=None, num: int | None = None):
@@ -206,7 +203,7 @@ def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, sp
 
     results = []
     for f in run_folds(folds, fold_ids):
-        key = cache.make_key("detection", modern=MODERN_CODE, method=method, folds=folds, split=split, crop=crop,
+        key = cache.make_key(("detection", "modern"), method=method, folds=folds, split=split, crop=crop,
                              seed=seed, fold=f, modern_config=cfg.fields(method),
                              search=config.as_dict(prof.search), depth_source=prof.features.depth_source,
                              data={"root": str(ds.root), "fingerprint": root_fingerprint(ds.root)},
@@ -219,24 +216,3 @@ def modern_detection(ds, method: str = "grconvnet", folds: int | None = None, sp
     return per_image, _summary(per_image, method, crop, split, folds, seed, prof, cfg, device, ds, recs, fold,
                                [i["trained"] for i in infos], [i["train_seconds"] for i in infos],
                                [i["curve"] for i in infos])
-
-
-def modern_detect_command(train_root, method: str = "grconvnet", folds: int | None = None, split: str = "image",
-                          crop: str = "object", profile=None, progress: bool = True, fold_ids=None) -> dict:
-    """``python -m bnsae detect --method grconvnet|ggcnn``: the dict of
-    :func:`bnsae.experiments.detection.detect_command` (``detection_accuracy`` top-1,
-    ``top5_accuracy``, ``oracle`` the ceiling, each with its ``_std`` over folds, ``per_fold``,
-    ``mean_best_iou``, ``images``, ``per_object``) plus ``seconds_per_image``, ``crop``,
-    ``train_crops`` and ``release_ratio`` (how many times fewer crops than the release's)."""
-    prof = config.profile(profile)
-    ds = load_dataset(train_root)
-    per_image, s = modern_detection(ds, method, folds, split, crop, prof, progress=progress, fold_ids=fold_ids)
-    per_object = per_image.groupby("object_name").best_iou.mean()
-    return {"method": method, "detector": s["detector"], "crop": crop, "split": split, "folds": s["folds"],
-            "fold_ids": s["fold_ids"], "detection_accuracy": s["accuracy_mean"],
-            "detection_accuracy_std": s["accuracy_std"], "per_fold": s["per_fold"],
-            "top5_accuracy": s["top5_mean"], "top5_accuracy_std": s["top5_std"],
-            "oracle": s["oracle_mean"], "oracle_std": s["oracle_std"], "mean_best_iou": s["mean_best_iou"],
-            "images": int(len(per_image)), "per_object": {str(k): float(v) for k, v in per_object.items()},
-            "seconds_per_image": s["seconds_per_image"], "train_crops": s["train_crops"],
-            "release_ratio": s["release_ratio"]}
