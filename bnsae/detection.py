@@ -38,13 +38,14 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy import ndimage
 from scipy.special import expit
 
 from . import config
 from .config import SearchConfig, profile
-from .features import (CHANNELS, casewise_depth_whiten, image_raw_features, image_rectangle_features,
-                       image_symmetric_inputs, to_network_input)
+from .features import CHANNELS, block_columns, crop_blocks, image_block_inputs, image_symmetric_inputs
+from .models import SAELayer, SoftmaxClassifier
 from .rectangles import rects_from_params
 
 
@@ -359,15 +360,7 @@ class Evaluator:
         return out
 
     def margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
-        buf = []                              # one input buffer for every batch (no fresh pages per batch)
-
-        def margins_of(r, fcfg, dev):
-            if not buf:
-                buf.append(torch.empty((len(r), len(CHANNELS) * fcfg.size ** 2), device=dev))
-            x = image_rectangle_features(rgb, depth, r, self.whitener, fcfg, dev, points=points,
-                                         out=buf[0][:len(r)])                                    # (B, 4032)
-            return self.model.decision_function(x)
-        return self._per_batch(rects, margins_of)
+        return window_margins([self], rgb, depth, rects, points)[0]
 
     def symmetric_margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray,
                          points=None) -> np.ndarray:
@@ -555,33 +548,95 @@ def _shares_features(evaluators) -> bool:
 
 def shared_margins(evaluators, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray) -> list[np.ndarray]:
     """Each :class:`Evaluator`'s logit margins of ``rects`` on one image (what
-    :meth:`Evaluator.margin` returns, bit for bit), from one feature extraction: Lenz steps 1-7
-    (the raw features and the case-wise depth whitening, which depend on the image and the
-    feature settings only) once per batch of ``batch`` rectangles, then each evaluator's own
-    training-set whitening (steps 8-9) and network. The evaluators must share their feature
-    settings, device and batch (:func:`detect_many` checks)."""
+    :meth:`Evaluator.margin` returns, bit for bit), from one feature extraction
+    (:func:`window_margins`). The evaluators must share their feature settings, device and
+    batch (:func:`detect_many` checks)."""
+    return window_margins(list(evaluators), rgb, depth, rects)
+
+
+def window_blocks(rects: np.ndarray, fcfg) -> np.ndarray:
+    """The crop block ``(i0, i1, j0, j1)`` (n, 4) outside which each window's network input is
+    zero: :func:`bnsae.features.crop_blocks` for the ``default`` preset without oversampling
+    (its ``inside`` mask is exactly the keep-aspect crop's rectangle), the whole crop otherwise
+    (the ``lenz`` preset's soft masks, oversampled crops) and for degenerate windows."""
+    S = int(fcfg.size)
+    n = len(rects)
+    if fcfg.preset != "default" or int(fcfg.oversample) > 1 or n == 0:
+        return np.tile(np.array([0, S, 0, S], dtype=np.int64), (n, 1))
+    b = crop_blocks(rects, S)
+    empty = (b[:, 1] <= b[:, 0]) | (b[:, 3] <= b[:, 2])
+    b[empty] = (0, S, 0, S)
+    return b
+
+
+def _block_scorer(model, cols: np.ndarray, n_inputs: int):
+    """``f(x_block) -> (n,)`` float64 logit margins of ``model`` for network inputs given only on
+    the columns ``cols`` (the rest zero). A first layer ``sigm(W x + b)`` (:class:`SAELayer`)
+    multiplies only ``W[:, cols]`` (eq. 1 of the zero columns is nothing: the same margins up to
+    float32 rounding, ~56% of the multiply-adds on the paper search's windows); any other model
+    gets its dense input back and :meth:`decision_function`."""
+    l1 = getattr(model, "layer1", None)
+    if type(l1) is SAELayer and len(cols) < n_inputs:
+        w = l1.weight[:, torch.as_tensor(cols, device=l1.weight.device)].contiguous()
+        bias = l1.bias
+
+        def margins(xb):
+            h1 = torch.sigmoid(F.linear(xb, w, bias))                              # layer 1 on the block
+            z = model.classifier(model.layer2(h1)).double()                         # as decision_function
+            return z[:, SoftmaxClassifier.GRASPABLE] - z[:, 1 - SoftmaxClassifier.GRASPABLE]
+        return margins
+    if len(cols) == n_inputs:
+        return model.decision_function                                            # the whole crop
+    idx = torch.as_tensor(cols)
+
+    def dense(xb):
+        x = xb.new_zeros((xb.shape[0], n_inputs))
+        x[:, idx.to(xb.device)] = xb
+        return model.decision_function(x)
+    return dense
+
+
+def window_margins(evaluators, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray,
+                   points=None) -> list[np.ndarray]:
+    """The logit margins (K,) float64 of ``rects`` on one image under each :class:`Evaluator`
+    of ``evaluators`` (sharing feature settings, device and batch), eq. (3)'s ranked quantity.
+
+    The windows are grouped by their crop block (:func:`window_blocks`: a search window's Lenz
+    features are zero in the keep-aspect crop's padding rows), each group in batches of
+    ``batch``: Lenz steps 1-7 once per batch for all evaluators, then each evaluator's
+    training-set whitening (steps 8-9) of the block's columns only
+    (:func:`bnsae.features.image_block_inputs`, bit for bit the dense input's columns) and its
+    network on them (:func:`_block_scorer`)."""
     first = evaluators[0]
     fcfg = first.feature_cfg or profile().features
     dev = first.device or config.device()
     batch = int(first.batch or profile().search.batch)
     rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
     outs = [np.zeros(len(rects), dtype=np.float64) for _ in evaluators]
+    if len(rects) == 0:
+        return outs
     for e in evaluators:
         if hasattr(e.model, "eval"):
             e.model.eval()
-    buf = None
+    S = int(fcfg.size)
+    D = len(CHANNELS) * S * S
+    blocks = window_blocks(rects, fcfg)
+    code = ((blocks[:, 0] * (S + 1) + blocks[:, 1]) * (S + 1) + blocks[:, 2]) * (S + 1) + blocks[:, 3]
+    _, first, group = np.unique(code, return_index=True, return_inverse=True)
+    keys, group = blocks[first], group.reshape(-1)
+    bufs = [torch.empty(min(batch, len(rects)) * D, device=dev) for _ in evaluators]
     with torch.no_grad():
-        for s in range(0, len(rects), batch):
-            raw = image_raw_features(rgb, depth, rects[s:s + batch], fcfg, dev)
-            x, m = raw.flat()
-            casewise_depth_whiten(x, m, fcfg, out=x)                       # step 7, in place
-            mv = raw.mask.reshape(len(x), len(CHANNELS), -1)
-            pair = (mv[:, 0], mv[:, 1])                                     # depth mask, colour mask
-            if buf is None:
-                buf = torch.empty((len(x), x.shape[1]), device=dev)
-            for e, o in zip(evaluators, outs):
-                inp = to_network_input(x, pair, e.whitener, fcfg, out=buf[:len(x)])
-                o[s:s + len(x)] = e.model.decision_function(inp).cpu().numpy()
+        for g, key in enumerate(keys):
+            idx = np.nonzero(group == g)[0]
+            cols = block_columns(key, S)
+            scorers = [_block_scorer(e.model, cols, D) for e in evaluators]
+            for s in range(0, len(idx), batch):
+                sel = idx[s:s + batch]
+                views = [b[:len(sel) * len(cols)].view(len(sel), len(cols)) for b in bufs]
+                image_block_inputs(rgb, depth, rects[sel], [e.whitener for e in evaluators], key, fcfg, dev,
+                                   points=points, outs=views)
+                for f, x, o in zip(scorers, views, outs):
+                    o[sel] = f(x).cpu().numpy()
     return outs
 
 

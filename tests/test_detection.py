@@ -544,3 +544,35 @@ def test_table_surface_recovers_a_polynomial_table_under_an_object():
     got = table_surface(depth.astype(np.float32), border=10)
     assert got.dtype == np.float32 and got.shape == (H, W)
     np.testing.assert_allclose(got, table, atol=2e-6)
+
+
+def test_window_margins_equal_the_dense_network_on_every_window():
+    """The search's margins from the crop blocks' columns (window_margins) equal the network on
+    the dense input (image_rectangle_features + decision_function) up to float32 rounding, for
+    windows of every shape (wide, square, tall, random) and batch splits; a model whose first
+    layer is not sigm(W x + b) (bnsae+bnsae) gets the dense input and the same margins."""
+    import torch
+    from bnsae.detection import window_blocks, window_margins
+    from bnsae.features import FeatureWhitener, image_rectangle_features
+    from bnsae.models import build_model
+    rng = np.random.default_rng(6)
+    rgb, bg, mask = _scene(rng)
+    depth = (np.full((H, W), 1.0) - 0.03 * mask + rng.normal(0, 0.002, (H, W))).astype(np.float32)
+    depth[rng.random((H, W)) < 0.03] = 0.0
+    w = FeatureWhitener()
+    w.mean_, w.scale_ = rng.normal(0, 0.1, 4032).astype(np.float32), np.full(7, 1.5, np.float32)
+    n = 200
+    rects = rects_from_params(rng.uniform(250, 390, n), rng.uniform(180, 300, n), rng.uniform(0, np.pi, n),
+                              rng.choice([10.0, 30.0, 50.0, 90.0], n), rng.choice([10.0, 30.0, 50.0, 90.0], n))
+    fcfg = profile("ci").features
+    assert len(np.unique(window_blocks(rects, fcfg), axis=0)) > 4
+    dense = image_rectangle_features(rgb, depth, rects, w, fcfg, device="cpu")
+    for variant in ("sae+bnsae", "bnsae+bnsae"):
+        model = build_model(variant, hidden=(32, 16), generator=torch.Generator().manual_seed(0)).eval()
+        want = model.decision_function(dense).numpy()
+        evs = [Evaluator(w, model, fcfg, batch=b, device="cpu") for b in (23, 4096)]
+        for e in evs:
+            got = window_margins([e], rgb, depth, rects)[0]
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+            assert np.argmax(got) == np.argmax(want)
+        np.testing.assert_array_equal(evs[0].margin(rgb, depth, rects), window_margins([evs[0]], rgb, depth, rects)[0])

@@ -654,3 +654,53 @@ def test_image_raw_features_equal_raw_rectangle_features():
     np.testing.assert_allclose(fx.image_raw_features(rgb, depth2, rects, CFG, device="cpu").x.numpy(),
                                ref2.x.numpy(), atol=1e-5)
     assert fx.image_raw_features(rgb, depth, rects[:0], CFG, device="cpu").x.shape == (0, 7, 24, 24)
+
+
+def test_crop_blocks_are_where_the_keep_aspect_crop_lies_inside_the_rectangle():
+    """crop_blocks: the rows and columns of crop_grid's ``inside``; a 90 x 10 px window fills the
+    middle 2 of 24 rows and every column, a square every row, a tall one the middle columns."""
+    from bnsae.data.cornell import rects_from_params
+    rgb, depth = _scene()
+    rects = np.concatenate([_random_rects(40, *depth.shape),
+                            rects_from_params(np.array([64.0] * 3), np.array([48.0] * 3), np.array([0.3, 1.0, 2.0]),
+                                              np.array([90.0, 30.0, 10.0]), np.array([10.0, 30.0, 60.0]))])
+    b = fx.crop_blocks(rects, 24)
+    atlas, _ = fx.image_channels(rgb, depth, CFG, None, "cpu")
+    r = torch.as_tensor(rects, dtype=torch.float32)
+    inside = fx.crop_grid(atlas, r, torch.zeros(len(r), dtype=torch.long), 24)[1].numpy() > 0
+    for k in range(len(rects)):
+        rows, cols = np.nonzero(inside[k].any(1))[0], np.nonzero(inside[k].any(0))[0]
+        assert (b[k, 0], b[k, 1], b[k, 2], b[k, 3]) == (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
+        assert inside[k, b[k, 0]:b[k, 1], b[k, 2]:b[k, 3]].all()       # the block is a full rectangle
+    # by hand: 90 x 10 has a 3.75 px step and 40 px padding, row centres (i + .5) 3.75 - 40 in [0, 10]
+    # for i = 11, 12; 10 x 60: 2.5 px, 25 px, column centres (j + .5) 2.5 - 25 in [0, 10] for j = 10..13
+    assert tuple(b[-3]) == (11, 13, 0, 24) and tuple(b[-2]) == (0, 24, 0, 24) and tuple(b[-1]) == (0, 24, 10, 14)
+
+
+def test_block_inputs_are_the_network_inputs_columns_bit_for_bit():
+    """image_block_inputs / block_network_input: the block's columns of image_rectangle_features
+    exactly (the visible fraction of step 9 counted over the whole crop), for one or several
+    whiteners, and zero in the dense input's other columns; a whitener of another threshold too."""
+    from bnsae.data.cornell import rects_from_params
+    rgb, depth = _scene()
+    rng = np.random.default_rng(3)
+    wide = rng.uniform(16, 40, 60)                                   # windows twice as wide as high
+    rects = rects_from_params(rng.uniform(30, 98, 60), rng.uniform(30, 66, 60), rng.uniform(0, np.pi, 60), wide,
+                              wide / 2).astype(np.float32)
+    blocks = fx.crop_blocks(rects, 24)
+    key = (int(blocks[:, 0].min()), int(blocks[:, 1].max()), int(blocks[:, 2].min()), int(blocks[:, 3].max()))
+    assert key != (0, 24, 0, 24)                                     # the test needs padding rows
+    ref, w = _composed_input(rgb, depth, rects, CFG)
+    w2 = fx.FeatureWhitener(mask_threshold=0.5)
+    w2.mean_, w2.scale_ = w.mean_ + 0.1, w.scale_ * 2
+    ref2 = fx.image_rectangle_features(rgb, depth, rects, w2, CFG, device="cpu")
+    cols = fx.block_columns(key, 24)
+    got, got2 = fx.image_block_inputs(rgb, depth, rects, [w, w2], key, CFG, device="cpu", chunk=17)
+    np.testing.assert_array_equal(got.numpy(), ref.numpy()[:, cols])
+    np.testing.assert_array_equal(got2.numpy(), ref2.numpy()[:, cols])
+    rest = np.setdiff1d(np.arange(4032), cols)
+    assert np.all(ref.numpy()[:, rest] == 0) and np.all(ref2.numpy()[:, rest] == 0)
+    full = fx.image_block_inputs(rgb, depth, rects, [w], (0, 24, 0, 24), CFG, device="cpu")[0]
+    np.testing.assert_array_equal(full.numpy(), ref.numpy())
+    with pytest.raises(ValueError, match="outs must be"):
+        fx.image_block_inputs(rgb, depth, rects, [w], key, CFG, device="cpu", outs=[torch.empty(60, 4032)])

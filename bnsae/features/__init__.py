@@ -36,26 +36,27 @@ way and what was measured: docs/features.md and docs/decisions.md ("Features: on
 from ..config import CHANNELS
 from .dataset import _compute_dataset  # noqa: F401  (dataset_features calls it through here; a test replaces it)
 from .dataset import FeatureSet, dataset_features, rectangles_features
-from .extract import (RawFeatures, image_raw_features, image_rectangle_features, image_symmetric_inputs,
-                      raw_rectangle_features)
-from .geometry import Atlas, crop_grid, crop_rectangles, rect_frames
+from .extract import (RawFeatures, image_block_inputs, image_raw_features, image_rectangle_features,
+                      image_symmetric_inputs, raw_rectangle_features)
+from .geometry import Atlas, crop_blocks, crop_grid, crop_rectangles, rect_frames
 from .steps import (YUV_MATRIX, YUV_SCALE, area_average, colour, extract_chunk, fill_holes, fit_table_surface,
                     image_channels, masked_depth, open3d_normal_image, patch_normals, point_cloud_normals,
                     remove_depth_outliers, rgb_to_yuv)
 from .symmetries import HALF_TURN, PATCH_SYMMETRIES, VERTEX_ORDERS, flip_features, transform_patch
-from .whiten import (FeatureWhitener, binarize, casewise_depth_whiten, channel_slice, network_input, prepare_inputs,
-                     scaled_mask, to_network_input)
+from .whiten import (FeatureWhitener, binarize, block_columns, block_network_input, casewise_depth_whiten, channel_slice,
+                     network_input, prepare_inputs, scaled_mask, to_network_input)
 
 __all__ = [
     "CHANNELS", "YUV_MATRIX", "YUV_SCALE",
     # steps 1-6 and the extractor
-    "rect_frames", "crop_grid", "crop_rectangles", "Atlas", "fit_table_surface", "rgb_to_yuv",
+    "rect_frames", "crop_grid", "crop_blocks", "crop_rectangles", "Atlas", "fit_table_surface", "rgb_to_yuv",
     "open3d_normal_image", "image_channels", "masked_depth", "remove_depth_outliers", "fill_holes",
     "patch_normals", "point_cloud_normals", "colour", "area_average", "extract_chunk",
     "RawFeatures", "raw_rectangle_features", "image_raw_features",
     # steps 7-9
     "channel_slice", "binarize", "casewise_depth_whiten", "FeatureWhitener", "scaled_mask", "network_input",
-    "to_network_input", "prepare_inputs", "image_rectangle_features", "image_symmetric_inputs",
+    "to_network_input", "block_columns", "block_network_input", "prepare_inputs", "image_rectangle_features",
+    "image_block_inputs", "image_symmetric_inputs",
     # datasets, symmetries
     "FeatureSet", "dataset_features", "rectangles_features",
     "VERTEX_ORDERS", "HALF_TURN", "flip_features", "PATCH_SYMMETRIES", "transform_patch",

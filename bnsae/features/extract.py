@@ -29,10 +29,10 @@ from .geometry import give_buffer
 from .lenz import extract_lenz
 from .steps import extract_chunk, image_channels
 from .symmetries import PATCH_SYMMETRIES, transform_patch
-from .whiten import casewise_depth_whiten, FeatureWhitener, to_network_input
+from .whiten import block_network_input, casewise_depth_whiten, FeatureWhitener, to_network_input
 
 __all__ = ["RawFeatures", "raw_rectangle_features", "image_raw_features", "image_rectangle_features",
-           "image_symmetric_inputs"]
+           "image_block_inputs", "image_symmetric_inputs"]
 
 
 @dataclass
@@ -282,6 +282,43 @@ def image_rectangle_features(rgb, depth, rects, whitener: FeatureWhitener, cfg: 
         atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
         _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers)
     return out
+
+
+def image_block_inputs(rgb, depth, rects, whiteners, block, cfg: FeatureConfig | None = None, device=None,
+                       points=None, chunk: int = 1024, outs=None) -> list:
+    """The network inputs of many rectangles of one image restricted to one crop block
+    (:func:`~bnsae.features.whiten.block_network_input`), one (N, 7*r*c) tensor per whitener of
+    ``whiteners``: the columns :func:`~bnsae.features.whiten.block_columns` of
+    :func:`image_rectangle_features`, bit for bit, when every rectangle's crop lies inside
+    ``block = (i0, i1, j0, j1)`` (:func:`~bnsae.features.geometry.crop_blocks`; the search groups
+    its windows by block). Steps 1-6 and the case-wise whitening run once for all whiteners
+    (the search scores one image with several networks at once). ``outs``: one buffer per whitener."""
+    cfg = default_cfg(cfg)
+    device = device_of(device)
+    rects = _rects_tensor(rects, device)
+    i0, i1, j0, j1 = (int(v) for v in block)
+    N, cols = rects.shape[0], len(CHANNELS) * (i1 - i0) * (j1 - j0)
+    if outs is None:
+        outs = [torch.empty((N, cols), device=device) for _ in whiteners]
+    for o in outs:
+        if tuple(o.shape) != (N, cols) or o.dtype != torch.float32 or not o.is_contiguous():
+            raise ValueError(f"outs must be contiguous float32 tensors of shape {(N, cols)}, not "
+                             f"{o.dtype} {tuple(o.shape)}")
+    if N == 0:
+        return outs
+    for w in whiteners:
+        w._check()
+    index = torch.zeros(N, dtype=torch.long, device=device)
+
+    def consume(a, b, xc, md, mc):
+        casewise_depth_whiten(xc, (md, mc), cfg, out=xc)            # step 7, per rectangle, in the scratch chunk
+        for w, o in zip(whiteners, outs):
+            block_network_input(xc, (md, mc), w, (i0, i1, j0, j1), cfg, out=o[a:b])
+
+    with _feature_threads() as workers:
+        atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
+        _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers)
+    return outs
 
 
 def image_symmetric_inputs(rgb, depth, rects, whitener: FeatureWhitener, cfg: FeatureConfig | None = None,

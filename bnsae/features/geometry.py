@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from ..rectangles import rect_frames  # the crop frame (Lenz step 2): one copy, in bnsae.rectangles
 
-__all__ = ["rect_frames", "Atlas", "crop_grid", "sample", "crop_rectangles"]
+__all__ = ["rect_frames", "Atlas", "crop_grid", "crop_blocks", "sample", "crop_rectangles"]
 
 
 # --------------------------------------------------------------------------- the atlas
@@ -123,6 +123,46 @@ def _grid_base(size: int, device) -> torch.Tensor:
     return _GRID_BASES[key]
 
 
+def _crop_lines(w: torch.Tensor, h: torch.Tensor, size: int, keep_aspect: bool = True):
+    """The crop's sampling step and padding for rectangles of width ``w`` and height ``h`` (n,):
+    ``(sx, sy, step, offx, offy, ins_x, ins_y)``, ``ins_x`` / ``ins_y`` (n,S) float32 1 where the
+    crop column / row centre lies inside the rectangle (the inside flag is separable)."""
+    if keep_aspect:
+        sx = sy = step = torch.maximum(w, h) / size
+        offx, offy = (size * sx - w) / 2, (size * sy - h) / 2
+    else:
+        sx, sy = w / size, h / size
+        step = torch.maximum(sx, sy)
+        offx = offy = torch.zeros_like(w)
+    t = torch.arange(size, device=w.device, dtype=torch.float32)
+    # crop-frame coordinates of the sample centres
+    cx = (t[None, :] + 0.5) * sx[:, None] - offx[:, None]                     # (n,S) along ex
+    cy = (t[None, :] + 0.5) * sy[:, None] - offy[:, None]                     # (n,S) along ey
+    ins_x = ((cx >= 0) & (cx <= w[:, None])).to(torch.float32)
+    ins_y = ((cy >= 0) & (cy <= h[:, None])).to(torch.float32)
+    return sx, sy, step, offx, offy, ins_x, ins_y
+
+
+def crop_blocks(rects, size: int, keep_aspect: bool = True) -> np.ndarray:
+    """The rows and columns of each rectangle's ``size x size`` crop that lie inside it
+    (:func:`crop_grid`'s ``inside`` is zero elsewhere, whatever the image): ``(n, 4)`` int64
+    ``i0, i1, j0, j1`` (rows ``i0:i1``, columns ``j0:j1``; all zero for a degenerate rectangle).
+    Lenz's keep-aspect crop pads the short side: a 90 x 10 px window fills 3 of 24 rows, so
+    every crop feature and network input outside its block is zero (Lenz steps 6, 9)."""
+    r = torch.as_tensor(np.asarray(rects, dtype=np.float32)).reshape(-1, 4, 2)
+    _, _, _, w, h = rect_frames(r)
+    ins_x, ins_y = _crop_lines(w, h, size, keep_aspect)[5:]
+    out = np.zeros((r.shape[0], 4), dtype=np.int64)
+    for k, ins in ((0, ins_y), (2, ins_x)):
+        on = ins.numpy() > 0
+        anyon = on.any(1)
+        first = on.argmax(1)
+        last = size - on[:, ::-1].argmax(1)
+        out[:, k] = np.where(anyon, first, 0)
+        out[:, k + 1] = np.where(anyon, last, 0)
+    return out
+
+
 def crop_grid(atlas: Atlas, rects: torch.Tensor, image_index: torch.Tensor, size: int, keep_aspect: bool = True):
     """Where the S x S crop of each rectangle samples ``atlas`` (Lenz step 2, with step 6's geometry).
 
@@ -141,19 +181,8 @@ def crop_grid(atlas: Atlas, rects: torch.Tensor, image_index: torch.Tensor, size
     dev = atlas.tensor.device
     n = rects.shape[0]
     o, ex, ey, w, h = rect_frames(rects)
-    if keep_aspect:
-        sx = sy = step = torch.maximum(w, h) / size
-        offx, offy = (size * sx - w) / 2, (size * sy - h) / 2
-    else:
-        sx, sy = w / size, h / size
-        step = torch.maximum(sx, sy)
-        offx = offy = torch.zeros_like(w)
+    sx, sy, step, offx, offy, ins_x, ins_y = _crop_lines(w, h, size, keep_aspect)
     t = torch.arange(size, device=dev, dtype=torch.float32)
-    # crop-frame coordinates of the sample centres; the inside-rectangle flag is separable
-    cx = (t[None, :] + 0.5) * sx[:, None] - offx[:, None]                     # (n,S) along ex
-    cy = (t[None, :] + 0.5) * sy[:, None] - offy[:, None]                     # (n,S) along ey
-    ins_x = ((cx >= 0) & (cx <= w[:, None])).to(torch.float32)
-    ins_y = ((cy >= 0) & (cy <= h[:, None])).to(torch.float32)
     inside = ins_y[:, :, None] * ins_x[:, None, :]                            # (n,S,S), rows = crop y
     # image coordinates: xy(i, j) = a0 + j * du + i * dv
     a0 = o + (0.5 * sx - offx)[:, None] * ex + (0.5 * sy - offy)[:, None] * ey

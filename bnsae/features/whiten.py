@@ -29,7 +29,7 @@ from ..config import CHANNELS, FeatureConfig
 from ._common import default_cfg
 
 __all__ = ["channel_slice", "binarize", "casewise_depth_whiten", "FeatureWhitener", "scaled_mask",
-           "network_input", "to_network_input", "prepare_inputs"]
+           "network_input", "to_network_input", "block_columns", "block_network_input", "prepare_inputs"]
 
 C7 = len(CHANNELS)
 
@@ -259,6 +259,48 @@ def to_network_input(x, mask, whitener: FeatureWhitener, cfg: FeatureConfig | No
     whitener._whiten(xt, masks, o, apply_mask=whitener.mask_threshold != cfg.mask_threshold)
     network_input(o, masks, cfg, out=o)
     return o.numpy() if to_np else o
+
+
+def block_columns(block, size: int) -> np.ndarray:
+    """The columns of a (N, 7*S*S) network input that hold the crop rows ``i0:i1`` and columns
+    ``j0:j1`` of every channel (``block = (i0, i1, j0, j1)``; step 8's order), in the order of
+    :func:`block_network_input`'s output."""
+    i0, i1, j0, j1 = (int(v) for v in block)
+    S = int(size)
+    ii, jj = np.arange(i0, i1), np.arange(j0, j1)
+    return (np.arange(C7)[:, None, None] * S * S + ii[None, :, None] * S + jj[None, None, :]).reshape(-1)
+
+
+def block_network_input(x: torch.Tensor, mask, whitener: FeatureWhitener, block, cfg: FeatureConfig | None = None,
+                        out: torch.Tensor | None = None) -> torch.Tensor:
+    """The columns :func:`block_columns` of :func:`to_network_input` (Lenz steps 7-9), bit for
+    bit, for windows whose masks are zero outside the crop block ``(i0, i1, j0, j1)`` (the
+    keep-aspect crop's padding, :func:`bnsae.features.geometry.crop_blocks`): every other column
+    of their network input is zero, so the network's first layer needs only these.
+
+    ``x`` (n,7,S,S) or (n,4032) float32 tensor after :func:`casewise_depth_whiten`, ``mask`` the
+    pair (depth mask, colour mask) (n,S,S) or 7 per-channel masks; returns (n, 7*r*c) float32,
+    into ``out`` when given. The visible fractions of step 9 are counted over the whole crop."""
+    cfg = default_cfg(cfg)
+    whitener._check()
+    i0, i1, j0, j1 = (int(v) for v in block)
+    S = cfg.size
+    n = x.shape[0]
+    r, c = i1 - i0, j1 - j0
+    o = torch.empty((n, C7 * r * c), device=x.device) if out is None else out
+    ov = o.view(n, C7, r, c)
+    mean = torch.as_tensor(whitener.mean_, device=x.device).view(C7, S, S)[:, i0:i1, j0:j1]
+    scale = torch.as_tensor(whitener.scale_, device=x.device).view(C7, 1, 1)
+    torch.sub(x.reshape(n, C7, S, S)[:, :, i0:i1, j0:j1], mean, out=ov).div_(scale)
+    masks = _channel_masks(mask, n, x.device)                  # (n, S*S) each
+
+    def factor(m):
+        f = _scaled_masks([m], cfg)[0].view(n, S, S)[:, i0:i1, j0:j1]
+        if whitener.mask_threshold != cfg.mask_threshold:
+            f = f * _above(m, whitener.mask_threshold).view(n, S, S)[:, i0:i1, j0:j1]
+        return f
+    _mul_by_channel(ov, masks, _per_mask(masks, factor))
+    return o
 
 
 def prepare_inputs(train, test, cfg: FeatureConfig | None = None):
