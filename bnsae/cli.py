@@ -396,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("reproduce", help="run the notebook suite and write REPORT.md")
     r.add_argument("--data", default=None, help="Cornell root (default: $BNSAE_DATA, data/cornell, synthetic)")
-    r.add_argument("--profile", choices=("paper", "ci"), default=None)
+    r.add_argument("--profile", choices=("paper", "ci", "lesson"), default=None)
     r.add_argument("--out", default=None)
     r.set_defaults(func=cmd_reproduce)
     return p

@@ -353,11 +353,16 @@ PROFILES = {
         experiment=ExperimentConfig(seeds=(0,), folds=3, detection_images_per_fold=3, claims_folds_max_images=0),
     ),
 }
+# The course's profile (``bash scripts/run.sh lab``): the CI sizes under their own name, so that a
+# lesson runs while it is read (each at most 3 minutes on 2 cores on the default data; docs/results.md
+# gives the seconds per lesson) and its caches are its own.
+PROFILES["lesson"] = dataclasses.replace(PROFILES["ci"], name="lesson")
 
 # Kept beside PROFILES, not inside Profile: every prediction cache key holds the profile (less
 # detection, recognition_key), and a new Profile field would invalidate them all.
 CALIBRATION = {"paper": CalibrationConfig(), "ci": CalibrationConfig(depth_images=12, networks=(), size_samples=1,
                                                                           fold_seeds=1)}
+CALIBRATION["lesson"] = CALIBRATION["ci"]
 
 
 def calibration(prof: "Profile | None" = None) -> CalibrationConfig:

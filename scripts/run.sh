@@ -76,6 +76,8 @@ case "$job" in
     fi
     exec python -m pytest -p no:cacheprovider -m browser -rs -v -s tests/test_browser.py "$@" ;;
   lab)
+    export BNSAE_PROFILE=${BNSAE_PROFILE:-lesson}
+    echo "[lab] profile $BNSAE_PROFILE (BNSAE_PROFILE=paper for the paper's sizes; BNSAE_DATA=ROOT for a real Cornell copy)"
     if [ "$(id -u)" = 0 ]; then
       echo "[lab] running as root (as in most containers): passing --allow-root to Jupyter"
       set -- --allow-root "$@"

@@ -146,3 +146,17 @@ def test_nbconfig():
     assert lab["@jupyterlab/notebook-extension:tracker"]["autoStartDefaultKernel"] is True
     ignore = (REPO / ".gitignore").read_text()
     assert "nbconfig/lab/user-settings/" in ignore and "nbconfig/lab/workspaces/" in ignore
+
+
+def test_the_lesson_profile_is_the_ci_sizes_under_its_own_name():
+    import dataclasses
+
+    from bnsae import config
+    from bnsae.modern.settings import modern_config
+    ci, lesson = config.profile("ci"), config.profile("lesson")
+    assert lesson.name == "lesson" and dataclasses.replace(lesson, name="ci") == ci
+    assert config.calibration(lesson) == config.calibration(ci) and modern_config(lesson) == modern_config(ci)
+    assert config.synthetic_root(lesson) == config.synthetic_root(ci)          # the same default data
+    run = (REPO / "scripts" / "run.sh").read_text()
+    lab = run[run.index("  lab)"):run.index(";;", run.index("  lab)"))]
+    assert "BNSAE_PROFILE=${BNSAE_PROFILE:-lesson}" in lab

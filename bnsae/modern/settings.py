@@ -97,7 +97,7 @@ class ModernConfig:
 PAPER = ModernConfig()
 CI = dataclasses.replace(PAPER, input_scale=0.25, batch=2, epochs=2, grconvnet_batches_per_epoch=2,
                          ggcnn_batches_per_epoch=2, max_grasps=5)
-MODERN = {"paper": PAPER, "ci": CI}
+MODERN = {"paper": PAPER, "ci": CI, "lesson": CI}
 
 
 def modern_config(prof=None) -> ModernConfig:
