@@ -189,11 +189,12 @@ def band_width(width: int, fraction: float) -> int:
     return max(2, int(round(width * fraction / 2.0)) * 2)
 
 
-def _box_mean(integ: np.ndarray, i0: np.ndarray, j0: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Mean of the rasterised mask over every ``h x w`` box with first row ``i0[a]`` and
-    first column ``j0[b]`` -> ``(len(i0), len(j0))``, from the integral image ``integ``."""
-    I0, J0 = np.meshgrid(i0, j0, indexing="ij")
-    return (integ[I0 + h, J0 + w] - integ[I0, J0 + w] - integ[I0 + h, J0] + integ[I0, J0]) / float(w * h)
+def _box_means(integ: np.ndarray, i0: np.ndarray, j0: np.ndarray, h: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Mean of the rasterised mask over every box of size ``h[k] x w[k]`` with first row
+    ``i0[k, a]`` and first column ``j0[k, b]`` -> ``(K, A, B)``, from the integral image ``integ``."""
+    I0, J0 = i0[:, :, None], j0[:, None, :]
+    I1, J1 = I0 + h[:, None, None], J0 + w[:, None, None]
+    return (integ[I1, J1] - integ[I0, J1] - integ[I1, J0] + integ[I0, J0]) / (w * h).astype(np.float64)[:, None, None]
 
 
 def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: SearchConfig | None = None,
@@ -245,6 +246,14 @@ def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: S
     ks = np.arange(-R, R + 1, stride)                     # (G,)
     m = obj_mask.astype(np.float32)
 
+    # every size at once: window (size k, row t, column s) has first row i0[k, t] and first column j0[k, s]
+    sw = np.array([w for w, _ in sizes], dtype=np.int64)
+    sh = np.array([h for _, h in sizes], dtype=np.int64)
+    i0 = ks[None, :] - (sh // 2)[:, None] + S                                  # (Z, G)
+    j0 = ks[None, :] - (sw // 2)[:, None] + S
+    if band:
+        bw = np.array([band_width(w, cfg.band_fraction) for w in sw], dtype=np.int64)
+        jb = ks[None, :] - (bw // 2)[:, None] + S
     out_a, out_s, out_t, out_w, out_h, out_c = [], [], [], [], [], []
     for a in cfg.angles_deg:
         th = np.deg2rad(a)
@@ -255,23 +264,20 @@ def search_windows(obj_mask: np.ndarray, valid: np.ndarray | None = None, cfg: S
         rot = cv2.warpAffine(m, M, (2 * S, 2 * S), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         integ = cv2.integral(rot, sdepth=cv2.CV_64F)     # (2S+1, 2S+1), integ[i, j] = sum rot[:i, :j]
-        for w, h in sizes:
-            i0 = (ks - h // 2 + S)                       # (G,) first row of each window
-            cov = _box_mean(integ, i0, ks - w // 2 + S, h, w)                   # (G, G) rows t, cols s
-            if band:
-                bw = band_width(w, cfg.band_fraction)
-                keep = _box_mean(integ, i0, ks - bw // 2 + S, h, bw) >= cfg.min_band_fraction
-            else:
-                keep = cov >= cfg.min_object_fraction
-            ti, si = np.nonzero(keep)
-            if len(ti) == 0:
-                continue
-            out_a.append(np.full(len(ti), a, dtype=np.float64))
-            out_s.append(ks[si].astype(np.float64))
-            out_t.append(ks[ti].astype(np.float64))
-            out_w.append(np.full(len(ti), w, dtype=np.float64))
-            out_h.append(np.full(len(ti), h, dtype=np.float64))
-            out_c.append(cov[ti, si])
+        cov = _box_means(integ, i0, j0, sh, sw)                                  # (Z, G, G) rows t, cols s
+        if band:
+            keep = _box_means(integ, i0, jb, sh, bw) >= cfg.min_band_fraction
+        else:
+            keep = cov >= cfg.min_object_fraction
+        zi, ti, si = np.nonzero(keep)                                            # size, then row, then column
+        if len(ti) == 0:
+            continue
+        out_a.append(np.full(len(ti), a, dtype=np.float64))
+        out_s.append(ks[si].astype(np.float64))
+        out_t.append(ks[ti].astype(np.float64))
+        out_w.append(sw[zi].astype(np.float64))
+        out_h.append(sh[zi].astype(np.float64))
+        out_c.append(cov[zi, ti, si])
     if not out_a:
         return empty
     a, sc, tc, w, h, cov = (np.concatenate(v) for v in (out_a, out_s, out_t, out_w, out_h, out_c))

@@ -108,7 +108,7 @@ def _workers(n_chunks: int, workers: int) -> int:
     return max(1, min(w, n_chunks))
 
 
-def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=None, workers: int = 1):
+def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=None, workers: int = 1, block=None):
     """Steps 2-6 for ``rects`` ``chunk`` at a time: each chunk's features go to
     ``x_out[i0:i1]`` (or a per-thread scratch buffer when ``x_out`` is None), then
     ``consume(i0, i1, x_chunk, md, mc)`` is called (it writes disjoint rows).
@@ -116,7 +116,8 @@ def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=N
     With ``workers > 1`` and several chunks, chunks run in parallel on a pool of that many
     worker threads, each with one intra-op thread (chunk-level parallelism: most ops here are
     small, and ``grid_sample`` parallelises only over its batch of 1; torch's own 2-thread
-    intra-op parallelism was 2-10x slower on a loaded 2-core machine, docs/decisions.md)."""
+    intra-op parallelism was 2-10x slower on a loaded 2-core machine, docs/decisions.md).
+    ``block``: every rectangle's crop lies inside it (:func:`~bnsae.features.steps.extract_chunk`)."""
     N = rects.shape[0]
     chunk = max(int(chunk), 1)
     S = cfg.size
@@ -136,7 +137,7 @@ def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=N
             if cfg.preset == "lenz":                                  # Lenz's own steps 2-6
                 md, mc = extract_lenz(atlas.level0, rects[i0:i1], image_index[i0:i1], cfg, xc)
             else:
-                md, mc = extract_chunk(atlas, has_o3d, rects[i0:i1], image_index[i0:i1], cfg, xc)
+                md, mc = extract_chunk(atlas, has_o3d, rects[i0:i1], image_index[i0:i1], cfg, xc, block)
             consume(i0, i1, xc, md, mc)
 
     nw = _workers(len(spans), workers) if dev.type == "cpu" else 1
@@ -317,7 +318,7 @@ def image_block_inputs(rgb, depth, rects, whiteners, block, cfg: FeatureConfig |
 
     with _feature_threads() as workers:
         atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
-        _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers)
+        _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers, (i0, i1, j0, j1))
     return outs
 
 

@@ -110,19 +110,6 @@ class Atlas:
 
 
 # --------------------------------------------------------------------------- the crop grid
-_GRID_BASES: dict = {}
-
-
-def _grid_base(size: int, device) -> torch.Tensor:
-    """(S*S, 3) rows ``[j, i, 1]`` (column, row, 1) of the S x S sample lattice, row-major."""
-    key = (int(size), str(device))
-    if key not in _GRID_BASES:
-        t = torch.arange(size, dtype=torch.float32)
-        _GRID_BASES[key] = torch.stack([t.repeat(size), t.repeat_interleave(size), torch.ones(size * size)],
-                                       1).to(device)
-    return _GRID_BASES[key]
-
-
 def _crop_lines(w: torch.Tensor, h: torch.Tensor, size: int, keep_aspect: bool = True):
     """The crop's sampling step and padding for rectangles of width ``w`` and height ``h`` (n,):
     ``(sx, sy, step, offx, offy, ins_x, ins_y)``, ``ins_x`` / ``ins_y`` (n,S) float32 1 where the
@@ -163,7 +150,8 @@ def crop_blocks(rects, size: int, keep_aspect: bool = True) -> np.ndarray:
     return out
 
 
-def crop_grid(atlas: Atlas, rects: torch.Tensor, image_index: torch.Tensor, size: int, keep_aspect: bool = True):
+def crop_grid(atlas: Atlas, rects: torch.Tensor, image_index: torch.Tensor, size: int, keep_aspect: bool = True,
+              block=None):
     """Where the S x S crop of each rectangle samples ``atlas`` (Lenz step 2, with step 6's geometry).
 
     ``rects`` (n,4,2) float32, ``image_index`` (n,) long. Crop pixel ``(i, j)`` (row, column)
@@ -172,18 +160,22 @@ def crop_grid(atlas: Atlas, rects: torch.Tensor, image_index: torch.Tensor, size
     crop, the short side is centred and padded, Lenz step 6); otherwise ``sx = w / S``,
     ``sy = h / S`` (stretched). Each rectangle reads the mip level nearest its sampling step
     (``round(log2(max(sx, sy)))``). The map from crop pixel to normalised atlas coordinates is
-    affine, so the grid is one batched product ``[j, i, 1] @ theta``, clamped to the level's
+    affine, so the grid is the outer sum of its row and column terms, clamped to the level's
     block only for rectangles that reach its border.
 
     Returns ``grid`` (n,S,S,2) for ``grid_sample(..., align_corners=True)``, ``inside`` (n,S,S)
     float32 (1 where the sample centre lies inside the rectangle and the image) and the image
-    pixels per crop pixel ``sx``, ``sy`` (n,)."""
+    pixels per crop pixel ``sx``, ``sy`` (n,). ``block = (i0, i1, j0, j1)``: only the crop rows
+    ``i0:i1`` and columns ``j0:j1`` (``grid`` (n,r,c,2), ``inside`` (n,r,c)), e.g. the part of a
+    keep-aspect crop inside its rectangles (:func:`crop_blocks`)."""
     dev = atlas.tensor.device
     n = rects.shape[0]
+    i0, i1, j0, j1 = (0, size, 0, size) if block is None else (int(v) for v in block)
     o, ex, ey, w, h = rect_frames(rects)
     sx, sy, step, offx, offy, ins_x, ins_y = _crop_lines(w, h, size, keep_aspect)
-    t = torch.arange(size, device=dev, dtype=torch.float32)
-    inside = ins_y[:, :, None] * ins_x[:, None, :]                            # (n,S,S), rows = crop y
+    ti = torch.arange(i0, i1, device=dev, dtype=torch.float32)                # crop rows
+    tj = torch.arange(j0, j1, device=dev, dtype=torch.float32)                # crop columns
+    inside = ins_y[:, i0:i1, None] * ins_x[:, None, j0:j1]                    # (n,r,c), rows = crop y
     # image coordinates: xy(i, j) = a0 + j * du + i * dv
     a0 = o + (0.5 * sx - offx)[:, None] * ex + (0.5 * sy - offy)[:, None] * ey
     du, dv = sx[:, None] * ex, sy[:, None] * ey
@@ -193,8 +185,8 @@ def crop_grid(atlas: Atlas, rects: torch.Tensor, image_index: torch.Tensor, size
     off_img = ((vx < -0.5) | (vx > W - 0.5) | (vy < -0.5) | (vy > H - 0.5)).any(1)
     if bool(off_img.any()):
         sel = torch.nonzero(off_img).squeeze(1)
-        xy = (a0[sel, None, None, :] + t[None, None, :, None] * du[sel, None, None, :]
-              + t[None, :, None, None] * dv[sel, None, None, :])
+        xy = (a0[sel, None, None, :] + tj[None, None, :, None] * du[sel, None, None, :]
+              + ti[None, :, None, None] * dv[sel, None, None, :])
         x, y = xy[..., 0], xy[..., 1]
         in_img = (x >= -0.5) & (x <= W - 0.5) & (y >= -0.5) & (y <= H - 0.5)
         inside[sel] = inside[sel] * in_img.to(torch.float32)
@@ -219,11 +211,12 @@ def crop_grid(atlas: Atlas, rects: torch.Tensor, image_index: torch.Tensor, size
     dun, dvn = du * scale, dv * scale
     lo = torch.stack([torch.full_like(step, -1.0), off * ay - 1.0], 1)
     hi = torch.stack([(wl - 1) * ax - 1.0, (hl - 1 + off) * ay - 1.0], 1)
-    # grid = [j, i, 1] @ theta, one batched matrix product; clamp only where needed
-    theta = torch.stack([dun, dvn, a0n], 1)                                   # (n,3,2)
-    base = _grid_base(size, dev)
-    grid = torch.matmul(base, theta).view(n, size, size, 2)
-    corners = torch.matmul(base[[0, size - 1, size * (size - 1), size * size - 1]], theta)   # (n,4,2)
+    # grid(i, j) = (a0n + j dun) + i dvn: the outer sum of a column and a row term (a batched
+    # (S*S, 3) @ (3, 2) product costs ~5x more on CPU); clamp only where needed
+    col = torch.addcmul(a0n[:, None, :], tj[None, :, None], dun[:, None, :])     # (n,c,2)
+    row = ti[None, :, None] * dvn[:, None, :]                                   # (n,r,2)
+    grid = row[:, :, None, :] + col[:, None, :, :]                              # (n,r,c,2)
+    corners = grid[:, [0, 0, -1, -1], [0, -1, 0, -1]]                           # (n,4,2)
     clamp = ((corners < lo[:, None, :]) | (corners > hi[:, None, :])).flatten(1).any(1)
     if bool(clamp.any()):
         sel = torch.nonzero(clamp).squeeze(1)
@@ -232,12 +225,12 @@ def crop_grid(atlas: Atlas, rects: torch.Tensor, image_index: torch.Tensor, size
 
 
 def sample(atlas: Atlas, grid: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
-    """The crops (C, n, S, S) of ``atlas`` at ``grid`` (n,S,S,2) of :func:`crop_grid`: one
+    """The crops (C, n, r, c) of ``atlas`` at ``grid`` (n,r,c,2) of :func:`crop_grid`: one
     ``grid_sample`` call for all rectangles of all images (Lenz step 2)."""
-    n, S = grid.shape[0], grid.shape[1]
-    out = F.grid_sample(atlas.tensor, grid.view(1, n * S, S, 2), mode=mode, padding_mode="border",
+    n, r, c = grid.shape[:3]
+    out = F.grid_sample(atlas.tensor, grid.reshape(1, n * r, c, 2), mode=mode, padding_mode="border",
                         align_corners=True)
-    return out[0].view(atlas.C, n, S, S)
+    return out[0].view(atlas.C, n, r, c)
 
 
 def crop_rectangles(images: torch.Tensor, rects: torch.Tensor, image_index: torch.Tensor,

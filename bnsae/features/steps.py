@@ -378,17 +378,24 @@ def area_average(x: torch.Tensor, md: torch.Tensor, mc: torch.Tensor, k: int, ou
 
 
 # =========================================================================== steps 2-6 composed
-def extract_chunk(atlas: Atlas, has_o3d, rects, image_index, cfg: FeatureConfig, x_out: torch.Tensor):
+def extract_chunk(atlas: Atlas, has_o3d, rects, image_index, cfg: FeatureConfig, x_out: torch.Tensor, block=None):
     """Lenz steps 2-6 of the ``default`` preset for one chunk of rectangles, written into
     ``x_out`` (n,7,S,S) in channel order D, Y, U, V, Nx, Ny, Nz; returns the depth mask ``md``
     and the colour (inside) mask ``mc``, (n,S,S) each, soft when ``cfg.oversample > 1``.
 
     Steps 3-4 run on the ``oversample * S`` sampling grid of the prefiltered image, not at
     native resolution as in Lenz (docs/features.md, section 5). (The ``lenz`` preset's chunks
-    go to :func:`bnsae.features.lenz.extract_lenz` instead.)"""
+    go to :func:`bnsae.features.lenz.extract_lenz` instead.) ``block = (i0, i1, j0, j1)``: every
+    rectangle's crop lies inside these rows and columns (:func:`~bnsae.features.geometry.crop_blocks`),
+    so only they are sampled (step 2; the rest is padding, zero in every channel and mask); the
+    same numbers, bit for bit (used without oversampling and Open3D normals)."""
     k = max(int(cfg.oversample), 1)
     P = cfg.size * k
     n = rects.shape[0]
+    if block is not None and (k > 1 or atlas.C > 5 or tuple(int(v) for v in block) == (0, P, 0, P)):
+        block = None
+    if block is not None:
+        return _extract_block(atlas, rects, image_index, cfg, x_out, tuple(int(v) for v in block))
     grid, inside, s, _ = crop_grid(atlas, rects, image_index, P)              # step 2 (+ 6: scale, level)
     crops = sample(atlas, grid)
     xb = x_out if k == 1 else x_out.new_empty((n, 7, P, P))
@@ -405,3 +412,26 @@ def extract_chunk(atlas: Atlas, has_o3d, rects, image_index, cfg: FeatureConfig,
     if k == 1:
         return dm[:, 1], inside
     return area_average(xb, dm[:, 1], inside, k, x_out)                       # step 6
+
+
+def _extract_block(atlas: Atlas, rects, image_index, cfg: FeatureConfig, xb: torch.Tensor, block):
+    """:func:`extract_chunk` of rectangles whose crops lie inside ``block``: steps 2, 3's mask and
+    5 on the block's samples only, the padding's zeros written around them, steps 3-4 on the
+    whole crop as in the dense path."""
+    i0, i1, j0, j1 = block
+    S = cfg.size
+    n = rects.shape[0]
+    grid, ins_b, s, _ = crop_grid(atlas, rects, image_index, S, block=block)    # step 2 on the block
+    crops = sample(atlas, grid)                                                # (C,n,r,c)
+    dm = crops.new_zeros((n, 2, S, S))
+    masked_depth(crops, ins_b, dm[:, :, i0:i1, j0:j1])                         # step 3
+    remove_depth_outliers(dm[:, 0], dm[:, 1], cfg.outlier_sigma, cfg.outlier_passes)
+    z = fill_holes(dm, out=xb[:, 0])
+    patch_normals(z, s, s, out=xb[:, 4:7])                                    # step 4
+    inside = crops.new_zeros((n, S, S))
+    inside[:, i0:i1, j0:j1] = ins_b
+    xb[:, 1:4].zero_()
+    colour(crops, ins_b, out=xb[:, 1:4, i0:i1, j0:j1])                        # step 5
+    z.mul_(inside)                                                            # zero outside rectangle/image
+    xb[:, 4:7].mul_(inside[:, None])
+    return dm[:, 1], inside
