@@ -44,7 +44,7 @@ from scipy.special import expit
 
 from . import config
 from .config import SearchConfig, profile
-from .features import CHANNELS, block_columns, crop_blocks, image_block_inputs, image_symmetric_inputs
+from .features import CHANNELS, block_columns, crop_blocks, image_symmetric_inputs, map_window_blocks
 from .models import SAELayer, SoftmaxClassifier
 from .rectangles import rects_from_params
 
@@ -583,7 +583,7 @@ def _block_scorer(model, cols: np.ndarray, n_inputs: int):
     gets its dense input back and :meth:`decision_function`."""
     l1 = getattr(model, "layer1", None)
     if type(l1) is SAELayer and len(cols) < n_inputs:
-        w = l1.weight[:, torch.as_tensor(cols, device=l1.weight.device)].contiguous()
+        w = l1.weight.index_select(1, torch.as_tensor(cols, device=l1.weight.device))
         bias = l1.bias
 
         def margins(xb):
@@ -608,11 +608,12 @@ def window_margins(evaluators, rgb: np.ndarray, depth: np.ndarray | None, rects:
     of ``evaluators`` (sharing feature settings, device and batch), eq. (3)'s ranked quantity.
 
     The windows are grouped by their crop block (:func:`window_blocks`: a search window's Lenz
-    features are zero in the keep-aspect crop's padding rows), each group in batches of
-    ``batch``: Lenz steps 1-7 once per batch for all evaluators, then each evaluator's
-    training-set whitening (steps 8-9) of the block's columns only
-    (:func:`bnsae.features.image_block_inputs`, bit for bit the dense input's columns) and its
-    network on them (:func:`_block_scorer`)."""
+    features are zero in the keep-aspect crop's padding rows) and scored chunk by chunk where the
+    chunk's features are made (:func:`bnsae.features.map_window_blocks`, in parallel over the
+    feature worker threads): Lenz steps 1-7 once for all evaluators, then each evaluator's
+    training-set whitening (steps 8-9) of the block's columns only and its network on them
+    (:func:`_block_scorer`). The same margins as the network on the dense input up to float32
+    rounding; chunks of at most ``batch`` windows."""
     first = evaluators[0]
     fcfg = first.feature_cfg or profile().features
     dev = first.device or config.device()
@@ -628,21 +629,19 @@ def window_margins(evaluators, rgb: np.ndarray, depth: np.ndarray | None, rects:
     D = len(CHANNELS) * S * S
     blocks = window_blocks(rects, fcfg)
     code = ((blocks[:, 0] * (S + 1) + blocks[:, 1]) * (S + 1) + blocks[:, 2]) * (S + 1) + blocks[:, 3]
-    _, first, group = np.unique(code, return_index=True, return_inverse=True)
-    keys, group = blocks[first], group.reshape(-1)
-    bufs = [torch.empty(min(batch, len(rects)) * D, device=dev) for _ in evaluators]
-    with torch.no_grad():
-        for g, key in enumerate(keys):
-            idx = np.nonzero(group == g)[0]
-            cols = block_columns(key, S)
-            scorers = [_block_scorer(e.model, cols, D) for e in evaluators]
-            for s in range(0, len(idx), batch):
-                sel = idx[s:s + batch]
-                views = [b[:len(sel) * len(cols)].view(len(sel), len(cols)) for b in bufs]
-                image_block_inputs(rgb, depth, rects[sel], [e.whitener for e in evaluators], key, fcfg, dev,
-                                   points=points, outs=views)
-                for f, x, o in zip(scorers, views, outs):
-                    o[sel] = f(x).cpu().numpy()
+    order = np.argsort(code, kind="stable")                  # windows of one block together, in their order
+    scorers = {}
+    for key in np.unique(blocks[order], axis=0):
+        cols = block_columns(key, S)
+        scorers[tuple(int(v) for v in key)] = [_block_scorer(e.model, cols, D) for e in evaluators]
+
+    def consume(a, b, blk, inputs):
+        with torch.no_grad():
+            for f, x, o in zip(scorers[blk], inputs, outs):
+                o[order[a:b]] = f(x).cpu().numpy()
+
+    map_window_blocks(rgb, depth, rects[order], blocks[order], [e.whitener for e in evaluators], consume, fcfg, dev,
+                      points=points, chunk=min(batch, 1024))
     return outs
 
 

@@ -677,10 +677,12 @@ def test_crop_blocks_are_where_the_keep_aspect_crop_lies_inside_the_rectangle():
     assert tuple(b[-3]) == (11, 13, 0, 24) and tuple(b[-2]) == (0, 24, 0, 24) and tuple(b[-1]) == (0, 24, 10, 14)
 
 
-def test_block_inputs_are_the_network_inputs_columns_bit_for_bit():
-    """image_block_inputs / block_network_input: the block's columns of image_rectangle_features
-    exactly (the visible fraction of step 9 counted over the whole crop), for one or several
-    whiteners, and zero in the dense input's other columns; a whitener of another threshold too."""
+def test_block_inputs_are_the_network_inputs_columns():
+    """image_block_inputs: the block's columns of image_rectangle_features up to float32 rounding
+    (the block's statistics are summed over its rows only), for one or several whiteners, and zero
+    in the dense input's other columns; a whitener of another threshold too. block_network_input
+    of the dense path's own features gives its columns bit for bit (the visible fraction of step 9
+    counted over the whole crop), and the whole crop as block is the dense path itself."""
     from bnsae.data.cornell import rects_from_params
     rgb, depth = _scene()
     rng = np.random.default_rng(3)
@@ -696,11 +698,47 @@ def test_block_inputs_are_the_network_inputs_columns_bit_for_bit():
     ref2 = fx.image_rectangle_features(rgb, depth, rects, w2, CFG, device="cpu")
     cols = fx.block_columns(key, 24)
     got, got2 = fx.image_block_inputs(rgb, depth, rects, [w, w2], key, CFG, device="cpu", chunk=17)
-    np.testing.assert_array_equal(got.numpy(), ref.numpy()[:, cols])
-    np.testing.assert_array_equal(got2.numpy(), ref2.numpy()[:, cols])
+    np.testing.assert_allclose(got.numpy(), ref.numpy()[:, cols], rtol=0, atol=2e-5)
+    np.testing.assert_allclose(got2.numpy(), ref2.numpy()[:, cols], rtol=0, atol=2e-5)
+    raw = fx.raw_rectangle_features(rgb[None], depth[None], rects, np.zeros(len(rects), int), CFG, device="cpu")
+    xw = fx.casewise_depth_whiten(raw.x, raw.mask.reshape(len(rects), -1), CFG)
+    pair = (raw.mask[:, 0], raw.mask[:, 1])
+    np.testing.assert_array_equal(fx.block_network_input(xw, pair, w, key, CFG).numpy(), ref.numpy()[:, cols])
     rest = np.setdiff1d(np.arange(4032), cols)
     assert np.all(ref.numpy()[:, rest] == 0) and np.all(ref2.numpy()[:, rest] == 0)
     full = fx.image_block_inputs(rgb, depth, rects, [w], (0, 24, 0, 24), CFG, device="cpu")[0]
     np.testing.assert_array_equal(full.numpy(), ref.numpy())
     with pytest.raises(ValueError, match="outs must be"):
         fx.image_block_inputs(rgb, depth, rects, [w], key, CFG, device="cpu", outs=[torch.empty(60, 4032)])
+
+
+@pytest.mark.parametrize("aspect", [1.5, 4.0, 9.0])
+def test_block_extraction_equals_the_dense_crop_for_every_block(aspect):
+    """extract_chunk(block=) on windows grouped by their crop block (1 to 16 rows, blocks at the
+    middle of the crop, windows with holes and reaching off the image): each block's raw
+    features and masks equal the dense crop's up to float32 rounding, with zeros around them."""
+    from bnsae.data.cornell import rects_from_params
+    from bnsae.features.steps import extract_chunk
+    rgb, depth = _scene()
+    rng = np.random.default_rng(4)
+    n = 80
+    wide = rng.uniform(12, 60, n)
+    rects = rects_from_params(rng.uniform(10, 118, n), rng.uniform(10, 86, n), rng.uniform(0, np.pi, n), wide,
+                              wide / aspect).astype(np.float32)
+    atlas, o3d = fx.image_channels(rgb, depth, CFG, None, "cpu")
+    blocks = fx.crop_blocks(rects, 24)
+    keys = np.unique(blocks, axis=0)
+    assert len(keys) >= 1 and all(k[1] - k[0] < 24 for k in keys)
+    for key in keys:
+        sel = np.nonzero((blocks == key).all(1))[0]
+        r = torch.as_tensor(rects[sel])
+        idx = torch.zeros(len(sel), dtype=torch.long)
+        dense, blk = torch.empty(len(sel), 7, 24, 24), torch.full((len(sel), 7, 24, 24), np.nan)
+        md0, mc0 = extract_chunk(atlas, o3d, r, idx, CFG, dense)
+        md1, mc1 = extract_chunk(atlas, o3d, r, idx, CFG, blk, block=tuple(key))
+        np.testing.assert_array_equal(mc1.numpy(), mc0.numpy())
+        np.testing.assert_array_equal(md1.numpy(), md0.numpy())
+        np.testing.assert_allclose(blk.numpy()[:, 0], dense.numpy()[:, 0], rtol=0, atol=1e-7)    # metres
+        np.testing.assert_allclose(blk.numpy()[:, 1:], dense.numpy()[:, 1:], rtol=0, atol=1e-6)
+        i0, i1, j0, j1 = key
+        assert not np.any(blk.numpy()[:, :, :i0]) and not np.any(blk.numpy()[:, :, i1:])

@@ -32,7 +32,7 @@ from .symmetries import PATCH_SYMMETRIES, transform_patch
 from .whiten import block_network_input, casewise_depth_whiten, FeatureWhitener, to_network_input
 
 __all__ = ["RawFeatures", "raw_rectangle_features", "image_raw_features", "image_rectangle_features",
-           "image_block_inputs", "image_symmetric_inputs"]
+           "image_block_inputs", "map_window_blocks", "image_symmetric_inputs"]
 
 
 @dataclass
@@ -108,7 +108,8 @@ def _workers(n_chunks: int, workers: int) -> int:
     return max(1, min(w, n_chunks))
 
 
-def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=None, workers: int = 1, block=None):
+def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=None, workers: int = 1, block=None,
+                spans=None):
     """Steps 2-6 for ``rects`` ``chunk`` at a time: each chunk's features go to
     ``x_out[i0:i1]`` (or a per-thread scratch buffer when ``x_out`` is None), then
     ``consume(i0, i1, x_chunk, md, mc)`` is called (it writes disjoint rows).
@@ -117,15 +118,17 @@ def _run_chunks(atlas, has_o3d, rects, image_index, cfg, chunk, consume, x_out=N
     worker threads, each with one intra-op thread (chunk-level parallelism: most ops here are
     small, and ``grid_sample`` parallelises only over its batch of 1; torch's own 2-thread
     intra-op parallelism was 2-10x slower on a loaded 2-core machine, docs/decisions.md).
-    ``block``: every rectangle's crop lies inside it (:func:`~bnsae.features.steps.extract_chunk`)."""
+    ``block``: every rectangle's crop lies inside it (:func:`~bnsae.features.steps.extract_chunk`);
+    ``spans``: the chunks as ``(i0, i1, block)`` instead (chunks of windows of different blocks)."""
     N = rects.shape[0]
     chunk = max(int(chunk), 1)
     S = cfg.size
     dev = atlas.tensor.device
-    spans = [(i0, min(N, i0 + chunk)) for i0 in range(0, N, chunk)]
+    if spans is None:
+        spans = [(i0, min(N, i0 + chunk), block) for i0 in range(0, N, chunk)]
 
     def run(span):
-        i0, i1 = span
+        i0, i1, block = span
         if x_out is not None:
             xc = x_out[i0:i1]
         else:
@@ -290,10 +293,10 @@ def image_block_inputs(rgb, depth, rects, whiteners, block, cfg: FeatureConfig |
     """The network inputs of many rectangles of one image restricted to one crop block
     (:func:`~bnsae.features.whiten.block_network_input`), one (N, 7*r*c) tensor per whitener of
     ``whiteners``: the columns :func:`~bnsae.features.whiten.block_columns` of
-    :func:`image_rectangle_features`, bit for bit, when every rectangle's crop lies inside
-    ``block = (i0, i1, j0, j1)`` (:func:`~bnsae.features.geometry.crop_blocks`; the search groups
-    its windows by block). Steps 1-6 and the case-wise whitening run once for all whiteners
-    (the search scores one image with several networks at once). ``outs``: one buffer per whitener."""
+    :func:`image_rectangle_features` (up to float32 rounding: the block's statistics are summed over
+    its rows), and all its non-zero columns, when every rectangle's crop lies inside
+    ``block = (i0, i1, j0, j1)`` (:func:`~bnsae.features.geometry.crop_blocks`). Steps 1-7 run once
+    for all whiteners. ``outs``: one buffer per whitener."""
     cfg = default_cfg(cfg)
     device = device_of(device)
     rects = _rects_tensor(rects, device)
@@ -307,19 +310,63 @@ def image_block_inputs(rgb, depth, rects, whiteners, block, cfg: FeatureConfig |
                              f"{o.dtype} {tuple(o.shape)}")
     if N == 0:
         return outs
+
+    def consume(a, b, blk, inputs):
+        for x, o in zip(inputs, outs):
+            o[a:b] = x
+
+    map_window_blocks(rgb, depth, rects, np.tile(np.array([i0, i1, j0, j1]), (N, 1)), whiteners, consume, cfg,
+                      device, points, chunk)
+    return outs
+
+
+def map_window_blocks(rgb, depth, rects, blocks, whiteners, consume, cfg: FeatureConfig | None = None, device=None,
+                      points=None, chunk: int = 1024) -> None:
+    """Lenz steps 1-9 of many rectangles of one image, each restricted to its crop block
+    (``blocks`` (N, 4), :func:`~bnsae.features.geometry.crop_blocks`), handed to
+    ``consume(i0, i1, block, inputs)`` chunk by chunk: rectangles ``i0:i1`` (consecutive, one
+    block; ``rects`` must be sorted by block) and ``inputs``, one (i1 - i0, 7*r*c) tensor per
+    whitener of ``whiteners`` (:func:`~bnsae.features.whiten.block_network_input`, valid during the
+    call only). Steps 1-7 run once for all whiteners. The chunks run in parallel over the worker
+    threads (each with one intra-op thread), ``consume`` included, so the search scores each chunk
+    where its features were made; ``consume`` must write disjoint rows only."""
+    cfg = default_cfg(cfg)
+    device = device_of(device)
+    rects = _rects_tensor(rects, device)
+    N = rects.shape[0]
+    if N == 0:
+        return
+    blocks = np.asarray(blocks, dtype=np.int64).reshape(N, 4)
     for w in whiteners:
         w._check()
+    chunk = max(int(chunk), 1)
+    change = np.nonzero(np.any(blocks[1:] != blocks[:-1], axis=1))[0] + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [N]])
+    spans = [(a, min(a + chunk, e), tuple(int(v) for v in blocks[a]))
+             for s0, e in zip(starts, ends) for a in range(int(s0), int(e), chunk)]
+    if len({sp[2] for sp in spans}) != len(starts):
+        raise ValueError("map_window_blocks: rects must be sorted by block (each block in one run)")
     index = torch.zeros(N, dtype=torch.long, device=device)
+    S = cfg.size
+    blk_of = {sp[0]: sp[2] for sp in spans}
 
-    def consume(a, b, xc, md, mc):
+    def run(a, b, xc, md, mc):
+        blk = blk_of[a]
         casewise_depth_whiten(xc, (md, mc), cfg, out=xc)            # step 7, per rectangle, in the scratch chunk
-        for w, o in zip(whiteners, outs):
-            block_network_input(xc, (md, mc), w, (i0, i1, j0, j1), cfg, out=o[a:b])
+        cols = len(CHANNELS) * (blk[1] - blk[0]) * (blk[3] - blk[2])
+        bufs = getattr(_LOCAL, "block_inputs", None)
+        if bufs is None or len(bufs) < len(whiteners) or bufs[0].numel() < chunk * len(CHANNELS) * S * S \
+                or bufs[0].device != xc.device:
+            bufs = _LOCAL.block_inputs = [torch.empty(chunk * len(CHANNELS) * S * S, device=xc.device)
+                                          for _ in whiteners]
+        inputs = [block_network_input(xc, (md, mc), w, blk, cfg, out=buf[:(b - a) * cols].view(b - a, cols))
+                  for w, buf in zip(whiteners, bufs)]
+        consume(a, b, blk, inputs)
 
     with _feature_threads() as workers:
         atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
-        _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, consume, None, workers, (i0, i1, j0, j1))
-    return outs
+        _run_chunks(atlas, has_o3d, rects, index, cfg, chunk, run, None, workers, spans=spans)
 
 
 def image_symmetric_inputs(rgb, depth, rects, whitener: FeatureWhitener, cfg: FeatureConfig | None = None,

@@ -246,10 +246,11 @@ def _push_pull_maps(P: int, device) -> tuple:
     return _PYRAMIDS[key]
 
 
-def _pull_up_maps(dm: torch.Tensor) -> torch.Tensor:
+def _pull_up_maps(dm: torch.Tensor, rows=None) -> torch.Tensor:
     """:func:`fill_holes`' upsampled coarser level (n,P,P) of a square patch by the maps of
     :func:`_push_pull_maps`: level 1 by 2x2 sums (P even, cheaper than the P*P-row product), all
-    coarser levels of ``d * m`` and ``m`` in one product, then one small product per level up."""
+    coarser levels of ``d * m`` and ``m`` in one product, then one small product per level up.
+    ``rows = (a0, a1)``: only the patch rows ``a0:a1`` of the result (n, a1 - a0, P)."""
     n, _, P, _ = dm.shape
     if P == 1:
         return dm.new_zeros((n, 1, 1))
@@ -273,7 +274,8 @@ def _pull_up_maps(dm: torch.Tensor) -> torch.Tensor:
         lo, hi = spans[lvl]
         up = filled @ ups[lvl]
         filled = torch.addcmul(ratio[:, lo:hi], up, unknown[:, lo:hi])   # where(known, ratio, up)
-    return (filled @ ups[0]).view(n, P, P)
+    a0, a1 = (0, P) if rows is None else (int(rows[0]), int(rows[1]))
+    return (filled @ ups[0][:, a0 * P:a1 * P]).view(n, a1 - a0, P)
 
 
 def _pull_up_pooled(dm: torch.Tensor) -> torch.Tensor:
@@ -416,8 +418,10 @@ def extract_chunk(atlas: Atlas, has_o3d, rects, image_index, cfg: FeatureConfig,
 
 def _extract_block(atlas: Atlas, rects, image_index, cfg: FeatureConfig, xb: torch.Tensor, block):
     """:func:`extract_chunk` of rectangles whose crops lie inside ``block``: steps 2, 3's mask and
-    5 on the block's samples only, the padding's zeros written around them, steps 3-4 on the
-    whole crop as in the dense path."""
+    5 on the block's samples only, the padding's zeros written around them. With the block's
+    columns the whole crop width (the search's windows are at least as wide as high), the
+    outlier statistics run on the block's rows and the hole filling and normals on them and one
+    row either side (the normals' central differences), which is all the block's values read."""
     i0, i1, j0, j1 = block
     S = cfg.size
     n = rects.shape[0]
@@ -425,13 +429,25 @@ def _extract_block(atlas: Atlas, rects, image_index, cfg: FeatureConfig, xb: tor
     crops = sample(atlas, grid)                                                # (C,n,r,c)
     dm = crops.new_zeros((n, 2, S, S))
     masked_depth(crops, ins_b, dm[:, :, i0:i1, j0:j1])                         # step 3
-    remove_depth_outliers(dm[:, 0], dm[:, 1], cfg.outlier_sigma, cfg.outlier_passes)
-    z = fill_holes(dm, out=xb[:, 0])
-    patch_normals(z, s, s, out=xb[:, 4:7])                                    # step 4
     inside = crops.new_zeros((n, S, S))
     inside[:, i0:i1, j0:j1] = ins_b
     xb[:, 1:4].zero_()
     colour(crops, ins_b, out=xb[:, 1:4, i0:i1, j0:j1])                        # step 5
-    z.mul_(inside)                                                            # zero outside rectangle/image
-    xb[:, 4:7].mul_(inside[:, None])
+    if (j0, j1) != (0, S) or not LINEAR_MAPS_MAX >= S or S < 4 or S % 2:
+        remove_depth_outliers(dm[:, 0], dm[:, 1], cfg.outlier_sigma, cfg.outlier_passes)
+        z = fill_holes(dm, out=xb[:, 0])
+        patch_normals(z, s, s, out=xb[:, 4:7])                                # step 4
+        z.mul_(inside)                                                        # zero outside rectangle/image
+        xb[:, 4:7].mul_(inside[:, None])
+        return dm[:, 1], inside
+    remove_depth_outliers(dm[:, 0, i0:i1], dm[:, 1, i0:i1], cfg.outlier_sigma, cfg.outlier_passes)
+    a0, a1 = max(i0 - 1, 0), min(i1 + 1, S)                                    # rows the normals read
+    up = _pull_up_maps(dm, (a0, a1))
+    z = torch.addcmul(dm[:, 0, a0:a1], up, 1.0 - dm[:, 1, a0:a1])             # fill_holes on those rows
+    nrm = patch_normals(z, s, s)                                              # step 4, (n,3,a1-a0,S)
+    ins_r = inside[:, i0:i1]
+    xb[:, 0].zero_()
+    xb[:, 4:7].zero_()
+    torch.mul(z[:, i0 - a0:i1 - a0], ins_r, out=xb[:, 0, i0:i1])              # zero outside rectangle/image
+    torch.mul(nrm[:, :, i0 - a0:i1 - a0], ins_r[:, None], out=xb[:, 4:7, i0:i1])
     return dm[:, 1], inside
