@@ -44,7 +44,7 @@ from scipy.special import expit
 
 from . import config
 from .config import SearchConfig, profile
-from .features import CHANNELS, block_columns, crop_blocks, image_symmetric_inputs, map_window_blocks
+from .features import CHANNELS, block_columns, crop_blocks, map_symmetric_inputs, map_window_blocks
 from .models import SAELayer, SoftmaxClassifier
 from .rectangles import rects_from_params
 
@@ -325,11 +325,10 @@ class Evaluator:
     ``margin(rgb, depth, rects)`` is the network's log-odds of graspable for
     every rectangle ``G`` (the logit margin ``z1 - z0``, float64), the quantity
     the search ranks on; ``score(...)`` is ``P(y = 1 | X(G)) = sigm(margin)``
-    of eq. (3). Both use Lenz features
-    (:func:`bnsae.features.image_rectangle_features`, whitened with the
-    training set's statistics) in batches of ``batch`` rectangles, without
-    gradients. A fine-tuned network gives hundreds of windows a float32
-    probability of exactly 1.0; their margins still differ.
+    of eq. (3). Both use Lenz features whitened with the training set's statistics
+    (:func:`window_margins`: the columns of each window's crop block, in chunks of at most
+    ``batch`` rectangles), without gradients. A fine-tuned network gives hundreds of windows
+    a float32 probability of exactly 1.0; their margins still differ.
 
     :meth:`from_estimator` builds one from a fitted
     :class:`bnsae.estimators.NetworkEstimator` (its whitener, network and feature settings).
@@ -349,22 +348,6 @@ class Evaluator:
         return cls(estimator.whitener_, estimator.model_, estimator.feature_cfg_,
                    device=estimator.device if device is None else device, batch=batch)
 
-    def _per_batch(self, rects: np.ndarray, margins_of) -> np.ndarray:
-        """``margins_of(rects_batch, feature_cfg, device) -> (B,)`` tensor over ``rects`` in
-        batches of ``self.batch``, without gradients -> ``(K,)`` float64."""
-
-        rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
-        fcfg = self.feature_cfg or profile().features
-        dev = self.device or config.device()
-        batch = int(self.batch or profile().search.batch)
-        out = np.zeros(len(rects), dtype=np.float64)
-        if hasattr(self.model, "eval"):
-            self.model.eval()
-        with torch.no_grad():
-            for s in range(0, len(rects), batch):
-                out[s:s + batch] = margins_of(rects[s:s + batch], fcfg, dev).cpu().numpy()
-        return out
-
     def margin(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
         return window_margins([self], rgb, depth, rects, points)[0]
 
@@ -373,12 +356,22 @@ class Evaluator:
         """The mean logit margin over each rectangle's patch and its three symmetries
         (:data:`bnsae.features.PATCH_SYMMETRIES`: mirrored left-right, top-bottom, half-turned),
         computed from one feature extraction -> ``(K,)`` float64. The search-trained evaluator
-        is taught all four as the same grasp; the search reranks its best windows on this."""
+        is taught all four as the same grasp; the search reranks its best windows on this.
+        Chunks of at most ``batch`` windows are scored where their views are made
+        (:func:`bnsae.features.map_symmetric_inputs`, split over the feature worker threads)."""
+        rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4, 2)
+        fcfg = self.feature_cfg or profile().features
+        dev = self.device or config.device()
+        batch = int(self.batch or profile().search.batch)
+        out = np.zeros(len(rects), dtype=np.float64)
+        if hasattr(self.model, "eval"):
+            self.model.eval()
 
-        def margins_of(r, fcfg, dev):
-            x = image_symmetric_inputs(rgb, depth, r, self.whitener, fcfg, dev, points=points)   # (4B, 4032)
-            return self.model.decision_function(x).reshape(4, -1).mean(0)               # one pass for all four
-        return self._per_batch(rects, margins_of)
+        def consume(a, b, x):                                  # x (4B, 4032): one pass for all four views
+            with torch.no_grad():
+                out[a:b] = self.model.decision_function(x).reshape(4, -1).mean(0).cpu().numpy()
+        map_symmetric_inputs(rgb, depth, rects, self.whitener, consume, fcfg, dev, points=points, chunk=batch)
+        return out
 
     def score(self, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray, points=None) -> np.ndarray:
         return expit(self.margin(rgb, depth, rects, points))

@@ -37,7 +37,8 @@ from ..config import CHANNELS
 from .dataset import _compute_dataset  # noqa: F401  (dataset_features calls it through here; a test replaces it)
 from .dataset import FeatureSet, dataset_features, rectangles_features
 from .extract import (RawFeatures, image_block_inputs, image_raw_features, image_rectangle_features,
-                      image_symmetric_inputs, map_window_blocks, raw_rectangle_features)
+                      image_symmetric_inputs, map_symmetric_inputs, map_window_blocks,
+                      raw_rectangle_features)
 from .geometry import Atlas, crop_blocks, crop_grid, crop_rectangles, rect_frames
 from .steps import (YUV_MATRIX, YUV_SCALE, area_average, colour, extract_chunk, fill_holes, fit_table_surface,
                     image_channels, masked_depth, open3d_normal_image, patch_normals, point_cloud_normals,
@@ -56,7 +57,7 @@ __all__ = [
     # steps 7-9
     "channel_slice", "binarize", "casewise_depth_whiten", "FeatureWhitener", "scaled_mask", "network_input",
     "to_network_input", "block_columns", "block_network_input", "prepare_inputs", "image_rectangle_features",
-    "image_block_inputs", "map_window_blocks", "image_symmetric_inputs",
+    "image_block_inputs", "map_window_blocks", "image_symmetric_inputs", "map_symmetric_inputs",
     # datasets, symmetries
     "FeatureSet", "dataset_features", "rectangles_features",
     "VERTEX_ORDERS", "HALF_TURN", "flip_features", "PATCH_SYMMETRIES", "transform_patch",

@@ -32,7 +32,7 @@ from .symmetries import PATCH_SYMMETRIES, transform_patch
 from .whiten import block_network_input, casewise_depth_whiten, FeatureWhitener, to_network_input
 
 __all__ = ["RawFeatures", "raw_rectangle_features", "image_raw_features", "image_rectangle_features",
-           "image_block_inputs", "map_window_blocks", "image_symmetric_inputs"]
+           "image_block_inputs", "map_window_blocks", "image_symmetric_inputs", "map_symmetric_inputs"]
 
 
 @dataclass
@@ -376,19 +376,53 @@ def image_symmetric_inputs(rgb, depth, rects, whitener: FeatureWhitener, cfg: Fe
     ``"half-turn"``] (:data:`~bnsae.features.symmetries.PATCH_SYMMETRIES`) from one extraction of
     steps 1-6 (sharing :func:`image_rectangle_features`' one-image cache): the case-wise
     whitened features, each view of :func:`~bnsae.features.symmetries.transform_patch`, and
-    :func:`~bnsae.features.whiten.to_network_input`; used by the search's rerank."""
+    :func:`~bnsae.features.whiten.to_network_input`; used by the search's rerank
+    (:func:`map_symmetric_inputs`, chunk by chunk)."""
     cfg = default_cfg(cfg)
     device = device_of(device)
-    raw = image_raw_features(rgb, depth, rects, cfg, device, points=points)
-    N, S = raw.x.shape[0], cfg.size
-    out = torch.empty((4 * N, len(CHANNELS) * S * S), device=device)
+    N, D = np.asarray(rects).reshape(-1, 4, 2).shape[0], len(CHANNELS) * cfg.size ** 2
+    out = torch.empty((4, N, D), device=device)
+
+    def consume(a, b, views):
+        out[:, a:b] = views.view(4, b - a, D)
+    map_symmetric_inputs(rgb, depth, rects, whitener, consume, cfg, device, points)
+    return out.view(4 * N, D)
+
+
+def map_symmetric_inputs(rgb, depth, rects, whitener: FeatureWhitener, consume, cfg: FeatureConfig | None = None,
+                         device=None, points=None, chunk: int = 1024) -> None:
+    """:func:`image_symmetric_inputs` chunk by chunk: ``consume(i0, i1, views)`` gets the
+    (4 (i1 - i0), 4032) inputs [patch; mirrors; half turn] of rectangles ``i0:i1`` (valid during the
+    call only). The chunks (at most ``chunk``, and split so that every worker thread gets one) run
+    in parallel over the worker threads, ``consume`` included (the search's rerank scores each
+    chunk there, one intra-op thread each); ``consume`` must write disjoint rows only."""
+    cfg = default_cfg(cfg)
+    device = device_of(device)
+    rects = _rects_tensor(rects, device)
+    N, S = rects.shape[0], cfg.size
     if N == 0:
-        return out
-    x, m = raw.flat()
-    with torch.no_grad():
+        return
+    whitener._check()
+    D = len(CHANNELS) * S * S
+
+    def run(a, b, xc, md, mc):
+        n = b - a
+        bufs = getattr(_LOCAL, "symmetric", None)
+        if bufs is None or bufs[0].numel() < n * D * 4 or bufs[0].device != xc.device:
+            bufs = _LOCAL.symmetric = (torch.empty(4 * n * D, device=xc.device), torch.empty(n * D, device=xc.device))
+        out = bufs[0][:4 * n * D].view(4 * n, D)
+        mask = bufs[1][:n * D].view(n, 7, S, S)
+        _write_mask(mask, md, mc)
+        x, m = xc.reshape(n, -1), mask.view(n, -1)
         xw = casewise_depth_whiten(x, m, cfg, out=x)            # in place; commutes with the flips
         for k, kind in enumerate((None, *PATCH_SYMMETRIES)):     # each view straight into its rows of out
             xv, mv = (xw, m) if kind is None else transform_patch(xw, m, kind, cfg)
-            mv = mv.view(N, len(CHANNELS), S * S)
-            to_network_input(xv, (mv[:, 0], mv[:, 1]), whitener, cfg, out=out[k * N:(k + 1) * N])
-        return out
+            mv = mv.view(n, len(CHANNELS), S * S)
+            to_network_input(xv, (mv[:, 0], mv[:, 1]), whitener, cfg, out=out[k * n:(k + 1) * n])
+        consume(a, b, out)
+
+    with torch.no_grad(), _feature_threads() as workers:
+        atlas, has_o3d = _image_atlas_cached(rgb, depth, cfg, points, device)
+        per = max(1, min(int(chunk), -(-N // max(_workers(N, workers), 1))))
+        _run_chunks(atlas, has_o3d, rects, torch.zeros(N, dtype=torch.long, device=device), cfg, per, run, None,
+                    workers)
