@@ -182,9 +182,9 @@ class TrainConfig:
     # rectangles, mined windows, positives and negatives, the autoencoders' pretraining) gets each
     # row's transforms with its label, the whitener fitted on them too; with symmetry_test a network
     # scores a rectangle by its mean logit margin over the patch and its transforms, as the search's
-    # rerank does. Off by default: on one grouping of the sample's objects the copies lift sae+bnsae
-    # by +2.98 [+0.42, +5.56] points and sae-reg inside the noise, for four times the training rows;
-    # the repeated folds decide (docs/decisions.md, "Patch symmetries").
+    # rerank does. Off by default: on 3 x 5 object-wise folds of the sample, training and test copies
+    # move sae+bnsae by +1.77 [-0.43, +3.81] points and sae-reg by +1.42 [-0.54, +3.29], inside the
+    # noise, for four times the training rows (docs/decisions.md, "Patch symmetries").
     symmetries: tuple = ("mirror-cols", "mirror-rows", "half-turn")
     symmetry_train: bool = False
     symmetry_test: bool = False
@@ -353,10 +353,14 @@ PROFILES = {
         experiment=ExperimentConfig(seeds=(0,), folds=3, detection_images_per_fold=3, claims_folds_max_images=0),
     ),
 }
-# The course's profile (``bash scripts/run.sh lab``): the CI sizes under their own name, so that a
-# lesson runs while it is read (each at most 3 minutes on 2 cores on the default data; docs/results.md
-# gives the seconds per lesson) and its caches are its own.
+# The course's profile (``bash scripts/run.sh lab``): the CI sizes under their own name, with one
+# hard-negative round, so that a lesson runs while it is read (each at most 3 minutes on 2 cores on the
+# default data; docs/results.md gives the seconds per lesson) and its caches are its own.
 PROFILES["lesson"] = dataclasses.replace(PROFILES["ci"], name="lesson")
+# CI trains the search's evaluator without the hard-negative round (a second search and Algorithm 1
+# run per fold and method, in notebook 09 and each whole-suite reproduce test); tests/test_mining.py
+# and tests/test_shared_work.py run the rounds.
+PROFILES["ci"] = dataclasses.replace(PROFILES["ci"], mining=dataclasses.replace(PROFILES["ci"].mining, rounds=0))
 
 # Kept beside PROFILES, not inside Profile: every prediction cache key holds the profile (less
 # detection, recognition_key), and a new Profile field would invalidate them all.

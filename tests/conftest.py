@@ -11,6 +11,20 @@ SHARED = Path(os.environ.get("BNSAE_SHARED", REPO.parent / "shared"))
 CORNELL = SHARED / "cornell"
 
 
+# The longest items of `scripts/run.sh test` (pytest --durations: about 300 s for each whole-suite
+# reproduce, 170 s for notebook 09 at a 169 GFLOP/s peak), run first and in this order. With
+# `--maxschedchunk=1` the two workers start on two items each (the first and second, the third and
+# fourth), so the two reproduce runs go to different workers and the rest fills in behind them.
+LONGEST_FIRST = ("test_reproduce_on_a_tiff_only_root_killed_and_rerun", "09_detection.ipynb",
+                 "test_reproduce_on_a_clouds_only_root_without_backgrounds", "01_data_exploration.ipynb",
+                 "02_features.ipynb", "04_bn_mask.ipynb")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda it: rank.get(it.name, len(rank)))
+
+
 @pytest.fixture(scope="session")
 def _test_home(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("bnsae-home")

@@ -45,7 +45,7 @@ def test_search_evaluator_mines_only_training_images(synth_root, monkeypatch):
     import dataclasses
     ds = load_dataset(synth_root)
     ci = config.profile("ci")
-    prof = dataclasses.replace(ci, mining=dataclasses.replace(ci.mining, max_images=None),
+    prof = dataclasses.replace(ci, mining=dataclasses.replace(ci.mining, max_images=None, rounds=1),
                                train=dataclasses.replace(ci.train, symmetry_train=True))
     usable = [r.image_id for r in ds.records if len(r.pos) and r.has_depth]
     train_ids, test_ids = usable[:-4], usable[-4:]
