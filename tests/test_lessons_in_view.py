@@ -10,8 +10,9 @@ items 1, 4 and 5), in cells tagged with the lesson's number ``NN``:
   cell tagged ``solution`` and ``exercise-NN`` whose source JupyterLab shows collapsed
   (``metadata.jupyter.source_hidden``); nbmake runs it with the lesson, so it stays correct.
 
-A tag with another lesson's number is an error (a cell copied and not retagged). The cells are read,
-not run; nbmake runs them.
+A tag with another lesson's number is an error (a cell copied and not retagged). The parameters cell
+names the ``lesson`` profile that ``bash scripts/run.sh lab`` starts, the paper's sizes and real data
+(item 6). The cells are read, not run; nbmake runs them.
 """
 from __future__ import annotations
 
@@ -142,3 +143,14 @@ def test_lesson_has_its_in_view_found_and_coding_exercise_cells(path):
     cells = json.loads(path.read_text())["cells"]
     bad = lesson_problems(cells, path.name[:2])
     assert not bad, f"{path.name}:\n  " + "\n  ".join(bad)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name[:2] for p in NOTEBOOKS])
+def test_parameters_cell_says_how_to_switch_to_paper_sizes_and_real_data(path):
+    """Issue 43, item 6: the lesson profile is the default under ``run.sh lab``; the parameters cell
+    names it, the paper's sizes and where real data go."""
+    cell = next(c for c in json.loads(path.read_text())["cells"] if "parameters" in _tags(c))
+    lines = {ln.split("=", 1)[0].strip(): ln for ln in _src(cell).splitlines() if "=" in ln and "#" in ln}
+    assert '"lesson"' in lines.get("PROFILE", "") and "paper's sizes" in lines.get("PROFILE", ""), \
+        f"{path.name}: the PROFILE line does not name the lesson profile and the paper's sizes"
+    assert "real Cornell data" in lines.get("DATA", ""), f"{path.name}: the DATA line does not say how to use real data"
