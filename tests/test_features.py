@@ -716,7 +716,9 @@ def test_block_inputs_are_the_network_inputs_columns():
 def test_block_extraction_equals_the_dense_crop_for_every_block(aspect):
     """extract_chunk(block=) on windows grouped by their crop block (1 to 16 rows, blocks at the
     middle of the crop, windows with holes and reaching off the image): each block's raw
-    features and masks equal the dense crop's up to float32 rounding, with zeros around them."""
+    features and masks equal the dense crop's there up to float32 rounding, nothing outside the
+    block is written, and the dense crop is zero outside it (the padding); casewise_block_whiten
+    of the block is the dense case-wise whitening there."""
     from bnsae.data.cornell import rects_from_params
     from bnsae.features.steps import extract_chunk
     rgb, depth = _scene()
@@ -730,15 +732,22 @@ def test_block_extraction_equals_the_dense_crop_for_every_block(aspect):
     keys = np.unique(blocks, axis=0)
     assert len(keys) >= 1 and all(k[1] - k[0] < 24 for k in keys)
     for key in keys:
+        i0, i1, j0, j1 = (int(v) for v in key)
         sel = np.nonzero((blocks == key).all(1))[0]
         r = torch.as_tensor(rects[sel])
         idx = torch.zeros(len(sel), dtype=torch.long)
         dense, blk = torch.empty(len(sel), 7, 24, 24), torch.full((len(sel), 7, 24, 24), np.nan)
         md0, mc0 = extract_chunk(atlas, o3d, r, idx, CFG, dense)
-        md1, mc1 = extract_chunk(atlas, o3d, r, idx, CFG, blk, block=tuple(key))
-        np.testing.assert_array_equal(mc1.numpy(), mc0.numpy())
-        np.testing.assert_array_equal(md1.numpy(), md0.numpy())
-        np.testing.assert_allclose(blk.numpy()[:, 0], dense.numpy()[:, 0], rtol=0, atol=1e-7)    # metres
-        np.testing.assert_allclose(blk.numpy()[:, 1:], dense.numpy()[:, 1:], rtol=0, atol=1e-6)
-        i0, i1, j0, j1 = key
-        assert not np.any(blk.numpy()[:, :, :i0]) and not np.any(blk.numpy()[:, :, i1:])
+        md1, mc1 = extract_chunk(atlas, o3d, r, idx, CFG, blk, block=(i0, i1, j0, j1))
+        b, d = blk.numpy()[:, :, i0:i1, j0:j1], dense.numpy()[:, :, i0:i1, j0:j1]
+        np.testing.assert_array_equal(mc1.numpy(), mc0.numpy()[:, i0:i1, j0:j1])
+        np.testing.assert_array_equal(md1.numpy(), md0.numpy()[:, i0:i1, j0:j1])
+        np.testing.assert_allclose(b[:, 0], d[:, 0], rtol=0, atol=1e-7)    # metres
+        np.testing.assert_allclose(b[:, 1:], d[:, 1:], rtol=0, atol=1e-6)
+        outside = np.ones((24, 24), bool)
+        outside[i0:i1, j0:j1] = False
+        assert np.isnan(blk.numpy()[:, :, outside]).all() and not dense.numpy()[:, :, outside].any()
+        assert not md0.numpy()[:, outside].any() and not mc0.numpy()[:, outside].any()
+        xw = fx.casewise_depth_whiten(dense.reshape(len(sel), -1), (md0, mc0), CFG).reshape(dense.shape)
+        got = fx.casewise_block_whiten(torch.as_tensor(d[:, 0].copy()), md1, CFG)
+        np.testing.assert_allclose(got.numpy(), xw.numpy()[:, 0, i0:i1, j0:j1], rtol=1e-5, atol=1e-5)

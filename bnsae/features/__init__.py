@@ -44,7 +44,8 @@ from .steps import (YUV_MATRIX, YUV_SCALE, area_average, colour, extract_chunk, 
                     image_channels, masked_depth, open3d_normal_image, patch_normals, point_cloud_normals,
                     remove_depth_outliers, rgb_to_yuv)
 from .symmetries import HALF_TURN, PATCH_SYMMETRIES, VERTEX_ORDERS, flip_features, transform_patch
-from .whiten import (FeatureWhitener, binarize, block_columns, block_network_input, casewise_depth_whiten, channel_slice,
+from .whiten import (FeatureWhitener, binarize, block_columns, block_network_input, casewise_block_whiten,
+                     casewise_depth_whiten, channel_slice,
                      network_input, prepare_inputs, scaled_mask, to_network_input)
 
 __all__ = [
@@ -56,7 +57,7 @@ __all__ = [
     "RawFeatures", "raw_rectangle_features", "image_raw_features",
     # steps 7-9
     "channel_slice", "binarize", "casewise_depth_whiten", "FeatureWhitener", "scaled_mask", "network_input",
-    "to_network_input", "block_columns", "block_network_input", "prepare_inputs", "image_rectangle_features",
+    "to_network_input", "block_columns", "block_network_input", "casewise_block_whiten", "prepare_inputs", "image_rectangle_features",
     "image_block_inputs", "map_window_blocks", "image_symmetric_inputs", "map_symmetric_inputs",
     # datasets, symmetries
     "FeatureSet", "dataset_features", "rectangles_features",

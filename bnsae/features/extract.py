@@ -29,7 +29,8 @@ from .geometry import give_buffer
 from .lenz import extract_lenz
 from .steps import extract_chunk, image_channels
 from .symmetries import PATCH_SYMMETRIES, transform_patch
-from .whiten import block_network_input, casewise_depth_whiten, FeatureWhitener, to_network_input
+from .whiten import (block_network_input, casewise_block_whiten, casewise_depth_whiten, FeatureWhitener,
+                     to_network_input)
 
 __all__ = ["RawFeatures", "raw_rectangle_features", "image_raw_features", "image_rectangle_features",
            "image_block_inputs", "map_window_blocks", "image_symmetric_inputs", "map_symmetric_inputs"]
@@ -353,15 +354,20 @@ def map_window_blocks(rgb, depth, rects, blocks, whiteners, consume, cfg: Featur
 
     def run(a, b, xc, md, mc):
         blk = blk_of[a]
-        casewise_depth_whiten(xc, (md, mc), cfg, out=xc)            # step 7, per rectangle, in the scratch chunk
+        cropped = tuple(md.shape[1:]) != (S, S)                     # extract_chunk's block path: the block only
+        if cropped:
+            xc = xc[:, :, blk[0]:blk[1], blk[2]:blk[3]]
+            casewise_block_whiten(xc[:, 0], md, cfg)               # step 7, per rectangle, in place
+        else:
+            casewise_depth_whiten(xc, (md, mc), cfg, out=xc)
         cols = len(CHANNELS) * (blk[1] - blk[0]) * (blk[3] - blk[2])
         bufs = getattr(_LOCAL, "block_inputs", None)
         if bufs is None or len(bufs) < len(whiteners) or bufs[0].numel() < chunk * len(CHANNELS) * S * S \
                 or bufs[0].device != xc.device:
             bufs = _LOCAL.block_inputs = [torch.empty(chunk * len(CHANNELS) * S * S, device=xc.device)
                                           for _ in whiteners]
-        inputs = [block_network_input(xc, (md, mc), w, blk, cfg, out=buf[:(b - a) * cols].view(b - a, cols))
-                  for w, buf in zip(whiteners, bufs)]
+        inputs = [block_network_input(xc, (md, mc), w, blk, cfg, out=buf[:(b - a) * cols].view(b - a, cols),
+                                      cropped=cropped) for w, buf in zip(whiteners, bufs)]
         consume(a, b, blk, inputs)
 
     with _feature_threads() as workers:

@@ -387,10 +387,11 @@ def extract_chunk(atlas: Atlas, has_o3d, rects, image_index, cfg: FeatureConfig,
 
     Steps 3-4 run on the ``oversample * S`` sampling grid of the prefiltered image, not at
     native resolution as in Lenz (docs/features.md, section 5). (The ``lenz`` preset's chunks
-    go to :func:`bnsae.features.lenz.extract_lenz` instead.) ``block = (i0, i1, j0, j1)``: every
-    rectangle's crop lies inside these rows and columns (:func:`~bnsae.features.geometry.crop_blocks`),
-    so only they are sampled (step 2; the rest is padding, zero in every channel and mask); the
-    same numbers, bit for bit (used without oversampling and Open3D normals)."""
+    go to :func:`bnsae.features.lenz.extract_lenz` instead.) ``block = (i0, i1, j0, j1)`` other
+    than the whole crop: every rectangle's crop lies inside these rows and columns
+    (:func:`~bnsae.features.geometry.crop_blocks`), so only they are computed and written, and
+    the masks returned are the block's (n,r,c) (:func:`_extract_block`; without oversampling
+    and Open3D normals, else the whole crop as without ``block``)."""
     k = max(int(cfg.oversample), 1)
     P = cfg.size * k
     n = rects.shape[0]
@@ -417,11 +418,14 @@ def extract_chunk(atlas: Atlas, has_o3d, rects, image_index, cfg: FeatureConfig,
 
 
 def _extract_block(atlas: Atlas, rects, image_index, cfg: FeatureConfig, xb: torch.Tensor, block):
-    """:func:`extract_chunk` of rectangles whose crops lie inside ``block``: steps 2, 3's mask and
-    5 on the block's samples only, the padding's zeros written around them. With the block's
-    columns the whole crop width (the search's windows are at least as wide as high), the
-    outlier statistics run on the block's rows and the hole filling and normals on them and one
-    row either side (the normals' central differences), which is all the block's values read."""
+    """:func:`extract_chunk` of rectangles whose crops lie inside ``block``: the block's features
+    written into ``x_out[:, :, i0:i1, j0:j1]`` (the rest of ``x_out`` is not written: it is the
+    padding, zero in every channel and mask), and the depth and colour masks of the block
+    (n,r,c). Steps 2, 3's mask and 5 on the block's samples; with the block's columns the whole
+    crop width (the search's windows are at least as wide as high), the outlier statistics on
+    the block's rows and the hole filling and normals on them and one row either side (the
+    normals' central differences), which is all the block's values read; else steps 3-4 on the
+    whole crop."""
     i0, i1, j0, j1 = block
     S = cfg.size
     n = rects.shape[0]
@@ -429,25 +433,19 @@ def _extract_block(atlas: Atlas, rects, image_index, cfg: FeatureConfig, xb: tor
     crops = sample(atlas, grid)                                                # (C,n,r,c)
     dm = crops.new_zeros((n, 2, S, S))
     masked_depth(crops, ins_b, dm[:, :, i0:i1, j0:j1])                         # step 3
-    inside = crops.new_zeros((n, S, S))
-    inside[:, i0:i1, j0:j1] = ins_b
-    xb[:, 1:4].zero_()
     colour(crops, ins_b, out=xb[:, 1:4, i0:i1, j0:j1])                        # step 5
     if (j0, j1) != (0, S) or not LINEAR_MAPS_MAX >= S or S < 4 or S % 2:
         remove_depth_outliers(dm[:, 0], dm[:, 1], cfg.outlier_sigma, cfg.outlier_passes)
-        z = fill_holes(dm, out=xb[:, 0])
-        patch_normals(z, s, s, out=xb[:, 4:7])                                # step 4
-        z.mul_(inside)                                                        # zero outside rectangle/image
-        xb[:, 4:7].mul_(inside[:, None])
-        return dm[:, 1], inside
-    remove_depth_outliers(dm[:, 0, i0:i1], dm[:, 1, i0:i1], cfg.outlier_sigma, cfg.outlier_passes)
-    a0, a1 = max(i0 - 1, 0), min(i1 + 1, S)                                    # rows the normals read
-    up = _pull_up_maps(dm, (a0, a1))
-    z = torch.addcmul(dm[:, 0, a0:a1], up, 1.0 - dm[:, 1, a0:a1])             # fill_holes on those rows
-    nrm = patch_normals(z, s, s)                                              # step 4, (n,3,a1-a0,S)
-    ins_r = inside[:, i0:i1]
-    xb[:, 0].zero_()
-    xb[:, 4:7].zero_()
-    torch.mul(z[:, i0 - a0:i1 - a0], ins_r, out=xb[:, 0, i0:i1])              # zero outside rectangle/image
-    torch.mul(nrm[:, :, i0 - a0:i1 - a0], ins_r[:, None], out=xb[:, 4:7, i0:i1])
-    return dm[:, 1], inside
+        z = fill_holes(dm)
+        nrm = patch_normals(z, s, s)                                          # step 4
+        a0 = 0
+    else:
+        remove_depth_outliers(dm[:, 0, i0:i1], dm[:, 1, i0:i1], cfg.outlier_sigma, cfg.outlier_passes)
+        a0, a1 = max(i0 - 1, 0), min(i1 + 1, S)                                # rows the normals read
+        up = _pull_up_maps(dm, (a0, a1))
+        z = torch.addcmul(dm[:, 0, a0:a1], up, 1.0 - dm[:, 1, a0:a1])         # fill_holes on those rows
+        nrm = patch_normals(z, s, s)                                          # step 4, (n,3,a1-a0,S)
+    rows, cols = slice(i0 - a0, i1 - a0), slice(j0, j1)
+    torch.mul(z[:, rows, cols], ins_b, out=xb[:, 0, i0:i1, j0:j1])            # zero outside rectangle/image
+    torch.mul(nrm[:, :, rows, cols], ins_b[:, None], out=xb[:, 4:7, i0:i1, j0:j1])
+    return dm[:, 1, i0:i1, j0:j1], ins_b

@@ -29,7 +29,8 @@ from ..config import CHANNELS, FeatureConfig
 from ._common import default_cfg
 
 __all__ = ["channel_slice", "binarize", "casewise_depth_whiten", "FeatureWhitener", "scaled_mask",
-           "network_input", "to_network_input", "block_columns", "block_network_input", "prepare_inputs"]
+           "network_input", "to_network_input", "block_columns", "block_network_input", "casewise_block_whiten",
+           "prepare_inputs"]
 
 C7 = len(CHANNELS)
 
@@ -272,14 +273,15 @@ def block_columns(block, size: int) -> np.ndarray:
 
 
 def block_network_input(x: torch.Tensor, mask, whitener: FeatureWhitener, block, cfg: FeatureConfig | None = None,
-                        out: torch.Tensor | None = None) -> torch.Tensor:
+                        out: torch.Tensor | None = None, cropped: bool = False) -> torch.Tensor:
     """The columns :func:`block_columns` of :func:`to_network_input` (Lenz steps 7-9), bit for
     bit, for windows whose masks are zero outside the crop block ``(i0, i1, j0, j1)`` (the
     keep-aspect crop's padding, :func:`bnsae.features.geometry.crop_blocks`): every other column
     of their network input is zero, so the network's first layer needs only these.
 
     ``x`` (n,7,S,S) or (n,4032) float32 tensor after :func:`casewise_depth_whiten`, ``mask`` the
-    pair (depth mask, colour mask) (n,S,S) or 7 per-channel masks; returns (n, 7*r*c) float32,
+    pair (depth mask, colour mask) (n,S,S) or 7 per-channel masks; with ``cropped=True`` ``x``
+    (n,7,r,c) and the pair (n,r,c) hold the block only (any strides). Returns (n, 7*r*c) float32,
     into ``out`` when given. The visible fractions of step 9 are counted over the whole crop."""
     cfg = default_cfg(cfg)
     whitener._check()
@@ -291,16 +293,40 @@ def block_network_input(x: torch.Tensor, mask, whitener: FeatureWhitener, block,
     ov = o.view(n, C7, r, c)
     mean = torch.as_tensor(whitener.mean_, device=x.device).view(C7, S, S)[:, i0:i1, j0:j1]
     scale = torch.as_tensor(whitener.scale_, device=x.device).view(C7, 1, 1)
-    torch.sub(x.reshape(n, C7, S, S)[:, :, i0:i1, j0:j1], mean, out=ov).div_(scale)
+    xb = x if cropped else x.reshape(n, C7, S, S)[:, :, i0:i1, j0:j1]
+    torch.sub(xb, mean, out=ov).div_(scale)
+    if cropped:
+        items = [mask[i] for i in (0, 1, 1, 1, 0, 0, 0)] if len(mask) == 2 else list(mask)
+
+        def factor(m):                                     # step 9 on the block: the same bits
+            b = _above(m, cfg.mask_threshold)
+            b.div_((b.sum((1, 2), keepdim=True) / float(S * S)).clamp_min_(cfg.min_visible))
+            if whitener.mask_threshold != cfg.mask_threshold:
+                b = b * _above(m, whitener.mask_threshold)
+            return b
+        _mul_by_channel(ov, items, _per_mask(items, factor))
+        return o
     masks = _channel_masks(mask, n, x.device)                  # (n, S*S) each
 
-    def factor(m):
+    def factor_full(m):
         f = _scaled_masks([m], cfg)[0].view(n, S, S)[:, i0:i1, j0:j1]
         if whitener.mask_threshold != cfg.mask_threshold:
             f = f * _above(m, whitener.mask_threshold).view(n, S, S)[:, i0:i1, j0:j1]
         return f
-    _mul_by_channel(ov, masks, _per_mask(masks, factor))
+    _mul_by_channel(ov, masks, _per_mask(masks, factor_full))
     return o
+
+
+def casewise_block_whiten(d: torch.Tensor, m: torch.Tensor, cfg: FeatureConfig | None = None) -> torch.Tensor:
+    """:func:`casewise_depth_whiten` (Lenz step 7, per rectangle) of the depth of crop blocks
+    in place: ``d`` (n,r,c) the depth block of each window, ``m`` its depth mask there (zero
+    outside the block, so the block's masked mean and std are the crop's, up to float32 rounding)."""
+    cfg = default_cfg(cfg)
+    b = _above(m, cfg.mask_threshold)
+    cnt = b.sum((1, 2), keepdim=True).clamp_min_(1.0)
+    d.sub_((d * b).sum((1, 2), keepdim=True) / cnt)
+    std = ((d * b).mul_(d).sum((1, 2), keepdim=True) / cnt).sqrt_().clamp_min_(cfg.depth_std_floor_m)
+    return d.div_(std)
 
 
 def prepare_inputs(train, test, cfg: FeatureConfig | None = None):
