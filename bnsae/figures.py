@@ -233,7 +233,9 @@ def mask_panels_figure(panels: dict, case: int = 0, title: str = ""):
     fig, axes = plt.subplots(len(keys), 1, figsize=(9, 7), sharex=True)
     for a, (k, lab) in zip(axes, keys):
         v = panels[k][case]
-        a.bar(np.arange(len(v)), v, width=1.0, color=PALETTE[0] if k != "mask" else PALETTE[1])
+        # one artist for all units (a bar a unit, width 1): the explorer redraws this on every change
+        a.stairs(v, np.arange(len(v) + 1) - 0.5, baseline=0.0, fill=True,
+                 color=PALETTE[0] if k != "mask" else PALETTE[1])
         a.axhline(0, color=COLORS["reference"], lw=0.6)
         a.set_ylabel(_PANEL_YLABELS[k], fontsize=9)
         a.set_title(lab, fontsize=9, loc="left")

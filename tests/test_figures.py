@@ -297,8 +297,10 @@ def test_mask_panels_figure_is_fig3(reading):
     assert len(fig.axes) == 4 and all(a.get_ylabel() for a in fig.axes)
     assert fig.axes[-1].get_xlabel() == "layer-2 unit (index)"
     assert fig.axes[1].get_ylabel() == "mask M (0-1)"
-    heights = [p.get_height() for p in fig.axes[0].patches]
-    np.testing.assert_allclose(heights, _panels(reading)["pre_mask"][1])
+    (bars,) = fig.axes[0].patches                      # one step patch: a bar of width 1 per unit
+    data = bars.get_data()
+    np.testing.assert_allclose(data.values, _panels(reading)["pre_mask"][1])
+    np.testing.assert_allclose(data.edges, np.arange(13) - 0.5)
     fig = figures.mask_panels_figure(_panels(), 0, title="Fig. 3 (literal reading): test case 7")
     assert _fig_title(fig) == "Fig. 3 (literal reading): test case 7"
 
