@@ -250,7 +250,8 @@ def _pull_up_maps(dm: torch.Tensor, rows=None) -> torch.Tensor:
     """:func:`fill_holes`' upsampled coarser level (n,P,P) of a square patch by the maps of
     :func:`_push_pull_maps`: level 1 by 2x2 sums (P even, cheaper than the P*P-row product), all
     coarser levels of ``d * m`` and ``m`` in one product, then one small product per level up.
-    ``rows = (a0, a1)``: only the patch rows ``a0:a1`` of the result (n, a1 - a0, P)."""
+    ``rows = (a0, a1)``: only the patch rows ``a0:a1`` of the result (n, a1 - a0, P), for ``dm``
+    zero outside those rows (the push then reads only the level-1 cells under them)."""
     n, _, P, _ = dm.shape
     if P == 1:
         return dm.new_zeros((n, 1, 1))
@@ -258,10 +259,13 @@ def _pull_up_maps(dm: torch.Tensor, rows=None) -> torch.Tensor:
     if dm.dtype != torch.float32:                                        # float32 maps; others cast
         down, from1 = down.to(dm.dtype), None if from1 is None else from1.to(dm.dtype)
         ups = [u.to(dm.dtype) for u in ups]
+    a0, a1 = (0, P) if rows is None else (int(rows[0]), int(rows[1]))
     if from1 is not None:
-        l1 = dm[..., 0::2, 0::2] + dm[..., 0::2, 1::2]
-        l1.add_(dm[..., 1::2, 0::2]).add_(dm[..., 1::2, 1::2]).mul_(0.25)
-        pyr = (l1.reshape(2 * n, -1) @ from1).view(n, 2, -1)
+        c0, c1 = a0 // 2, (a1 + 1) // 2                                  # level-1 rows under a0:a1
+        d = dm[..., 2 * c0:2 * c1, :]
+        l1 = d[..., 0::2, 0::2] + d[..., 0::2, 1::2]
+        l1.add_(d[..., 1::2, 0::2]).add_(d[..., 1::2, 1::2]).mul_(0.25)
+        pyr = (l1.reshape(2 * n, -1) @ from1[c0 * (P // 2):c1 * (P // 2)]).view(n, 2, -1)
     else:
         pyr = (dm.reshape(2 * n, P * P) @ down).view(n, 2, -1)          # all levels, means of d*m and m
     w = pyr[:, 1]
@@ -274,7 +278,6 @@ def _pull_up_maps(dm: torch.Tensor, rows=None) -> torch.Tensor:
         lo, hi = spans[lvl]
         up = filled @ ups[lvl]
         filled = torch.addcmul(ratio[:, lo:hi], up, unknown[:, lo:hi])   # where(known, ratio, up)
-    a0, a1 = (0, P) if rows is None else (int(rows[0]), int(rows[1]))
     return (filled @ ups[0][:, a0 * P:a1 * P]).view(n, a1 - a0, P)
 
 
