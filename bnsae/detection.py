@@ -446,7 +446,11 @@ def smooth_over_positions(cand: Candidates, values: np.ndarray, stride: int, alo
     st = np.rint(np.asarray(cand.centre_st) / stride).astype(np.int64)
     st -= st.min(0)
     G = int(st.max()) + 1
-    _, grp = np.unique(np.stack([cand.angle_deg, cand.width, cand.height], 1), axis=0, return_inverse=True)
+    code = np.zeros(len(values), dtype=np.int64)
+    for v in (cand.angle_deg, cand.width, cand.height):            # (angle, width, height) -> one integer
+        u, inv = np.unique(np.asarray(v), return_inverse=True)
+        code = code * len(u) + inv.reshape(-1)
+    _, grp = np.unique(code, return_inverse=True)
     grp = grp.reshape(-1)
     vol = np.zeros((int(grp.max()) + 1, G + 2, G + 2))
     have = np.zeros_like(vol)
