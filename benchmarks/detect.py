@@ -21,7 +21,9 @@ Then (unless ``--no-mining``) the evaluator trained for the search
 the sample's images of every fold but the first (image-wise 5-fold), and the
 seconds of each part are printed: search labels, feature extraction and
 Algorithm 1 per round. Speed ratios measured in the same run: the network's
-GFLOP/s while scoring candidates against the measured float32 matmul peak.
+GFLOP/s while scoring candidates against the measured float32 matmul peak (the first layer's
+multiply-adds counted on each window's crop block, the inputs the search multiplies:
+``bnsae.detection.window_blocks``).
 
     python benchmarks/detect.py [--images 5] [--repeats 3] [--root ../shared/cornell] [--threads N] [--no-mining]
                                 [--compare-with ROOT]
@@ -124,7 +126,7 @@ def main(argv=None) -> dict:
     os.environ.setdefault("BNSAE_HOME", str(Path("/tmp") / "bnsae-bench-home"))
     from bnsae import config
     from bnsae.data.cornell import load_dataset
-    from bnsae.detection import Evaluator, detect, detect_cascade
+    from bnsae.detection import Evaluator, detect, detect_cascade, window_blocks
     from bnsae.features import dataset_features, prepare_inputs
     from bnsae.models import build_model
 
@@ -154,7 +156,7 @@ def main(argv=None) -> dict:
     r0 = recs[0]
     detect(ds.load_rgb(r0), ds.load_depth(r0), ev_full, cfg, background=ds.load_background(r0))
 
-    one, cas, ncand, stages = [], [], [], []
+    one, cas, ncand, stages, inputs = [], [], [], [], []
     for rec in recs:
         rgb, depth, bg = ds.load_rgb(rec), ds.load_depth(rec), ds.load_background(rec)
         best, best_c = float("inf"), float("inf")
@@ -173,6 +175,8 @@ def main(argv=None) -> dict:
         cas.append(best_c)
         ncand.append(det.n_candidates)
         stages.append(det.seconds)
+        blocks = window_blocks(det.rects, prof.features)             # the first layer's columns per window
+        inputs.append(float((7 * (blocks[:, 1] - blocks[:, 0]) * (blocks[:, 3] - blocks[:, 2])).sum()))
         print(f"pcd{rec.image_id:04d} {rec.object_name:>18}: {det.n_candidates:6d} candidates, one-pass "
               f"{one[-1]:6.2f} s (mask {det.seconds['mask']:.3f}, candidates {det.seconds['candidates']:.3f}, "
               f"scoring {det.seconds['score']:.2f}, rerank {det.seconds.get('rerank', 0.0):.2f}), cascade {cas[-1]:6.2f} s "
@@ -187,17 +191,21 @@ def main(argv=None) -> dict:
           f"{out['cascade_seconds_per_image']:.2f} s/image; Lenz's two-pass system ~13.5 s/image (recalled)")
     # speed ratio in this run: network FLOPs while scoring vs the measured matmul peak
     peak = max(peak_before, matmul_peak(dev, args.repeats))
-    flops_per_cand = 2 * (4032 * 200 + 200 * 200 + 200 * 2)
-    scoring = [c / s["score"] for c, s in zip(ncand, stages) if s["score"] > 0]
+    # the network's multiply-adds: layer 1 on each window's crop block (bnsae.detection.window_blocks), layers 2-3
+    flops = [2 * (k * 200 + c * (200 * 200 + 200 * 2)) for k, c in zip(inputs, ncand)]
+    scoring = [f / s["score"] for f, s in zip(flops, stages) if s["score"] > 0]
     out["matmul_peak_gflops"] = round(peak, 1)
-    out["scoring_gflops"] = round(float(np.median(scoring)) * flops_per_cand / 1e9, 2)
+    out["scoring_gflops"] = round(float(np.median(scoring)) / 1e9, 2)
     out["normalised_seconds_per_image"] = round(med * peak / REFERENCE_PEAK_GFLOPS, 4)
-    floor = float(np.median(ncand)) * 2 * 4032 * 200 / (REFERENCE_PEAK_GFLOPS * 1e9)
+    mid = int(np.argsort(ncand)[len(ncand) // 2])                     # the median image
+    floor = inputs[mid] * 2 * 200 / (REFERENCE_PEAK_GFLOPS * 1e9)
+    dense = ncand[mid] * 2 * 4032 * 200 / (REFERENCE_PEAK_GFLOPS * 1e9)
     print(f"matmul peak {peak:.1f} GFLOP/s; network while scoring {out['scoring_gflops']:.2f} GFLOP/s "
           f"({out['scoring_gflops'] / peak:.1%} of peak)")
     print(f"one-pass {med:.3f} s/image here = {out['normalised_seconds_per_image']:.3f} s normalised to a "
           f"{REFERENCE_PEAK_GFLOPS:g} GFLOP/s matmul peak (x {peak:.1f} / {REFERENCE_PEAK_GFLOPS:g}); the first "
-          f"layer's products alone on the median image's windows take {floor:.3f} s at that peak")
+          f"layer's products alone on the median image's windows (their crop blocks' {inputs[mid] / ncand[mid]:.0f} "
+          f"of 4032 inputs a window on average) take {floor:.3f} s at that peak ({dense:.3f} s on all 4032)")
 
     if args.compare_with:
         out["compare"] = compare_versions(args.compare_with, ds, recs, whitener, full, prof, dev, args.repeats)
