@@ -599,6 +599,28 @@ def _block_scorer(model, cols: np.ndarray, n_inputs: int):
     return dense
 
 
+SMALL_BLOCK = 64        # windows of a block with fewer are scored with the smallest larger block holding it
+
+
+def _merge_small_blocks(blocks: np.ndarray, size: int, small: int = SMALL_BLOCK) -> np.ndarray:
+    """``blocks`` (n, 4) with each block of fewer than ``small`` windows replaced by the smallest
+    block of at least ``small`` windows (or the whole crop) that holds it: a window's input is zero
+    outside its own block, so a larger block gives the same margins, and a chunk costs ~3 ms of
+    fixed work (one CPU thread) whatever its size."""
+    keys, inv, counts = np.unique(blocks, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    big = keys[counts >= small]
+    full = np.array([0, size, 0, size], dtype=blocks.dtype)
+    big = np.concatenate([big, full[None]]) if not (big == full).all(1).any() else big
+    area = (big[:, 1] - big[:, 0]) * (big[:, 3] - big[:, 2])
+    out = keys.copy()
+    for k in np.nonzero(counts < small)[0]:
+        i0, i1, j0, j1 = keys[k]
+        holds = (big[:, 0] <= i0) & (big[:, 1] >= i1) & (big[:, 2] <= j0) & (big[:, 3] >= j1)
+        out[k] = big[holds][np.argmin(area[holds])]
+    return out[inv]
+
+
 def window_margins(evaluators, rgb: np.ndarray, depth: np.ndarray | None, rects: np.ndarray,
                    points=None) -> list[np.ndarray]:
     """The logit margins (K,) float64 of ``rects`` on one image under each :class:`Evaluator`
@@ -624,7 +646,7 @@ def window_margins(evaluators, rgb: np.ndarray, depth: np.ndarray | None, rects:
             e.model.eval()
     S = int(fcfg.size)
     D = len(CHANNELS) * S * S
-    blocks = window_blocks(rects, fcfg)
+    blocks = _merge_small_blocks(window_blocks(rects, fcfg), S)
     code = ((blocks[:, 0] * (S + 1) + blocks[:, 1]) * (S + 1) + blocks[:, 2]) * (S + 1) + blocks[:, 3]
     order = np.argsort(code, kind="stable")                  # windows of one block together, in their order
     scorers = {}

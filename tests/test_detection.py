@@ -576,3 +576,14 @@ def test_window_margins_equal_the_dense_network_on_every_window():
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
             assert np.argmax(got) == np.argmax(want)
         np.testing.assert_array_equal(evs[0].margin(rgb, depth, rects), window_margins([evs[0]], rgb, depth, rects)[0])
+
+
+def test_small_blocks_are_scored_with_the_smallest_larger_block_holding_them():
+    """_merge_small_blocks: a block with fewer windows than ``small`` takes the smallest block of
+    enough windows that holds it (rows and columns), else the whole crop; large blocks stay."""
+    from bnsae.detection import _merge_small_blocks
+    wide, mid, tiny, tall = (10, 14, 0, 24), (8, 16, 0, 24), (11, 13, 0, 24), (0, 24, 10, 14)
+    blocks = np.array([wide] * 5 + [mid] * 6 + [tiny] * 2 + [tall] * 1)
+    got = _merge_small_blocks(blocks, 24, small=5)
+    assert [tuple(b) for b in got] == [wide] * 5 + [mid] * 6 + [wide] * 2 + [(0, 24, 0, 24)]
+    assert [tuple(b) for b in _merge_small_blocks(blocks, 24, small=1)] == [tuple(b) for b in blocks]
