@@ -355,7 +355,7 @@ PROFILES = {
 }
 # The course's profile (``bash scripts/run.sh lab``): the CI sizes under their own name, with one
 # hard-negative round, so that a lesson runs while it is read (each at most 3 minutes on 2 cores on the
-# default data; docs/results.md gives the seconds per lesson) and its caches are its own.
+# default data; notebooks/README.md gives the seconds per lesson) and its caches are its own.
 PROFILES["lesson"] = dataclasses.replace(PROFILES["ci"], name="lesson")
 # CI trains the search's evaluator without the hard-negative round (a second search and Algorithm 1
 # run per fold and method, in notebook 09 and each whole-suite reproduce test); tests/test_mining.py
