@@ -16,6 +16,10 @@ from Lenz et al.'s exhaustive search:
    corners have valid data.
 3. *scoring* (:class:`Evaluator`, :func:`detect`): every candidate's Lenz
    features go through the network; the argmax (eq. 3) is the detection.
+   Lenz's crop keeps the window's aspect ratio, so a w x h window's features are zero outside
+   the middle ~24 h / w of the 24 crop rows: :func:`window_margins` groups the windows by that
+   block (:func:`window_blocks`) and makes features and the first layer's product on the block
+   only (the same margins up to float32 rounding; 2,256 of 4,032 inputs a window on pcd0100).
    :func:`detect_many` searches one image with several evaluators (methods, detectors) at once,
    extracting the candidates' features up to the case-wise whitening once for all of them.
 4. *cascade* (:func:`detect_cascade`): a small network (~50 units a layer)

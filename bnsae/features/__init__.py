@@ -16,11 +16,12 @@ Lenz step   function (``default`` preset; module)
 4 normals   :func:`patch_normals` (MATLAB ``gradient``, mm per image pixel, crop frame) or
             :func:`open3d_normal_image` + :func:`point_cloud_normals` (steps)
 5 colour    :func:`rgb_to_yuv` per image (Lenz's constants, Y/255, U/128, V/128), :func:`colour` (steps)
-6 resize    keep aspect in :func:`crop_grid`, mip-level prefilter (:class:`Atlas`),
-            :func:`area_average` with ``cfg.oversample > 1``
+6 resize    keep aspect in :func:`crop_grid` (:func:`crop_blocks`: the rows and columns it fills),
+            mip-level prefilter (:class:`Atlas`), :func:`area_average` with ``cfg.oversample > 1``
 7 whiten    :func:`casewise_depth_whiten` (per rectangle) + :class:`FeatureWhitener` (whiten)
 8 order     ``D, Y, U, V, Nx, Ny, Nz`` blocks of 576, each 24x24 block row-major (:func:`channel_slice`)
 9 masks     :func:`scaled_mask`, :func:`network_input`; steps 7-9 as one: :func:`to_network_input`
+            (the search: :func:`block_network_input` on a window's crop block, :func:`map_window_blocks`)
 ==========  =====================================================================================
 
 The ``lenz`` preset (``cfg.preset``, docs/features.md) runs steps 2-6 as Lenz's MATLAB code
@@ -45,8 +46,8 @@ from .steps import (YUV_MATRIX, YUV_SCALE, area_average, colour, extract_chunk, 
                     remove_depth_outliers, rgb_to_yuv)
 from .symmetries import HALF_TURN, PATCH_SYMMETRIES, VERTEX_ORDERS, flip_features, transform_patch
 from .whiten import (FeatureWhitener, binarize, block_columns, block_network_input, casewise_block_whiten,
-                     casewise_depth_whiten, channel_slice,
-                     network_input, prepare_inputs, scaled_mask, to_network_input)
+                     casewise_depth_whiten, channel_slice, network_input, prepare_inputs, scaled_mask,
+                     to_network_input)
 
 __all__ = [
     "CHANNELS", "YUV_MATRIX", "YUV_SCALE",
@@ -57,8 +58,9 @@ __all__ = [
     "RawFeatures", "raw_rectangle_features", "image_raw_features",
     # steps 7-9
     "channel_slice", "binarize", "casewise_depth_whiten", "FeatureWhitener", "scaled_mask", "network_input",
-    "to_network_input", "block_columns", "block_network_input", "casewise_block_whiten", "prepare_inputs", "image_rectangle_features",
-    "image_block_inputs", "map_window_blocks", "image_symmetric_inputs", "map_symmetric_inputs",
+    "to_network_input", "block_columns", "block_network_input", "casewise_block_whiten", "prepare_inputs",
+    "image_rectangle_features", "image_block_inputs", "map_window_blocks", "image_symmetric_inputs",
+    "map_symmetric_inputs",
     # datasets, symmetries
     "FeatureSet", "dataset_features", "rectangles_features",
     "VERTEX_ORDERS", "HALF_TURN", "flip_features", "PATCH_SYMMETRIES", "transform_patch",
