@@ -411,3 +411,95 @@ def saturation_figure(prob32, margins,
     fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+RANK_EDGES = (1, 5, 20, 100, 300)
+"""Upper (1-based) rank of each bin of :func:`rank_table` but the last two: rank 1 (top-1), 2-5 (top-5),
+6-20, 21-100, 101-300 (the windows the symmetric rerank rescores, ``SearchConfig.rerank_top``'s paper
+default), then beyond 300 and no correct window at all (the search's ceiling missed)."""
+
+_NO_CORRECT = "none correct (ceiling missed)"
+
+
+def _rank_labels(edges) -> list:
+    """Bin labels for ``edges``: ``"1 (top-1)"``, ``"2-5"``, ..., ``"> 300"``, then the no-correct bin."""
+    labels, lo = [], 1
+    for hi in edges:
+        labels.append(f"{hi} (top-1)" if (lo, hi) == (1, 1) else str(hi) if lo == hi else f"{lo}-{hi}")
+        lo = hi + 1
+    return labels + [f"> {edges[-1]}", _NO_CORRECT]
+
+
+def rank_table(per_image: pd.DataFrame, methods=None, edges=RANK_EDGES) -> pd.DataFrame:
+    """Where the true grasp ranks: per method, the images by the 1-based rank of their first window that
+    passes the rectangle metric (``first_correct_rank + 1``; ``-1``, no candidate passes, is the last bin).
+
+    ``per_image``: one row per searched image and method (:func:`bnsae.experiments.detection.detection_results`'s
+    rows of one detector), with columns ``method`` and ``first_correct_rank`` (0-based, -1: none). Bins: rank
+    ``1`` up to ``edges[0]``, then ``edges[k-1] + 1`` to ``edges[k]``, beyond ``edges[-1]``, and none.
+    Returns one row per bin (index ``"rank of the first correct window"``) and, per method, columns
+    ``"<method>: images"`` (count), ``"<method>: %"`` (share of the method's images) and
+    ``"<method>: cumulative %"`` (share with a correct window at that rank or better: the first bin is top-1,
+    the one ending at 5 top-5, the one beyond the last edge the search's ceiling; empty for the none bin).
+    """
+    edges = [int(e) for e in edges]
+    if not edges or edges[0] < 1 or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise ValueError(f"rank edges must be increasing ranks from 1 up, not {edges}")
+    missing = {"method", "first_correct_rank"} - set(per_image.columns)
+    if missing:
+        raise ValueError(f"per-image rows lack column(s) {sorted(missing)} (need method, first_correct_rank)")
+    methods = list(dict.fromkeys(methods if methods is not None else per_image["method"]))
+    labels = _rank_labels(edges)
+    out = pd.DataFrame(index=pd.Index(labels, name="rank of the first correct window"))
+    for m in methods:
+        rows = per_image[per_image["method"] == m]
+        if rows.empty:
+            raise ValueError(f"no per-image rows for method {m!r}")
+        if "detector" in rows and rows["detector"].nunique() > 1:
+            raise ValueError(f"per-image rows of {m!r} hold several detectors ({sorted(rows['detector'].unique())}):"
+                             " pass one detector's rows")
+        r = rows["first_correct_rank"].to_numpy()
+        if not np.issubdtype(r.dtype, np.number) or np.any(r != np.round(r)) or np.any(r < -1):
+            raise ValueError(f"first_correct_rank of {m!r} must be whole numbers >= -1 (-1: none correct)")
+        r = r.astype(np.int64)
+        # rank + 1 in (0, edges[0]] -> bin 0, ..., beyond edges[-1] -> len(edges); none -> the last bin
+        b = np.where(r < 0, len(edges) + 1, np.searchsorted(edges, r + 1, side="left"))
+        counts = np.bincount(b, minlength=len(labels))
+        share = 100.0 * counts / len(r)
+        out[f"{m}: images"] = counts
+        out[f"{m}: %"] = share
+        out[f"{m}: cumulative %"] = np.append(np.cumsum(share[:-1]), np.nan)
+    return out
+
+
+def rank_histogram(per_image: pd.DataFrame, methods=None, protocol: str = "", edges=RANK_EDGES,
+                   title: str | None = None):
+    """Bars of :func:`rank_table`: per rank bin, the share of images (%) whose first correct window
+    ranks there, one bar per method side by side in the method colours (:func:`series_colors`).
+
+    The first bar is top-1; the bars up to the last edge are images the ranking could fix (a correct
+    window is among the rescored ones); the last, images whose candidates hold no correct window at all
+    (only the search's candidates can fix those). ``protocol`` (e.g. ``"object-wise folds, search-trained
+    evaluator"``) goes into the default title; the legend gives each method's number of images.
+    """
+    table = rank_table(per_image, methods, edges)
+    methods = [c[: -len(": images")] for c in table.columns if c.endswith(": images")]
+    colors = series_colors(methods)
+    fig, ax = plt.subplots(figsize=(min(MAX_WIDTH_IN, 8.5), 4))
+    x = np.arange(len(table))
+    w = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        n = int(table[f"{m}: images"].sum())
+        ax.bar(x + (k - (len(methods) - 1) / 2) * w, table[f"{m}: %"].to_numpy(), width=w, color=colors[m],
+               label=f"{m} ({n} images)")
+    ax.set_xticks(x)
+    ax.set_xticklabels([s.replace(" (", "\n(") for s in table.index], fontsize=9)
+    ax.set_xlabel("rank of the first window passing the rectangle metric (1 = top-1)")
+    ax.set_ylabel("searched images (%)")
+    ax.set_title(title or "Where the true grasp ranks" + (f": {protocol}" if protocol else ""), fontsize=10)
+    top = float(np.nanmax([table[f"{m}: %"].max() for m in methods]))
+    ax.set_ylim(0, max(top, 1.0) * 1.22)                 # headroom: the legend stands above the bars
+    ax.legend(fontsize=8, loc="upper center", ncol=len(methods), frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    return fig

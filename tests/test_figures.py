@@ -490,3 +490,62 @@ def test_explorer_figures_are_fig3_and_the_threshold_curve(monkeypatch, one_torc
     assert _fig_title(panels).startswith("Fig. 3 (literal reading): test case 0")
     assert "tau = 0.50" in _fig_title(panels)
     assert "current tau = 0.50" in _legend_labels(curve) and "literal reading" in curve.axes[0].get_title()
+
+
+# -- where the true grasp ranks (issue 39, item 4) ------------------------------------------------
+
+def _rank_rows():
+    """Hand-made per-image rows: ranks (0-based) on every bin edge, -1 (none correct) and another detector."""
+    a = [0, 0, 1, 4, 5, 19, 20, 99, 100, 299, 300, 1000, -1, -1, 0, 2]        # 16 images of method a
+    b = [0, -1, 7]                                                            # 3 images of sae-reg
+    rows = [{"method": "sae+bnsae", "detector": "mined", "first_correct_rank": r} for r in a]
+    rows += [{"method": "sae-reg", "detector": "mined", "first_correct_rank": r} for r in b]
+    return pd.DataFrame(rows)
+
+
+def test_rank_table_counts_by_hand_on_the_bin_edges():
+    t = figures.rank_table(_rank_rows(), ["sae+bnsae", "sae-reg"])
+    assert list(t.index) == ["1 (top-1)", "2-5", "6-20", "21-100", "101-300", "> 300",
+                             "none correct (ceiling missed)"]
+    # rank 1: 0, 0, 0; 2-5: 1, 4, 2; 6-20: 5, 19; 21-100: 20, 99; 101-300: 100, 299; > 300: 300, 1000; none: -1, -1
+    assert t["sae+bnsae: images"].tolist() == [3, 3, 2, 2, 2, 2, 2]
+    assert t["sae-reg: images"].tolist() == [1, 0, 1, 0, 0, 0, 1]
+    np.testing.assert_allclose(t["sae+bnsae: %"], 100 * np.array([3, 3, 2, 2, 2, 2, 2]) / 16)
+    cum = t["sae+bnsae: cumulative %"].to_numpy()
+    np.testing.assert_allclose(cum[:-1], 100 * np.array([3, 6, 8, 10, 12, 14]) / 16)   # top-1, top-5, ..., ceiling
+    assert np.isnan(cum[-1])
+    np.testing.assert_allclose(t["sae-reg: cumulative %"].iloc[[0, 1, 5]], [100 / 3, 100 / 3, 200 / 3])
+
+
+def test_rank_table_other_edges_and_bad_input():
+    t = figures.rank_table(_rank_rows(), ["sae-reg"], edges=(5, 10))
+    assert list(t.index) == ["1-5", "6-10", "> 10", "none correct (ceiling missed)"]
+    assert t["sae-reg: images"].tolist() == [1, 1, 0, 1]
+    rows = _rank_rows()
+    two = pd.concat([rows, rows.assign(detector="paper")], ignore_index=True)
+    with pytest.raises(ValueError, match="several detectors"):
+        figures.rank_table(two, ["sae+bnsae"])
+    with pytest.raises(ValueError, match="first_correct_rank"):
+        figures.rank_table(rows.drop(columns="first_correct_rank"), ["sae+bnsae"])
+    with pytest.raises(ValueError, match="no per-image rows"):
+        figures.rank_table(rows, ["bnsae+bnsae"])
+    with pytest.raises(ValueError, match=">= -1"):
+        figures.rank_table(rows.assign(first_correct_rank=-2), ["sae+bnsae"])
+    with pytest.raises(ValueError, match="increasing"):
+        figures.rank_table(rows, edges=(5, 5))
+
+
+def test_rank_histogram_bars_are_the_shares_in_method_colours():
+    rows = _rank_rows()
+    fig = figures.rank_histogram(rows, ["sae+bnsae", "sae-reg"], protocol="object-wise folds, mined evaluator")
+    check_readable(fig)
+    ax = fig.axes[0]
+    assert ax.get_title() == "Where the true grasp ranks: object-wise folds, mined evaluator"
+    assert "(%)" in ax.get_ylabel() and "rank" in ax.get_xlabel()
+    assert _legend_labels(fig) == {"sae+bnsae (16 images)", "sae-reg (3 images)"}
+    bars = {c.get_label(): c for c in ax.containers}
+    t = figures.rank_table(rows, ["sae+bnsae", "sae-reg"])
+    for m, lab in (("sae+bnsae", "sae+bnsae (16 images)"), ("sae-reg", "sae-reg (3 images)")):
+        np.testing.assert_allclose([p.get_height() for p in bars[lab].patches], t[f"{m}: %"])
+        assert {to_rgb(p.get_facecolor()) for p in bars[lab].patches} == {to_rgb(figures.COLORS[m])}
+    assert [tk.get_text().replace("\n", " ") for tk in ax.get_xticklabels()] == list(t.index)
