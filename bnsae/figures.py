@@ -1,7 +1,9 @@
 """Plots for the notebooks and the report: the paper's figures from computed data.
 
 Each function takes what an experiment returned and draws it; none computes
-a result. Every figure is meant to read without the code: axis labels with
+a result (:func:`rank_table` only bins the ranks that the detection
+experiment's per-image rows hold, for :func:`rank_histogram` and for
+printing). Every figure is meant to read without the code: axis labels with
 units, a title that says what is compared (the paper's figure number where it
 is one of the paper's: Fig. 3 BN mask, Fig. 5 detections, Figs. 6 and 9 IoU
 bars, Fig. 7 sparsity, Fig. 8 learning curves), a legend wherever several
