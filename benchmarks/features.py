@@ -5,9 +5,12 @@ Measures, in one run and on the same inputs:
 * rectangles per second of :func:`bnsae.features.raw_rectangle_features`
   (full steps 1-6 on real Cornell images, ~5000 random Cornell-sized
   rectangles per batch of 4 images, warm-up excluded);
-* rectangles per second of the detection path, steps 1-9 on one image:
-  :func:`bnsae.features.image_rectangle_features` (the search's batches) and
-  :func:`bnsae.features.image_symmetric_inputs` (its rerank, 4 views per rectangle);
+* rectangles per second of the dense per-image path, steps 1-9 on one image:
+  :func:`bnsae.features.image_rectangle_features` (the whole 24x24 crop of every rectangle, as
+  :meth:`bnsae.detection.Evaluator.margin` scores given rectangles) and
+  :func:`bnsae.features.image_symmetric_inputs` (the rerank's 4 views per rectangle); the search's
+  own scoring (:func:`bnsae.detection.window_margins`, on the crop blocks) is timed by
+  ``benchmarks/detect.py``;
 * rectangles per second of a straightforward per-rectangle reference
   (``cv2.warpAffine`` crop at native resolution, the same outlier removal,
   nearest hole filling, ``np.gradient`` normals and YUV in numpy, then

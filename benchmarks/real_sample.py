@@ -47,6 +47,7 @@ from bnsae.data.cornell import load_dataset
 from bnsae.data.default import real_sample_root
 from bnsae.experiments import noise_floor as nf
 from bnsae.experiments.recognition import load_study
+from bnsae.figures import rank_table
 from bnsae.timing import matmul_peak_gflops
 
 HERE = Path(__file__).resolve().parent
@@ -177,6 +178,10 @@ def run_baseline(study, root, a, out: dict) -> None:
     out["detection"] = _part(det, [q for q in PAIRS if set(q) <= set(dmethods)])
     _print_part(f"detection ({prof.experiment.detector} detector), {det.attrs['protocol']} "
                 f"({out['seconds']['detection']:.0f} s)", out["detection"])
+    ranks = rank_table(det, dmethods)                 # where the true grasp ranks, all repeats pooled
+    out["detection"]["ranks"] = json.loads(ranks.reset_index().to_json(orient="records"))
+    print(f"where the first correct window ranks ({det.attrs['protocol']}, images of all repeats):")
+    print(ranks.to_string())
 
 
 def main(argv=None) -> dict:

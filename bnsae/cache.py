@@ -27,7 +27,7 @@ CACHE_VERSION = 1
 # The code version of each stage whose results are cached. Bump a stage's number when its code
 # changes what it computes; every key that names the stage then moves (:func:`make_key`).
 CODE_VERSIONS = {
-    "features": 4,       # Lenz steps 1-7 (bnsae.features)
+    "features": 5,       # Lenz steps 1-7 (bnsae.features)
     "train": 3,          # Algorithm 1 (bnsae.training)
     "mining": 2,         # the search-trained evaluator (bnsae.mining)
     "detection": 3,      # the detection experiment (bnsae.experiments.detection)

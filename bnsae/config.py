@@ -223,7 +223,7 @@ class SearchConfig:
     depth_min_height_m: float = 0.008                # no background: object = >= 8 mm above the fitted table
     cascade_hidden: int = 50
     cascade_keep: int = 100
-    batch: int = 2048                                # candidates scored per forward pass (< 32 MB outputs)
+    batch: int = 2048                                # candidates per forward pass (features in chunks of at most 1024)
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,8 @@ def repeated_recognition(study: Study, methods, k: int = 5, split: str = "object
 def repeated_detection(ds, methods, k: int = 5, split: str = "object", repeats: int = 3, prof=None, seed: int = 0,
                        progress: bool = False, detector: str | None = None) -> pd.DataFrame:
     """Per (method, repeat, held-out image): ``n = 1`` search and its ``correct`` (top-1),
-    ``top5`` and ``oracle`` (the search's ceiling) as 0/1, over ``repeats`` k-fold
+    ``top5`` and ``oracle`` (the search's ceiling) as 0/1, and ``first_correct_rank`` (0-based
+    rank of the first window that passes the metric, -1: none; ``figures.rank_table``), over ``repeats`` k-fold
     cross-validations with fold seeds ``seed, seed + 1, ...``
     (:func:`bnsae.experiments.detection.detection_results`, cached per method and repeat)."""
     _check(k, repeats)
@@ -77,14 +78,14 @@ def repeated_detection(ds, methods, k: int = 5, split: str = "object", repeats: 
     for r in range(repeats):
         per_image, _ = detection_results(ds, list(methods), folds=k, split=split, prof=prof, seed=seed + r,
                                          progress=progress, detector=detector)
-        d = per_image[["method", "image_id", "object_id", "fold"]].copy()
+        d = per_image[["method", "image_id", "object_id", "fold", "first_correct_rank"]].copy()
         for c in DETECTION_METRICS:
             d[c] = per_image[c].astype(int).to_numpy()
         frames.append(d.assign(n=1, repeat=r))
     out = pd.concat(frames, ignore_index=True)
     out.attrs.update(protocol=f"{repeats} x {k}-fold {split}-wise cross-validation (seeds {seed}..{seed + repeats - 1})",
                      metrics=DETECTION_METRICS, kind="detection")
-    return out[KEYS + ["fold", "n", *DETECTION_METRICS]]
+    return out[KEYS + ["fold", "n", *DETECTION_METRICS, "first_correct_rank"]]
 
 
 def _check(k: int, repeats: int) -> None:
