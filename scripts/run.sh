@@ -66,7 +66,7 @@ case "$job" in
     # that they do not oversubscribe them
     cores=$(nproc 2>/dev/null || echo 2)
     export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$(( cores > 3 ? cores / 2 : 1 ))}
-    exec python -m pytest -n 2 --maxschedchunk=1 --nbmake --nbmake-kernel=bnsae --nbmake-timeout=600 tests notebooks "$@" ;;
+    exec python -m pytest -n 2 --maxschedchunk=1 --durations=30 --nbmake --nbmake-kernel=bnsae --nbmake-timeout=600 tests notebooks "$@" ;;
   test-browser)
     export BNSAE_PROFILE=${BNSAE_PROFILE:-ci}
     if ! command -v chromium >/dev/null && [ -z "${BNSAE_CHROMIUM:-}" ]; then
