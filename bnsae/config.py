@@ -358,9 +358,12 @@ PROFILES = {
 # default data; notebooks/README.md gives the seconds per lesson) and its caches are its own.
 PROFILES["lesson"] = dataclasses.replace(PROFILES["ci"], name="lesson")
 # CI trains the search's evaluator without the hard-negative round (a second search and Algorithm 1
-# run per fold and method, in notebook 09 and each whole-suite reproduce test); tests/test_mining.py
-# and tests/test_shared_work.py run the rounds.
-PROFILES["ci"] = dataclasses.replace(PROFILES["ci"], mining=dataclasses.replace(PROFILES["ci"].mining, rounds=0))
+# run per fold and method, in notebook 09 and each whole-suite reproduce test; tests/test_mining.py
+# and tests/test_shared_work.py run the rounds), and every network with 5 Adam epochs a layer and 2
+# of fine-tuning: the tests check what the code computes, the lessons keep the longer training.
+PROFILES["ci"] = dataclasses.replace(
+    PROFILES["ci"], mining=dataclasses.replace(PROFILES["ci"].mining, rounds=0),
+    train=dataclasses.replace(PROFILES["ci"].train, adam_epochs=5, adam_finetune_epochs=2))
 
 # Kept beside PROFILES, not inside Profile: every prediction cache key holds the profile (less
 # detection, recognition_key), and a new Profile field would invalidate them all.

@@ -155,7 +155,8 @@ def test_the_lesson_profile_is_the_ci_sizes_under_its_own_name():
     from bnsae.modern.settings import modern_config
     ci, lesson = config.profile("ci"), config.profile("lesson")
     assert lesson.name == "lesson" and lesson.mining.rounds == 1 and ci.mining.rounds == 0
-    assert dataclasses.replace(lesson, name="ci", mining=ci.mining) == ci
+    assert ci.train.adam_epochs < lesson.train.adam_epochs
+    assert dataclasses.replace(lesson, name="ci", mining=ci.mining, train=ci.train) == ci
     assert config.calibration(lesson) == config.calibration(ci) and modern_config(lesson) == modern_config(ci)
     assert config.synthetic_root(lesson) == config.synthetic_root(ci)          # the same default data
     run = (REPO / "scripts" / "run.sh").read_text()
