@@ -192,7 +192,7 @@ def bench_detection(ds, cfg, n_rects=5000, n_symmetric=1000, repeats=3):
             call()
             times.append(time.perf_counter() - t)
         rates[name] = n / min(times)
-        print(f"detection path {name}: {n} rects of one image, " + ", ".join(f"{t:.2f}" for t in times)
+        print(f"dense per-image path {name}: {n} rects of one image, " + ", ".join(f"{t:.2f}" for t in times)
               + f" s -> best {rates[name]:,.0f} rects/s")
     return rates["image_rectangle_features"], rates["image_symmetric_inputs"]
 

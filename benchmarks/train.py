@@ -13,8 +13,8 @@ pretraining 5 (N, 200, 200), fine-tuning 2 (N, 4032, 200) + 3 (N, 200, 200) +
 3 (N, 200, 2), the softmax 2 (N, 200, 2); each supervised iteration adds a
 forward pass of the test set. Evaluations include every L-BFGS line-search
 evaluation (Adam: one full-data pass per epoch). Efficiency = achieved GFLOP/s
-over this machine's float32 ``torch.mm`` peak (4096 x 4096, measured in the
-same run).
+over this machine's float32 ``torch.mm`` peak (2048 x 2048, ``bnsae.timing.matmul_peak_gflops``,
+measured in the same run).
 
     .venv/bin/python benchmarks/train.py                      # timing, last line JSON
     .venv/bin/python benchmarks/train.py --quick              # a quarter of the rows (1,582 / 396 / 396), same schedule
@@ -40,7 +40,7 @@ from dataclasses import replace
 import torch
 
 from bnsae import config, training
-from bnsae.timing import matmul_peak_gflops
+from bnsae.timing import PEAK_N, matmul_peak_gflops
 from bnsae.paper import PAPER_TABLE3
 from versions import alternate, load_other  # benchmarks/versions.py
 
@@ -162,7 +162,7 @@ def main():
           f"optimizer {prof.train.optimizer}, data {tuple(data['x_train'].shape)} train "
           f"/ {tuple(data['x_test'].shape)} test (synthetic)")
     peak = matmul_peak_gflops()
-    print(f"float32 torch.mm 4096^2 peak: {peak:.1f} GFLOP/s")
+    print(f"float32 torch.mm {PEAK_N}^2 peak: {peak:.1f} GFLOP/s")
 
     out = {}
     if args.compare_with:
