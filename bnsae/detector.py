@@ -67,7 +67,7 @@ from .detection import Detection, Evaluator, detect
 from .estimators import NetworkEstimator
 from .experiments.detection import DETECTORS, fold_evaluator
 from .features import FeatureWhitener, dataset_features
-from .metrics import ANGLE_TOL_DEG, IOU_THRESH, rectangle_metric
+from .metrics import ANGLE_TOL_DEG, IOU_THRESH, ranked_figures
 from .mining import search_evaluator_cached
 from .models import model_from_payload, model_payload
 from .rectangles import rect_params
@@ -392,21 +392,15 @@ def read_payload(path) -> dict:
 
 # --------------------------------------------------------------------------- evaluation
 FIGURES = {"correct": "top1", "topk": "topk", "oracle": "oracle", "best_iou": "mean_best_iou"}
-"""Per-image columns of :func:`judge_ranked` -> the names of the figures :func:`summarise` gives."""
+"""Per-image columns of :func:`_judged` -> the names of the figures :func:`summarise` gives."""
 
 
-def judge_ranked(rects, pos, n_grasps: int = 5, iou_threshold: float = IOU_THRESH,
-                 angle_threshold: float = ANGLE_TOL_DEG) -> dict:
-    """One image's figures of ranked grasps ``rects (K, 4, 2)`` against its positives, by the
-    rectangle metric (docs/method.md s.8: IoU above ``iou_threshold``, angle within
-    ``angle_threshold`` degrees): ``correct`` (top-1), ``topk`` (some of the best ``n_grasps``),
-    ``oracle`` (some of all ``K``), ``best_iou`` (top-1's, Tables II/IV), ``first_correct_rank``."""
-    if len(rects) == 0:
-        return {"correct": False, "topk": False, "oracle": False, "best_iou": 0.0, "first_correct_rank": -1}
-    ok, iou = rectangle_metric(np.asarray(rects), pos, angle_tol_deg=angle_threshold, iou_thresh=iou_threshold)
-    ok = np.asarray(ok, bool)
-    return {"correct": bool(ok[0]), "topk": bool(ok[:n_grasps].any()), "oracle": bool(ok.any()),
-            "best_iou": float(iou[0]), "first_correct_rank": int(np.argmax(ok)) if ok.any() else -1}
+def _judged(rects, pos, n_grasps: int, iou_threshold: float, angle_threshold: float) -> dict:
+    """:func:`bnsae.metrics.ranked_figures` at the given thresholds, its top-``n_grasps`` figure
+    named ``topk`` (``n_grasps`` is the user's)."""
+    f = ranked_figures(rects, pos, n_grasps, angle_tol_deg=angle_threshold, iou_thresh=iou_threshold)
+    f["topk"] = f.pop("top5")
+    return f
 
 
 def summarise(per_image: pd.DataFrame) -> dict:
@@ -438,7 +432,7 @@ def _judged_row(det: Detection, rec, rgb, n_grasps, iou_threshold, angle_thresho
         draw(rec, rgb, Grasps(det.rects[:k], expit(np.asarray(det.ranked_on[:k], np.float64)),
                               np.asarray(det.scores[:k], np.float64), int(det.n_candidates), rgb.shape[1::-1]), title)
     return {"image_id": int(rec.image_id), "object_id": rec.object_id, "object_name": rec.object_name,
-            **judge_ranked(det.rects, rec.pos, n_grasps, iou_threshold, angle_threshold),
+            **_judged(det.rects, rec.pos, n_grasps, iou_threshold, angle_threshold),
             "score": float(expit(det.ranked_on[0])) if len(det.rects) else np.nan,
             "n_candidates": int(det.n_candidates), "top": None if det.top is None else det.top.tolist()}
 
@@ -449,7 +443,7 @@ def evaluate_model(model, test_root, prof=None, progress: bool = True, n_grasps:
     a Cornell-format ``test_root``, no retraining.
 
     Each image (depth and a positive rectangle) is searched with the file's search settings
-    (``prof``: search with ``prof.search`` instead) and judged by :func:`judge_ranked`; ``draw``
+    (``prof``: search with ``prof.search`` instead) and judged by :func:`_judged`; ``draw``
     as in :func:`_judged_row` (``python -m bnsae detect --vis`` draws each image).
     Returns ``(per_image, summary)``: a DataFrame with one row per image and a dict
     (:func:`summarise`'s figures and spreads, what the model was trained on, and
@@ -488,7 +482,7 @@ def evaluate_folds(ds, method: str = "sae+bnsae", folds: int | None = None, spli
                    progress: bool = True) -> pd.DataFrame:
     """:func:`bnsae.experiments.detection.detection_accuracy`'s cross-validation (the same
     folds, cached evaluators and held-out images, the profile's cap included) judged by
-    :func:`judge_ranked` at the given thresholds (``draw`` as in :func:`_judged_row`) -> one row per
+    :func:`_judged` at the given thresholds (``draw`` as in :func:`_judged_row`) -> one row per
     held-out image (``fold`` column; :func:`summarise` gives the figures)."""
     prof = config.profile(prof)
     detector = detector or prof.experiment.detector

@@ -89,3 +89,18 @@ def rectangle_metric(pred, gt_pos, angle_tol_deg: float = ANGLE_TOL_DEG, iou_thr
     if single:
         return RectangleMatch(bool(correct[0]), float(best[0]))
     return RectangleMatch(correct, best)
+
+
+def ranked_figures(rects, gt_pos, k: int = 5, angle_tol_deg: float = ANGLE_TOL_DEG,
+                   iou_thresh: float = IOU_THRESH) -> dict:
+    """One image's detection figures of ranked rectangles ``rects (N, 4, 2)`` (best first) against
+    its positives, by :func:`rectangle_metric`: ``correct`` (the top-1 passes), ``top5`` (one of
+    the best ``k`` passes), ``oracle`` (one of all ``N`` does: the search's ceiling), ``best_iou``
+    (the top-1's, Tables II and IV) and ``first_correct_rank`` (0-based rank of the first that
+    passes, -1 when none does). No rectangles: nothing passes and ``best_iou`` is 0."""
+    if len(rects) == 0:
+        return {"correct": False, "top5": False, "oracle": False, "best_iou": 0.0, "first_correct_rank": -1}
+    ok, iou = rectangle_metric(np.asarray(rects), gt_pos, angle_tol_deg=angle_tol_deg, iou_thresh=iou_thresh)
+    ok = np.asarray(ok, bool)
+    return {"correct": bool(ok[0]), "top5": bool(ok[:k].any()), "oracle": bool(ok.any()),
+            "best_iou": float(iou[0]), "first_correct_rank": int(np.argmax(ok)) if ok.any() else -1}

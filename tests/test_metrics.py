@@ -81,3 +81,19 @@ def test_paired_rectangle_metric_is_the_full_tables_own_pairs():
     got = paired_rectangle_metric(pred, ref, k)
     np.testing.assert_array_equal(got, want)
     assert 0 < got.sum() < len(got)
+
+
+def test_ranked_figures_of_one_image():
+    from bnsae.metrics import ranked_figures
+    from bnsae.rectangles import rects_from_params
+    pos = rects_from_params(50.0, 50.0, 0.0, 40.0, 20.0)
+    far = rects_from_params(200.0, 200.0, 0.0, 40.0, 20.0)
+    turned = rects_from_params(50.0, 50.0, np.deg2rad(40.0), 40.0, 20.0)    # overlaps, 40 degrees off
+    ranked = np.concatenate([far, far, turned, pos])                         # the first that passes: rank 3
+    f = ranked_figures(ranked, pos)
+    assert f == {"correct": False, "top5": True, "oracle": True, "best_iou": 0.0, "first_correct_rank": 3}
+    assert ranked_figures(ranked, pos, k=3)["top5"] is False                  # the best 3 miss
+    assert ranked_figures(ranked, pos, angle_tol_deg=45.0)["first_correct_rank"] == 2
+    assert ranked_figures(pos, pos)["correct"] and ranked_figures(pos, pos)["best_iou"] == 1.0
+    assert ranked_figures(np.zeros((0, 4, 2)), pos) == {"correct": False, "top5": False, "oracle": False,
+                                                         "best_iou": 0.0, "first_correct_rank": -1}

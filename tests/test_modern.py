@@ -8,7 +8,7 @@ import torch
 from bnsae.metrics import angle_difference
 from bnsae.modern import (GGCNN, GRConvNet, build_net, decode_angle, decode_grasps, encode_angle, grasp_maps,
                           map_loss, modern_config, modern_detection)
-from bnsae.modern.evaluate import judge
+from bnsae.metrics import ranked_figures as judge
 from bnsae.modern.pipeline import Prepared, apply_affine, crop_affine, fill_depth, rects_to_image
 from bnsae.modern.settings import CI, PAPER
 from bnsae.modern.train import train_net, training_sample

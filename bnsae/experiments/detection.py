@@ -36,7 +36,7 @@ from ..data.splits import kfold_indices
 from ..detection import Evaluator, detect, detect_many, object_mask, search_windows
 from ..estimators import NetworkEstimator
 from ..features import dataset_features
-from ..metrics import rectangle_metric
+from ..metrics import ranked_figures, rectangle_metric
 from ..mining import search_evaluator_cached, search_evaluators_cached
 from ..paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_TABLE_II, PAPER_TABLE_IV,  # noqa: F401
                      PAPER_TABLES, detection_verdict)
@@ -74,16 +74,8 @@ def _check_detector(detector: str) -> str:
 
 def judge(det, pos, top_k: int = 5) -> dict:
     """The per-image detection figures of a :class:`~bnsae.detection.Detection` against the
-    image's positives: top-1 ``correct`` (the rectangle metric), ``top5`` (some of the
-    ``top_k`` best is correct), ``oracle`` (some candidate is: the search's ceiling),
-    ``best_iou`` of the top-1 (Tables II/IV), ``first_correct_rank`` (0-based; -1: none)."""
-    if det.top is None or len(det.rects) == 0:
-        return {"correct": False, "top5": False, "oracle": False, "best_iou": 0.0, "first_correct_rank": -1}
-    ok, iou = rectangle_metric(det.rects, pos)
-    ok = np.asarray(ok, bool)
-    first = int(np.argmax(ok)) if ok.any() else -1
-    return {"correct": bool(ok[0]), "top5": bool(ok[:top_k].any()), "oracle": bool(ok.any()),
-            "best_iou": float(iou[0]), "first_correct_rank": first}
+    image's positives (:func:`bnsae.metrics.ranked_figures` of its ranked rectangles)."""
+    return ranked_figures(det.rects if det.top is not None else [], pos, top_k)
 
 
 def detection_accuracy(ds, method: str = "sae+bnsae", folds: int | None = None, split: str = "image",

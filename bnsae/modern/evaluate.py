@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 from .. import cache, config
 from ..data.cornell import load_dataset, root_fingerprint
 from ..experiments.detection import image_folds
-from ..metrics import rectangle_metric
+from ..metrics import ranked_figures
 from ..paper import LENZ_DETECTION_RECALLED
 from ..rectangles import rects_from_params
 from .decode import decode_grasps
@@ -60,16 +60,6 @@ def detect_grasps(net, method: str, p, cfg: ModernConfig, crop: str, device=None
                       cfg.height_ratio)
     rects = rects_from_params(g["cx"], g["cy"], g["theta"], g["width"], g["height"])
     return rects_to_image(M, rects), g["quality"]
-
-
-def judge(rects, pos, top_k: int = 5) -> dict:
-    """Per-image figures of ranked grasps against the positives (as the BN-SAE experiment's)."""
-    if len(rects) == 0:
-        return {"correct": False, "top5": False, "oracle": False, "best_iou": 0.0, "first_correct_rank": -1}
-    ok, iou = rectangle_metric(rects, pos)
-    ok = np.asarray(ok, bool)
-    return {"correct": bool(ok[0]), "top5": bool(ok[:top_k].any()), "oracle": bool(ok.any()),
-            "best_iou": float(iou[0]), "first_correct_rank": int(np.argmax(ok)) if ok.any() else -1}
 
 
 def _usable(ds) -> list:
@@ -143,7 +133,7 @@ def _train_and_detect(ds, preps, ids, fold, f, method, crop, cfg, seed, device, 
         rects, quality = detect_grasps(net, method, p, cfg, crop, device)
         secs = time.perf_counter() - t + (p.centre_seconds if crop == "object" else 0.0)
         rows.append({"image_id": int(iid), "object_id": rec.object_id, "object_name": rec.object_name,
-                     "fold": f, **judge(rects, rec.pos), "score": float(quality[0]),
+                     "fold": f, **ranked_figures(rects, rec.pos), "score": float(quality[0]),
                      "n_candidates": int(len(rects)), "seconds": secs, "top": rects[0].tolist()})
     return rows, info
 
