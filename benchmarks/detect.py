@@ -60,7 +60,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bnsae.timing import REFERENCE_PEAK_GFLOPS, matmul_peak_gflops  # noqa: E402
+from bnsae.timing import REFERENCE_PEAK_GFLOPS, at_reference, matmul_peak_gflops  # noqa: E402
 
 
 def matmul_peak(dev, repeats: int = 3) -> float:
@@ -196,7 +196,7 @@ def main(argv=None) -> dict:
     scoring = [f / s["score"] for f, s in zip(flops, stages) if s["score"] > 0]
     out["matmul_peak_gflops"] = round(peak, 1)
     out["scoring_gflops"] = round(float(np.median(scoring)) / 1e9, 2)
-    out["normalised_seconds_per_image"] = round(med * peak / REFERENCE_PEAK_GFLOPS, 4)
+    out["normalised_seconds_per_image"] = round(at_reference(med, peak), 4)
     mid = int(np.argsort(ncand)[len(ncand) // 2])                     # the median image
     floor = inputs[mid] * 2 * 200 / (REFERENCE_PEAK_GFLOPS * 1e9)
     dense = ncand[mid] * 2 * 4032 * 200 / (REFERENCE_PEAK_GFLOPS * 1e9)

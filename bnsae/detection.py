@@ -42,14 +42,12 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy import ndimage
 from scipy.special import expit
 
 from . import config
 from .config import SearchConfig, profile
 from .features import CHANNELS, block_columns, crop_blocks, map_symmetric_inputs, map_window_blocks
-from .models import SAELayer, SoftmaxClassifier
 from .rectangles import rects_from_params
 
 
@@ -578,29 +576,13 @@ def window_blocks(rects: np.ndarray, fcfg) -> np.ndarray:
 
 def _block_scorer(model, cols: np.ndarray, n_inputs: int):
     """``f(x_block) -> (n,)`` float64 logit margins of ``model`` for network inputs given only on
-    the columns ``cols`` (the rest zero). A first layer ``sigm(W x + b)`` (:class:`SAELayer`)
-    multiplies only ``W[:, cols]`` (eq. 1 of the zero columns is nothing: the same margins up to
-    float32 rounding, ~56% of the multiply-adds on the paper search's windows); any other model
-    gets its dense input back and :meth:`decision_function`."""
-    l1 = getattr(model, "layer1", None)
-    if type(l1) is SAELayer and len(cols) < n_inputs:
-        w = l1.weight.index_select(1, torch.as_tensor(cols, device=l1.weight.device))
-        bias = l1.bias
-
-        def margins(xb):
-            h1 = torch.sigmoid(F.linear(xb, w, bias))                              # layer 1 on the block
-            z = model.classifier(model.layer2(h1)).double()                         # as decision_function
-            return z[:, SoftmaxClassifier.GRASPABLE] - z[:, 1 - SoftmaxClassifier.GRASPABLE]
-        return margins
+    the columns ``cols`` (the rest zero): :meth:`bnsae.models.EvaluationModel.block_decision_function`
+    (~56% of the first layer's multiply-adds on the paper search's windows), or
+    :meth:`~bnsae.models.EvaluationModel.decision_function` for the whole crop."""
     if len(cols) == n_inputs:
-        return model.decision_function                                            # the whole crop
+        return model.decision_function
     idx = torch.as_tensor(cols)
-
-    def dense(xb):
-        x = xb.new_zeros((xb.shape[0], n_inputs))
-        x[:, idx.to(xb.device)] = xb
-        return model.decision_function(x)
-    return dense
+    return lambda xb: model.block_decision_function(xb, idx, n_inputs)
 
 
 SMALL_BLOCK = 64        # windows of a block with fewer are scored with the smallest larger block holding it

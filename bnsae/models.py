@@ -415,6 +415,12 @@ class SoftmaxClassifier(nn.Module):
         return F.linear(h2, self.weight, self.bias)                  # (N, 2) logits
 
 
+def _margin(z: Tensor) -> Tensor:
+    """The logit margin ``z1 - z0`` (float64) of logits ``(N, 2)``."""
+    z = z.double()
+    return z[:, SoftmaxClassifier.GRASPABLE] - z[:, 1 - SoftmaxClassifier.GRASPABLE]
+
+
 class EvaluationModel(nn.Module):
     """Grasp-rectangle scorer: layer 1, layer 2, softmax (Fig. 4)."""
 
@@ -454,11 +460,23 @@ class EvaluationModel(nn.Module):
         probabilities both round to 1.0 still have different margins, so the search
         ranks on this (eq. 3's argmax is the same, since sigm is monotone).
         """
-        out = []
-        for i in range(0, x.shape[0], batch):
-            z = self(x[i:i + batch], mask_threshold).double()
-            out.append(z[:, SoftmaxClassifier.GRASPABLE] - z[:, 1 - SoftmaxClassifier.GRASPABLE])
+        out = [_margin(self(x[i:i + batch], mask_threshold)) for i in range(0, x.shape[0], batch)]
         return torch.cat(out) if out else x.new_zeros(0, dtype=torch.float64)
+
+    @torch.no_grad()
+    def block_decision_function(self, x: Tensor, cols: Tensor, n_inputs: int) -> Tensor:
+        """:meth:`decision_function` of ``n_inputs``-wide inputs that are zero outside the columns
+        ``cols``, given as those columns only (N, len(cols)), e.g. a search window's crop block. A
+        first layer ``sigm(W x + b)`` (:class:`SAELayer`, eq. 1) multiplies only ``W[:, cols]``: the
+        zero columns add nothing, so the margins are the dense ones up to float32 rounding. Any
+        other first layer gets the dense input back."""
+        cols = torch.as_tensor(cols, device=x.device)
+        if type(self.layer1) is SAELayer:
+            h1 = torch.sigmoid(F.linear(x, self.layer1.weight.index_select(1, cols), self.layer1.bias))
+            return _margin(self.classifier(self.layer2(h1)))
+        dense = x.new_zeros((x.shape[0], n_inputs))
+        dense[:, cols] = x
+        return self.decision_function(dense)
 
     @torch.no_grad()
     def predict(self, x: Tensor, mask_threshold: float | None = None) -> Tensor:

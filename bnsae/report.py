@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from .cache import atomic_write_text
-from .timing import REFERENCE_PEAK_GFLOPS
+from .timing import REFERENCE_PEAK_GFLOPS, at_reference
 from .modern.report import report_section as modern_section
 from .experiments.claims import DOES_NOT, NOT_SIGNIFICANT, REPRODUCES, format_cell
 from .paper import (LENZ_DETECTION_RECALLED, LENZ_TRAIN_IMAGES_PER_FOLD, PAPER_ABLATION_DROP_PP,
@@ -205,8 +205,9 @@ def _closing_note(score: dict) -> str:
 
 def _reference_scale(peak: float | None) -> float | None:
     """Seconds here -> seconds on the reference machine: ``peak`` (GFLOP/s, measured here) over
-    :data:`REFERENCE_PEAK_GFLOPS` (None without a measurement)."""
-    return float(peak) / REFERENCE_PEAK_GFLOPS if peak else None
+    :data:`REFERENCE_PEAK_GFLOPS` (:func:`bnsae.timing.at_reference` of one second; None without a
+    measurement)."""
+    return at_reference(1.0, peak) if peak else None
 
 
 def _scaled(seconds: float, ref: float | None) -> str:

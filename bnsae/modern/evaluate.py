@@ -37,7 +37,6 @@ from .settings import ModernConfig, modern_config
 from .train import train_net
 
 
-
 def fold_of_images(ds, image_ids, folds: int, split: str, seed: int) -> np.ndarray:
     """Fold index of each image id: the fold function of BN-SAE's detection experiment
     (groups are image ids for ``split="image"``, object ids for ``"object"``, dealt by
