@@ -289,6 +289,12 @@ class ExperimentConfig:
     # lenz preset ~12x slower to extract) runs on datasets of at most this many images: the
     # real sample, where the presets differ (docs/features.md); larger sets skip it and say so.
     presets_max_images: int = 100
+    # Notebook 07's ablation of the patch symmetries (object-wise folds, three configurations, the
+    # train copies quadrupling the training rows) runs on datasets of at most this many images: on
+    # the 885-image twin at the paper's sizes it took 10 minutes of a 2-core machine (matmul peak
+    # 170 GFLOP/s), a third of the main job; the decision it informs is made on the real sample
+    # (docs/decisions.md, "Patch symmetries"). Larger sets skip it and say so.
+    ablation_max_images: int = 100
 
 
 @dataclass(frozen=True)
@@ -309,16 +315,18 @@ class CalibrationConfig:
     # reference root has (the real sample: 61), ``size_samples`` of them, averaged: accuracy
     # grows with training images, so the full 885-image twin (about 700 training images a
     # fold against 49) would look easier than its images are. False: the twin's own images.
-    # Ten samples, against five fold assignments below: bnsae+bnsae's samples of the twin spread
-    # 3.0 points (20 samples, 77.6% to 90.6%), its fold assignments of the real sample 1.3, so ten
-    # samples give the twin's mean about the real mean's standard error (0.7 against 0.6;
-    # docs/twin.md, "Ten samples, five fold assignments").
+    # Five samples, against three fold assignments below: bnsae+bnsae's samples of the twin spread
+    # 3.0 points (20 samples, 77.6% to 90.6%), its fold assignments of the real sample 1.3, so the
+    # twin's mean has a standard error near 1.3 points and the real mean's near 0.75, both well inside
+    # the rows' 3-point tolerance. Ten samples and five assignments halve those errors for 225
+    # trainings instead of 120: 17 of the main job's 72 minutes on a 2-core machine (matmul peak
+    # 170 GFLOP/s; docs/twin.md, "Five samples, three fold assignments").
     match_size: bool = True
-    size_samples: int = 10
+    size_samples: int = 5
     # A root's own recognition rows (the real sample's) are the mean over this many fold
     # assignments (seeds ``seed``, ``seed + 1``, ...): on the real sample one assignment alone
     # moves bnsae+bnsae by 4.1 points (88.0 with seed 0, 83.9 with seed 1; docs/twin.md).
-    fold_seeds: int = 5
+    fold_seeds: int = 3
 
 
 @dataclass(frozen=True)
@@ -397,7 +405,8 @@ def as_dict(cfg) -> dict:
 # What recognition (Tables I and III, the claims' predictions) never reads: the detection
 # search, the mining of its evaluator and the detection experiment's own settings.
 _NOT_RECOGNITION = ("search", "mining")
-_NOT_RECOGNITION_EXPERIMENT = ("detection_images_per_fold", "detection_methods", "detector", "presets_max_images")
+_NOT_RECOGNITION_EXPERIMENT = ("detection_images_per_fold", "detection_methods", "detector", "presets_max_images",
+                               "ablation_max_images")
 
 
 def recognition_key(prof: "Profile") -> dict:

@@ -171,3 +171,15 @@ def test_repeated_recognition_counts_per_image_and_sums_training_seconds(monkeyp
     assert list(r0.n) == [3, 3] and list(r0.accuracy) == [2, 1] and list(r0.fold) == [0, 1]
     assert list(t[t.repeat == 1].accuracy) == [3, 3]
     assert t.attrs["train_seconds"] == 2 * 10.0 + 2 * 11.0          # one network a (fold, repeat)
+
+
+def test_ablation_skip_reason_names_the_cap():
+    """Notebook 07's symmetry ablation runs on sets of at most ablation_max_images images and says why
+    it skips a larger one."""
+    from bnsae import config
+    from bnsae.experiments.noise_floor import ablation_skip_reason
+    prof = config.profile("paper")
+    cap = prof.experiment.ablation_max_images
+    assert ablation_skip_reason(cap, prof) is None and ablation_skip_reason(61, prof) is None
+    reason = ablation_skip_reason(885, prof)
+    assert reason.startswith(f"885 images > ExperimentConfig.ablation_max_images = {cap}")

@@ -113,6 +113,17 @@ def symmetry_profiles(prof, extra=None) -> dict:
     return out
 
 
+def ablation_skip_reason(n_images: int, prof) -> str | None:
+    """Why notebook 07 skips the symmetry ablation on a dataset of ``n_images`` images under
+    ``prof`` (None: it runs): more than ``ExperimentConfig.ablation_max_images`` images."""
+    cap = prof.experiment.ablation_max_images
+    if n_images > cap:
+        return (f"{n_images} images > ExperimentConfig.ablation_max_images = {cap}: the symmetry ablation runs "
+                f"on small sets such as the 61-image real sample, where the decision is made "
+                f"(docs/decisions.md, \"Patch symmetries\"; benchmarks/real_sample.py --ablation)")
+    return None
+
+
 def configurations_recognition(study: Study, methods, profiles: dict, k: int = 5, split: str = "object",
                                repeats: int = 3, seed: int = 0, progress: bool = False) -> pd.DataFrame:
     """:func:`repeated_recognition` of ``study`` under each profile of ``profiles`` (name ->
