@@ -75,7 +75,7 @@ def compare_versions(root, ds, recs, whitener, model, prof, dev, repeats: int) -
 
     from bnsae.detection import Evaluator, detect
     from bnsae.models import model_payload
-    from versions import alternate, load_other
+    from versions import alternate, load_other, ratio_interval
 
     o = load_other(root, "config", "detection", "features", "models")
     print(f"comparing with {o.root}")
@@ -101,11 +101,12 @@ def compare_versions(root, ds, recs, whitener, model, prof, dev, repeats: int) -
         same &= bool(np.allclose(got["this"].top, got["other"].top, atol=1e-6))
         print(f"pcd{rec.image_id:04d}: one-pass {other_s[-1]:.3f} s (other) vs {this_s[-1]:.3f} s (this)")
     ratio = float(np.median(other_s) / np.median(this_s))
-    geo = float(np.exp(np.mean(np.log(np.array(other_s) / np.array(this_s)))))
+    geo, lo, hi = ratio_interval(this_s, other_s)
     print(f"median one-pass {np.median(other_s):.3f} s (other) vs {np.median(this_s):.3f} s (this): ratio "
-          f"{ratio:.3f}, geometric mean of the per-image ratios {geo:.3f} (fastest of {repeats} alternating runs "
-          f"per image); same best rectangle on every image: {same}")
+          f"{ratio:.3f}, geometric mean of the per-image ratios {geo:.3f} [{lo:.3f}, {hi:.3f}] (fastest of "
+          f"{repeats} alternating runs per image; 95% bootstrap over images); same best rectangle on every image: {same}")
     return {"ratio_other_over_this": round(ratio, 3), "geomean_ratio": round(geo, 3),
+            "geomean_interval": [round(lo, 3), round(hi, 3)],
             "this_seconds_per_image": round(float(np.median(this_s)), 3),
             "other_seconds_per_image": round(float(np.median(other_s)), 3), "same_best": same}
 

@@ -231,7 +231,8 @@ def compare_versions(ds, cfg, root: Path, repeats=15, n_rects=3000, n_symmetric=
         r = alternate(mine[name], theirs[name], repeats, clock)
         ratios[name] = r["ratio"]
         print(f"{name}: median {r['other_median']:.4f} s (other) vs {r['this_median']:.4f} s (this), "
-              f"ratio {r['ratio']:.3f} ({kind} time, {repeats} calls each)")
+              f"ratio {r['ratio']:.3f}, paired {r['geomean_ratio']:.3f} [{r['ratio_low']:.3f}, {r['ratio_high']:.3f}] "
+              f"({kind} time, {repeats} calls each)")
     return ratios
 
 

@@ -139,8 +139,10 @@ def compare_versions(root, data, repeats: int, variant: str = "sae+bnsae") -> di
     same = a.shape == b.shape and bool(((a.select_dtypes("number") - b.select_dtypes("number")).abs()
                                         .fillna(0).to_numpy() <= 1e-6).all())
     print(f"{variant}: median {r['other_median']:.1f} s (other) vs {r['this_median']:.1f} s (this), "
-          f"ratio {r['ratio']:.3f} (wall time, {repeats} runs each, alternately); histories equal: {same}")
-    return {"ratio_other_over_this": round(r["ratio"], 3), "this_seconds": [round(v, 2) for v in r["this_seconds"]],
+          f"ratio {r['ratio']:.3f}, paired {r['geomean_ratio']:.3f} [{r['ratio_low']:.3f}, {r['ratio_high']:.3f}] "
+          f"(wall time, {repeats} runs each, alternately); histories equal: {same}")
+    return {"ratio_other_over_this": round(r["ratio"], 3), "paired_ratio": round(r["geomean_ratio"], 3),
+            "paired_interval": [round(r["ratio_low"], 3), round(r["ratio_high"], 3)], "this_seconds": [round(v, 2) for v in r["this_seconds"]],
             "other_seconds": [round(v, 2) for v in r["other_seconds"]], "histories_equal": same}
 
 

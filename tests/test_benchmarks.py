@@ -46,3 +46,23 @@ def test_alternate_ratio_is_other_over_this(versions):
     other = lambda: now.__setitem__(0, now[0] + 3.0)     # noqa: E731  (a call of 3 s)
     r = versions.alternate(this, other, repeats=5, clock=lambda: now[0], warmup=False)
     assert r["this_seconds"] == [1.0] * 5 and r["other_seconds"] == [3.0] * 5 and r["ratio"] == 3.0
+
+
+def test_ratio_interval_of_paired_rounds(versions):
+    """The paired ratio is the geometric mean of other/this per round, with a bootstrap interval over
+    rounds: exact for a constant ratio, holding 1 for a checkout against itself under noise."""
+    geo, lo, hi = versions.ratio_interval([1.0, 2.0, 4.0], [3.0, 6.0, 12.0])
+    assert geo == pytest.approx(3.0) and lo == pytest.approx(3.0) and hi == pytest.approx(3.0)
+    geo, lo, hi = versions.ratio_interval([1.0, 2.0, 1.0, 2.0], [2.0, 1.0, 2.0, 1.0])
+    assert geo == pytest.approx(1.0) and lo < 1.0 < hi
+    assert lo == pytest.approx(0.5) and hi == pytest.approx(2.0)     # every resample of 4 pairs lies in [1/2, 2]
+    with pytest.raises(ValueError, match="no pair"):
+        versions.ratio_interval([], [])
+
+
+def test_alternate_reports_the_paired_interval(versions):
+    now = [0.0]
+    this = lambda: now.__setitem__(0, now[0] + 1.0)      # noqa: E731
+    other = lambda: now.__setitem__(0, now[0] + 2.0)     # noqa: E731
+    r = versions.alternate(this, other, repeats=3, clock=lambda: now[0], warmup=False)
+    assert r["geomean_ratio"] == pytest.approx(2.0) and r["ratio_low"] == pytest.approx(2.0) == r["ratio_high"]
