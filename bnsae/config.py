@@ -291,8 +291,8 @@ class ExperimentConfig:
     presets_max_images: int = 100
     # Notebook 07's ablation of the patch symmetries (object-wise folds, three configurations, the
     # train copies quadrupling the training rows) runs on datasets of at most this many images: on
-    # the 885-image twin at the paper's sizes it took 10 minutes of a 2-core machine (matmul peak
-    # 170 GFLOP/s), a third of the main job; the decision it informs is made on the real sample
+    # the 885-image twin at the paper's sizes its cell took 523 s of a 4,312 s main job on a 2-core
+    # machine (matmul peak 168-178 GFLOP/s); the decision it informs is made on the real sample
     # (docs/decisions.md, "Patch symmetries"). Larger sets skip it and say so.
     ablation_max_images: int = 100
 
