@@ -24,15 +24,19 @@ comparison. Every result is cached (bnsae.cache): a rerun takes seconds.
     .venv/bin/python benchmarks/modern.py                                   # the default plan
     .venv/bin/python benchmarks/modern.py --steps ggcnn/object/all,grconvnet/object/0+1
     .venv/bin/python benchmarks/modern.py --steps grconvnet/object/0+1/15,sae+bnsae/search/0+1/15
+    .venv/bin/python benchmarks/modern.py --steps "" --speed-images 8               # the speed run alone
 
-Paper profile by default (``--profile``). On the 2-core development machine shared with other
-jobs a fold's training took 7-17 minutes (GG-CNN), 1-12 (GR-ConvNet, with the load) and BN-SAE's
-evaluator for the search about 30: each row stores its seconds and the matmul peak.
+Paper profile by default (``--profile``), at the full training budget
+(``bnsae.modern.settings``). On the 2-core development machine a fold's training took 273-382 s
+for either network on one thread (``OMP_NUM_THREADS=1``, two plans run side by side): five folds
+of one network under one crop take about 25 minutes; a BN-SAE row (five mined evaluators and
+the search of 61 images) 7-9 minutes. Each row stores its seconds, its threads and the matmul peak.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -71,7 +75,7 @@ def run_step(ds, s: dict, args) -> dict:
     wall = time.perf_counter() - t
     peak = {"before": round(peak0, 1), "after": round(matmul_peak_gflops(), 1)}
     return {**r, "step": s["step"], "wall_seconds": round(wall, 1),
-            "matmul_peak_gflops": peak, "command": " ".join(["benchmarks/modern.py"] + sys.argv[1:]),
+            "matmul_peak_gflops": peak, "command": shlex.join(["benchmarks/modern.py"] + sys.argv[1:]),
             "threads": torch.get_num_threads(), "device": str(config.device())}
 
 
@@ -109,7 +113,7 @@ def main(argv=None) -> None:
     stored = json.loads(out.read_text()) if out.exists() else {"rows": {}}
     stored.update({"root": str(root), "split": args.split, "folds": args.folds, "profile": args.profile,
                    "seed": args.seed})
-    for step in args.steps.split(","):
+    for step in filter(None, (x.strip() for x in args.steps.split(","))):     # --steps "": the speed run only
         s = parse_step(step)
         r = run_step(ds, s, args)
         key = f"{args.split}/{args.folds}/{s['step']}"
@@ -117,10 +121,12 @@ def main(argv=None) -> None:
         atomic_write_text(out, json.dumps(stored, indent=1, default=str))
         print_row(r)
     if args.speed_images:
+        if not stored["rows"]:
+            raise SystemExit(f"{out}: no stored row to take fold 0's held-out images from; run a step first")
         ids = sorted(r["image_id"] for r in next(iter(stored["rows"].values()))["per_image"] if r["fold"] == 0)
         sp = speed(ds, args.speed_methods.split(","), ids[:args.speed_images], args.profile, args.seed, args.folds,
                    args.split)
-        stored["speed"] = {**sp, "command": " ".join(["benchmarks/modern.py"] + sys.argv[1:])}
+        stored["speed"] = {**sp, "command": shlex.join(["benchmarks/modern.py"] + sys.argv[1:])}
         atomic_write_text(out, json.dumps(stored, indent=1, default=str))
         peak = sp["matmul_peak_gflops"]
         print(f"seconds per image in one run ({sp['images']} images, fastest of {sp['repeats']}, median), matmul peak "

@@ -201,6 +201,8 @@ def _check_detect_flags(a) -> None:
         raise CLIError(f"{custom[0]} applies to the BN-SAE search, not to --method {a.method}")
     if a.model and a.folds:
         raise CLIError("--model evaluates a saved detector on --test (or --train) as it is: no --folds")
+    if a.crop is not None and a.method not in MODERN_METHODS:
+        raise CLIError(f"--crop applies to --method grconvnet or ggcnn, not to {a.method}")
 
 
 def _print_detection(res: dict) -> None:
@@ -222,7 +224,8 @@ def _detect_modern(a, prof, ds) -> dict:
     from .modern.evaluate import modern_detection
     if a.test:
         raise CLIError(f"--test: --method {a.method} runs cross-validated on --train only")
-    per_image, summary = modern_detection(ds, a.method, a.folds, a.split, prof=prof, progress=not a.quiet)
+    per_image, summary = modern_detection(ds, a.method, a.folds, a.split, a.crop or "object", prof=prof,
+                                          progress=not a.quiet)
     return {"method": a.method, "detector": summary["detector"], "n_grasps": 5,
             "protocol": f"{summary['folds']}-fold {a.split}-wise", **summarise(per_image.rename(columns={"top5": "topk"})),
             "per_object": per_image.groupby("object_name").best_iou.mean().round(4).to_dict()}
@@ -388,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="draw every test image's top grasps beside its labelled positives into DIR")
     de.add_argument("--model", default=None, metavar="FILE",
                     help="evaluate a detector saved by `train` on --test (or --train) without retraining")
+    de.add_argument("--crop", choices=("object", "gt"), default=None,
+                    help="grconvnet / ggcnn: the crop, centred on the object found by background subtraction "
+                    "(object, default) or on the image's ground truth (gt, the GR-ConvNet release's protocol)")
     de.add_argument("--profile", default=None)
     de.add_argument("--json", action="store_true")
     de.set_defaults(func=cmd_detect)

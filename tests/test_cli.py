@@ -182,3 +182,5 @@ def test_detect_figures_with_spreads_thresholds_and_vis(synth_root, tmp_path):
     assert r.returncode == 0 and "top1: " in r.stdout and " +- " in r.stdout and "std over 2 folds" in r.stdout
     r = run("detect", "--train", str(synth_root), "--angle-threshold", "120")
     assert r.returncode == 2 and "--angle-threshold must be in [0, 90]" in r.stderr
+    r = run("detect", "--train", str(synth_root), "--crop", "gt")
+    assert r.returncode == 2 and "--crop applies to --method grconvnet or ggcnn, not to sae+bnsae" in r.stderr

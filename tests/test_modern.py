@@ -186,10 +186,18 @@ def test_train_net_records_a_validation_curve_and_is_deterministic():
         torch.testing.assert_close(pa, pb)
 
 
-def test_ci_profile_shrinks_the_budget():
+def test_ci_profile_shrinks_the_budget_and_quick_is_the_notebooks():
+    from bnsae.modern.settings import QUICK
     assert modern_config().crops("ggcnn") < PAPER.crops("ggcnn")
-    assert PAPER.release_ratio("grconvnet") == 625 and round(PAPER.release_ratio("ggcnn")) == 208
+    assert PAPER.crops("grconvnet") == 30 * 40 * 8 and round(PAPER.release_ratio("grconvnet")) == 42
+    assert PAPER.crops("ggcnn") == 30 * 120 * 8 and round(PAPER.release_ratio("ggcnn")) == 14
     assert PAPER.input_px("grconvnet") == 56 and PAPER.input_px("ggcnn") == 72      # 224 / 4; 300 / 4 to a 12 multiple
+    assert modern_config("paper") is PAPER and modern_config("paper", "quick") is QUICK
+    assert QUICK.release_ratio("grconvnet") == 625 and QUICK.input_px("ggcnn") == PAPER.input_px("ggcnn")
+    assert modern_config("ci", "quick") is modern_config("ci") is CI          # one tiny budget under CI
+    assert QUICK.fields("grconvnet") != PAPER.fields("grconvnet")             # separate cache entries
+    with pytest.raises(ValueError, match="unknown modern budget 'long'"):
+        modern_config("paper", "long")
 
 
 # --------------------------------------------------------------------------- the experiment
@@ -283,6 +291,43 @@ def test_report_section_from_the_saved_facts(tmp_path):
     assert "| 0.500 | 0.250 |" in md                                    # 0.5 s x (200 / 400)
     assert "| 96.6 |" in md                                             # GR-ConvNet's object-wise figure
     assert "+50.0 | [+" in md and facts["turn"] in md and "160 crops" in md
+    assert "benchmarks/modern.json" in md                                # the committed full-budget block
+
+
+def test_benchmark_facts_read_the_stored_rows_and_the_report_shows_them(tmp_path):
+    import json
+    from bnsae.modern.compare import benchmark_facts, load_benchmark
+    from bnsae.modern.report import report_section
+    folds = [0] * 4 + [1] * 4
+    rows = {"object/5/grconvnet/object/all": _row("grconvnet", "object", [1] * 6 + [0, 0], folds),
+            "object/5/sae+bnsae/search/all": _row("sae+bnsae", "search", [0] * 8, folds),
+            "object/5/grconvnet/object/all/15": _row("grconvnet", "object", [0] * 8, folds, n=15, trained=15.0),
+            "object/5/sae+bnsae/search/all/15": _row("sae+bnsae", "search", [1] * 8, folds, n=15, trained=15.0),
+            "image/5/ggcnn/object/all": {**_row("ggcnn", "object", [1] * 8, folds), "split": "image",
+                                         "train_crops": 28800, "release_ratio": 13.9}}
+    rows["object/5/grconvnet/object/all"].update(train_crops=9600, release_ratio=41.7, command="benchmarks/modern.py",
+                                                 matmul_peak_gflops={"before": 150.0, "after": 170.0})
+    stored = {"root": "sample", "rows": rows, "speed": {"seconds_per_image": {"grconvnet": 0.1, "sae+bnsae": 0.4},
+                                                        "images": 8, "repeats": 3,
+                                                        "matmul_peak_gflops": {"start": 172.0, "end": 172.0}}}
+    f = benchmark_facts(stored)
+    assert [r["method"] for r in f["rows"]] == ["sae+bnsae", "grconvnet"]            # BN-SAE first; image-wise left out
+    assert {(r["method"], r["train_images_asked"]) for r in f["curve_rows"]} == {
+        ("grconvnet", 15), ("sae+bnsae", 15), ("grconvnet", None), ("sae+bnsae", None)}
+    assert f["gaps"][0]["estimate"] == pytest.approx(75.0)
+    assert [g["train_images"] for g in f["curve_gaps"]] == [15.0, 40.0]
+    assert f["matmul_peak_gflops"] == {"start": 150.0, "end": 170.0} and f["commands"] == ["benchmarks/modern.py"]
+    assert "9,600 crops a fold (the release's / 42)" in f["budget"]
+    path = tmp_path / "modern.json"
+    assert load_benchmark(path) is None
+    path.write_text(json.dumps(stored))
+    md = report_section(tmp_path, reference_peak=344.0, benchmark=path)
+    assert "grconvnet 0.100 s, sae+bnsae 0.400 s (at the reference peak: grconvnet 0.050 s" in md
+    assert "| 75.0 ± 25.0 |" in md and "was not run" in md                # the benchmark block; no notebook facts
+    assert "**Image-wise folds.**" in md and "ggcnn 28,800 crops" in md and "| 100.0 ± 0.0 |" in md
+    path.write_text("{")
+    with pytest.raises(ValueError, match="modern.json: not valid JSON"):
+        load_benchmark(path)
 
 
 @pytest.mark.real_data
@@ -296,3 +341,8 @@ def test_the_detect_command_prints_what_the_experiment_measured(real_ds):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["top1"] == summary["accuracy_mean"] and out["images"] == 61
+    _, gt = modern_detection(real_ds, "ggcnn", folds=2, crop="gt", progress=False)
+    r = subprocess.run([sys.executable, "-m", "bnsae", "--quiet", "detect", "--train", str(real_ds.root),
+                        "--method", "ggcnn", "--folds", "2", "--crop", "gt", "--json"], capture_output=True, text=True)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert r.returncode == 0 and out["detector"] == "gt-crop" and out["top1"] == gt["accuracy_mean"]

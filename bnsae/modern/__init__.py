@@ -1,5 +1,5 @@
 """Modern grasp detectors on BN-SAE's protocol: GR-ConvNet (Kumra et al., IROS 2020) and
-GG-CNN (Morrison et al., RSS 2018), written from their papers (``../shared/MODERN.md``).
+GG-CNN (Morrison et al., RSS 2018), written from their papers (docs/modern.md).
 
 Flow: :mod:`.settings` (the papers' numbers, the CPU budget, the CI shrink) ->
 :mod:`.nets` (the networks and their losses) -> :mod:`.targets` (the four maps drawn from

@@ -21,7 +21,9 @@ so that the report gives each as seconds and as seconds at a reference peak.
 """
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -39,9 +41,9 @@ from .nets import METHODS, build_net
 from .pipeline import prepare_image
 from .settings import modern_config
 
-# Published full-Cornell figures (885 images), the reference column; sources in ../shared/MODERN.md
+# Published full-Cornell figures (885 images), the reference column (docs/modern.md):
 # (GR-ConvNet: Kumra et al., IROS 2020) and bnsae.paper (Lenz et al., recalled). GG-CNN's papers
-# give no Cornell figure on this metric that MODERN.md records: None.
+# give no Cornell figure on this metric: None.
 PUBLISHED = {"grconvnet": {"image": 0.977, "object": 0.966, "source": "Kumra et al., IROS 2020"},
              "ggcnn": {"image": None, "object": None, "source": "Morrison et al., RSS 2018 (none on this metric)"}}
 
@@ -225,6 +227,50 @@ def comparison_facts(rows, curve_rows=(), peak=None, data: str = "", budget: str
     return {"data": data, "budget": budget, "rows": strip[:len(rows)], "curve_rows": strip[len(rows):],
             "gaps": gaps, "curve_gaps": curve_gaps, "turn": turn_sentence(curve_gaps),
             "matmul_peak_gflops": peak, "published": PUBLISHED}
+
+
+BENCHMARK = Path(__file__).resolve().parents[2] / "benchmarks" / "modern.json"
+
+
+def load_benchmark(path=None) -> dict | None:
+    """The committed results of ``benchmarks/modern.py`` (the full budget on every fold of the
+    real sample), or None when the file is not at hand (an installed package without the
+    checkout's ``benchmarks/``)."""
+    path = Path(path) if path is not None else BENCHMARK
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e}); rerun benchmarks/modern.py") from e
+
+
+def benchmark_facts(stored: dict, split: str = "object", folds: int = 5, curve: str = "grconvnet") -> dict:
+    """:func:`comparison_facts` of the rows ``benchmarks/modern.py`` stored (``stored``: its
+    JSON) for ``split``-wise ``folds`` folds: the table's rows trained on all training images,
+    the learning curve of ``curve`` and ``sae+bnsae`` (their rows at ``N`` images plus those at
+    all), with each row's command and seconds, and the file's ``speed`` entry (one run timing
+    every method) as ``speed``."""
+    order = {m: i for i, m in enumerate(("sae+bnsae", "sae-reg", *METHODS))}
+    rows = sorted((r for r in stored.get("rows", {}).values() if r["split"] == split and r["of_folds"] == folds),
+                  key=lambda r: (order.get(r["method"], len(order)), r["crop"] == "gt", r["train_images_asked"] or 0))
+    full = [r for r in rows if r["train_images_asked"] is None]
+    curve_rows = [r for r in rows if r["train_images_asked"] is not None]
+    curve_rows += [r for r in full if r["method"] in (curve, "sae+bnsae") and r["crop"] in ("object", "search")]
+    peaks = [v for r in rows for v in (r.get("matmul_peak_gflops") or {}).values() if v]
+    data = (f"the real Cornell images at `{Path(stored.get('root', '')).name}/` ({max(r['images'] for r in full)} images), "
+            f"{split}-wise {folds} folds" if full else "")
+    facts = comparison_facts(full, curve_rows, {"start": min(peaks), "end": max(peaks)} if peaks else None,
+                             data=data, budget=_budget_words(full))
+    facts["speed"] = stored.get("speed")
+    facts["commands"] = sorted({r["command"] for r in rows if r.get("command")})
+    return facts
+
+
+def _budget_words(rows) -> str:
+    seen = {r["method"]: r for r in rows if is_modern(r["method"])}
+    return ", ".join(f"{m} {r['train_crops']:,} crops a fold (the release's / {r['release_ratio']:.0f})"
+                     for m, r in sorted(seen.items()))
 
 
 def speed(ds, methods, image_ids, prof=None, seed: int = 0, folds: int = 5, split: str = "object",

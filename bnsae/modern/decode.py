@@ -2,7 +2,7 @@
 
 Morrison et al. (RSS 2018, Sec. IV-C) and Kumra et al. (IROS 2020, Sec. V) smooth the maps
 with a Gaussian filter and take grasps at the quality map's local maxima
-(``../shared/MODERN.md``: sigma 2 on quality and angle, sigma 1 on width; maxima at least
+(docs/modern.md: sigma 2 on quality and angle, sigma 1 on width; maxima at least
 20 px apart, above quality 0.2); the angle is ``θ = atan2(sin 2θ, cos 2θ) / 2``, the opening
 ``width map * 150`` and the plate length half the opening (GR-ConvNet's evaluation).
 

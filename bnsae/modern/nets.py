@@ -3,7 +3,7 @@
 Both map an image crop to four maps of the crop's size: grasp quality, ``cos 2θ``,
 ``sin 2θ`` and the gripper opening scaled (:mod:`bnsae.modern.targets`); a grasp is read
 at the quality map's local maxima (:mod:`bnsae.modern.decode`). The layer numbers are
-those gathered in ``../shared/MODERN.md`` from the papers and their public releases.
+those the papers and their public releases document (docs/modern.md).
 
 * :class:`GRConvNet`: Kumra, Joshi and Sahin, "Antipodal Robotic Grasping using
   Generative Residual Convolutional Neural Network" (IROS 2020), the release's

@@ -6,7 +6,7 @@ apply to Cornell depth; the shared sample's depth comes already inpainted), its 
 rectangles, and the two crop centres of the protocols (:data:`CROPS`):
 
 * ``"gt"``: the mean of the image's own ground-truth rectangle vertices, what GR-ConvNet's
-  release does at training *and test* time (``../shared/MODERN.md``): the crop is told where
+  release does at training *and test* time (docs/modern.md): the crop is told where
   the object is. Reported only to compare with the published figures.
 * ``"object"``: the centre of the object found by background subtraction, the region the
   BN-SAE search uses (:func:`bnsae.detection.object_mask`: its search region's centre; the

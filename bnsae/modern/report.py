@@ -1,7 +1,9 @@
 """REPORT.md's section "Against a modern detector": BN-SAE beside GR-ConvNet and GG-CNN.
 
 Reads the facts notebook 09 saves (``facts/modern.json``, :func:`bnsae.artifacts.save_facts`
-of :func:`bnsae.modern.compare.comparison_facts`) and writes the section's Markdown: the
+of :func:`bnsae.modern.compare.comparison_facts`) and the committed results of
+``benchmarks/modern.py`` (the full training budget on all five folds, which the main job
+cannot afford: :mod:`bnsae.modern.settings`), and writes the section's Markdown for each: the
 four methods side by side under both crop protocols, the paired top-1 gaps against
 ``sae+bnsae`` with their intervals, the learning curve and where it turns, seconds per image
 as measured and at a reference matmul peak, and the published full-Cornell figures as the
@@ -11,6 +13,8 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+
+from .compare import benchmark_facts, load_benchmark
 
 CROP_NAMES = {"object": "object crop (background subtraction; no ground truth)",
               "gt": "ground-truth crop (the release's; told where the object is)",
@@ -67,27 +71,14 @@ def _curve(facts: dict) -> str:
     return "\n".join(lines) + "\n\n" + _gaps(facts.get("curve_gaps"))
 
 
-def report_section(out, reference_peak: float | None = None) -> str:
-    """The Markdown of the section from ``out/facts/modern.json`` (module docstring).
-    ``reference_peak``: GFLOP/s of the reference machine (``bnsae.report.REFERENCE_PEAK_GFLOPS``);
-    with the run's peak it gives the scaled seconds column."""
-    path = Path(out) / "facts" / "modern.json"
-    if not path.exists():
-        return "## Against a modern detector\n\n*(notebook 09's comparison with GR-ConvNet and GG-CNN was not run)*"
-    facts = json.loads(path.read_text())
+def _block(facts: dict, reference_peak: float | None, curve: bool = True) -> str:
+    """The table, the paired gaps and (``curve``) the learning curve and its sentence of one set
+    of facts."""
     peak = facts.get("matmul_peak_gflops") or {}
     scale = _scale(peak, reference_peak)
-    peak_line = (f"Matmul peak of the run: {peak['start']:.0f} GFLOP/s at the start of the comparison, "
-                 f"{peak['end']:.0f} at its end" if peak.get("start") else "Matmul peak: not measured")
-    return f"""## Against a modern detector
-
-GR-ConvNet (Kumra et al., IROS 2020) and GG-CNN (Morrison et al., RSS 2018), implemented in
-`bnsae.modern` from their papers, on the same images, folds and rectangle metric as BN-SAE
-(data: {facts.get('data', 'n/a')}). Headline: the object crop, found by background subtraction
-as BN-SAE's search finds its region; the ground-truth crop is what the GR-ConvNet release does
-at test time too, given to compare with the published figures (measured on all 885 images).
-Training budget: {facts.get('budget', 'n/a')}. Top-1, top-5 and ceiling (some grasp kept passes
-the metric): mean ± std over folds.
+    peak_line = (f"Matmul peak around these runs: {peak['start']:.0f} to {peak['end']:.0f} GFLOP/s"
+                 if peak.get("start") else "Matmul peak: not measured")
+    return f"""Data: {facts.get('data', 'n/a')}. Training budget: {facts.get('budget', 'n/a')}.
 
 {_table(facts, scale)}
 
@@ -95,14 +86,65 @@ the metric): mean ± std over folds.
 
 Paired top-1 gaps against `sae+bnsae` (bootstrap over the images both were tested on):
 
-{_gaps(facts.get('gaps'))}
+{_gaps(facts.get('gaps'))}""" + ("" if not curve else f"""
 
-### Learning curve: top-1 against training images
-
-Each fold's training images subsampled to the same subset for every method, tested on the
-fold's held-out images.
+Learning curve: each fold's training images subsampled to the same subset for every method,
+tested on the fold's held-out images.
 
 {_curve(facts)}
 
-{facts.get('turn', '')}
+{facts.get('turn', '')}""")
+
+
+def _speed(sp: dict | None, reference_peak: float | None) -> str:
+    if not sp:
+        return "Seconds per image in one run: not measured."
+    scale = _scale(sp.get("matmul_peak_gflops"), reference_peak)
+    at = "" if scale is None else " (at the reference peak: " + ", ".join(
+        f"{m} {v * scale:.3f} s" for m, v in sp["seconds_per_image"].items()) + ")"
+    peak = sp["matmul_peak_gflops"]
+    return (f"Seconds per image in one run (`{sp.get('command', 'benchmarks/modern.py')}`: {sp['images']} held-out "
+            f"images, each the fastest of {sp['repeats']}, the median; matmul peak {peak['start']:.0f} -> "
+            f"{peak['end']:.0f} GFLOP/s): " + ", ".join(f"{m} {v:.3f} s" for m, v in sp["seconds_per_image"].items())
+            + at + ".")
+
+
+def report_section(out, reference_peak: float | None = None, benchmark=None) -> str:
+    """The Markdown of the section (module docstring): the comparison notebook 09 ran
+    (``out/facts/modern.json``) and the full-budget five folds of ``benchmarks/modern.py``
+    (``benchmark``: its JSON's path, default :data:`bnsae.modern.compare.BENCHMARK`).
+    ``reference_peak``: GFLOP/s of the reference machine (``bnsae.report.REFERENCE_PEAK_GFLOPS``);
+    with the runs' peak it gives the scaled seconds column."""
+    path = Path(out) / "facts" / "modern.json"
+    run = (_block(json.loads(path.read_text()), reference_peak) if path.exists()
+           else "*(notebook 09's comparison with GR-ConvNet and GG-CNN was not run)*")
+    stored = load_benchmark(benchmark)
+    if stored is None:
+        bench = "*(benchmarks/modern.json is not at hand: run `benchmarks/modern.py` in a checkout)*"
+    else:
+        parts = []
+        for split in ("object", "image"):
+            bf = benchmark_facts(stored, split)
+            if bf["rows"]:
+                parts.append(f"**{split.capitalize()}-wise folds.** " + _block(bf, reference_peak, curve=bool(bf["curve_rows"])
+                                                                               and split == "object"))
+        cmds = "; ".join(f"`{c}`" for c in sorted({r["command"] for r in stored.get("rows", {}).values()
+                                                   if r.get("command")})) or "n/a"
+        bench = "\n\n".join(parts + [_speed(stored.get("speed"), reference_peak), f"Commands: {cmds}."])
+    return f"""## Against a modern detector
+
+GR-ConvNet (Kumra et al., IROS 2020) and GG-CNN (Morrison et al., RSS 2018), implemented in
+`bnsae.modern` from their papers, on the same images, folds and rectangle metric as BN-SAE
+(docs/modern.md). Headline: the object crop, found by background subtraction as BN-SAE's search
+finds its region; the ground-truth crop is what the GR-ConvNet release does at test time too,
+given to compare with the published figures (measured on all 885 images). Top-1, top-5 and
+ceiling (some grasp kept passes the metric): mean ± std over folds.
+
+### The full budget on every fold (`benchmarks/modern.json`, committed with the code)
+
+{bench}
+
+### In this run (notebook 09)
+
+{run}
 """

@@ -1,7 +1,7 @@
 """The modern detectors' settings: the papers' numbers, the training budget that fits this
 project's CPU, and the CI profile's shrink.
 
-Sources (gathered in ``../shared/MODERN.md``): GR-ConvNet, Kumra, Joshi and Sahin (IROS 2020)
+Sources (docs/modern.md): GR-ConvNet, Kumra, Joshi and Sahin (IROS 2020)
 and its release; GG-CNN, Morrison, Corke and Leitner (RSS 2018) and its release.
 
 * input crops: 224 x 224 (GR-ConvNet, RGB-D), 300 x 300 (GG-CNN, depth);
@@ -11,19 +11,27 @@ and its release; GG-CNN, Morrison, Corke and Leitner (RSS 2018) and its release.
 * training: Adam at its default learning rate (1e-3), batches of 8, 10% of the training
   images held out for validation, random rotations and zooms. The releases draw rotations
   from the four right angles and zooms uniformly in [0.5, 1] (the crop covers that share of
-  its side, magnified back): recalled from the releases, not in MODERN.md.
+  its side, magnified back): recalled from the releases, not stated in the papers.
 
-The releases train 50 epochs of 1000 batches of 8 (400,000 crops). This project's budget
-is what a fold affords on its 2 shared CPU cores, at most about 10 minutes
-(:meth:`ModernConfig.crops`; with ``input_scale`` 0.25 each crop is resampled to a quarter
-of the papers' resolution before the network, the field of view staying the papers' 224 /
-300 image pixels): GR-ConvNet 640 crops a fold (the release's / 625), GG-CNN 1920 (/ 208).
-At half the resolution and a quarter of these crops neither network left the all-zero maps
-on the real sample (top-1, top-5 and ceiling 0% on two object-wise folds; the validation loss
-at the all-zero level), and GG-CNN's validation loss starts to fall only after about 1,300
-crops (``benchmarks/modern.json`` stores each fold's curve). ``input_scale = 1.0`` and the
-release's epochs give the papers' setting (a GPU's job: :func:`bnsae.config.device` is used
-when present).
+The releases train 50 epochs of 1000 batches of 8 (400,000 crops). Two budgets here, each at
+a quarter of the papers' resolution (``input_scale`` 0.25: each crop is resampled to 56 / 72 px
+before the network, the field of view staying the papers' 224 / 300 image pixels):
+
+* ``"full"`` (:data:`PAPER`, what ``detect --method`` and ``benchmarks/modern.py`` run): 30
+  epochs of GR-ConvNet 40 batches (9,600 crops, the release's / 42) and of GG-CNN 120 batches
+  (28,800 crops, / 14). On one thread of the 2-core development machine, with another training
+  on the other core, a fold took 273-382 s for either network (a GR-ConvNet batch about 0.24 s,
+  a GG-CNN batch 0.08 s): about half of the 10 minutes a fold the CPU allows. The validation
+  loss is still falling when it ends (docs/modern.md; ``benchmarks/modern.json`` stores every
+  fold's curve);
+* ``"quick"`` (:data:`QUICK`, notebook 09's comparison inside the main job, which must stay
+  within its time): 10 epochs of 8 / 24 batches (640 / 1,920 crops). At that budget
+  GR-ConvNet gives 6.2% top-1 on the real sample's object-wise fold 0 (87.5% at the full one):
+  the notebook says so beside its table and shows the full budget's five folds from
+  ``benchmarks/modern.json``.
+
+``input_scale = 1.0`` and the release's epochs give the papers' setting (a GPU's job:
+:func:`bnsae.config.device` is used when present).
 
 :func:`modern_config` picks the profile's settings by its name (``ci``: tiny epochs and
 crops, for the test suite). Kept here rather than in :mod:`bnsae.config` so that adding it
@@ -51,9 +59,9 @@ class ModernConfig:
     centre_fraction: float = 1 / 3       # quality drawn on the centre third of the opening
     # training
     batch: int = RELEASE_BATCH
-    epochs: int = 10
-    grconvnet_batches_per_epoch: int = 8     # 640 crops a fold: the release's / 625
-    ggcnn_batches_per_epoch: int = 24        # 1920 crops a fold: the release's / 208
+    epochs: int = 30
+    grconvnet_batches_per_epoch: int = 40    # 9,600 crops a fold: the release's / 42
+    ggcnn_batches_per_epoch: int = 120       # 28,800 crops a fold: the release's / 14
     lr: float = 1e-3                     # Adam's default (the releases)
     val_fraction: float = 0.1            # the releases' 90/10 split of the training images
     rotations: str = "right"             # "right": 0/90/180/270 degrees; "none"
@@ -95,11 +103,18 @@ class ModernConfig:
 
 
 PAPER = ModernConfig()
+QUICK = dataclasses.replace(PAPER, epochs=10, grconvnet_batches_per_epoch=8, ggcnn_batches_per_epoch=24)
 CI = dataclasses.replace(PAPER, input_scale=0.25, batch=2, epochs=2, grconvnet_batches_per_epoch=2,
                          ggcnn_batches_per_epoch=2, max_grasps=5)
 MODERN = {"paper": PAPER, "ci": CI, "lesson": CI}
+BUDGETS = ("full", "quick")
 
 
-def modern_config(prof=None) -> ModernConfig:
-    """The settings of a profile, by its name (unknown names get the paper profile's)."""
-    return MODERN.get(config.profile(prof).name, PAPER)
+def modern_config(prof=None, budget: str = "full") -> ModernConfig:
+    """The settings of a profile, by its name (unknown names get the paper profile's), at
+    ``budget`` ``"full"`` or ``"quick"`` (module docstring; the CI and lesson profiles have
+    one budget, already tiny)."""
+    if budget not in BUDGETS:
+        raise ValueError(f"unknown modern budget {budget!r}; choose from {BUDGETS}")
+    cfg = MODERN.get(config.profile(prof).name, PAPER)
+    return QUICK if budget == "quick" and cfg is PAPER else cfg

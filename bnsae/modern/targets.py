@@ -1,7 +1,7 @@
 """Training targets of GR-ConvNet and GG-CNN drawn from Cornell's positive rectangles.
 
 Both papers (Morrison et al., RSS 2018, Sec. IV-A; Kumra et al., IROS 2020, Sec. IV) turn
-each positive rectangle into four maps of the crop's size (``../shared/MODERN.md``):
+each positive rectangle into four maps of the crop's size (docs/modern.md):
 
 * quality: 1 on the rectangle's centre third along the gripper axis (a third of the opening,
   the plates' full length), 0 elsewhere;

@@ -1,6 +1,6 @@
 """Training GR-ConvNet and GG-CNN on a fold's training images, with a validation curve.
 
-As the releases do (``../shared/MODERN.md``): Adam at its default learning rate, batches of
+As the releases do (docs/modern.md): Adam at its default learning rate, batches of
 8 crops, each crop drawn from a random training image with a random rotation and zoom
 (:mod:`bnsae.modern.settings`), the paper's loss on the four maps
 (:func:`bnsae.modern.nets.map_loss`), 10% of the training images held out as validation.
