@@ -122,15 +122,12 @@ def report_section(out, reference_peak: float | None = None, benchmark=None) -> 
     if stored is None:
         bench = "*(benchmarks/modern.json is not at hand: run `benchmarks/modern.py` in a checkout)*"
     else:
-        parts = []
-        for split in ("object", "image"):
-            bf = benchmark_facts(stored, split)
-            if bf["rows"]:
-                parts.append(f"**{split.capitalize()}-wise folds.** " + _block(bf, reference_peak, curve=bool(bf["curve_rows"])
-                                                                               and split == "object"))
-        cmds = "; ".join(f"`{c}`" for c in sorted({r["command"] for r in stored.get("rows", {}).values()
-                                                   if r.get("command")})) or "n/a"
-        bench = "\n\n".join(parts + [_speed(stored.get("speed"), reference_peak), f"Commands: {cmds}."])
+        facts = {split: benchmark_facts(stored, split) for split in ("object", "image")}
+        parts = [f"**{split.capitalize()}-wise folds.** "
+                 + _block(bf, reference_peak, curve=any(r["train_images_asked"] for r in bf["curve_rows"]))
+                 for split, bf in facts.items() if bf["rows"]]
+        cmds = "; ".join(f"`{c}`" for c in sorted({c for bf in facts.values() for c in bf["commands"]})) or "n/a"
+        bench = "\n\n".join(parts + [_speed(facts["object"]["speed"], reference_peak), f"Commands: {cmds}."])
     return f"""## Against a modern detector
 
 GR-ConvNet (Kumra et al., IROS 2020) and GG-CNN (Morrison et al., RSS 2018), implemented in

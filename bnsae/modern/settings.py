@@ -20,7 +20,7 @@ before the network, the field of view staying the papers' 224 / 300 image pixels
 * ``"full"`` (:data:`PAPER`, what ``detect --method`` and ``benchmarks/modern.py`` run): 30
   epochs of GR-ConvNet 40 batches (9,600 crops, the release's / 42) and of GG-CNN 120 batches
   (28,800 crops, / 14). On one thread of the 2-core development machine, with another training
-  on the other core, a fold took 273-382 s for either network (a GR-ConvNet batch about 0.24 s,
+  on the other core, a fold took 273-382 s for either network (a GR-ConvNet batch about 0.23 s,
   a GG-CNN batch 0.08 s): about half of the 10 minutes a fold the CPU allows. The validation
   loss is still falling when it ends (docs/modern.md; ``benchmarks/modern.json`` stores every
   fold's curve);
