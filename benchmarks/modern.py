@@ -9,7 +9,10 @@ Runs a plan of steps, each ``METHOD/CROP/FOLDS[/N]``:
 * ``FOLDS``: ``all`` or the fold ids to run joined by ``+`` (``0+1``) of the ``--folds``
   ``--split``-wise folds; a fold gives the same result alone as inside the full run;
 * ``N``: train each fold on N of its training images (the learning curve; the same subset
-  for every method), default all.
+  for every method), default all;
+* ``@EPOCHS``: a network trained for that many epochs instead of the budget's (the same
+  batches an epoch): the budget check, which says whether a longer training changes the row
+  (``bnsae.modern.compare.budget_check``). Such a row is kept out of the table and the curve.
 
 Each step prints top-1, top-5 and the ceiling (mean ± std over folds), seconds per image and,
 for the networks, the training's seconds, crops and the validation curve. The float32 matmul
@@ -25,6 +28,7 @@ comparison. Every result is cached (bnsae.cache): a rerun takes seconds.
     .venv/bin/python benchmarks/modern.py --steps ggcnn/object/all,grconvnet/object/0+1
     .venv/bin/python benchmarks/modern.py --steps grconvnet/object/0+1/15,sae+bnsae/search/0+1/15
     .venv/bin/python benchmarks/modern.py --steps "" --speed-images 8               # the speed run alone
+    .venv/bin/python benchmarks/modern.py --steps grconvnet/object/all@60 --speed-images 0   # the budget check
 
 Paper profile by default (``--profile``), at the full training budget
 (``bnsae.modern.settings``). On the 2-core development machine a fold's training took 273-382 s
@@ -35,6 +39,7 @@ the search of 61 images) 7-9 minutes. Each row stores its seconds, its threads a
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import sys
@@ -48,6 +53,7 @@ from bnsae.cache import atomic_write_text
 from bnsae.data.cornell import load_dataset
 from bnsae.data.default import real_sample_root
 from bnsae.modern.compare import comparison_table, is_modern, method_detection, speed
+from bnsae.modern.settings import modern_config
 from bnsae.timing import matmul_peak_gflops
 
 DEFAULT_STEPS = ("ggcnn/object/all,grconvnet/object/all,sae+bnsae/search/all,sae-reg/search/all,"
@@ -56,25 +62,30 @@ DEFAULT_STEPS = ("ggcnn/object/all,grconvnet/object/all,sae+bnsae/search/all,sae
 
 
 def parse_step(step: str) -> dict:
-    parts = step.strip().split("/")
+    body, at, epochs = step.strip().partition("@")
+    parts = body.split("/")
     if len(parts) not in (3, 4):
-        raise SystemExit(f"step {step!r}: expected METHOD/CROP/FOLDS[/N]")
+        raise SystemExit(f"step {step!r}: expected METHOD/CROP/FOLDS[/N][@EPOCHS]")
     method, crop, folds = parts[:3]
     if is_modern(method) == (crop == "search"):
         raise SystemExit(f"step {step!r}: crop 'search' is BN-SAE's; the networks take 'object' or 'gt'")
+    if at and not (is_modern(method) and epochs.isdigit() and int(epochs) > 0):
+        raise SystemExit(f"step {step!r}: @EPOCHS takes a positive whole number of epochs, for a network only")
     fold_ids = None if folds == "all" else [int(f) for f in folds.split("+")]
     return {"step": step.strip(), "method": method, "crop": "object" if crop == "search" else crop,
-            "fold_ids": fold_ids, "train_images": int(parts[3]) if len(parts) == 4 else None}
+            "fold_ids": fold_ids, "train_images": int(parts[3]) if len(parts) == 4 else None,
+            "epochs": int(epochs) if at else None}
 
 
 def run_step(ds, s: dict, args) -> dict:
     peak0 = matmul_peak_gflops()
     t = time.perf_counter()
+    cfg = None if s["epochs"] is None else dataclasses.replace(modern_config(args.profile), epochs=s["epochs"])
     r = method_detection(ds, s["method"], s["crop"], args.folds, args.split, args.profile, args.seed,
-                         s["train_images"], progress=True, fold_ids=s["fold_ids"])
+                         s["train_images"], progress=True, fold_ids=s["fold_ids"], cfg=cfg)
     wall = time.perf_counter() - t
     peak = {"before": round(peak0, 1), "after": round(matmul_peak_gflops(), 1)}
-    return {**r, "step": s["step"], "wall_seconds": round(wall, 1),
+    return {**r, "step": s["step"], "epochs_asked": s["epochs"], "wall_seconds": round(wall, 1),
             "matmul_peak_gflops": peak, "command": shlex.join(["benchmarks/modern.py"] + sys.argv[1:]),
             "threads": torch.get_num_threads(), "device": str(config.device())}
 
@@ -132,7 +143,8 @@ def main(argv=None) -> None:
         print(f"seconds per image in one run ({sp['images']} images, fastest of {sp['repeats']}, median), matmul peak "
               f"{peak['start']:.0f} -> {peak['end']:.0f} GFLOP/s: "
               + ", ".join(f"{m} {v:.3f} s" for m, v in sp["seconds_per_image"].items()))
-    rows = [r for r in stored["rows"].values() if r["split"] == args.split and r["train_images_asked"] is None]
+    rows = [r for r in stored["rows"].values()
+            if r["split"] == args.split and r["train_images_asked"] is None and not r.get("epochs_asked")]
     print(comparison_table(rows).to_string(index=False))
 
 

@@ -346,3 +346,59 @@ def test_the_detect_command_prints_what_the_experiment_measured(real_ds):
                         "--method", "ggcnn", "--folds", "2", "--crop", "gt", "--json"], capture_output=True, text=True)
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert r.returncode == 0 and out["detector"] == "gt-crop" and out["top1"] == gt["accuracy_mean"]
+
+
+def _curve(values):
+    return [{"epoch": i + 1, "val_loss": v} for i, v in enumerate(values)]
+
+
+def test_curve_flatness_compares_the_last_block_with_the_one_before():
+    from bnsae.modern.compare import curve_flatness
+    falling = _curve([1.0] * 10 + [0.5] * 10 + [0.4] * 10)                 # 0.4 against 0.5: -20%
+    assert curve_flatness(falling) == pytest.approx(-20.0)
+    assert curve_flatness(_curve([0.3] * 20)) == pytest.approx(0.0)
+    assert curve_flatness(_curve([0.2] * 5 + [0.3] * 5), block=5) == pytest.approx(50.0)
+    assert np.isnan(curve_flatness(_curve([0.3] * 19)))                     # fewer than two blocks
+
+
+def test_budget_check_pairs_a_longer_training_with_its_budget_row():
+    from bnsae.modern.compare import budget_check, benchmark_facts, label
+    folds = [0] * 4 + [1] * 4
+    base = {**_row("grconvnet", "object", [0, 0, 0, 0, 1, 1, 0, 0], folds), "epochs": 30, "train_crops": 9600,
+            "release_ratio": 41.7,
+            "val_curve": [_curve([0.5] * 10 + [0.4] * 10 + [0.3] * 10)] * 2}
+    longer = {**_row("grconvnet", "object", [1, 1, 1, 1, 1, 1, 0, 0], folds), "epochs": 60, "epochs_asked": 60,
+              "train_crops": 19200, "release_ratio": 20.8, "val_curve": [_curve([0.3] * 60)] * 2}
+    assert label(longer) == "grconvnet/object (60 epochs)" and label(base) == "grconvnet/object"
+    other = _row("ggcnn", "object", [1] * 8, folds)                          # no longer twin: not checked
+    (c,) = budget_check([base, longer, other])
+    assert c["epochs"] == 30 and c["epochs_asked"] == 60 and c["folds"] == [0, 1]
+    assert c["base_flatness"] == [pytest.approx(-25.0)] * 2 and c["flatness"] == [pytest.approx(0.0)] * 2
+    assert c["gap"]["estimate"] == pytest.approx(50.0) and c["gap"]["units"] == 8
+    # benchmark_facts keeps the longer row out of the table and the curve, and checks it
+    assert c["gap_to_bnsae"] is None                                         # no sae+bnsae row given
+    f = benchmark_facts({"rows": {"a": base, "b": longer, "c": {**_row("sae+bnsae", "search", [1] * 8, folds)}}})
+    assert f["budget_check"][0]["gap_to_bnsae"]["estimate"] == pytest.approx(-25.0)     # 6 of 8 against 8 of 8
+    assert [r["method"] for r in f["rows"]] == ["sae+bnsae", "grconvnet"]
+    assert all(not r.get("epochs_asked") for r in f["rows"] + f["curve_rows"])
+    assert len(f["budget_check"]) == 1 and f["budget_check"][0]["label"] == "grconvnet/object"
+    from bnsae.modern.report import budget_check_table
+    md = budget_check_table(f["budget_check"])
+    assert "| 60 (19,200 crops, the release's / 21) | 75.0 ± 25.0 | +0%, +0% | +50.0 |" in md
+    assert "| -25.0 [" in md
+    assert "| `grconvnet/object`, folds 0+1 | 30 | 25.0 ± 25.0 | -25%, -25% |" in md
+
+
+def test_benchmark_steps_take_an_epoch_count_for_networks_only():
+    import importlib.util
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location(
+        "bench_modern", Path(__file__).resolve().parents[1] / "benchmarks" / "modern.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = mod.parse_step("grconvnet/object/0+2/15@60")
+    assert (s["method"], s["fold_ids"], s["train_images"], s["epochs"]) == ("grconvnet", [0, 2], 15, 60)
+    assert mod.parse_step("sae+bnsae/search/all")["epochs"] is None
+    for bad in ("sae+bnsae/search/all@60", "grconvnet/object/all@0", "grconvnet/object/all@x"):
+        with pytest.raises(SystemExit, match="@EPOCHS"):
+            mod.parse_step(bad)

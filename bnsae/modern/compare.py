@@ -109,7 +109,8 @@ def method_detection(ds, method: str, crop: str = "object", folds: int | None = 
     if is_modern(method):
         per_image, s = modern_detection(ds, method, folds, split, crop, prof, seed, progress, cfg=cfg,
                                         train_images=train_images, fold_ids=fold_ids)
-        extra = {"crop": crop, "train_crops": s["train_crops"], "release_ratio": s["release_ratio"],
+        extra = {"crop": crop, "epochs": (cfg or modern_config(prof)).epochs,
+                 "train_crops": s["train_crops"], "release_ratio": s["release_ratio"],
                  "train_seconds": s["train_seconds"], "val_curve": s["val_curve"],
                  "trained_images_per_fold": s["trained_images_per_fold"]}
     elif train_images is None and fold_ids is None:
@@ -147,9 +148,69 @@ def reading(gap: dict) -> str:
 
 
 def label(row: dict) -> str:
-    """``method/crop`` (crop ``search`` for BN-SAE), with ``@N`` for a learning-curve row."""
-    n = row.get("train_images_asked")
-    return f"{row['method']}/{row['crop']}" + (f"@{n}" if n else "")
+    """``method/crop`` (crop ``search`` for BN-SAE), with ``@N`` for a learning-curve row and
+    `` (E epochs)`` for a budget check's row (``epochs_asked``)."""
+    n, e = row.get("train_images_asked"), row.get("epochs_asked")
+    return f"{row['method']}/{row['crop']}" + (f"@{n}" if n else "") + (f" ({e} epochs)" if e else "")
+
+
+FLAT_BLOCK = 10      # epochs a block: the last block's mean validation loss against the block before
+
+
+def curve_flatness(curve, block: int = FLAT_BLOCK) -> float:
+    """How much a validation curve still falls at its end: the mean validation loss of its last
+    ``block`` epochs relative to that of the ``block`` before, in percent (negative: still
+    falling; NaN when the curve has fewer than ``2 * block`` epochs). ``curve``: one fold's
+    rows of ``val_curve`` (dicts with ``val_loss``)."""
+    v = np.array([h["val_loss"] for h in curve], dtype=float)
+    if len(v) < 2 * block:
+        return float("nan")
+    last, before = v[-block:].mean(), v[-2 * block:-block].mean()
+    return float(100.0 * (last - before) / before)
+
+
+def budget_check(rows) -> list:
+    """Each row trained for ``epochs_asked`` epochs beside the row it lengthens (same method,
+    crop and training images, at the budget's epochs): both rows' top-1 and the per-fold
+    :func:`curve_flatness` of their validation curves, the paired top-1 gap (longer minus
+    budget) on the folds both ran, and the longer row's gap to ``sae+bnsae`` (``gap_to_bnsae``,
+    None without its row). The budget is too short where the first gap lies above zero; inside
+    the noise, the end of the curves says whether the longer training still improved."""
+    rows = list(rows)
+    out = []
+    for r in (r for r in rows if r.get("epochs_asked")):
+        base = [b for b in rows if not b.get("epochs_asked") and b["method"] == r["method"]
+                and b["crop"] == r["crop"] and b["train_images_asked"] == r["train_images_asked"]]
+        if not base:
+            continue
+        b = base[0]
+        folds, same = _on_shared_folds(r, b)
+        flat = lambda x: [curve_flatness(c) for f, c in zip(x["fold_ids"], x.get("val_curve") or []) if f in folds]
+        epochs = b.get("epochs") or (len(b["val_curve"][0]) if b.get("val_curve") else None)
+        out.append({"label": label(b), "epochs": epochs, "epochs_asked": r["epochs_asked"],
+                    "folds": sorted(folds), "top1": r["accuracy_mean"], "top1_std": r["accuracy_std"],
+                    "base_top1": b["accuracy_mean"], "base_top1_std": b["accuracy_std"],
+                    "flatness": flat(r), "base_flatness": flat(b), "train_seconds": r.get("train_seconds"),
+                    "train_crops": r.get("train_crops"), "release_ratio": r.get("release_ratio"),
+                    "gap": paired_gap(same, same[0], same[1]),
+                    "gap_to_bnsae": _gap_to_bnsae(rows, r)})
+    return out
+
+
+def _gap_to_bnsae(rows, r: dict) -> dict | None:
+    """``r`` minus ``sae+bnsae``'s row at the same training images, on the images both ran."""
+    ref = [b for b in rows if b["method"] == "sae+bnsae" and b["train_images_asked"] == r["train_images_asked"]
+           and not b.get("epochs_asked")]
+    if not ref:
+        return None
+    _, same = _on_shared_folds(r, ref[0])
+    return paired_gap(same, same[0], same[1])
+
+
+def _on_shared_folds(a: dict, b: dict):
+    """``(folds, [a, b])``: the folds both rows ran, and both rows' per-image cells on them only."""
+    folds = set(a["fold_ids"]) & set(b["fold_ids"])
+    return folds, [{**x, "per_image": [c for c in x["per_image"] if c["fold"] in folds]} for x in (a, b)]
 
 
 def _find(rows, name: str) -> dict:
@@ -249,11 +310,13 @@ def benchmark_facts(stored: dict, split: str = "object", folds: int = 5, curve: 
     """:func:`comparison_facts` of the rows ``benchmarks/modern.py`` stored (``stored``: its
     JSON) for ``split``-wise ``folds`` folds: the table's rows trained on all training images,
     the learning curve of ``curve`` and ``sae+bnsae`` (their rows at ``N`` images plus those at
-    all), with each row's command and seconds, and the file's ``speed`` entry (one run timing
-    every method) as ``speed``."""
+    all), with each row's command and seconds, the file's ``speed`` entry (one run timing
+    every method) as ``speed``, and the :func:`budget_check` of the rows trained longer than
+    the budget (``@EPOCHS`` steps, kept out of the table and the curve)."""
     order = {m: i for i, m in enumerate(("sae+bnsae", "sae-reg", *METHODS))}
-    rows = sorted((r for r in stored.get("rows", {}).values() if r["split"] == split and r["of_folds"] == folds),
-                  key=lambda r: (order.get(r["method"], len(order)), r["crop"] == "gt", r["train_images_asked"] or 0))
+    every = sorted((r for r in stored.get("rows", {}).values() if r["split"] == split and r["of_folds"] == folds),
+                   key=lambda r: (order.get(r["method"], len(order)), r["crop"] == "gt", r["train_images_asked"] or 0))
+    rows = [r for r in every if not r.get("epochs_asked")]
     full = [r for r in rows if r["train_images_asked"] is None]
     curve_rows = [r for r in rows if r["train_images_asked"] is not None]
     curve_rows += [r for r in full if r["method"] in (curve, "sae+bnsae") and r["crop"] in ("object", "search")]
@@ -263,7 +326,8 @@ def benchmark_facts(stored: dict, split: str = "object", folds: int = 5, curve: 
     facts = comparison_facts(full, curve_rows, {"start": min(peaks), "end": max(peaks)} if peaks else None,
                              data=data, budget=_budget_words(full))
     facts["speed"] = stored.get("speed")
-    facts["commands"] = sorted({r["command"] for r in rows if r.get("command")})
+    facts["budget_check"] = budget_check(every)
+    facts["commands"] = sorted({r["command"] for r in every if r.get("command")})
     return facts
 
 

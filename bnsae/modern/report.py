@@ -14,7 +14,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .compare import benchmark_facts, load_benchmark
+import math
+
+from .compare import FLAT_BLOCK, benchmark_facts, curve_flatness, label, load_benchmark
 
 CROP_NAMES = {"object": "object crop (background subtraction; no ground truth)",
               "gt": "ground-truth crop (the release's; told where the object is)",
@@ -71,6 +73,44 @@ def _curve(facts: dict) -> str:
     return "\n".join(lines) + "\n\n" + _gaps(facts.get("curve_gaps"))
 
 
+def _per_fold(values) -> str:
+    return ", ".join("n/a" if math.isnan(v) else f"{v:+.0f}%" for v in values) or "n/a"
+
+
+def flatness_line(rows) -> str:
+    """Per network row, how much its validation curves still fall at the end (per fold)."""
+    nets = [r for r in rows if r.get("val_curve")]
+    if not nets:
+        return ""
+    return (f"Validation loss at the end of training, the mean of the last {FLAT_BLOCK} epochs against the "
+            f"{FLAT_BLOCK} before, per fold (negative: still falling; n/a: fewer than {2 * FLAT_BLOCK} epochs): "
+            + "; ".join(f"`{label(r)}` {_per_fold(curve_flatness(c) for c in r['val_curve'])}" for r in nets) + ".")
+
+
+def _gap_words(g) -> str:
+    return "n/a" if not g else f"{g['estimate']:+.1f} [{g['low']:+.1f}, {g['high']:+.1f}], {g['verdict']}"
+
+
+def budget_check_table(checks) -> str:
+    if not checks:
+        return ""
+    lines = ["Budget check: the same rows trained longer (`@EPOCHS` steps), on the folds both ran. Where the "
+             "longer training's top-1 gap lies above zero the budget is too short; inside the noise the sample "
+             "does not resolve it, and the end of the validation curves says whether training still improved.", "",
+             "| row | epochs | top-1 % | end of the validation curves, per fold | longer - budget (points) "
+             "| 95% paired interval | reading | longer - `sae+bnsae` (points) [95% paired interval] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for c in checks:
+        g = c["gap"]
+        folds = "+".join(str(f) for f in c["folds"])
+        lines.append(f"| `{c['label']}`, folds {folds} | {c['epochs']} | {_pct(c['base_top1'], c['base_top1_std'])} | "
+                     f"{_per_fold(c['base_flatness'])} | | | | |")
+        lines.append(f"| the same, longer | {c['epochs_asked']} ({c['train_crops']:,} crops, the release's / "
+                     f"{c['release_ratio']:.0f}) | {_pct(c['top1'], c['top1_std'])} | {_per_fold(c['flatness'])} | "
+                     f"{g['estimate']:+.1f} | [{g['low']:+.1f}, {g['high']:+.1f}] | {g['verdict']} | {_gap_words(c.get('gap_to_bnsae'))} |")
+    return "\n".join(lines)
+
+
 def _block(facts: dict, reference_peak: float | None, curve: bool = True) -> str:
     """The table, the paired gaps and (``curve``) the learning curve and its sentence of one set
     of facts."""
@@ -86,7 +126,9 @@ def _block(facts: dict, reference_peak: float | None, curve: bool = True) -> str
 
 Paired top-1 gaps against `sae+bnsae` (bootstrap over the images both were tested on):
 
-{_gaps(facts.get('gaps'))}""" + ("" if not curve else f"""
+{_gaps(facts.get('gaps'))}""" + "".join(f"\n\n{x}" for x in (flatness_line(facts["rows"]),
+                                                               budget_check_table(facts.get("budget_check"))) if x) \
+        + ("" if not curve else f"""
 
 Learning curve: each fold's training images subsampled to the same subset for every method,
 tested on the fold's held-out images.

@@ -22,8 +22,10 @@ before the network, the field of view staying the papers' 224 / 300 image pixels
   (28,800 crops, / 14). On one thread of the 2-core development machine, with another training
   on the other core, a fold took 273-382 s for either network (a GR-ConvNet batch about 0.23 s,
   a GG-CNN batch 0.08 s): about half of the 10 minutes a fold the CPU allows. The validation
-  loss is still falling when it ends (docs/modern.md; ``benchmarks/modern.json`` stores every
-  fold's curve);
+  loss is still falling when it ends (``benchmarks/modern.json`` stores every fold's curve), and
+  twice the epochs lift GR-ConvNet's object-crop top-1 from 76.5 to 86.1% on the real sample's
+  object-wise folds, inside the noise (the budget check, docs/modern.md): the budget's network
+  rows are lower bounds;
 * ``"quick"`` (:data:`QUICK`, notebook 09's comparison inside the main job, which must stay
   within its time): 10 epochs of 8 / 24 batches (640 / 1,920 crops). At that budget
   GR-ConvNet gives 6.2% top-1 on the real sample's object-wise fold 0 (87.5% at the full one):
