@@ -22,6 +22,11 @@ that a later change pairs with it image by image:
         # after a change: the same figures, then this run minus the file's, per method and metric,
         # paired per (repeat, image)
     .venv/bin/python benchmarks/real_sample.py --no-detection --repeats 3    # recognition only
+    .venv/bin/python benchmarks/real_sample.py --repeats 1 --methods sae+bnsae --detection-repeats 3 \
+        --detection-methods sae+bnsae,sae+bnsae:gate,sae+bnsae:input-mask,sae+bnsae:input-filter \
+        --out benchmarks/real_sample_readings.json
+        # each BN-mask reading as the search's evaluator, paired with the literal one
+        # (docs/decisions.md, "The BN-mask reading of the detector's evaluator")
     .venv/bin/python benchmarks/real_sample.py --ablation --out /tmp/ablation.json
         # the symmetries' ablation (recognition): off, train only, train and test, and train and test
         # with the shifts along the closing axis or the zooms added (docs/decisions.md, "Patch symmetries")
@@ -160,6 +165,16 @@ def run_ablation(study, a, out: dict) -> None:
                 out["ablation"])
 
 
+def detection_pairs(methods) -> list:
+    """The pairs :data:`PAIRS` among ``methods``, and every other BN-mask reading searched against
+    the literal ``sae+bnsae`` (which reading detects best, docs/decisions.md)."""
+    pairs = [q for q in PAIRS if set(q) <= set(methods)]
+    if "sae+bnsae" in methods:
+        pairs += [(m, "sae+bnsae") for m in methods
+                  if m.startswith("sae+bnsae:") and (m, "sae+bnsae") not in pairs]
+    return pairs
+
+
 def run_baseline(study, root, a, out: dict) -> None:
     """Recognition and detection of the methods into ``out``."""
     prof = study.prof
@@ -175,7 +190,7 @@ def run_baseline(study, root, a, out: dict) -> None:
     t = time.perf_counter()
     det = nf.repeated_detection(load_dataset(root), dmethods, a.folds, "object", a.detection_repeats, prof)
     out["seconds"]["detection"] = time.perf_counter() - t
-    out["detection"] = _part(det, [q for q in PAIRS if set(q) <= set(dmethods)])
+    out["detection"] = _part(det, detection_pairs(dmethods))
     _print_part(f"detection ({prof.experiment.detector} detector), {det.attrs['protocol']} "
                 f"({out['seconds']['detection']:.0f} s)", out["detection"])
     ranks = rank_table(det, dmethods)                 # where the true grasp ranks, all repeats pooled

@@ -152,6 +152,11 @@ def test_benchmark_ablation_pairs_each_change_with_its_reference():
     assert mod.ablation_pairs(["m"], ["+zoom"]) == [("m [train]", "m [off]"), ("m [train+test]", "m [off]"),
                                                     ("m [train+test]", "m [train]"),
                                                     ("m [train+test+zoom]", "m [train+test]")]
+    # detection: the fixed pairs among the methods searched, and each other reading against the literal one
+    assert mod.detection_pairs(["sae+bnsae", "sae+bnsae:gate", "sae+bnsae:input-filter"]) == [
+        ("sae+bnsae:gate", "sae+bnsae"), ("sae+bnsae:input-filter", "sae+bnsae")]
+    assert mod.detection_pairs(["sae+bnsae:gate", "sae+bnsae:input-mask"]) == []
+    assert mod.detection_pairs(["sae-reg", "sae+bnsae"]) == [("sae+bnsae", "sae-reg")]
 
 
 def test_repeated_recognition_counts_per_image_and_sums_training_seconds(monkeypatch):
