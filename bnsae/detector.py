@@ -144,7 +144,8 @@ def file_hash(path) -> str:
 
 def content_hash(root) -> str:
     """SHA-256 (hex) of every file under ``root``: relative names and bytes, in sorted order
-    (unlike :func:`bnsae.data.cornell.root_fingerprint` it survives a copy, and sees edits)."""
+    (the model file's record of its training data; :func:`bnsae.data.cornell.root_fingerprint`
+    is the shorter cache-key form)."""
     root = Path(root)
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):

@@ -49,14 +49,37 @@ class CornellFormatError(ValueError):
     """Malformed Cornell input; the message names the file and the problem."""
 
 
+_FILE_DIGESTS: dict = {}        # (path, size, mtime_ns) -> sha256 of the bytes: each file read once a process
+
+
+def file_sha256(path) -> str:
+    """SHA-256 (hex) of one file's bytes, remembered for the process while the file's size and
+    modification time stay the same (as ``make`` judges a file: a same-size rewrite within the file
+    system's timestamp granularity goes unseen)."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    digest = _FILE_DIGESTS.get(key)
+    if digest is None:
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        digest = _FILE_DIGESTS[key] = h.hexdigest()
+    return digest
+
+
 def root_fingerprint(root) -> str:
-    """Cheap fingerprint of a dataset root: names, sizes and mtimes of all its files (cache keys)."""
+    """Fingerprint of a dataset root's content (cache keys): every file's relative name, size and
+    SHA-256. A copy of the same files keeps it (new modification times: a fresh clone, data
+    provisioned again), so caches computed on one copy serve the other; one changed byte changes
+    it. Hashing the 61-image sample (102 MB) takes about 0.2 s, once a process
+    (:func:`file_sha256`)."""
     root = Path(root)
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
         if p.is_file():
-            st = p.stat()
-            h.update(f"{p.relative_to(root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+            h.update(f"{p.relative_to(root).as_posix()}\0{p.stat().st_size}\0{file_sha256(p)}\n".encode())
     return h.hexdigest()[:20]
 
 
