@@ -7,7 +7,9 @@ here, before any kernel (or xdist worker) inherits the environment.
 """
 import os
 
-for _name in ("BNSAE_DATA", "BNSAE_HOME", "BNSAE_OUT"):
+from bnsae.config import DATA_ENV, HOME_ENV
+
+for _name in (DATA_ENV, HOME_ENV, "BNSAE_OUT"):
     _value = os.environ.get(_name)
     if _value and not os.path.isabs(os.path.expanduser(_value)):
         os.environ[_name] = os.path.abspath(os.path.expanduser(_value))

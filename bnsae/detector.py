@@ -43,7 +43,6 @@ exits with status 2).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import os
@@ -61,7 +60,7 @@ from tqdm.auto import tqdm
 from . import __version__, config
 from .cache import atomic_path
 from .config import Profile, SearchConfig
-from .data.cornell import CornellDataset, load_dataset, root_fingerprint
+from .data.cornell import CornellDataset, content_sha256, file_sha256, load_dataset, root_fingerprint
 from .data.rgbd import Frame, read_frame, to_metres, to_search_frame
 from .detection import Detection, Evaluator, detect
 from .estimators import NetworkEstimator
@@ -133,30 +132,6 @@ class Grasps:
 
 
 # --------------------------------------------------------------------------- helpers
-def file_hash(path) -> str:
-    """SHA-256 (hex) of one file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def content_hash(root) -> str:
-    """SHA-256 (hex) of every file under ``root``: relative names and bytes, in sorted order
-    (the model file's record of its training data; :func:`bnsae.data.cornell.root_fingerprint`
-    is the shorter cache-key form)."""
-    root = Path(root)
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            h.update(f"{p.relative_to(root).as_posix()}\0{p.stat().st_size}\0".encode())
-            with open(p, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(block)
-    return h.hexdigest()
-
-
 def user_mode(path) -> None:
     """Give a file written through a private temporary file the mode a plain ``open`` would
     (0666 less the umask), so that a saved model or drawing is readable like any other file."""
@@ -258,10 +233,10 @@ class Detector:
             stats = {"n_train": int(len(fs.y)), "train_seconds": [float(getattr(net, "train_seconds_", 0.0))]}
         if progress:
             tqdm.write(f"hashing the training data of {ds.root}")
-        data = {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root), "content_sha256": content_hash(ds.root),
+        data = {"root": str(ds.root), "fingerprint": root_fingerprint(ds.root), "content_sha256": content_sha256(ds.root),
                 "images": len(ds.records), "images_trained": len(ids), "image_ids": ids,
                 "held_back_objects": sorted({ds.record(i).object_name for i in held}), "held_back_images": sorted(held),
-                "rgb_sha256": [file_hash(ds.record(i).rgb_path) for i in ids], "rectangles": int(len(fs.y))}
+                "rgb_sha256": [file_sha256(ds.record(i).rgb_path) for i in ids], "rectangles": int(len(fs.y))}
         return cls(ev, prof, method, detector, seed, data, stats)
 
     # ---------------------------------------------------------------- the file
@@ -468,7 +443,7 @@ def evaluate_model(model, test_root, prof=None, progress: bool = True, n_grasps:
     per_image = pd.DataFrame(rows)
     td = det.training_data
     seen = set(td.get("rgb_sha256", []))
-    overlap = [int(i) for i in per_image.get("image_id", []) if file_hash(ds.record(int(i)).rgb_path) in seen]
+    overlap = [int(i) for i in per_image.get("image_id", []) if file_sha256(ds.record(int(i)).rgb_path) in seen]
     summary = {"model": None if isinstance(model, Detector) else str(model), "method": det.method, "detector": det.detector,
                "profile": det.profile.name, "test_root": str(ds.root), **summarise(per_image),
                "skipped": len(ds.records) - len(per_image),

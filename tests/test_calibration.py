@@ -13,7 +13,7 @@ import tifffile
 from PIL import Image
 
 from bnsae import config
-from bnsae.data.cornell import load_dataset, rects_from_params
+from bnsae.data.cornell import content_sha256, load_dataset, rects_from_params
 from bnsae.data.twin import CameraConfig, RectConfig, format_rectangles, write_synthetic_dataset
 from bnsae.data.twin.sensor import colour_camera
 from bnsae.experiments import calibration as cal
@@ -542,7 +542,7 @@ def test_reference_statistics_are_cached_by_content(root, tmp_path, monkeypatch)
     prof = config.profile("ci")
     first = cal.reference_statistics(root, prof, recognition=True, networks=())
     copy = shutil.copytree(root, tmp_path / "copy")
-    assert cal.content_hash(copy) == cal.content_hash(root)
+    assert content_sha256(copy) == content_sha256(root)
 
     def refuse(*a, **k):
         raise AssertionError("measured again")
@@ -552,4 +552,4 @@ def test_reference_statistics_are_cached_by_content(root, tmp_path, monkeypatch)
     assert again.attrs["root"] == str(copy) and again.attrs["plates_on_by_object"] == first.attrs["plates_on_by_object"]
     z = next(copy.rglob("*cpos.txt"))
     z.write_text(z.read_text() + "\n")
-    assert cal.content_hash(copy) != cal.content_hash(root)
+    assert content_sha256(copy) != content_sha256(root)

@@ -364,10 +364,10 @@ def test_curve_flatness_compares_the_last_block_with_the_one_before():
 def test_budget_check_pairs_a_longer_training_with_its_budget_row():
     from bnsae.modern.compare import budget_check, benchmark_facts, label
     folds = [0] * 4 + [1] * 4
-    base = {**_row("grconvnet", "object", [0, 0, 0, 0, 1, 1, 0, 0], folds), "epochs": 30, "train_crops": 9600,
+    base = {**_row("grconvnet", "object", [0, 0, 0, 0, 1, 1, 0, 0], folds), "train_crops": 9600,
             "release_ratio": 41.7,
             "val_curve": [_curve([0.5] * 10 + [0.4] * 10 + [0.3] * 10)] * 2}
-    longer = {**_row("grconvnet", "object", [1, 1, 1, 1, 1, 1, 0, 0], folds), "epochs": 60, "epochs_asked": 60,
+    longer = {**_row("grconvnet", "object", [1, 1, 1, 1, 1, 1, 0, 0], folds), "epochs_asked": 60,
               "train_crops": 19200, "release_ratio": 20.8, "val_curve": [_curve([0.3] * 60)] * 2}
     assert label(longer) == "grconvnet/object (60 epochs)" and label(base) == "grconvnet/object"
     other = _row("ggcnn", "object", [1] * 8, folds)                          # no longer twin: not checked

@@ -69,18 +69,24 @@ def file_sha256(path) -> str:
     return digest
 
 
-def root_fingerprint(root) -> str:
-    """Fingerprint of a dataset root's content (cache keys): every file's relative name, size and
-    SHA-256. A copy of the same files keeps it (new modification times: a fresh clone, data
-    provisioned again), so caches computed on one copy serve the other; one changed byte changes
-    it. Hashing the 61-image sample (102 MB) takes about 0.2 s, once a process
-    (:func:`file_sha256`)."""
+def content_sha256(root) -> str:
+    """SHA-256 (hex) of the content of every file under ``root``: each file's relative name, size
+    and :func:`file_sha256`, in sorted order. The same files anywhere on disk, under any
+    modification time (a fresh clone, data provisioned again), give the same hash; one changed
+    byte or a renamed file changes it. The 61-image sample (102 MB) hashes in about 0.12 s, then
+    0.01 s from the per-file memo. A saved detector records it as its training data's hash."""
     root = Path(root)
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
         if p.is_file():
             h.update(f"{p.relative_to(root).as_posix()}\0{p.stat().st_size}\0{file_sha256(p)}\n".encode())
-    return h.hexdigest()[:20]
+    return h.hexdigest()
+
+
+def root_fingerprint(root) -> str:
+    """The data part of every cache key: :func:`content_sha256`, shortened to 20 hex digits, so
+    that caches computed on one copy of the files serve any other."""
+    return content_sha256(root)[:20]
 
 
 # --------------------------------------------------------------------------- rectangles

@@ -64,7 +64,6 @@ its preset: calibration never fixes its own.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import re
@@ -79,7 +78,7 @@ from sklearn.linear_model import LogisticRegression
 
 from .. import cache, config
 from ..config import CHANNELS
-from ..data.cornell import CornellDataset, load_dataset, rect_params, root_fingerprint
+from ..data.cornell import CornellDataset, content_sha256, load_dataset, rect_params, root_fingerprint
 from ..data.splits import group_column, kfold_indices
 from ..detection import object_mask, table_surface
 from ..features import dataset_features, prepare_inputs, rgb_to_yuv
@@ -719,20 +718,6 @@ def _averaged_recognition(runs, networks, cal: config.CalibrationConfig, progres
                          for m, r in agg.iterrows()])
 
 
-def content_hash(root) -> str:
-    """SHA-256 of every file under ``root``: its path relative to ``root`` and its bytes (the
-    real sample's 262 files, 102 MB, in well under a second): the same data anywhere on disk,
-    under any modification time, has the same hash."""
-    root = Path(root)
-    h = hashlib.sha256()
-    for p in sorted(q for q in root.rglob("*") if q.is_file()):
-        h.update(f"{p.relative_to(root).as_posix()}\0{p.stat().st_size}\0".encode())
-        with open(p, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
-
-
 def _save_table(t: pd.DataFrame, tmp) -> None:
     Path(tmp).write_text(json.dumps({"table": t.to_dict(orient="split"), "attrs": t.attrs}, default=str))
 
@@ -754,7 +739,7 @@ def _cached_table(build, **parts) -> pd.DataFrame:
 def reference_statistics(root, prof: config.Profile | None = None, recognition: bool = True, networks=None,
                          progress: bool = False) -> pd.DataFrame:
     """:func:`statistics` of a reference root (the real sample) on all its images, cached (kind
-    ``calibration``) by the root's :func:`content_hash`, the profile's recognition settings
+    ``calibration``) by the root's :func:`~bnsae.data.cornell.content_sha256`, the profile's recognition settings
     (:func:`bnsae.config.recognition_key`), its :class:`~bnsae.config.CalibrationConfig` and the
     networks: its recognition rows train every network on every fold of every fold seed (75
     trainings in the paper profile), and they are the same for every twin compared with it.
@@ -763,7 +748,7 @@ def reference_statistics(root, prof: config.Profile | None = None, recognition: 
     cal = config.calibration(prof)
     networks = cal.networks if networks is None else tuple(networks)
     t = _cached_table(lambda: statistics(root, prof, recognition, networks, None, progress),
-                      content=content_hash(root), profile=config.recognition_key(prof),
+                      content=content_sha256(root), profile=config.recognition_key(prof),
                       calibration=dataclasses.asdict(cal), networks=list(networks), recognition=bool(recognition))
     t.attrs["root"] = str(Path(root))
     return t

@@ -109,8 +109,7 @@ def method_detection(ds, method: str, crop: str = "object", folds: int | None = 
     if is_modern(method):
         per_image, s = modern_detection(ds, method, folds, split, crop, prof, seed, progress, cfg=cfg,
                                         train_images=train_images, fold_ids=fold_ids)
-        extra = {"crop": crop, "epochs": (cfg or modern_config(prof)).epochs,
-                 "train_crops": s["train_crops"], "release_ratio": s["release_ratio"],
+        extra = {"crop": crop, "train_crops": s["train_crops"], "release_ratio": s["release_ratio"],
                  "train_seconds": s["train_seconds"], "val_curve": s["val_curve"],
                  "trained_images_per_fold": s["trained_images_per_fold"]}
     elif train_images is None and fold_ids is None:
@@ -186,8 +185,7 @@ def budget_check(rows) -> list:
         b = base[0]
         folds, same = _on_shared_folds(r, b)
         flat = lambda x: [curve_flatness(c) for f, c in zip(x["fold_ids"], x.get("val_curve") or []) if f in folds]
-        epochs = b.get("epochs") or (len(b["val_curve"][0]) if b.get("val_curve") else None)
-        out.append({"label": label(b), "epochs": epochs, "epochs_asked": r["epochs_asked"],
+        out.append({"label": label(b), "epochs": len(b["val_curve"][0]), "epochs_asked": r["epochs_asked"],
                     "folds": sorted(folds), "top1": r["accuracy_mean"], "top1_std": r["accuracy_std"],
                     "base_top1": b["accuracy_mean"], "base_top1_std": b["accuracy_std"],
                     "flatness": flat(r), "base_flatness": flat(b), "train_seconds": r.get("train_seconds"),

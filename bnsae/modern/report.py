@@ -12,9 +12,8 @@ reference column. Every number comes from the facts; a missing file gives one li
 from __future__ import annotations
 
 import json
-from pathlib import Path
-
 import math
+from pathlib import Path
 
 from .compare import FLAT_BLOCK, benchmark_facts, curve_flatness, label, load_benchmark
 
