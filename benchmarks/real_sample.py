@@ -27,6 +27,9 @@ that a later change pairs with it image by image:
         --out benchmarks/real_sample_readings.json
         # each BN-mask reading as the search's evaluator, paired with the literal one
         # (docs/decisions.md, "The BN-mask reading of the detector's evaluator")
+    .venv/bin/python benchmarks/real_sample.py --unlabelled 0,50 --out benchmarks/real_sample_unlabelled.json
+        # the unlabelled pretraining (recognition): each training image's K random search windows in
+        # the two autoencoders' pretraining, against none (docs/decisions.md, "Unlabelled pretraining")
     .venv/bin/python benchmarks/real_sample.py --ablation --out /tmp/ablation.json
         # the symmetries' ablation (recognition): off, train only, train and test, and train and test
         # with the shifts along the closing axis or the zooms added (docs/decisions.md, "Patch symmetries")
@@ -109,6 +112,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--invariances", default="shift,zoom",
                    help="ablation: groups of features.symmetries.INVARIANCES added to train+test (comma list of "
                         f"{', '.join(INVARIANCE_GROUPS)}; empty for none)")
+    p.add_argument("--unlabelled", default=None,
+                   help="instead: the unlabelled pretraining on recognition, windows per training image as a comma "
+                        "list (0: none; e.g. 0,50), each against the first, paired per --ablation-methods")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--out", default=str(HERE / "real_sample.json"))
     p.add_argument("--compare-with", default=None, help="a previous JSON of this script: paired differences")
@@ -165,6 +171,23 @@ def run_ablation(study, a, out: dict) -> None:
                 out["ablation"])
 
 
+def run_unlabelled(study, a, out: dict) -> None:
+    """The unlabelled pretraining's ablation (recognition) into ``out["unlabelled"]``."""
+    methods = _names(a.ablation_methods)
+    counts = [int(k) for k in _names(a.unlabelled)]
+    if len(counts) < 2 or min(counts) < 0:
+        raise SystemExit(f"--unlabelled {a.unlabelled!r}: two or more window counts, 0 or more (e.g. 0,50)")
+    t = time.perf_counter()
+    profiles = nf.unlabelled_profiles(study.prof, counts)
+    table = nf.configurations_recognition(study, methods, profiles, a.folds, "object", a.repeats)
+    out["seconds"]["unlabelled"] = time.perf_counter() - t
+    names = list(profiles)
+    pairs = [(f"{m} [{n}]", f"{m} [{names[0]}]") for m in methods for n in names[1:]]
+    out["unlabelled"] = {**_part(table, pairs), "windows_per_image": counts}
+    _print_part(f"unlabelled pretraining, recognition, {table.attrs['protocol']} "
+                f"({out['seconds']['unlabelled']:.0f} s)", out["unlabelled"])
+
+
 def detection_pairs(methods) -> list:
     """The pairs :data:`PAIRS` among ``methods``, and every other BN-mask reading searched against
     the literal ``sae+bnsae`` (which reading detects best, docs/decisions.md)."""
@@ -215,6 +238,8 @@ def main(argv=None) -> dict:
     study = load_study(root, prof, progress=False)
     if a.ablation:
         run_ablation(study, a, out)
+    elif a.unlabelled:
+        run_unlabelled(study, a, out)
     else:
         run_baseline(study, root, a, out)
     peak1 = matmul_peak_gflops()

@@ -34,6 +34,13 @@ IMAGE_WIDTH = 640
 CHANNELS = ("D", "Y", "U", "V", "Nx", "Ny", "Nz")   # feature block order, as graspModes24.mat
 
 
+def unset_field(default):
+    """A config field added after cache keys were first built from its class: at ``default``
+    (where it changes nothing) :func:`as_dict` leaves it out, so that every key of a config
+    that does not use it stays what it was."""
+    return dataclasses.field(default=default, metadata={"unset": default})
+
+
 # --------------------------------------------------------------------------- features
 @dataclass(frozen=True)
 class FeatureConfig:
@@ -188,6 +195,13 @@ class TrainConfig:
     symmetries: tuple = ("mirror-cols", "mirror-rows", "half-turn")
     symmetry_train: bool = False
     symmetry_test: bool = False
+    # Unlabelled pretraining (bnsae.unlabelled; docs/decisions.md, "Unlabelled pretraining"): layer 1
+    # and the second layer are autoencoders, so with unlabelled_per_image > 0 their pretraining also
+    # takes that many search windows of each training image, drawn at random, without labels; the
+    # softmax and the fine-tuning see the labelled rows only. Off (0, the paper's training): on 3 x 5
+    # object-wise folds of the sample, 50 or 200 windows an image move sae+bnsae's recognition by
+    # -0.71 [-2.42, +0.99] and -0.78 [-2.65, +1.20] points, inside the noise.
+    unlabelled_per_image: int = unset_field(0)
 
 
 # --------------------------------------------------------------------------- detection
@@ -398,8 +412,20 @@ def profile(name: str | None = None) -> Profile:
 
 
 def as_dict(cfg) -> dict:
-    """A config dataclass as a plain JSON-able dict (tuples become lists)."""
-    return dataclasses.asdict(cfg)
+    """A config dataclass as a plain JSON-able dict (tuples become lists), less the
+    :func:`unset_field` fields at their default: what cache keys are built from."""
+    d = dataclasses.asdict(cfg)
+    _drop_unset(cfg, d)
+    return d
+
+
+def _drop_unset(obj, d: dict) -> None:
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if "unset" in f.metadata and v == f.metadata["unset"]:
+            d.pop(f.name)
+        elif dataclasses.is_dataclass(v):
+            _drop_unset(v, d[f.name])
 
 
 # What recognition (Tables I and III, the claims' predictions) never reads: the detection
@@ -412,10 +438,12 @@ _NOT_RECOGNITION_EXPERIMENT = ("detection_images_per_fold", "detection_methods",
 def recognition_key(prof: "Profile") -> dict:
     """The part of ``prof`` a recognition prediction depends on, as a cache key: the whole
     profile less :class:`SearchConfig`, :class:`MiningConfig` and the detection fields of
-    :class:`ExperimentConfig`, so that tuning detection keeps Table I's cached predictions."""
+    :class:`ExperimentConfig`, so that tuning detection keeps Table I's cached predictions (the
+    search stays in where ``TrainConfig.unlabelled_per_image`` pretrains on its windows)."""
     d = as_dict(prof)
     for k in _NOT_RECOGNITION:
-        d.pop(k)
+        if not (k == "search" and prof.train.unlabelled_per_image):    # the unlabelled windows are the search's
+            d.pop(k)
     for k in _NOT_RECOGNITION_EXPERIMENT:
         d["experiment"].pop(k)
     return d

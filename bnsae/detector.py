@@ -29,7 +29,7 @@ that :func:`torch.load` reads it with ``weights_only=True`` (no code runs on loa
 ``features``, ``search``  JSON: the feature configuration (preset, ...) and the search settings
 ``profile``               JSON: the whole profile the detector was trained under
                           (:func:`bnsae.config.as_dict`)
-``training_data``         JSON: the root, its cache fingerprint (names, sizes, mtimes), the
+``training_data``         JSON: the root, its cache fingerprint (the content hash shortened), the
                           SHA-256 of its files' contents, its image count, the ids trained on
                           and the SHA-256 of each one's RGB file (:func:`evaluate_model` flags
                           test images the model saw)

@@ -14,7 +14,10 @@ patches and their masks, before training-set whitening):
   whitener is fitted on ``X`` and its mirrors and half turn
   (:func:`bnsae.features.symmetries.symmetric_copies`), so that it is invariant
   under them and the copies Algorithm 1 adds (:func:`bnsae.training.with_symmetries`)
-  are exactly the network inputs of the transformed patches;
+  are exactly the network inputs of the transformed patches. ``unlabelled`` (a
+  FeatureSet of windows without labels, :mod:`bnsae.unlabelled`) joins the two
+  autoencoders' pretraining only, as network inputs under the whitener fitted on
+  ``X``;
 * ``transform(X)`` gives the network inputs of new rectangles with the fitted
   whitener, ``decision_function(X)`` the logit margin ``z1 - z0`` (the log-odds
   the search ranks on), ``predict_proba(X)`` ``[1 - P, P]`` with
@@ -67,8 +70,10 @@ class NetworkEstimator(ClassifierMixin, BaseEstimator):
     """
 
     def __init__(self, method: str = "sae+bnsae", prof=None, seed: int | None = None, device=None,
-                 progress: bool = False, key=None, cache: bool = True, test=None, validation=None):
+                 progress: bool = False, key=None, cache: bool = True, test=None, validation=None,
+                 unlabelled=None):
         self.method = method
+        self.unlabelled = unlabelled
         self.prof = prof
         self.seed = seed
         self.device = device
@@ -89,7 +94,10 @@ class NetworkEstimator(ClassifierMixin, BaseEstimator):
         y_te = None if self.test is None else self.test.y
         x_va = None if self.validation is None else self.transform(self.validation)
         y_va = None if self.validation is None else self.validation.y
-        data = TrainData(x_tr, m_tr, y, x_te, y_te, x_va, y_va)
+        x_u = m_u = None
+        if self.unlabelled is not None and len(self.unlabelled):
+            x_u, m_u = self.transform(self.unlabelled), scaled_mask(self.unlabelled.mask, prof.features)
+        data = TrainData(x_tr, m_tr, y, x_te, y_te, x_va, y_va, x_u, m_u)
         if self.cache:
             res = algorithm1_cached(self.method, data, prof, self.seed, self.device, self.progress, self.key)
         else:

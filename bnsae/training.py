@@ -23,6 +23,10 @@ stage one function that returns its history rows (:class:`StageLog`):
    ``finetune_epochs x iters_per_epoch`` iterations (L-BFGS) or
    ``adam_finetune_epochs`` at ``adam_finetune_lr`` (docs/method.md s.6).
 
+Stages 1 and 2 are unsupervised: given unlabelled rows (``TrainData.x_unlabelled``,
+:mod:`bnsae.unlabelled`) they train on the labelled rows followed by those; stages 3 and 4
+on the labelled rows only.
+
 Layer 1 is the same for every variant sharing its kind (e.g. ``sae-reg``,
 ``sae+bnsae`` and each ``sae+bnsae:<reading>``: the initialisation of
 layer 1 is drawn first from the seeded generator, and its stage sees only
@@ -97,7 +101,9 @@ class TrainData:
     """What Algorithm 1 trains on: network inputs ``x (N, D)`` (Lenz step 9 output),
     their scaled masks ``mask (N, D)`` and labels ``y (N,)`` (1 = graspable); optional
     held-out sets whose accuracy the history records at every supervised iteration
-    (``x_test``/``y_test``, ``x_val``/``y_val``; never used to fit). numpy or torch."""
+    (``x_test``/``y_test``, ``x_val``/``y_val``; never used to fit); optional unlabelled
+    inputs ``x_unlabelled``/``mask_unlabelled`` that only the two autoencoders' pretraining
+    takes (``TrainConfig.unlabelled_per_image``, :mod:`bnsae.unlabelled`). numpy or torch."""
     x: Any
     mask: Any
     y: Any
@@ -105,10 +111,21 @@ class TrainData:
     y_test: Any = None
     x_val: Any = None
     y_val: Any = None
+    x_unlabelled: Any = None
+    mask_unlabelled: Any = None
 
     def fingerprint(self) -> str:
-        """sha256 over every array (the model cache key's ``data``)."""
-        return data_fingerprint(self.x, self.mask, self.y, self.x_test, self.y_test, self.x_val, self.y_val)
+        """sha256 over every array (the model cache key's ``data``; the unlabelled arrays only
+        where given, so that a set without them keeps its key)."""
+        extra = () if self.x_unlabelled is None else (self.x_unlabelled, self.mask_unlabelled)
+        return data_fingerprint(self.x, self.mask, self.y, self.x_test, self.y_test, self.x_val, self.y_val, *extra)
+
+    def pretraining_rows(self) -> tuple:
+        """``(x, mask)`` the autoencoders pretrain on: the labelled rows, then the unlabelled ones."""
+        if self.x_unlabelled is None:
+            return self.x, self.mask
+        cat = torch.cat if torch.is_tensor(self.x) else np.concatenate
+        return cat([self.x, self.x_unlabelled]), cat([self.mask, self.mask_unlabelled])
 
     def to(self, device) -> "TrainData":
         """Inputs and masks as float32, labels as int64 tensors on ``device``."""
@@ -623,9 +640,9 @@ def _pretrain_layer1_cached(variant, model: EvaluationModel, data: TrainData, pr
     """:func:`pretrain_layer1` through the layer-1 cache: ``(log, seconds)``, where ``seconds`` is
     the cached stage's wall time on a hit (0 when trained here: the caller's clock has it).
     On a hit layer 1 and ``generator`` resume as if the stage had run here."""
-    build = _Build(partial(_layer1_entry, model.layer1, data.x, data.mask, prof.train, generator, bar))
-    got = _cache.cached("layer1", _layer1_key(variant, model, seed, prof.sae, prof.bnsae, prof.train,
-                                              data.x, data.mask),
+    x, mask = data.pretraining_rows()
+    build = _Build(partial(_layer1_entry, model.layer1, x, mask, prof.train, generator, bar))
+    got = _cache.cached("layer1", _layer1_key(variant, model, seed, prof.sae, prof.bnsae, prof.train, x, mask),
                         "pt", build, _save_layer1, _load_layer1)
     log = StageLog([tuple(r) for r in json.loads(got["rows"])], json.loads(got["stats"]))
     if build.ran:
@@ -651,7 +668,8 @@ def _history(logs: list[StageLog]) -> pd.DataFrame:
 
 def with_symmetries(data: TrainData, tc: TrainConfig, cfg: FeatureConfig | None = None) -> TrainData:
     """``data`` with its training rows followed by their transforms ``tc.symmetries`` (labels
-    repeated; held-out sets unchanged) where ``tc.symmetry_train``, else ``data`` itself.
+    repeated; the unlabelled rows likewise; held-out sets unchanged) where ``tc.symmetry_train``,
+    else ``data`` itself.
 
     ``data.x`` are network inputs: the copies are exactly the network inputs of the transformed
     features when the whitener is invariant under the transforms, as
@@ -662,13 +680,18 @@ def with_symmetries(data: TrainData, tc: TrainConfig, cfg: FeatureConfig | None 
     x, mask = symmetric_copies(data.x, data.mask, kinds, cfg)
     reps = 1 + len(kinds)
     y = data.y.repeat(reps) if torch.is_tensor(data.y) else np.tile(np.asarray(data.y), reps)
-    return dataclasses.replace(data, x=x, mask=mask, y=y)
+    unl = {}
+    if data.x_unlabelled is not None:
+        unl = dict(zip(("x_unlabelled", "mask_unlabelled"),
+                       symmetric_copies(data.x_unlabelled, data.mask_unlabelled, kinds, cfg)))
+    return dataclasses.replace(data, x=x, mask=mask, y=y, **unl)
 
 
 def train_key(tc: TrainConfig) -> dict:
     """The training config as it enters model cache keys: all of it but ``symmetry_test``,
-    which changes how a trained network scores, not what training computes."""
-    d = asdict(tc)
+    which changes how a trained network scores, not what training computes (fields at their
+    unset default left out, :func:`bnsae.config.as_dict`)."""
+    d = _config.as_dict(tc)
     d.pop("symmetry_test", None)
     return d
 
@@ -699,17 +722,19 @@ def algorithm1(variant: str, data: TrainData, prof: Profile | None = None, seed:
                             generator=gen).to(device)
         bar = tqdm(total=sum(_stage_iters(tc).values()), desc=variant, disable=not progress, leave=False)
 
-        # step 1: layer 1 on the masked input
+        # step 1: layer 1 on the masked input (the labelled rows, then any unlabelled ones)
+        x_pre, mask_pre = data.pretraining_rows()
         if layer1_cache:
             log1, l1_seconds = _pretrain_layer1_cached(variant, model, data, prof, seed, gen, bar)
         else:
-            log1, l1_seconds = pretrain_layer1(model.layer1, data.x, data.mask, tc, gen, bar), 0.0
-        # steps 2-5: layer 2 on h1
+            log1, l1_seconds = pretrain_layer1(model.layer1, x_pre, mask_pre, tc, gen, bar), 0.0
+        # steps 2-5: layer 2 on h1 of the same rows
         with torch.no_grad():
-            h1 = model.layer1(data.x)                                          # (N, H1)
-        log2 = pretrain_layer2(model.layer2, h1, tc, gen, bar)
-        # step 6: softmax on the fixed h2
+            h1_pre = model.layer1(x_pre)                                       # (N + U, H1)
+        log2 = pretrain_layer2(model.layer2, h1_pre, tc, gen, bar)
+        # step 6: softmax on the fixed h2 of the labelled rows
         with torch.no_grad():
+            h1 = h1_pre[:data.x.shape[0]]                                      # (N, H1)
             h2 = model.layer2(h1)                                              # (N, H2)
             held_out = [(model.layer2(model.layer1(x)) if x is not None else None, y)
                         for x, y in ((data.x_test, data.y_test), (data.x_val, data.y_val))]
@@ -723,6 +748,7 @@ def algorithm1(variant: str, data: TrainData, prof: Profile | None = None, seed:
         stats = {stage: log.stats for stage, log in logs.items() if log.stats}
         seconds = time.perf_counter() - t0 + l1_seconds
     cfg = {"variant": variant, "seed": seed, "n_train": n, "in_features": d,
+           "n_unlabelled": 0 if data.x_unlabelled is None else int(data.x_unlabelled.shape[0]),
            "sae": asdict(prof.sae), "bnsae": asdict(prof.bnsae), "plain_sae": asdict(prof.plain_sae),
            "train": asdict(tc)}
     return TrainResult(model, _history(list(logs.values())), seconds, cfg, stats)

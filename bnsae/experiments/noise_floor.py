@@ -19,7 +19,8 @@ it straddles zero keep the simpler of the two (docs/decisions.md, "Noise floor")
 
 :func:`symmetry_profiles` and :func:`configurations_recognition` are the ablation of the
 patch's symmetries (docs/decisions.md, "Patch symmetries"): the same study under several
-training configurations, each tagged, in one per-image table to pair.
+training configurations, each tagged, in one per-image table to pair;
+:func:`unlabelled_profiles` that of the unlabelled pretraining ("Unlabelled pretraining").
 """
 from __future__ import annotations
 
@@ -111,6 +112,13 @@ def symmetry_profiles(prof, extra=None) -> dict:
         out[f"train+test{name}"] = with_train(symmetries=tuple(tc.symmetries) + tuple(kinds),
                                               symmetry_train=True, symmetry_test=True)
     return out
+
+
+def unlabelled_profiles(prof, counts) -> dict:
+    """The unlabelled pretraining's profiles, by name ``"unlabelled K"``: ``prof`` with
+    ``TrainConfig.unlabelled_per_image = K`` for each K of ``counts`` (0: the paper's training)."""
+    return {f"unlabelled {int(k)}": dataclasses.replace(
+        prof, train=dataclasses.replace(prof.train, unlabelled_per_image=int(k))) for k in counts}
 
 
 def ablation_skip_reason(n_images: int, prof) -> str | None:

@@ -49,6 +49,7 @@ from ..features import FeatureSet, dataset_features
 from ..models import DEFAULT_READING, READINGS, VARIANTS, canonical_method, is_variant, parse_method
 from ..paper import PAPER_ABLATION_DROP_PP, PAPER_GAIN_PP, PAPER_TABLE1, PAPER_TABLE3, PAPER_TIME_RATIO  # noqa: F401
 from ..training import data_fingerprint
+from ..unlabelled import unlabelled_rows
 
 TABLE1_METHODS = ("chance", "shape", "jiang", "jiang+fpfh", "sae-l1", "sae-reg", "sae+bnsae") + tuple(
     f"sae+bnsae:{r}" for r in READINGS if r != DEFAULT_READING)
@@ -188,14 +189,16 @@ def _rows(X, idx):
 
 
 def method_estimators(study: Study, method: str, seed: int, test_idx=None, progress: bool = True,
-                      split_key=None) -> dict:
+                      split_key=None, train_idx=None) -> dict:
     """The unfitted estimators that score ``method``, by score name, in fitting order.
 
     A baseline gives one (:func:`bnsae.baselines.make_baseline`); a network variant two,
     ``variant`` (its softmax, :class:`bnsae.estimators.NetworkEstimator`, whose learning
     curve records the accuracy on the ``test_idx`` rows) and ``variant/svm``
     (:class:`bnsae.estimators.HiddenLayerSVM` on its top hidden layer, the paper's Table I
-    protocol). An unknown name raises ``ValueError`` naming the choices.
+    protocol). The network pretrains also on unlabelled search windows of the ``train_idx``
+    rows' images where ``TrainConfig.unlabelled_per_image`` asks (:func:`unlabelled_of`).
+    An unknown name raises ``ValueError`` naming the choices.
     """
     if method in BASELINES:
         return {method: make_baseline(method, seed, cfg=study.prof.baselines)}
@@ -206,8 +209,17 @@ def method_estimators(study: Study, method: str, seed: int, test_idx=None, progr
                          f"(BN-SAE variants also as NAME:reading, reading one of {READINGS})")
     method = canonical_method(method)
     test = None if test_idx is None else study.features.subset(test_idx)
-    net = NetworkEstimator(method, study.prof, seed, progress=progress, key=split_key, test=test)
+    net = NetworkEstimator(method, study.prof, seed, progress=progress, key=split_key, test=test,
+                           unlabelled=unlabelled_of(study, train_idx))
     return {method: net, f"{method}/svm": HiddenLayerSVM(net, seed, study.prof.baselines)}
+
+
+def unlabelled_of(study: Study, train_idx) -> FeatureSet | None:
+    """The unlabelled search windows of the images of the ``train_idx`` rows
+    (:func:`bnsae.unlabelled.unlabelled_rows`); None where the profile asks for none."""
+    if train_idx is None or study.prof.train.unlabelled_per_image <= 0:
+        return None
+    return unlabelled_rows(study.ds, np.unique(study.features.image_ids[np.asarray(train_idx)]), study.prof)
 
 
 def method_inputs(study: Study, method: str, progress: bool = True):
@@ -223,8 +235,8 @@ def train_network(study: Study, variant: str, train_idx, test_idx, seed: int,
     """Whiten on the training rows, train ``variant`` (cached); returns ``(result, inputs)``
     (``inputs``: the network inputs, labels and whitener, :attr:`NetworkEstimator.inputs_`)."""
     fs = study.features
-    net = NetworkEstimator(variant, study.prof, seed, progress=progress, key=split_key,
-                           test=fs.subset(test_idx)).fit(fs.subset(train_idx), study.y[train_idx])
+    net = NetworkEstimator(variant, study.prof, seed, progress=progress, key=split_key, test=fs.subset(test_idx),
+                           unlabelled=unlabelled_of(study, train_idx)).fit(fs.subset(train_idx), study.y[train_idx])
     return net.result_, dict(net.inputs_, whitener=net.whitener_)
 
 
@@ -238,7 +250,7 @@ def score_method(study: Study, method: str, train_idx, test_idx, seed: int, prog
     training time (from the cache where it came from there), else the wall time.
     """
     t0 = time.perf_counter()
-    estimators = method_estimators(study, method, seed, test_idx, progress, split_key)
+    estimators = method_estimators(study, method, seed, test_idx, progress, split_key, train_idx)
     X, has = method_inputs(study, method, progress)
     y = study.y
     tr = train_idx[has[train_idx]]

@@ -144,7 +144,7 @@ def dataset_features(ds, cfg: FeatureConfig | None = None, device=None, cache: b
     Images are loaded ``chunk_images`` at a time, each chunk in one batched pass.
     Images without depth are skipped and counted in ``FeatureSet.skipped``.
     Cached under ``cache_dir()/features`` keyed by the dataset root, a
-    fingerprint of its files (names, sizes, mtimes), the image ids and ``cfg``
+    fingerprint of its files (names, sizes and contents, :func:`~bnsae.data.cornell.root_fingerprint`), the image ids and ``cfg``
     (its ``preset`` included). ``raw``: steps 1-6 only (depth not case-wise whitened),
     as ``python -m bnsae features --raw`` writes them.
     """
