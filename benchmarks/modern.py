@@ -10,8 +10,8 @@ Runs a plan of steps, each ``METHOD/CROP/FOLDS[/N]``:
   ``--split``-wise folds; a fold gives the same result alone as inside the full run;
 * ``N``: train each fold on N of its training images (the learning curve; the same subset
   for every method), default all;
-* ``@EPOCHS``: a network trained for that many epochs instead of the budget's (the same
-  batches an epoch): the budget check, which says whether a longer training changes the row
+* ``@EPOCHS``: a network trained for that many epochs instead of the budget's, fewer or more
+  (the same batches an epoch): the budget check, which says whether a longer training changes the row
   (``bnsae.modern.compare.budget_check``). Such a row is kept out of the table and the curve.
 
 Each step prints top-1, top-5 and the ceiling (mean ± std over folds), seconds per image and,
@@ -28,18 +28,19 @@ comparison. Every result is cached (bnsae.cache): a rerun takes seconds.
     .venv/bin/python benchmarks/modern.py --steps ggcnn/object/all,grconvnet/object/0+1
     .venv/bin/python benchmarks/modern.py --steps grconvnet/object/0+1/15,sae+bnsae/search/0+1/15
     .venv/bin/python benchmarks/modern.py --steps "" --speed-images 8               # the speed run alone
-    .venv/bin/python benchmarks/modern.py --steps grconvnet/object/all@60 --speed-images 0   # the budget check
+    .venv/bin/python benchmarks/modern.py --steps grconvnet/object/all@30 --speed-images 0   # the budget check
 
 Paper profile by default (``--profile``), at the full training budget
-(``bnsae.modern.settings``). On the 2-core development machine a fold's training took 273-382 s
-for either network on one thread (``OMP_NUM_THREADS=1``, two plans run side by side): five folds
-of one network under one crop take about 25 minutes; a BN-SAE row (five mined evaluators and
-the search of 61 images) 7-9 minutes. Each row stores its seconds, its threads and the matmul peak.
+(``bnsae.modern.settings``). On the 2-core development machine a fold's training took 7 to 15
+minutes for either network on one thread (``OMP_NUM_THREADS=1``, two or three plans run side by
+side): five folds of one network under one crop take about an hour; a BN-SAE row (five mined
+evaluators and the search of 61 images) 7-9 minutes. A training's result depends at float32
+rounding on its thread count, which the cache key does not hold: run every row on the same count
+(one thread here). Each row stores its seconds, its threads and the matmul peak.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shlex
 import sys
@@ -80,7 +81,7 @@ def parse_step(step: str) -> dict:
 def run_step(ds, s: dict, args) -> dict:
     peak0 = matmul_peak_gflops()
     t = time.perf_counter()
-    cfg = None if s["epochs"] is None else dataclasses.replace(modern_config(args.profile), epochs=s["epochs"])
+    cfg = None if s["epochs"] is None else modern_config(args.profile).with_epochs(s["method"], s["epochs"])
     r = method_detection(ds, s["method"], s["crop"], args.folds, args.split, args.profile, args.seed,
                          s["train_images"], progress=True, fold_ids=s["fold_ids"], cfg=cfg)
     wall = time.perf_counter() - t

@@ -180,7 +180,7 @@ def test_train_net_records_a_validation_curve_and_is_deterministic():
     imgs = [_fake_image(s) for s in range(3)]
     a, hist = train_net("ggcnn", imgs[:2], imgs[2:], CI, "object", seed=1, device="cpu")
     b, _ = train_net("ggcnn", imgs[:2], imgs[2:], CI, "object", seed=1, device="cpu")
-    assert [h["epoch"] for h in hist] == list(range(1, CI.epochs + 1))
+    assert [h["epoch"] for h in hist] == list(range(1, CI.epochs("ggcnn") + 1))
     assert all(np.isfinite(h["val_loss"]) and np.isfinite(h["train_loss"]) for h in hist)
     for pa, pb in zip(a.parameters(), b.parameters()):
         torch.testing.assert_close(pa, pb)
@@ -189,13 +189,24 @@ def test_train_net_records_a_validation_curve_and_is_deterministic():
 def test_ci_profile_shrinks_the_budget_and_quick_is_the_notebooks():
     from bnsae.modern.settings import QUICK
     assert modern_config().crops("ggcnn") < PAPER.crops("ggcnn")
-    assert PAPER.crops("grconvnet") == 30 * 40 * 8 and round(PAPER.release_ratio("grconvnet")) == 42
-    assert PAPER.crops("ggcnn") == 30 * 120 * 8 and round(PAPER.release_ratio("ggcnn")) == 14
+    assert PAPER.crops("grconvnet") == 60 * 40 * 8 and round(PAPER.release_ratio("grconvnet")) == 21
+    assert PAPER.crops("ggcnn") == 60 * 120 * 8 and round(PAPER.release_ratio("ggcnn")) == 7
     assert PAPER.input_px("grconvnet") == 56 and PAPER.input_px("ggcnn") == 72      # 224 / 4; 300 / 4 to a 12 multiple
     assert modern_config("paper") is PAPER and modern_config("paper", "quick") is QUICK
     assert QUICK.release_ratio("grconvnet") == 625 and QUICK.input_px("ggcnn") == PAPER.input_px("ggcnn")
     assert modern_config("ci", "quick") is modern_config("ci") is CI          # one tiny budget under CI
     assert QUICK.fields("grconvnet") != PAPER.fields("grconvnet")             # separate cache entries
+
+
+def test_each_network_has_its_own_epochs_keyed_as_epochs():
+    """A budget check's settings (with_epochs) move only that network's cache key, and the key
+    names the epochs the same way for both networks."""
+    short = PAPER.with_epochs("grconvnet", 30)
+    assert short.epochs("grconvnet") == 30 and short.epochs("ggcnn") == PAPER.epochs("ggcnn")
+    assert short.fields("grconvnet") == {**PAPER.fields("grconvnet"), "epochs": 30}
+    assert short.fields("ggcnn") == PAPER.fields("ggcnn")
+    assert "grconvnet_epochs" not in PAPER.fields("grconvnet") and "ggcnn_epochs" not in PAPER.fields("grconvnet")
+    assert short.crops("grconvnet") == 30 * PAPER.grconvnet_batches_per_epoch * PAPER.batch
     with pytest.raises(ValueError, match="unknown modern budget 'long'"):
         modern_config("paper", "long")
 
@@ -372,8 +383,9 @@ def test_budget_check_pairs_a_longer_training_with_its_budget_row():
     assert label(longer) == "grconvnet/object (60 epochs)" and label(base) == "grconvnet/object"
     other = _row("ggcnn", "object", [1] * 8, folds)                          # no longer twin: not checked
     (c,) = budget_check([base, longer, other])
-    assert c["epochs"] == 30 and c["epochs_asked"] == 60 and c["folds"] == [0, 1]
-    assert c["base_flatness"] == [pytest.approx(-25.0)] * 2 and c["flatness"] == [pytest.approx(0.0)] * 2
+    assert (c["short"]["epochs"], c["long"]["epochs"], c["folds"]) == (30, 60, [0, 1])
+    assert c["short"]["budget"] and not c["long"]["budget"]
+    assert c["short"]["flatness"] == [pytest.approx(-25.0)] * 2 and c["long"]["flatness"] == [pytest.approx(0.0)] * 2
     assert c["gap"]["estimate"] == pytest.approx(50.0) and c["gap"]["units"] == 8
     # benchmark_facts keeps the longer row out of the table and the curve, and checks it
     assert c["gap_to_bnsae"] is None                                         # no sae+bnsae row given
@@ -386,7 +398,27 @@ def test_budget_check_pairs_a_longer_training_with_its_budget_row():
     md = budget_check_table(f["budget_check"])
     assert "| 60 (19,200 crops, the release's / 21) | 75.0 ± 25.0 | +0%, +0% | +50.0 |" in md
     assert "| -25.0 [" in md
-    assert "| `grconvnet/object`, folds 0+1 | 30 | 25.0 ± 25.0 | -25%, -25% |" in md
+    assert "| `grconvnet/object`, folds 0+1 | 30 (9,600 crops, the release's / 42), the budget | 25.0 ± 25.0 | -25%, -25% |" in md
+
+
+def test_budget_check_reads_a_shorter_training_against_a_longer_budget():
+    """A row trained for fewer epochs than the budget (the record of a shorter budget) is the
+    short side of its check: the gap is still longer minus shorter, and the longer, budget
+    row is the one compared with sae+bnsae."""
+    from bnsae.modern.compare import budget_check
+    folds = [0] * 4 + [1] * 4
+    budget = {**_row("grconvnet", "object", [1, 1, 1, 0, 1, 1, 1, 0], folds), "train_crops": 19200,
+              "release_ratio": 20.8, "val_curve": [_curve([0.3] * 60)] * 2}
+    shorter = {**_row("grconvnet", "object", [1, 0, 0, 0, 1, 0, 0, 0], folds), "epochs_asked": 30,
+               "train_crops": 9600, "release_ratio": 41.7, "val_curve": [_curve([0.5] * 10 + [0.4] * 20)] * 2}
+    image_wise = {**budget, "split": "image"}                                # another split: not its twin
+    bnsae = _row("sae+bnsae", "search", [1] * 8, folds)
+    same = {**budget, "epochs_asked": 60}                                    # the budget's own epochs: no check
+    (c,) = budget_check([shorter, image_wise, budget, bnsae, same])
+    assert (c["short"]["epochs"], c["long"]["epochs"]) == (30, 60)
+    assert c["long"]["budget"] and not c["short"]["budget"]
+    assert c["gap"]["estimate"] == pytest.approx(50.0)                       # 6 of 8 against 2 of 8
+    assert c["gap_to_bnsae"]["estimate"] == pytest.approx(-25.0)             # the budget row against 8 of 8
 
 
 def test_benchmark_steps_take_an_epoch_count_for_networks_only():

@@ -169,36 +169,41 @@ def curve_flatness(curve, block: int = FLAT_BLOCK) -> float:
 
 
 def budget_check(rows) -> list:
-    """Each row trained for ``epochs_asked`` epochs beside the row it lengthens (same method,
-    crop and training images, at the budget's epochs): both rows' top-1 and the per-fold
-    :func:`curve_flatness` of their validation curves, the paired top-1 gap (longer minus
-    budget) on the folds both ran, and the longer row's gap to ``sae+bnsae`` (``gap_to_bnsae``,
-    None without its row). The budget is too short where the first gap lies above zero; inside
-    the noise, the end of the curves says whether the longer training still improved."""
+    """Each row trained for ``epochs_asked`` epochs (a budget check's row, shorter or longer
+    than the budget) beside its budget twin (same method, crop, split and training images, at
+    the budget's epochs), on the folds both ran: ``short`` and ``long`` (each ``epochs``,
+    ``top1``, ``top1_std``, the per-fold :func:`curve_flatness` ``flatness``, ``train_crops``,
+    ``release_ratio`` and ``budget``, whether it is the budget's row), the paired top-1 gap
+    ``gap`` (long minus short) and the long row's gap to ``sae+bnsae`` (``gap_to_bnsae``, None
+    without its row). Where the gap lies above zero the shorter training is too short; inside
+    the noise, the end of the long row's curves says whether training still improved. A row at
+    the budget's own epochs is not a check and is left out."""
     rows = list(rows)
     out = []
     for r in (r for r in rows if r.get("epochs_asked")):
         base = [b for b in rows if not b.get("epochs_asked") and b["method"] == r["method"]
-                and b["crop"] == r["crop"] and b["train_images_asked"] == r["train_images_asked"]]
+                and b["crop"] == r["crop"] and b["split"] == r["split"]
+                and b["train_images_asked"] == r["train_images_asked"]]
         if not base:
             continue
         b = base[0]
-        folds, same = _on_shared_folds(r, b)
-        flat = lambda x: [curve_flatness(c) for f, c in zip(x["fold_ids"], x.get("val_curve") or []) if f in folds]
-        out.append({"label": label(b), "epochs": len(b["val_curve"][0]), "epochs_asked": r["epochs_asked"],
-                    "folds": sorted(folds), "top1": r["accuracy_mean"], "top1_std": r["accuracy_std"],
-                    "base_top1": b["accuracy_mean"], "base_top1_std": b["accuracy_std"],
-                    "flatness": flat(r), "base_flatness": flat(b), "train_seconds": r.get("train_seconds"),
-                    "train_crops": r.get("train_crops"), "release_ratio": r.get("release_ratio"),
-                    "gap": paired_gap(same, same[0], same[1]),
-                    "gap_to_bnsae": _gap_to_bnsae(rows, r)})
+        if len(r["val_curve"][0]) == len(b["val_curve"][0]):     # the budget's own epochs: nothing to check
+            continue
+        long_row, short_row = (r, b) if len(r["val_curve"][0]) > len(b["val_curve"][0]) else (b, r)
+        folds, same = _on_shared_folds(long_row, short_row)
+        part = lambda x: {
+            "epochs": len(x["val_curve"][0]), "top1": x["accuracy_mean"], "top1_std": x["accuracy_std"],
+            "flatness": [curve_flatness(c) for f, c in zip(x["fold_ids"], x["val_curve"]) if f in folds],
+            "train_crops": x.get("train_crops"), "release_ratio": x.get("release_ratio"), "budget": x is b}
+        out.append({"label": label(b), "folds": sorted(folds), "short": part(short_row), "long": part(long_row),
+                    "gap": paired_gap(same, same[0], same[1]), "gap_to_bnsae": _gap_to_bnsae(rows, long_row)})
     return out
 
 
 def _gap_to_bnsae(rows, r: dict) -> dict | None:
     """``r`` minus ``sae+bnsae``'s row at the same training images, on the images both ran."""
     ref = [b for b in rows if b["method"] == "sae+bnsae" and b["train_images_asked"] == r["train_images_asked"]
-           and not b.get("epochs_asked")]
+           and b["split"] == r["split"] and not b.get("epochs_asked")]
     if not ref:
         return None
     _, same = _on_shared_folds(r, ref[0])
@@ -309,8 +314,8 @@ def benchmark_facts(stored: dict, split: str = "object", folds: int = 5, curve: 
     JSON) for ``split``-wise ``folds`` folds: the table's rows trained on all training images,
     the learning curve of ``curve`` and ``sae+bnsae`` (their rows at ``N`` images plus those at
     all), with each row's command and seconds, the file's ``speed`` entry (one run timing
-    every method) as ``speed``, and the :func:`budget_check` of the rows trained longer than
-    the budget (``@EPOCHS`` steps, kept out of the table and the curve)."""
+    every method) as ``speed``, and the :func:`budget_check` of the rows trained for other
+    epochs than the budget's (``@EPOCHS`` steps, kept out of the table and the curve)."""
     order = {m: i for i, m in enumerate(("sae+bnsae", "sae-reg", *METHODS))}
     every = sorted((r for r in stored.get("rows", {}).values() if r["split"] == split and r["of_folds"] == folds),
                    key=lambda r: (order.get(r["method"], len(order)), r["crop"] == "gt", r["train_images_asked"] or 0))

@@ -90,23 +90,30 @@ def _gap_words(g) -> str:
     return "n/a" if not g else f"{g['estimate']:+.1f} [{g['low']:+.1f}, {g['high']:+.1f}], {g['verdict']}"
 
 
+def _check_epochs(part: dict) -> str:
+    crops = (f" ({part['train_crops']:,} crops, the release's / {part['release_ratio']:.0f})"
+             if part.get("train_crops") else "")
+    return f"{part['epochs']}{crops}" + (", the budget" if part["budget"] else "")
+
+
 def budget_check_table(checks) -> str:
     if not checks:
         return ""
-    lines = ["Budget check: the same rows trained longer (`@EPOCHS` steps), on the folds both ran. Where the "
-             "longer training's top-1 gap lies above zero the budget is too short; inside the noise the sample "
-             "does not resolve it, and the end of the validation curves says whether training still improved.", "",
-             "| row | epochs | top-1 % | end of the validation curves, per fold | longer - budget (points) "
+    lines = ["Budget check: the same rows trained for other epochs than the budget's (`@EPOCHS` steps), on "
+             "the folds both ran. Where the longer training's top-1 gap lies above zero the shorter one is too "
+             "short; inside the noise the sample does not resolve it, and the end of the longer training's "
+             "validation curves says whether it still improved.", "",
+             "| row | epochs | top-1 % | end of the validation curves, per fold | longer - shorter (points) "
              "| 95% paired interval | reading | longer - `sae+bnsae` (points) [95% paired interval] |",
              "|---|---|---|---|---|---|---|---|"]
     for c in checks:
-        g = c["gap"]
+        g, short, long = c["gap"], c["short"], c["long"]
         folds = "+".join(str(f) for f in c["folds"])
-        lines.append(f"| `{c['label']}`, folds {folds} | {c['epochs']} | {_pct(c['base_top1'], c['base_top1_std'])} | "
-                     f"{_per_fold(c['base_flatness'])} | | | | |")
-        lines.append(f"| the same, longer | {c['epochs_asked']} ({c['train_crops']:,} crops, the release's / "
-                     f"{c['release_ratio']:.0f}) | {_pct(c['top1'], c['top1_std'])} | {_per_fold(c['flatness'])} | "
-                     f"{g['estimate']:+.1f} | [{g['low']:+.1f}, {g['high']:+.1f}] | {g['verdict']} | {_gap_words(c.get('gap_to_bnsae'))} |")
+        lines.append(f"| `{c['label']}`, folds {folds} | {_check_epochs(short)} | "
+                     f"{_pct(short['top1'], short['top1_std'])} | {_per_fold(short['flatness'])} | | | | |")
+        lines.append(f"| the same, longer | {_check_epochs(long)} | {_pct(long['top1'], long['top1_std'])} | "
+                     f"{_per_fold(long['flatness'])} | {g['estimate']:+.1f} | [{g['low']:+.1f}, {g['high']:+.1f}] | "
+                     f"{g['verdict']} | {_gap_words(c.get('gap_to_bnsae'))} |")
     return "\n".join(lines)
 
 

@@ -17,18 +17,20 @@ The releases train 50 epochs of 1000 batches of 8 (400,000 crops). Two budgets h
 a quarter of the papers' resolution (``input_scale`` 0.25: each crop is resampled to 56 / 72 px
 before the network, the field of view staying the papers' 224 / 300 image pixels):
 
-* ``"full"`` (:data:`PAPER`, what ``detect --method`` and ``benchmarks/modern.py`` run): 30
-  epochs of GR-ConvNet 40 batches (9,600 crops, the release's / 42) and of GG-CNN 120 batches
-  (28,800 crops, / 14). On one thread of the 2-core development machine, with another training
-  on the other core, a fold took 273-382 s for either network (a GR-ConvNet batch about 0.23 s,
-  a GG-CNN batch 0.08 s): about half of the 10 minutes a fold the CPU allows. The validation
-  loss is still falling when it ends (``benchmarks/modern.json`` stores every fold's curve), and
-  twice the epochs lift GR-ConvNet's object-crop top-1 from 76.5 to 86.1% on the real sample's
-  object-wise folds, inside the noise (the budget check, docs/modern.md): the budget's network
-  rows are lower bounds;
+* ``"full"`` (:data:`PAPER`, what ``detect --method`` and ``benchmarks/modern.py`` run): 60
+  epochs of GR-ConvNet 40 batches (19,200 crops, the release's / 21) and of GG-CNN 120 batches
+  (57,600 crops, / 7). On one thread of the 2-core development machine, with one or two other
+  trainings on the cores, a GR-ConvNet fold took 419-876 s (about 340 s on 2 threads alone)
+  and a GG-CNN fold 475-568 s beside one other training (530-923 s beside two). The epochs are
+  where the budget check (docs/modern.md) puts them: at 30, both networks' validation loss
+  still fell by up to 18% over the last ten epochs, and twice the epochs lifted the
+  object-crop top-1 on the real sample's object-wise folds from 76.5 to 86.1% (GR-ConvNet,
+  +8.2 points [-3.3, +19.7]) and from 44.5 to 52.8% (GG-CNN, +8.2 [-4.9, +21.3]; its
+  ground-truth crop -3.3 [-14.8, +8.2]); at 60 GR-ConvNet's ground-truth-crop curves and both
+  of GG-CNN's are flat, GR-ConvNet's object-crop ones still fall 1-11%;
 * ``"quick"`` (:data:`QUICK`, notebook 09's comparison inside the main job, which must stay
   within its time): 10 epochs of 8 / 24 batches (640 / 1,920 crops). At that budget
-  GR-ConvNet gives 6.2% top-1 on the real sample's object-wise fold 0 (87.5% at the full one):
+  GR-ConvNet gives 6.2% top-1 on the real sample's object-wise fold 0 (81.2% at the full one):
   the notebook says so beside its table and shows the full budget's five folds from
   ``benchmarks/modern.json``.
 
@@ -61,9 +63,10 @@ class ModernConfig:
     centre_fraction: float = 1 / 3       # quality drawn on the centre third of the opening
     # training
     batch: int = RELEASE_BATCH
-    epochs: int = 30
-    grconvnet_batches_per_epoch: int = 40    # 9,600 crops a fold: the release's / 42
-    ggcnn_batches_per_epoch: int = 120       # 28,800 crops a fold: the release's / 14
+    grconvnet_epochs: int = 60
+    ggcnn_epochs: int = 60
+    grconvnet_batches_per_epoch: int = 40    # 60 x 40 x 8 = 19,200 crops a fold: the release's / 21
+    ggcnn_batches_per_epoch: int = 120       # 60 x 120 x 8 = 57,600 crops a fold: the release's / 7
     lr: float = 1e-3                     # Adam's default (the releases)
     val_fraction: float = 0.1            # the releases' 90/10 split of the training images
     rotations: str = "right"             # "right": 0/90/180/270 degrees; "none"
@@ -86,18 +89,27 @@ class ModernConfig:
         step = {"grconvnet": 4, "ggcnn": 12}[method]
         return max(step, int(round(self.crop(method) * self.input_scale / step)) * step)
 
+    def epochs(self, method: str) -> int:
+        return {"grconvnet": self.grconvnet_epochs, "ggcnn": self.ggcnn_epochs}[method]
+
+    def with_epochs(self, method: str, epochs: int) -> "ModernConfig":
+        """These settings with ``method`` trained for ``epochs`` epochs (a budget check's row)."""
+        return dataclasses.replace(self, **{f"{method}_epochs": int(epochs)})
+
     def batches_per_epoch(self, method: str) -> int:
         return {"grconvnet": self.grconvnet_batches_per_epoch, "ggcnn": self.ggcnn_batches_per_epoch}[method]
 
     def crops(self, method: str) -> int:
         """Training crops per fold."""
-        return self.epochs * self.batches_per_epoch(method) * self.batch
+        return self.epochs(method) * self.batches_per_epoch(method) * self.batch
 
     def fields(self, method: str) -> dict:
         """The settings ``method``'s results depend on (the other network's crop and batches
-        left out): what its cache entries are keyed by."""
+        left out, its own epochs as ``epochs``): what its cache entries are keyed by."""
         other = {"grconvnet": "ggcnn_", "ggcnn": "grconvnet_"}[method]
-        return {k: v for k, v in dataclasses.asdict(self).items() if not k.startswith(other)}
+        out = {k: v for k, v in dataclasses.asdict(self).items()
+               if not k.startswith(other) and k != f"{method}_epochs"}
+        return {**out, "epochs": self.epochs(method)}
 
     def release_ratio(self, method: str) -> float:
         """How many times more crops the releases train on (400,000 / :meth:`crops`)."""
@@ -105,9 +117,10 @@ class ModernConfig:
 
 
 PAPER = ModernConfig()
-QUICK = dataclasses.replace(PAPER, epochs=10, grconvnet_batches_per_epoch=8, ggcnn_batches_per_epoch=24)
-CI = dataclasses.replace(PAPER, input_scale=0.25, batch=2, epochs=2, grconvnet_batches_per_epoch=2,
-                         ggcnn_batches_per_epoch=2, max_grasps=5)
+QUICK = dataclasses.replace(PAPER, grconvnet_epochs=10, ggcnn_epochs=10, grconvnet_batches_per_epoch=8,
+                            ggcnn_batches_per_epoch=24)
+CI = dataclasses.replace(PAPER, input_scale=0.25, batch=2, grconvnet_epochs=2, ggcnn_epochs=2,
+                         grconvnet_batches_per_epoch=2, ggcnn_batches_per_epoch=2, max_grasps=5)
 MODERN = {"paper": PAPER, "ci": CI, "lesson": CI}
 BUDGETS = ("full", "quick")
 

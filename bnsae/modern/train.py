@@ -79,10 +79,10 @@ def train_net(method: str, train, val, cfg: ModernConfig, crop: str, seed: int =
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(seed)
     history, t0 = [], time.perf_counter()
-    bar = tqdm(total=cfg.epochs * cfg.batches_per_epoch(method), desc=desc or f"train {method}", unit="batch",
+    bar = tqdm(total=cfg.epochs(method) * cfg.batches_per_epoch(method), desc=desc or f"train {method}", unit="batch",
                disable=not progress)
     net.train()
-    for epoch in range(cfg.epochs):
+    for epoch in range(cfg.epochs(method)):
         run = []
         for _ in range(cfg.batches_per_epoch(method)):
             pick = rng.integers(len(train), size=cfg.batch)
