@@ -419,6 +419,11 @@ def test_budget_check_reads_a_shorter_training_against_a_longer_budget():
     assert c["long"]["budget"] and not c["short"]["budget"]
     assert c["gap"]["estimate"] == pytest.approx(50.0)                       # 6 of 8 against 2 of 8
     assert c["gap_to_bnsae"]["estimate"] == pytest.approx(-25.0)             # the budget row against 8 of 8
+    # a check on some folds reads both rows' top-1 on those folds only
+    one = {**shorter, "fold_ids": [1], "per_fold": [0.25], "val_curve": shorter["val_curve"][:1],
+           "per_image": [c for c in shorter["per_image"] if c["fold"] == 1]}
+    (c1,) = budget_check([one, budget])
+    assert c1["folds"] == [1] and c1["long"]["top1"] == pytest.approx(0.75) and c1["short"]["top1"] == 0.25
 
 
 def test_benchmark_steps_take_an_epoch_count_for_networks_only():

@@ -172,7 +172,7 @@ def budget_check(rows) -> list:
     """Each row trained for ``epochs_asked`` epochs (a budget check's row, shorter or longer
     than the budget) beside its budget twin (same method, crop, split and training images, at
     the budget's epochs), on the folds both ran: ``short`` and ``long`` (each ``epochs``,
-    ``top1``, ``top1_std``, the per-fold :func:`curve_flatness` ``flatness``, ``train_crops``,
+    ``top1`` and ``top1_std`` over those folds, the per-fold :func:`curve_flatness` ``flatness``, ``train_crops``,
     ``release_ratio`` and ``budget``, whether it is the budget's row), the paired top-1 gap
     ``gap`` (long minus short) and the long row's gap to ``sae+bnsae`` (``gap_to_bnsae``, None
     without its row). Where the gap lies above zero the shorter training is too short; inside
@@ -191,8 +191,9 @@ def budget_check(rows) -> list:
             continue
         long_row, short_row = (r, b) if len(r["val_curve"][0]) > len(b["val_curve"][0]) else (b, r)
         folds, same = _on_shared_folds(long_row, short_row)
+        on = lambda x: np.array([a for f, a in zip(x["fold_ids"], x["per_fold"]) if f in folds], float)
         part = lambda x: {
-            "epochs": len(x["val_curve"][0]), "top1": x["accuracy_mean"], "top1_std": x["accuracy_std"],
+            "epochs": len(x["val_curve"][0]), "top1": float(on(x).mean()), "top1_std": float(on(x).std()),
             "flatness": [curve_flatness(c) for f, c in zip(x["fold_ids"], x["val_curve"]) if f in folds],
             "train_crops": x.get("train_crops"), "release_ratio": x.get("release_ratio"), "budget": x is b}
         out.append({"label": label(b), "folds": sorted(folds), "short": part(short_row), "long": part(long_row),

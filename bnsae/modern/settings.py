@@ -27,7 +27,8 @@ before the network, the field of view staying the papers' 224 / 300 image pixels
   object-crop top-1 on the real sample's object-wise folds from 76.5 to 86.1% (GR-ConvNet,
   +8.2 points [-3.3, +19.7]) and from 44.5 to 52.8% (GG-CNN, +8.2 [-4.9, +21.3]; its
   ground-truth crop -3.3 [-14.8, +8.2]); at 60 GR-ConvNet's ground-truth-crop curves and both
-  of GG-CNN's are flat, GR-ConvNet's object-crop ones still fall 1-11%;
+  of GG-CNN's are flat, GR-ConvNet's object-crop ones still fall 1-11%, yet 90 epochs on its
+  two steepest folds lowered their top-1 by 19.2 points [-34.6, -7.7];
 * ``"quick"`` (:data:`QUICK`, notebook 09's comparison inside the main job, which must stay
   within its time): 10 epochs of 8 / 24 batches (640 / 1,920 crops). At that budget
   GR-ConvNet gives 6.2% top-1 on the real sample's object-wise fold 0 (81.2% at the full one):
