@@ -7,9 +7,10 @@ here, before any kernel (or xdist worker) inherits the environment.
 """
 import os
 
+from bnsae.artifacts import OUT_ENV
 from bnsae.config import DATA_ENV, HOME_ENV
 
-for _name in (DATA_ENV, HOME_ENV, "BNSAE_OUT"):
+for _name in (DATA_ENV, HOME_ENV, OUT_ENV):
     _value = os.environ.get(_name)
     if _value and not os.path.isabs(os.path.expanduser(_value)):
         os.environ[_name] = os.path.abspath(os.path.expanduser(_value))

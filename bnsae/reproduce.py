@@ -42,7 +42,7 @@ from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError
 from tqdm.auto import tqdm
 
-from . import __version__, cache, config
+from . import __version__, artifacts, cache, config
 from .data.cornell import load_dataset
 from .data.default import default_root, describe_source
 from .course import write_index
@@ -205,7 +205,7 @@ def reproduce(data=None, profile: str | None = None, out=None, progress: bool = 
     out = Path(out) if out else config.home() / "results" / f"{prof.name}-{root.name}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "notebooks").mkdir(exist_ok=True)
-    env = {config.PROFILE_ENV: prof.name, config.DATA_ENV: str(root.resolve()), "BNSAE_OUT": str(out.resolve()),
+    env = {config.PROFILE_ENV: prof.name, config.DATA_ENV: str(root.resolve()), artifacts.OUT_ENV: str(out.resolve()),
            config.HOME_ENV: str(config.home()),        # absolute: each kernel starts in its notebook's folder
            "MPLBACKEND": "Agg", "TQDM_MININTERVAL": "1"}   # text bars in the kernel: one update a second
     steps = []

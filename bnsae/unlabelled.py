@@ -22,12 +22,13 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import config
-from .cache import cached, make_key
+from .cache import cached, key_hash, make_key
 from .data.cornell import root_fingerprint
 from .features import FeatureSet, rectangles_features
 from .mining import search_labels
 
 UNLABELLED = -1      # the label column of an unlabelled window
+_POOLS: dict = {}    # cache key hash -> the pool last read or built in this process
 
 
 def draw_windows(n_windows: int, per_image: int, seed: int, image_id: int) -> np.ndarray:
@@ -46,13 +47,19 @@ def unlabelled_pool(ds, per_image: int, prof=None, seed: int = 0, progress: bool
     :class:`~bnsae.features.FeatureSet` (``y`` = :data:`UNLABELLED`, ``rect_index`` the
     window's index among the image's candidates, ``rects`` the windows). Images without
     depth have no rows and are counted in ``skipped``. Cached per data, search and feature
-    configs, ``per_image`` and ``seed``."""
+    configs, ``per_image`` and ``seed``, and the last pool kept in memory for the process: every
+    fold and method of an ablation takes its rows from the one pool."""
     prof = config.profile(prof)
     key = make_key("features", kind="unlabelled-windows", root=str(ds.root), fingerprint=root_fingerprint(ds.root),
                    search=config.as_dict(prof.search), cfg=config.as_dict(prof.features), per_image=int(per_image),
                    seed=int(seed))
-    return cached("features", key, "npz", build=lambda: _pool(ds, per_image, prof, seed, progress, chunk_images),
-                  save=lambda fs, tmp: fs._save(tmp), load=FeatureSet._load)
+    h = key_hash(key)
+    if h not in _POOLS:
+        _POOLS.clear()                              # one pool kept: K = 200 windows an image is ~400 MB
+        _POOLS[h] = cached("features", key, "npz",
+                           build=lambda: _pool(ds, per_image, prof, seed, progress, chunk_images),
+                           save=lambda fs, tmp: fs._save(tmp), load=FeatureSet._load)
+    return _POOLS[h]
 
 
 def _pool(ds, per_image, prof, seed, progress, chunk_images) -> FeatureSet:

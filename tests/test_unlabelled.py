@@ -100,7 +100,8 @@ def test_pool_draws_each_images_windows_and_a_fold_takes_its_images(synth_root):
     np.testing.assert_array_equal(pool.rect_index[rows], draw_windows(len(cand), 5, 0, rec.image_id))
     np.testing.assert_allclose(pool.rects[rows], cand[pool.rect_index[rows]], atol=1e-4)
     assert np.bincount(pool.image_ids).max() <= 5
-    again = unlabelled_pool(ds, 5, prof, seed=0, progress=False)                  # from the cache
+    again = unlabelled_pool(ds, 5, prof, seed=0, progress=False)                  # from memory: read once
+    assert again is pool
     np.testing.assert_array_equal(again.x, pool.x)
     fold = for_images(pool, [rec.image_id])
     assert set(fold.image_ids) == {rec.image_id} and len(fold) == rows.sum()

@@ -191,14 +191,19 @@ def budget_check(rows) -> list:
             continue
         long_row, short_row = (r, b) if len(r["val_curve"][0]) > len(b["val_curve"][0]) else (b, r)
         folds, same = _on_shared_folds(long_row, short_row)
-        on = lambda x: np.array([a for f, a in zip(x["fold_ids"], x["per_fold"]) if f in folds], float)
-        part = lambda x: {
-            "epochs": len(x["val_curve"][0]), "top1": float(on(x).mean()), "top1_std": float(on(x).std()),
-            "flatness": [curve_flatness(c) for f, c in zip(x["fold_ids"], x["val_curve"]) if f in folds],
-            "train_crops": x.get("train_crops"), "release_ratio": x.get("release_ratio"), "budget": x is b}
-        out.append({"label": label(b), "folds": sorted(folds), "short": part(short_row), "long": part(long_row),
-                    "gap": paired_gap(same, same[0], same[1]), "gap_to_bnsae": _gap_to_bnsae(rows, long_row)})
+        out.append({"label": label(b), "folds": sorted(folds), "short": _check_side(short_row, folds, b),
+                    "long": _check_side(long_row, folds, b), "gap": paired_gap(same, same[0], same[1]),
+                    "gap_to_bnsae": _gap_to_bnsae(rows, long_row)})
     return out
+
+
+def _check_side(x: dict, folds, budget_row: dict) -> dict:
+    """One side of a budget check: ``x``'s epochs, top-1 (mean and spread over ``folds``), the
+    flatness of its curves on those folds, its crops, and whether it is the budget's row."""
+    acc = np.array([a for f, a in zip(x["fold_ids"], x["per_fold"]) if f in folds], float)
+    return {"epochs": len(x["val_curve"][0]), "top1": float(acc.mean()), "top1_std": float(acc.std()),
+            "flatness": [curve_flatness(c) for f, c in zip(x["fold_ids"], x["val_curve"]) if f in folds],
+            "train_crops": x.get("train_crops"), "release_ratio": x.get("release_ratio"), "budget": x is budget_row}
 
 
 def _gap_to_bnsae(rows, r: dict) -> dict | None:
