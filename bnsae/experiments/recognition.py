@@ -217,7 +217,7 @@ def method_estimators(study: Study, method: str, seed: int, test_idx=None, progr
 def unlabelled_of(study: Study, train_idx) -> FeatureSet | None:
     """The unlabelled search windows of the images of the ``train_idx`` rows
     (:func:`bnsae.unlabelled.unlabelled_rows`); None where the profile asks for none."""
-    if train_idx is None:
+    if train_idx is None or study.prof.train.unlabelled_per_image <= 0:      # off: no data touched
         return None
     return unlabelled_rows(study.ds, np.unique(study.features.image_ids[np.asarray(train_idx)]), study.prof)
 
